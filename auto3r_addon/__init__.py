@@ -1,0 +1,1 @@
+"""Bridge between Blender (bpy) and core/."""

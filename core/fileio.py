@@ -1,0 +1,88 @@
+"""Atomic file writes and output-folder checks (no bpy).
+
+Every file the product writes goes through here: written to a temporary file in the same
+folder, flushed, then renamed over the target, so a crash never leaves a half-written file.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+import tempfile
+
+
+class OutputError(RuntimeError):
+    """An output location cannot be used; the message says what to do."""
+
+
+def _umask_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, _umask_mode())  # mkstemp makes 0600; use the normal file mode
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+class atomic_path:
+    """Context manager giving a temporary path to write to; renamed to ``path`` on success.
+
+    >>> with atomic_path("out.png") as tmp: image.save(tmp)
+    """
+
+    def __init__(self, path: str | os.PathLike, suffix: str = ""):
+        self.path = Path(path)
+        self.suffix = suffix or self.path.suffix
+
+    def __enter__(self) -> Path:
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.stem}.", suffix=".tmp" + self.suffix,
+                                   dir=self.path.parent)
+        os.close(fd)
+        self.tmp = Path(tmp)
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb):
+        try:
+            if exc_type is None:
+                os.chmod(self.tmp, _umask_mode())
+                os.replace(self.tmp, self.path)
+        finally:
+            self.tmp.unlink(missing_ok=True)  # no-op after a successful rename
+        return False
+
+
+def ensure_writable_dir(path: str | os.PathLike) -> Path:
+    """Create ``path`` if needed and check a file can be written there; raise OutputError if not."""
+    path = Path(path).expanduser()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"cannot create output folder {path}: {e.strerror or e}; choose another --out") from None
+    if not path.is_dir():
+        raise OutputError(f"output path {path} exists and is not a folder; choose another --out")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".write-test.", dir=path)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise OutputError(f"output folder {path} is not writable ({e.strerror or e}); choose another --out") from None
+    return path

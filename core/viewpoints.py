@@ -1,0 +1,53 @@
+"""Viewpoint sets around an object (no bpy): Fibonacci spheres / hemispheres looking at the centre."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .cameras import Camera, distance_to_fit, look_at
+
+GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
+
+
+def fibonacci_directions(n: int, hemisphere: bool = False, offset: float = 0.5,
+                         rotation: float = 0.0) -> np.ndarray:
+    """``n`` well-spread unit vectors (z up). ``offset`` in (0, 1) shifts the lattice along z and
+    ``rotation`` (radians) about z, so two sets with different values never coincide."""
+    if n <= 0:
+        raise ValueError(f"need at least one viewpoint, got {n}")
+    i = np.arange(n, dtype=np.float64)
+    t = (i + offset) / n
+    z = (1.0 - t) if hemisphere else (1.0 - 2.0 * t)
+    r = np.sqrt(np.clip(1.0 - z * z, 0.0, 1.0))
+    phi = i * GOLDEN_ANGLE + rotation
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)
+
+
+def orbit_cameras(directions: np.ndarray, center, distance: float, width: int, height: int,
+                  fov_x_deg: float) -> list[Camera]:
+    """Cameras at ``center + distance * d`` looking at ``center``."""
+    center = np.asarray(center, dtype=np.float64)
+    cams = []
+    for d in np.asarray(directions, dtype=np.float64):
+        eye = center + distance * d
+        cams.append(Camera.from_fov(look_at(eye, center), width, height, fov_x_deg))
+    return cams
+
+
+def fit_distance(radius: float, fov_x_deg: float, margin: float = 1.1) -> float:
+    """Camera distance at which the object's bounding sphere fills the view with a margin."""
+    return distance_to_fit(radius, math.radians(fov_x_deg), margin)
+
+
+def farthest_point_order(positions: np.ndarray, first: int = 0, k: int | None = None) -> list[int]:
+    """Indices chosen by farthest-point sampling, starting with ``first``."""
+    pos = np.asarray(positions, dtype=np.float64)
+    k = len(pos) if k is None else min(k, len(pos))
+    chosen = [first]
+    d = np.linalg.norm(pos - pos[first], axis=1)
+    while len(chosen) < k:
+        nxt = int(np.argmax(d))
+        chosen.append(nxt)
+        d = np.minimum(d, np.linalg.norm(pos - pos[nxt], axis=1))
+    return chosen

@@ -1,0 +1,1 @@
+"""Blender operators (thin: properties -> config -> auto3r_addon/core)."""

@@ -1,0 +1,38 @@
+"""Shared fixtures. Blender tests use the real PyPI ``bpy`` module (never a mock).
+
+bpy is imported lazily, only by tests that ask for the ``blender`` fixture, so core tests run
+without it. The bpy module can crash on interpreter exit after a run; we leave with pytest's
+own exit status through ``os._exit`` once everything is reported.
+"""
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = Path(__file__).resolve().parent / "data"
+
+
+@pytest.fixture
+def blender():
+    """The bpy module with a factory-fresh empty scene, reset again after the test."""
+    bpy = pytest.importorskip("bpy")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    yield bpy
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    if "bpy" in sys.modules:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        status = getattr(config, "_auto3r_exitstatus", 0)
+        os._exit(int(status))
+
+
+def pytest_sessionfinish(session, exitstatus):
+    session.config._auto3r_exitstatus = exitstatus

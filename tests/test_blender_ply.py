@@ -1,0 +1,70 @@
+"""Blender's own PLY importer reads the 3DGS PLY that core.asset_io writes.
+
+What Blender 5.0's ``wm.ply_import`` keeps (checked with bpy 5.0.1): one vertex per Gaussian, no
+edges or faces, positions unchanged (default axes), every non-standard float property as a FLOAT
+attribute on the POINT domain under its own name (f_dc_0.., f_rest_0.., opacity, scale_0..,
+rot_0..), and nx ny nz as a FLOAT_VECTOR POINT attribute named ``normal``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from auto3r.core.asset_io import GaussianAsset, SH_REST_COUNT, ply_property_names, write_ply
+
+pytestmark = pytest.mark.blender
+
+
+def make_asset(n, degree, seed=3):
+    rng = np.random.default_rng(seed)
+    return GaussianAsset(rng.normal(size=(n, 3)), rng.uniform(-4, 0, size=(n, 3)),
+                         rng.normal(size=(n, 4)), rng.normal(size=n), rng.normal(size=(n, 3)),
+                         rng.normal(size=(n, SH_REST_COUNT[degree], 3)))
+
+
+def attribute_values(mesh, name, n):
+    attr = mesh.attributes[name]
+    width = {"FLOAT": 1, "FLOAT_VECTOR": 3}[attr.data_type]
+    buf = np.empty(n * width, np.float32)
+    attr.data.foreach_get("vector" if width == 3 else "value", buf)
+    return buf.reshape(n, width) if width > 1 else buf
+
+
+@pytest.mark.parametrize("degree", [0, 2])
+def test_blender_ply_importer_keeps_gaussian_attributes(blender, tmp_path, degree):
+    bpy = blender
+    n = 37
+    a = make_asset(n, degree)
+    path = write_ply(tmp_path / "splat.ply", a)
+
+    assert bpy.ops.wm.ply_import(filepath=str(path)) == {"FINISHED"}
+    objects = list(bpy.context.selected_objects)
+    assert len(objects) == 1
+    mesh = objects[0].data
+    assert len(mesh.vertices) == n and len(mesh.edges) == 0 and len(mesh.polygons) == 0
+
+    co = np.empty(n * 3, np.float32)
+    mesh.vertices.foreach_get("co", co)
+    np.testing.assert_array_equal(co.reshape(n, 3), a.means)
+
+    expected = {"opacity": a.opacity_logit}
+    for i in range(3):
+        expected[f"f_dc_{i}"] = a.sh_dc[:, i]
+        expected[f"scale_{i}"] = a.scales_log[:, i]
+    for i in range(4):
+        expected[f"rot_{i}"] = a.quats[:, i]
+    k = SH_REST_COUNT[degree]
+    for c in range(3):
+        for j in range(k):
+            expected[f"f_rest_{c * k + j}"] = a.sh_rest[:, j, c]
+    assert set(expected) == set(ply_property_names(degree)) - {"x", "y", "z", "nx", "ny", "nz"}
+
+    for name, values in expected.items():
+        assert name in mesh.attributes, f"Blender dropped PLY property {name}"
+        attr = mesh.attributes[name]
+        assert (attr.data_type, attr.domain) == ("FLOAT", "POINT"), name
+        np.testing.assert_array_equal(attribute_values(mesh, name, n), values, err_msg=name)
+
+    # the zero normals come through as a vector attribute "normal" in Blender 5.0
+    if "normal" in mesh.attributes:
+        np.testing.assert_array_equal(attribute_values(mesh, "normal", n), 0)

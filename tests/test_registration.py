@@ -1,0 +1,164 @@
+"""Registering the add-on in the bpy module, and the Gaussian import operator."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from auto3r.core.asset_io import GaussianAsset, SH_REST_COUNT, sh_dc_from_rgb, write_ply, write_splat
+
+pytestmark = pytest.mark.blender
+
+
+def make_asset(n=25, degree=1, seed=5):
+    rng = np.random.default_rng(seed)
+    return GaussianAsset(rng.normal(size=(n, 3)), rng.uniform(-4, 0, size=(n, 3)),
+                         rng.normal(size=(n, 4)), rng.normal(size=n),
+                         sh_dc_from_rgb(rng.uniform(0, 1, size=(n, 3))),
+                         rng.normal(size=(n, SH_REST_COUNT[degree], 3)))
+
+
+def operator_exists(bpy) -> bool:
+    return hasattr(bpy.types, "AUTO3R_OT_import_gaussians") and "import_gaussians" in dir(bpy.ops.auto3r)
+
+
+@pytest.fixture
+def addon(blender):
+    import auto3r
+    auto3r.register()
+    yield blender
+    auto3r.unregister()
+
+
+def test_register_unregister_twice(blender):
+    import auto3r
+    bpy = blender
+    for _ in range(2):
+        auto3r.register()
+        assert operator_exists(bpy)
+        assert hasattr(bpy.types, "AUTO3R_PT_main")
+        assert bpy.types.AUTO3R_PT_main.bl_category == "Auto3R"
+        s = bpy.context.scene.auto3r
+        assert (s.output_dir, s.views, s.resolution, s.iterations, s.samples, s.seed, s.eval_views) \
+            == ("//auto3r_scan", 20, 128, 3000, 16, 0, 16)
+        assert bpy.types.Scene.bl_rna.properties["auto3r"].fixed_type.identifier == "AUTO3R_PG_settings"
+        auto3r.unregister()
+        assert not operator_exists(bpy)
+        assert not hasattr(bpy.types, "AUTO3R_PT_main")
+        assert not hasattr(bpy.types, "AUTO3R_PG_settings")
+        assert "auto3r" not in bpy.types.Scene.bl_rna.properties
+
+
+def test_register_twice_fails_loudly(blender):
+    import auto3r
+    auto3r.register()
+    try:
+        with pytest.raises(Exception):
+            auto3r.register()  # errors are not swallowed
+    finally:
+        auto3r.unregister()
+
+
+def read_attr(mesh, name, width, key):
+    out = np.empty(len(mesh.vertices) * width, np.float32)
+    mesh.attributes[name].data.foreach_get(key, out)
+    return out.reshape(-1, width) if width > 1 else out
+
+
+def test_import_operator_creates_gaussian_object(addon, tmp_path):
+    bpy = addon
+    a = make_asset(25, degree=1)
+    path = write_ply(tmp_path / "thing.ply", a)
+    assert bpy.ops.auto3r.import_gaussians(filepath=str(path)) == {"FINISHED"}
+    obj = bpy.data.objects["thing"]
+    assert bpy.context.view_layer.objects.active == obj
+    mesh = obj.data
+    assert (len(mesh.vertices), len(mesh.edges), len(mesh.polygons)) == (25, 0, 0)
+    co = np.empty(75, np.float32)
+    mesh.vertices.foreach_get("co", co)
+    np.testing.assert_array_equal(co.reshape(25, 3), a.means)
+
+    col = mesh.color_attributes["Col"]
+    assert (col.data_type, col.domain) == ("FLOAT_COLOR", "POINT")
+    assert mesh.color_attributes.active_color_name == "Col"
+    np.testing.assert_allclose(read_attr(mesh, "Col", 4, "color_srgb"),
+                               np.concatenate([a.rgb, a.opacity[:, None]], 1), atol=2e-4)
+    kinds = {at.name: (at.data_type, at.domain) for at in mesh.attributes}
+    assert kinds["opacity"] == ("FLOAT", "POINT")
+    assert kinds["scale"] == ("FLOAT_VECTOR", "POINT")
+    assert kinds["rotation"] == ("QUATERNION", "POINT")
+    np.testing.assert_allclose(read_attr(mesh, "opacity", 1, "value"), a.opacity, rtol=1e-6)
+    np.testing.assert_allclose(read_attr(mesh, "scale", 3, "vector"), a.scales, rtol=1e-6)
+    np.testing.assert_allclose(read_attr(mesh, "rotation", 4, "value"), a.quats_normalized, atol=1e-6)
+
+    from auto3r.auto3r_addon.gaussians_bpy import gaussian_asset_from_object
+    b = gaussian_asset_from_object(obj)
+    assert b.sh_degree == 1
+    np.testing.assert_array_equal(b.means, a.means)
+    np.testing.assert_array_equal(b.sh_dc, a.sh_dc)
+    np.testing.assert_array_equal(b.sh_rest, a.sh_rest)
+    np.testing.assert_allclose(b.opacity, a.opacity, rtol=1e-5)
+    np.testing.assert_allclose(b.scales_log, a.scales_log, atol=1e-5)
+
+
+def test_import_operator_reads_splat(addon, tmp_path):
+    bpy = addon
+    path = write_splat(tmp_path / "s.splat", make_asset(10, degree=0))
+    assert bpy.ops.auto3r.import_gaussians(filepath=str(path)) == {"FINISHED"}
+    assert len(bpy.data.objects["s"].data.vertices) == 10
+
+
+def test_operator_matches_python_api(addon, tmp_path):
+    from auto3r.auto3r_addon.gaussians_bpy import create_gaussian_object
+    from auto3r.core.asset_io import read_ply
+    bpy = addon
+    path = write_ply(tmp_path / "same.ply", make_asset(12, degree=2))
+    bpy.ops.auto3r.import_gaussians(filepath=str(path))
+    api = create_gaussian_object(read_ply(path), "api")
+    op = bpy.data.objects["same"]
+    assert sorted(a.name for a in op.data.attributes) == sorted(a.name for a in api.data.attributes)
+    for at in op.data.attributes:
+        if at.name.startswith("."):
+            continue
+        w, key = {"FLOAT": (1, "value"), "FLOAT_VECTOR": (3, "vector"), "QUATERNION": (4, "value"),
+                  "FLOAT_COLOR": (4, "color")}[at.data_type]
+        np.testing.assert_array_equal(read_attr(op.data, at.name, w, key),
+                                      read_attr(api.data, at.name, w, key), err_msg=at.name)
+
+
+@pytest.mark.parametrize("content", [
+    b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+    b"property float z\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n" + bytes(36),
+    b"this is not a ply at all",
+    None,  # missing file
+])
+def test_import_operator_reports_malformed_file(addon, tmp_path, content):
+    bpy = addon
+    path = tmp_path / "bad.ply"
+    if content is not None:
+        path.write_bytes(content)
+    n_objects, n_meshes = len(bpy.data.objects), len(bpy.data.meshes)
+    # an operator that reports ERROR raises RuntimeError when called from Python
+    with pytest.raises(RuntimeError) as e:
+        bpy.ops.auto3r.import_gaussians(filepath=str(path))
+    assert str(path) in str(e.value)
+    assert (len(bpy.data.objects), len(bpy.data.meshes)) == (n_objects, n_meshes)
+
+
+def test_gaussian_object_draws_as_points(blender):
+    """Loose vertices are invisible in Object mode: the points modifier makes one point per Gaussian."""
+    from auto3r.auto3r_addon.gaussians_bpy import POINTS_MODIFIER, create_gaussian_object
+    bpy = blender
+    a = make_asset(9, degree=0)
+    obj = create_gaussian_object(a, "pts")
+    assert obj.name in bpy.context.scene.collection.objects
+    assert obj.modifiers[POINTS_MODIFIER].type == 'NODES'
+    evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    geometry = evaluated.evaluated_geometry()  # keep references: the point cloud lives in these
+    points = geometry.pointcloud
+    assert points is not None and len(points.points) == 9
+    assert "Col" in points.attributes and points.materials[0].name == "Auto3R Gaussian"
+    radius = np.empty(9, np.float32)
+    points.attributes["radius"].data.foreach_get("value", radius)
+    np.testing.assert_allclose(radius, a.scales.mean(axis=1), rtol=1e-5)
+    bare = create_gaussian_object(a, "bare", display_points=False)
+    assert len(bare.modifiers) == 0
