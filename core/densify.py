@@ -51,21 +51,22 @@ class DefaultStrategy:
         state["max_radius"] = torch.maximum(state["max_radius"], r)
 
     def step_post_backward(self, gaussians: G.Gaussians, optimizer, state: dict, step: int,
-                           res: RenderResult, width: int, height: int, extent: float) -> dict:
+                           res: RenderResult, width: int, height: int, extent: float,
+                           generator: torch.Generator | None = None) -> dict:
         """Call after loss.backward() and before optimizer.step(). Returns stats of changes."""
         info = {}
         if step >= self.densify_until:
             return info
         self._accumulate(state, res, width, height)
         if step > self.densify_from and step % self.densify_every == 0:
-            info.update(self._grow_and_prune(gaussians, optimizer, state, step, extent))
+            info.update(self._grow_and_prune(gaussians, optimizer, state, step, extent, generator))
         if step > 0 and step % self.reset_every == 0:
             G.reset_opacity(gaussians, optimizer, self.reset_value)
             info["reset"] = True
         return info
 
     @torch.no_grad()
-    def _grow_and_prune(self, gs: G.Gaussians, opt, state, step, extent) -> dict:
+    def _grow_and_prune(self, gs: G.Gaussians, opt, state, step, extent, generator=None) -> dict:
         n0 = len(gs)
         avg = state["grad2d"] / state["count"].clamp_min(1)
         high = avg >= self.grad_threshold
@@ -93,7 +94,7 @@ class DefaultStrategy:
             new = {}
             for k, v in p.items():
                 new[k] = v.detach()[idx].repeat(2, *([1] * (v.dim() - 1)))
-            offs = (R.repeat(2, 1, 1) @ (sc.repeat(2, 1) * torch.randn(2 * len(idx), 3))[..., None])[..., 0]
+            offs = (R.repeat(2, 1, 1) @ (sc.repeat(2, 1) * torch.randn(2 * len(idx), 3, generator=generator))[..., None])[..., 0]
             new["means"] = new["means"] + offs
             new["log_scales"] = torch.log(sc / self.split_factor).repeat(2, 1)
             G.append(gs, opt, new)

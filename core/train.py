@@ -171,13 +171,14 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         info = self.strategy.step_post_backward(self.gaussians, self.optimizer, self.sstate, self.step,
-                                                res, view.camera.width, view.camera.height, self.extent)
+                                                res, view.camera.width, view.camera.height, self.extent,
+                                                self.gen)
         self.optimizer.step()
         if not all(torch.isfinite(p).all() for p in self.gaussians.params.values()):
             return self._recover("parameters")
         self.step += 1
         self.seconds += time.perf_counter() - t0
-        info.update(step=self.step, loss=float(loss), n=len(self.gaussians), view=i)
+        info.update(step=self.step, loss=loss.item(), n=len(self.gaussians), view=i)
         return info
 
     def train(self, steps: int, callback=None, should_stop=None) -> int:

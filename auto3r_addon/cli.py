@@ -1,0 +1,78 @@
+"""The ``auto3r`` command line (installed into the venv as a console script).
+
+    auto3r scan --out DIR [--object suzanne|MESH] [--views N] [--resolution PX] [--iterations K]
+                [--seed S] [--eval-views M] [--samples N] [--hdri NAME] [--distance D]
+
+Errors print one readable line and exit with status 2 (bad input) or 1 (unexpected).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import warnings
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="auto3r", description="Auto3R: automatic 3D Gaussian Splatting scans with Blender")
+    p.add_argument("--debug", action="store_true", help="print full tracebacks")
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("scan", help="scan an object headlessly and write a Gaussian asset and a report")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--object", default="suzanne", help="'suzanne' (built-in, textured) or a mesh file (.obj .glb .gltf .ply .stl)")
+    s.add_argument("--views", type=int, default=20, help="training views (default 20)")
+    s.add_argument("--eval-views", type=int, default=16, help="held-out evaluation views (default 16)")
+    s.add_argument("--resolution", type=int, default=128, help="image size in px (default 128)")
+    s.add_argument("--iterations", type=int, default=3000, help="training iterations (default 3000)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--samples", type=int, default=32, help="Cycles samples per pixel (default 32)")
+    s.add_argument("--hdri", default="courtyard", help="Blender world HDRI: city courtyard forest interior night studio sunrise sunset")
+    s.add_argument("--distance", type=float, default=0.0, help="camera distance from the object centre (default: fit the view)")
+    s.add_argument("--init-points", type=int, default=5000, help="random initial Gaussians inside the object's bounds")
+    return p
+
+
+def _scan(args) -> int:
+    from . import api
+    opts = api.ScanOptions(out=args.out, object=args.object, views=args.views, eval_views=args.eval_views,
+                           resolution=args.resolution, iterations=args.iterations, samples=args.samples,
+                           seed=args.seed, hdri=args.hdri, distance=args.distance, init_points=args.init_points)
+    api.scan(opts)
+    return 0
+
+
+def run(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    from ..core.fileio import OutputError
+    from ..core.train import TrainingDiverged
+    warnings.simplefilter("default", RuntimeWarning)
+    try:
+        if args.command == "scan":
+            return _scan(args)
+    except (ValueError, OutputError, FileNotFoundError, TrainingDiverged) as e:
+        if args.debug:
+            raise
+        print(f"auto3r: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("auto3r: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # unexpected: still one line unless --debug
+        if args.debug:
+            raise
+        print(f"auto3r: unexpected error: {type(e).__name__}: {e} (rerun with --debug for the traceback)",
+              file=sys.stderr)
+        return 1
+    return 2
+
+
+def main(argv=None):
+    code = run(argv)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    # the bpy module can crash during interpreter shutdown: leave with our own status
+    os._exit(code)
+
+
+if __name__ == "__main__":
+    main()
