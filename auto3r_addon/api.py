@@ -67,24 +67,28 @@ def _log_progress(info: dict):
         print(f"[auto3r] {info.get('message', info)}", flush=True)
 
 
-def scan(opts: ScanOptions, progress: Callable[[dict], None] | None = _log_progress,
-         should_stop: Callable[[], bool] | None = None) -> dict:
-    """Headless scan of one object from fixed well-spread views; returns the metrics dict.
+@dataclass
+class Captured:
+    """Everything the reconstruction needs from Blender."""
+    train: list
+    evals: list
+    box_min: np.ndarray
+    box_max: np.ndarray
+    center: np.ndarray
+    radius: float
+    distance: float
+    seconds: float
 
-    Writes OUT/asset.ply, asset.splat, captures/, metrics.json, compare.png, checkpoint.pt.
-    Raises ValueError / OutputError with a one-line message for bad input.
-    """
-    opts.validate()
-    out = ensure_writable_dir(opts.out)  # fail before any expensive work
-    say = (lambda m: progress({"stage": "info", "message": m})) if progress else (lambda m: None)
+
+def capture_views(opts: ScanOptions, say: Callable[[str], None] = lambda m: None) -> Captured:
+    """Reset the scene, load the target, render the training and held-out views."""
     t0 = time.perf_counter()
     S.reset_scene()
     obj = load_target(opts.object)
     verts = S.evaluated_world_vertices(obj)
     center, radius = S.object_bounds(obj)
-    box_min, box_max = verts.min(0), verts.max(0)
     pad = 0.02 * radius
-    box_min, box_max = box_min - pad, box_max + pad
+    box_min, box_max = verts.min(0) - pad, verts.max(0) + pad
     settings = RenderSettings(resolution=opts.resolution, samples=opts.samples, hdri=opts.hdri,
                               seed=opts.seed)
     with BlenderCapturer(bpy.context.scene, settings) as cap:
@@ -100,16 +104,35 @@ def scan(opts: ScanOptions, progress: Callable[[dict], None] | None = _log_progr
             f"{opts.views} training + {opts.eval_views} held-out views at {opts.resolution}px")
         train = [cap.capture(c, f"train_{i:03d}") for i, c in enumerate(cams_train)]
         evals = [cap.capture(c, f"eval_{i:03d}") for i, c in enumerate(cams_eval)]
-    capture_s = time.perf_counter() - t0
     for v in train:
         if v.alpha.max() < 0.5:
             raise ValueError(f"view {v.name} does not see the object; check the object and --distance")
-    cfg = TrainConfig(iterations=opts.iterations, seed=opts.seed, init_points=opts.init_points)
-    result = reconstruct(train, evals, cfg, box_min, box_max, extent=1.1 * dist, progress=progress,
-                         should_stop=should_stop, checkpoint=Path(out) / "checkpoint.pt")
-    metrics = write_outputs(out, result, train, evals, extra={
-        "object": opts.object, "options": asdict(opts), "capture_seconds": capture_s,
-        "camera_distance": dist, "object_radius": radius, "total_seconds": time.perf_counter() - t0})
+    return Captured(train, evals, box_min, box_max, center, radius, dist, time.perf_counter() - t0)
+
+
+def train_config(opts: ScanOptions) -> TrainConfig:
+    return TrainConfig(iterations=opts.iterations, seed=opts.seed, init_points=opts.init_points)
+
+
+def scan(opts: ScanOptions, progress: Callable[[dict], None] | None = _log_progress,
+         should_stop: Callable[[], bool] | None = None) -> dict:
+    """Headless scan of one object from fixed well-spread views; returns the metrics dict.
+
+    Writes OUT/asset.ply, asset.splat, captures/, metrics.json, compare.png, checkpoint.pt.
+    Raises ValueError / OutputError with a one-line message for bad input.
+    """
+    opts.validate()
+    out = ensure_writable_dir(opts.out)  # fail before any expensive work
+    say = (lambda m: progress({"stage": "info", "message": m})) if progress else (lambda m: None)
+    t0 = time.perf_counter()
+    cap = capture_views(opts, say)
+    result = reconstruct(cap.train, cap.evals, train_config(opts), cap.box_min, cap.box_max,
+                         extent=1.1 * cap.distance, progress=progress, should_stop=should_stop,
+                         checkpoint=Path(out) / "checkpoint.pt")
+    metrics = write_outputs(out, result, cap.train, cap.evals, extra={
+        "object": opts.object, "options": asdict(opts), "capture_seconds": cap.seconds,
+        "camera_distance": cap.distance, "object_radius": cap.radius,
+        "total_seconds": time.perf_counter() - t0})
     say(f"PSNR {metrics['psnr_mean']:.2f} dB (worst 5% {metrics['psnr_worst5']:.2f}), SSIM "
         f"{metrics['ssim_mean']:.4f}; {metrics['gaussians']} Gaussians; wrote {out}")
     return metrics

@@ -120,6 +120,8 @@ def project_bwd(means, quats, scales, w2c, fx, fy, cx, cy, width, height, near,
         (x, y, z, zs, u, v, t00, t01, t02, t10, t11, t12, w, qx, qy, qz, qn,
          r00, r01, r02, r10, r11, r12, r20, r21, r22, m00, m01, m02, m10, m11, m12, m20, m21, m22,
          p00, p01, p02, p10, p11, p12) = _setup(means, quats, scales, V, t, g, fx, fy, limx, limy, near)
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            continue  # non-finite mean: culled, zero gradient (not 0 * inf = NaN)
         in_front = z > near
         a = p00 * p00 + p01 * p01 + p02 * p02 + COV2D_BLUR
         b = p00 * p10 + p01 * p11 + p02 * p12
@@ -160,24 +162,27 @@ def project_bwd(means, quats, scales, w2c, fx, fy, cx, cy, width, height, near,
             gq[g, 1] = (dx - qx * dot) / qn
             gq[g, 2] = (dy - qy * dot) / qn
             gq[g, 3] = (dz - qz * dot) / qn
+            # dL/dT = dL/dP M^T; T = J V, so dL/dJ = dL/dT V^T (only the 4 non-zero J entries)
+            gt00 = q00 * m00 + q01 * m01 + q02 * m02; gt01 = q00 * m10 + q01 * m11 + q02 * m12
+            gt02 = q00 * m20 + q01 * m21 + q02 * m22
+            gt10 = q10 * m00 + q11 * m01 + q12 * m02; gt11 = q10 * m10 + q11 * m11 + q12 * m12
+            gt12 = q10 * m20 + q11 * m21 + q12 * m22
+            gj00 = gt00 * V[0, 0] + gt01 * V[0, 1] + gt02 * V[0, 2]
+            gj02 = gt00 * V[2, 0] + gt01 * V[2, 1] + gt02 * V[2, 2]
+            gj11 = gt10 * V[1, 0] + gt11 * V[1, 1] + gt12 * V[1, 2]
+            gj12 = gt10 * V[2, 0] + gt11 * V[2, 1] + gt12 * V[2, 2]
+            z2 = zs * zs
+            # J00 = fx/z, J02 = -fx u/z, J11 = fy/z, J12 = -fy v/z, u = clamp(x/z); behind the
+            # near plane z is replaced by the constant 1, but u = clamp(x) still depends on x
             if in_front:
-                # dL/dT = dL/dP M^T; T = J V, so dL/dJ = dL/dT V^T (only the 4 non-zero J entries)
-                gt00 = q00 * m00 + q01 * m01 + q02 * m02; gt01 = q00 * m10 + q01 * m11 + q02 * m12
-                gt02 = q00 * m20 + q01 * m21 + q02 * m22
-                gt10 = q10 * m00 + q11 * m01 + q12 * m02; gt11 = q10 * m10 + q11 * m11 + q12 * m12
-                gt12 = q10 * m20 + q11 * m21 + q12 * m22
-                gj00 = gt00 * V[0, 0] + gt01 * V[0, 1] + gt02 * V[0, 2]
-                gj02 = gt00 * V[2, 0] + gt01 * V[2, 1] + gt02 * V[2, 2]
-                gj11 = gt10 * V[1, 0] + gt11 * V[1, 1] + gt12 * V[1, 2]
-                gj12 = gt10 * V[2, 0] + gt11 * V[2, 1] + gt12 * V[2, 2]
-                z2 = zs * zs
-                # J00 = fx/z, J02 = -fx u/z, J11 = fy/z, J12 = -fy v/z, u = clamp(x/z)
                 gz += -fx / z2 * gj00 - fy / z2 * gj11 + fx * u / z2 * gj02 + fy * v / z2 * gj12
-                if -limx <= x / zs <= limx:
-                    gx += -fx / z2 * gj02
+            if -limx <= x / zs <= limx:
+                gx += -fx / z2 * gj02
+                if in_front:
                     gz += fx * x / (z2 * zs) * gj02
-                if -limy <= y / zs <= limy:
-                    gy += -fy / z2 * gj12
+            if -limy <= y / zs <= limy:
+                gy += -fy / z2 * gj12
+                if in_front:
                     gz += fy * y / (z2 * zs) * gj12
         gm[g, 0] = V[0, 0] * gx + V[1, 0] * gy + V[2, 0] * gz
         gm[g, 1] = V[0, 1] * gx + V[1, 1] * gy + V[2, 1] * gz
@@ -233,6 +238,8 @@ def sh_bwd(sh, means, campos, degree, colors, g_colors):
     for g in nb.prange(n):
         dx = means[g, 0] - campos[0]; dy = means[g, 1] - campos[1]; dz = means[g, 2] - campos[2]
         l = max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-12)
+        if not math.isfinite(l):
+            continue  # non-finite mean: culled, zero gradient (not NaN)
         basis = basis_all[g]
         _sh_basis(dx / l, dy / l, dz / l, degree, basis)
         for ch in range(3):

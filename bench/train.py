@@ -1,0 +1,74 @@
+"""Reconstruction benchmark: the default object, 20 views at 128x128, PSNR on held-out views vs
+wall time.   Run:  .venv/bin/python bench/train.py --json out/bench/train.json [--quick]
+
+Captures once with Blender (Cycles, CPU), then trains one run per iteration budget (the
+schedules scale with the budget), evaluating the held-out views along the way (evaluation
+time excluded from the training time). Prints a table and writes JSON (one record per run).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--json", required=True)
+    ap.add_argument("--budgets", default="1000,2000,3000", help="iteration budgets, one run each")
+    ap.add_argument("--seeds", default="0")
+    ap.add_argument("--views", type=int, default=20)
+    ap.add_argument("--eval-views", type=int, default=16)
+    ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--quick", action="store_true", help="only the 3000-iteration budget")
+    args = ap.parse_args()
+    import torch
+    from auto3r.auto3r_addon import api
+    from auto3r.core.pipeline import reconstruct
+    budgets = [3000] if args.quick else [int(b) for b in args.budgets.split(",")]
+    seeds = [int(s) for s in args.seeds.split(",")]
+    opts = api.ScanOptions(out="", views=args.views, eval_views=args.eval_views, resolution=args.resolution)
+    cap = api.capture_views(opts)
+    print(f"captured {len(cap.train)} + {len(cap.evals)} views in {cap.seconds:.1f}s", flush=True)
+    records = []
+    for seed in seeds:
+        for budget in budgets:
+            opts.iterations, opts.seed = budget, seed
+            t0 = time.perf_counter()
+            res = reconstruct(cap.train, cap.evals, api.train_config(opts), cap.box_min, cap.box_max,
+                              extent=1.1 * cap.distance, eval_every=max(1, budget // 10))
+            m = res.metrics
+            rec = {"object": "suzanne", "views": len(cap.train), "resolution": args.resolution,
+                   "iterations": budget, "seed": seed, "train_seconds": m["seconds"],
+                   "wall_seconds_incl_eval": time.perf_counter() - t0,
+                   "psnr_mean": m["psnr_mean"], "psnr_worst5": m["psnr_worst5"],
+                   "ssim_mean": m["ssim_mean"], "ssim_worst5": m["ssim_worst5"],
+                   "gaussians": m["gaussians"], "curve": res.curve, "threads": torch.get_num_threads(),
+                   "loadavg": os.getloadavg()}
+            records.append(rec)
+            print(f"budget {budget} seed {seed}: {m['seconds']:.1f}s  PSNR {m['psnr_mean']:.2f} "
+                  f"(worst5 {m['psnr_worst5']:.2f})  SSIM {m['ssim_mean']:.4f}  {m['gaussians']} gaussians", flush=True)
+    print("\n| iterations | seed | train s | PSNR mean | PSNR worst5 | SSIM mean | Gaussians |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+    for r in records:
+        print(f"| {r['iterations']} | {r['seed']} | {r['train_seconds']:.1f} | {r['psnr_mean']:.2f} | "
+              f"{r['psnr_worst5']:.2f} | {r['ssim_mean']:.4f} | {r['gaussians']} |")
+    print("\nPSNR vs wall time (largest budget, seed %d):" % seeds[0])
+    big = [r for r in records if r["seed"] == seeds[0]][-1]
+    for c in big["curve"]:
+        print(f"  {c['train_seconds']:7.1f}s  it {c['iteration']:5d}  PSNR {c['psnr_mean']:.2f}  worst5 {c['psnr_worst5']:.2f}")
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"benchmark": "train", "records": records}, indent=1))
+    print(f"wrote {out}")
+    sys.stdout.flush()
+    os._exit(0)
+
+
+if __name__ == "__main__":
+    main()

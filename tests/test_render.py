@@ -1,0 +1,546 @@
+"""The renderer: numba CPU path (Backend.CPU, float32 kernels) against the plain-torch reference
+(Backend.TORCH) evaluated in float64 and differentiated by autograd, kernel by kernel and end to
+end, plus edge cases, determinism and the means2d gradient densification relies on.
+
+Every scene is drawn in float32 and then widened to float64, so both paths see the same numbers
+and the differences measured are those of the float32 kernels alone.
+"""
+from __future__ import annotations
+
+import functools
+import math
+
+import numba
+import numpy as np
+import pytest
+import torch
+
+from auto3r.core import project_cpu
+from auto3r.core.cameras import Camera, look_at
+from auto3r.core.raster_cpu import ALPHA_MAX
+from auto3r.core.render import Backend, eval_sh, project_torch, render
+
+EYE = (0.0, -4.0, 0.6)
+FOV = 50.0
+BG = (0.2, 0.5, 0.9)
+
+
+def make_camera(w: int, h: int, eye=EYE, fov=FOV) -> Camera:
+    return Camera.from_fov(look_at(eye, (0.0, 0.0, 0.0)), w, h, fov)
+
+
+def _t(x) -> torch.Tensor:
+    """float32-representable float64 tensor."""
+    return torch.tensor(np.asarray(x, dtype=np.float32), dtype=torch.float64)
+
+
+def make_scene(n: int, seed: int, sh_degree: int | None, scale_range=None, sh_k: int = 16) -> dict:
+    """Random Gaussians in a cube around the origin (the camera looks at it from ~4 units).
+    sh_degree None: direct colours; else ``sh`` (N, sh_k, 3)."""
+    g = np.random.default_rng(seed)
+    if n == 1:
+        means = g.uniform(-0.2, 0.2, (1, 3))
+        lo, hi = scale_range or (0.1, 0.5)
+    else:
+        means = g.uniform(-1.2, 1.2, (n, 3))
+        lo, hi = scale_range or ((0.03, 0.3) if n <= 100 else (0.01, 0.08))
+    d = dict(means=means, quats=g.normal(size=(n, 4)),
+             scales=np.exp(g.uniform(math.log(lo), math.log(hi), (n, 3))),
+             opacities=g.uniform(0.02, 0.99, n))
+    if sh_degree is None:
+        d["colors"] = g.uniform(0.0, 1.0, (n, 3))
+    else:
+        d["sh"] = g.normal(0.0, 0.4, (n, sh_k, 3))  # some colours clamp at 0: exercises that branch
+    return {k: _t(v) for k, v in d.items()}
+
+
+def loss_weights(h: int, w: int, seed: int):
+    g = torch.Generator().manual_seed(1000 + seed)
+    return (torch.randn(h, w, 3, generator=g, dtype=torch.float64),
+            0.2 * torch.randn(h, w, generator=g, dtype=torch.float64),
+            torch.randn(h, w, generator=g, dtype=torch.float64))
+
+
+def run(scene: dict, cam: Camera, backend: Backend, sh_degree: int | None = 0, weights=None,
+        **kw):
+    """Render with fresh leaf copies of ``scene``; if ``weights``, backprop the weighted loss.
+    Returns (RenderResult, {name: grad})."""
+    p = {k: v.detach().clone().requires_grad_(weights is not None) for k, v in scene.items()}
+    extra = dict(colors=p["colors"]) if "colors" in p else dict(sh=p["sh"], sh_degree=sh_degree)
+    r = render(p["means"], p["quats"], p["scales"], p["opacities"], cam, background=BG,
+               backend=backend, **extra, **kw)
+    grads = {}
+    if weights is not None:
+        wc, wd, wa = weights
+        loss = (r.color * wc).sum() + (r.depth * wd).sum() + (r.alpha * wa).sum()
+        loss.backward()
+        grads = {k: (v.grad if v.grad is not None else torch.zeros_like(v)) for k, v in p.items()}
+    return r, grads
+
+
+def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
+    """||a - b|| / ||b|| (absolute when b is ~0)."""
+    d = (a - b).norm().item()
+    nb_ = b.norm().item()
+    return d / nb_ if nb_ > 1e-12 else d
+
+
+def assert_images_close(rc, rr, depth_scale: float):
+    """Forward agreement of the float32 kernel with the float64 reference.
+
+    Almost everywhere the difference is float32 rounding (~1e-7 .. 1e-6), hence the tight mean
+    bound. A single pixel may legitimately differ by more: a Gaussian whose alpha sits within
+    float32 rounding of the 1/255 cut-off, or whose Mahalanobis power sits at the 3-sigma cut-off
+    (a jump of up to 0.99 * exp(-4.5) ~ 0.011 in alpha), or a pixel whose transmittance crosses
+    1e-4 (stop), can be kept by one precision and dropped by the other. So the bound is robust:
+    at most 0.1% of the pixels (and at least one) may exceed 1e-4 -- the spirit of "99.9th
+    percentile < 1e-4", but meaningful for 32x24 images too -- and even those stay below
+    2e-2 (the largest such jump with colours ~1). Depth differences scale with depth itself.
+    """
+    for name, scale in (("color", 1.0), ("depth", depth_scale), ("alpha", 1.0)):
+        a, b = getattr(rc, name), getattr(rr, name)
+        assert a.shape == b.shape and a.dtype == b.dtype == torch.float64, name
+        d = (a - b).abs() / scale
+        if d.dim() == 3:
+            d = d.amax(-1)  # per pixel
+        npix = d.numel()
+        assert torch.isfinite(d).all(), name
+        assert d.mean().item() < 1e-5, (name, d.mean().item())
+        n_off = int((d > 1e-4).sum())
+        assert n_off <= max(1, npix // 1000), (name, n_off, npix)
+        assert d.max().item() < 2e-2, (name, d.max().item())
+
+
+# ------------------------------------------------------------------------------------------
+# end to end: CPU kernels vs the float64 torch reference
+# ------------------------------------------------------------------------------------------
+
+# (N, width, height, sh degree or None for direct colours, seed, scale range)
+CASES = [
+    (1, 32, 24, 0, 0, None),
+    (1, 64, 64, None, 1, None),
+    (1, 64, 64, 3, 2, (0.3, 1.0)),
+    (50, 32, 24, 1, 3, None),
+    (50, 64, 64, 3, 4, None),
+    (50, 40, 72, 2, 5, None),          # tall
+    (50, 64, 64, None, 6, None),
+    (2000, 64, 64, 3, 7, None),
+    (2000, 96, 40, None, 8, None),     # wide
+    (2000, 32, 24, 2, 9, None),        # dense: many pixels reach the T < 1e-4 stop
+    (2000, 64, 64, 1, 10, (0.03, 0.12)),  # dense and saturated
+]
+CASE_IDS = [f"n{c[0]}-{c[1]}x{c[2]}-{'rgb' if c[3] is None else f'sh{c[3]}'}-s{c[4]}" for c in CASES]
+
+
+@functools.lru_cache(maxsize=None)
+def _case_results(case):
+    n, w, h, deg, seed, srange = case
+    # exact (deg+1)^2 coefficients on odd seeds, 16 on even ones
+    scene = make_scene(n, seed, deg, srange, sh_k=16 if seed % 2 == 0 or deg is None else (deg + 1) ** 2)
+    cam = make_camera(w, h)
+    weights = loss_weights(h, w, seed)
+    cpu = run(scene, cam, Backend.CPU, deg, weights)
+    ref = run(scene, cam, Backend.TORCH, deg, weights)
+    return scene, cam, cpu, ref
+
+
+@pytest.mark.parametrize("case", CASES, ids=CASE_IDS)
+def test_forward_matches_reference(case):
+    scene, cam, (rc, _), (rr, _) = _case_results(case)
+    assert torch.equal(rc.radii, rr.radii)
+    assert rc.visible.any()
+    assert_images_close(rc, rr, depth_scale=float(np.linalg.norm(EYE)) + 2.0)
+    vis = rc.visible
+    assert torch.allclose(rc.means2d[vis], rr.means2d[vis], rtol=1e-5, atol=1e-4)
+    assert torch.allclose(rc.conics[vis], rr.conics[vis], rtol=1e-4, atol=1e-6)
+    # composited over the background: untouched pixels are exactly the background
+    empty = rc.alpha == 0
+    if empty.any():
+        assert torch.equal(rc.color[empty], torch.tensor(BG, dtype=torch.float64).expand(int(empty.sum()), 3))
+
+
+@pytest.mark.parametrize("case", CASES, ids=CASE_IDS)
+def test_backward_matches_reference(case):
+    scene, cam, (_, gc), (_, gr) = _case_results(case)
+    assert set(gc) == set(scene)
+    for k in scene:
+        assert gc[k].shape == scene[k].shape and torch.isfinite(gc[k]).all(), k
+        assert gr[k].norm() > 0, k
+        assert rel_err(gc[k], gr[k]) < 1e-3, (k, rel_err(gc[k], gr[k]))
+
+
+@pytest.mark.parametrize("deg,wrt_means", [(0, True), (2, False)])
+def test_torch_reference_gradcheck(deg, wrt_means):
+    """Autograd through the reference itself is right (so it can be trusted as the oracle).
+
+    The SH viewing direction is deliberately not differentiated (``dirs`` is detached, as in
+    the CPU kernel), so with degree > 0 the numerical Jacobian w.r.t. the means would differ
+    by design: that case checks the other inputs only."""
+    scene = make_scene(3, 11, deg, (0.2, 0.5), sh_k=(deg + 1) ** 2)
+    cam = make_camera(8, 6)
+    keys = ("means", "quats", "scales", "opacities", "sh")
+    inputs = tuple(scene[k].clone().requires_grad_(k != "means" or wrt_means) for k in keys)
+
+    def f(m, q, s, o, sh):
+        r = render(m, q, s, o, cam, sh=sh, sh_degree=deg, background=BG, backend=Backend.TORCH)
+        return r.color, r.depth, r.alpha
+
+    assert (f(*inputs)[2] > 0.05).any()
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-3)
+
+
+def _smooth_scene(seed: int, deg: int | None):
+    """Three large semi-transparent Gaussians whose cut-off ellipses lie far outside a small
+    image: every output is a smooth function of every parameter (no pixel near a threshold)."""
+    g = np.random.default_rng(seed)
+    d = dict(means=g.uniform(-0.2, 0.2, (3, 3)), quats=g.normal(size=(3, 4)),
+             scales=g.uniform(2.5, 3.5, (3, 3)), opacities=g.uniform(0.3, 0.6, 3))
+    if deg is None:
+        d["colors"] = g.uniform(0.2, 0.9, (3, 3))
+    else:
+        sh = g.normal(0.0, 0.1, (3, 16, 3))
+        sh[:, 0] = g.uniform(0.5, 1.5, (3, 3))  # colours stay well above the clamp at 0
+        d["sh"] = sh
+    return {k: _t(v) for k, v in d.items()}
+
+
+@pytest.mark.parametrize("deg", [None, 2])
+def test_cpu_finite_differences(deg):
+    """Directional central differences of the float32 CPU path match its hand-written backward."""
+    scene = _smooth_scene(12, deg)
+    cam = make_camera(16, 12)
+    weights = loss_weights(12, 16, 12)
+
+    def loss(sc):
+        r, _ = run(sc, cam, Backend.CPU, deg)
+        wc, wd, wa = weights
+        return ((r.color * wc).sum() + (r.depth * wd).sum() + (r.alpha * wa).sum()).item()
+
+    r, grads = run(scene, cam, Backend.CPU, deg, weights)
+    assert (r.alpha > 0.3).all()
+    g = torch.Generator().manual_seed(5)
+    h = 1e-3
+    for k in scene:
+        if k == "means" and deg is not None:
+            continue  # the SH viewing direction is deliberately not differentiated
+        v = torch.randn(scene[k].shape, generator=g, dtype=torch.float64)
+        v /= v.norm()
+        plus = dict(scene, **{k: scene[k] + h * v})
+        minus = dict(scene, **{k: scene[k] - h * v})
+        fd = (loss(plus) - loss(minus)) / (2 * h)
+        an = (grads[k] * v).sum().item()
+        assert abs(fd - an) <= 1e-2 * abs(an) + 2e-3, (k, fd, an)
+
+
+# ------------------------------------------------------------------------------------------
+# kernels one by one
+# ------------------------------------------------------------------------------------------
+
+def _np32(t: torch.Tensor) -> np.ndarray:
+    return np.ascontiguousarray(t.detach().numpy(), dtype=np.float32)
+
+
+def _projection_scene(cam: Camera, n: int, seed: int) -> dict:
+    """Camera-space placement: random points in the frustum, points straddling the
+    1.3 * tan(fov/2) clamp of the Jacobian (just inside / just outside, both axes and signs),
+    far outside it, and behind the camera / inside the near plane."""
+    g = np.random.default_rng(seed)
+    limx = 1.3 * 0.5 * cam.width / cam.fx
+    limy = 1.3 * 0.5 * cam.height / cam.fy
+    z = g.uniform(1.0, 8.0, n)
+    u = g.uniform(-0.5, 0.5, n) * cam.width / cam.fx
+    v = g.uniform(-0.5, 0.5, n) * cam.height / cam.fy
+    k = n // 6
+    sgn = lambda m: g.choice([-1.0, 1.0], m)
+    u[:k] = sgn(k) * limx * (1 + g.choice([-1.0, 1.0], k) * g.uniform(1e-4, 2e-2, k))
+    v[k:2 * k] = sgn(k) * limy * (1 + g.choice([-1.0, 1.0], k) * g.uniform(1e-4, 2e-2, k))
+    u[2 * k:3 * k] = sgn(k) * limx * g.uniform(1.05, 4.0, k)
+    v[2 * k:3 * k] = sgn(k) * limy * g.uniform(1.05, 4.0, k)
+    z[3 * k:4 * k] = g.uniform(-3.0, 0.01, k)  # behind / inside the near plane
+    pc = np.stack([u * z, v * z, z], 1)
+    means = pc @ cam.c2w[:3, :3].T + cam.c2w[:3, 3]
+    return dict(means=_t(means), quats=_t(g.normal(size=(n, 4))),
+                scales=_t(np.exp(g.uniform(math.log(0.005), math.log(0.5), (n, 3)))),
+                opacities=_t(g.uniform(0.0, 1.0, n)))
+
+
+@pytest.mark.parametrize("seed,w,h", [(0, 64, 64), (1, 48, 32), (2, 20, 50)])
+def test_project_kernels_match_torch(seed, w, h):
+    cam = make_camera(w, h, eye=(0.3, -3.0, 1.0), fov=60.0)
+    sc = _projection_scene(cam, 600, seed)
+    intr = (float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy))
+    w2c = np.ascontiguousarray(cam.w2c)
+    m32, q32, s32, o32 = (_np32(sc[k]) for k in ("means", "quats", "scales", "opacities"))
+    m2, con, dep, radii = project_cpu.project_fwd(m32, q32, s32, o32, w2c, *intr, w, h, cam.near)
+
+    p = {k: v.clone().requires_grad_() for k, v in sc.items()}
+    rm2, rcon, rdep, rradii = project_torch(p["means"], p["quats"], p["scales"], p["opacities"],
+                                            torch.tensor(w2c), *intr, w, h, cam.near)
+    assert np.array_equal(radii, rradii.numpy())
+    assert (radii > 0).sum() > 50 and (radii == 0).sum() > 50
+    np.testing.assert_allclose(m2, rm2.detach().numpy(), rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(dep, rdep.detach().numpy(), rtol=1e-6, atol=1e-6)
+    # conics entries relative to each Gaussian's largest entry
+    rc = rcon.detach().numpy()
+    assert np.all(np.abs(con - rc) <= 1e-5 * np.abs(rc).max(1, keepdims=True) + 1e-9)
+
+    g = np.random.default_rng(100 + seed)
+    g_m2 = g.normal(size=(600, 2)).astype(np.float32)
+    g_con = g.normal(size=(600, 3)).astype(np.float32)
+    g_dep = g.normal(size=600).astype(np.float32)
+    gm, gq, gs = project_cpu.project_bwd(m32, q32, s32, w2c, *intr, w, h, cam.near, g_m2, g_con, g_dep)
+    loss = ((rm2 * torch.from_numpy(g_m2).double()).sum() + (rcon * torch.from_numpy(g_con).double()).sum()
+            + (rdep * torch.from_numpy(g_dep).double()).sum())
+    loss.backward()
+    for name, got in (("means", gm), ("quats", gq), ("scales", gs)):
+        want = p[name].grad
+        assert rel_err(torch.from_numpy(got).double(), want) < 1e-5, name
+        # per Gaussian too (the clamp region is a small subset of the total norm)
+        per = (torch.from_numpy(got).double() - want).norm(dim=1) / (want.norm(dim=1) + 1e-6)
+        assert per.max() < 1e-3, (name, per.max().item())
+    # gradient through the clamp: d means2d/d x stops outside the clamp only in the Jacobian
+    # (the centre itself is not clamped), so an x-offset gradient on means2d still flows
+    assert np.abs(gm[:100]).sum() > 0
+
+
+@pytest.mark.parametrize("degree", [0, 1, 2, 3])
+@pytest.mark.parametrize("exact_k", [False, True])
+def test_sh_kernels_match_torch(degree, exact_k):
+    g = np.random.default_rng(degree * 2 + exact_k)
+    n = 500
+    k = (degree + 1) ** 2 if exact_k else 16
+    sh = _t(g.normal(0.0, 1.0, (n, k, 3)))
+    means = _t(g.normal(size=(n, 3)))
+    campos = np.array([0.3, -4.0, 1.0])
+    colors = project_cpu.sh_fwd(_np32(sh), _np32(means), campos, degree)
+    shr = sh.clone().requires_grad_()
+    dirs = means - torch.tensor(campos)
+    dirs = dirs / dirs.norm(dim=-1, keepdim=True)
+    ref = (eval_sh(shr, dirs, degree) + 0.5).clamp_min(0.0)
+    np.testing.assert_allclose(colors, ref.detach().numpy(), rtol=1e-5, atol=1e-6)
+    assert (colors == 0).any() and (colors > 0).any()  # both sides of the clamp
+    g_col = g.normal(size=(n, 3)).astype(np.float32)
+    gsh = project_cpu.sh_bwd(_np32(sh), _np32(means), campos, degree, colors, g_col)
+    (ref * torch.from_numpy(g_col).double()).sum().backward()
+    assert gsh.shape == (n, k, 3)
+    assert rel_err(torch.from_numpy(gsh).double(), shr.grad) < 1e-5
+    assert not gsh[:, (degree + 1) ** 2:].any()
+
+
+# ------------------------------------------------------------------------------------------
+# edge cases
+# ------------------------------------------------------------------------------------------
+
+def _weights_for(cam: Camera):
+    return loss_weights(cam.height, cam.width, 0)
+
+
+def _assert_background_only(r, cam):
+    assert torch.equal(r.alpha, torch.zeros(cam.height, cam.width, dtype=torch.float64))
+    assert torch.equal(r.depth, torch.zeros(cam.height, cam.width, dtype=torch.float64))
+    assert torch.equal(r.color, torch.tensor(BG, dtype=torch.float64).expand(cam.height, cam.width, 3))
+
+
+@pytest.mark.parametrize("deg", [None, 3])
+def test_zero_gaussians(deg):
+    cam = make_camera(32, 24)
+    scene = make_scene(0, 0, deg)
+    r, grads = run(scene, cam, Backend.CPU, deg, _weights_for(cam))
+    _assert_background_only(r, cam)
+    assert r.radii.shape == (0,) and r.means2d.shape == (0, 2) and r.conics.shape == (0, 3)
+    for k, v in scene.items():
+        assert grads[k].shape == v.shape
+    rt, _ = run(scene, cam, Backend.TORCH, deg)
+    _assert_background_only(rt, cam)
+
+
+def _camera_space_means(cam, pc):
+    pc = np.asarray(pc, dtype=np.float64)
+    return _t(pc @ cam.c2w[:3, :3].T + cam.c2w[:3, 3])
+
+
+@pytest.mark.parametrize("where", ["behind", "offscreen"])
+def test_nothing_visible(where):
+    cam = make_camera(32, 24)
+    scene = make_scene(40, 3, 2)
+    g = np.random.default_rng(3)
+    if where == "behind":
+        pc = np.stack([g.uniform(-1, 1, 40), g.uniform(-1, 1, 40), g.uniform(-5, -0.1, 40)], 1)
+    else:  # far to the sides of / above / below the frustum, in front of the camera
+        z = g.uniform(1.0, 5.0, 40)
+        ang = g.uniform(0, 2 * np.pi, 40)
+        pc = np.stack([4 * np.cos(ang) * z, 4 * np.sin(ang) * z, z], 1)
+    scene["means"] = _camera_space_means(cam, pc)
+    scene["scales"] = _t(np.full((40, 3), 0.05))
+    r, grads = run(scene, cam, Backend.CPU, 2, _weights_for(cam))
+    assert not r.visible.any()
+    _assert_background_only(r, cam)
+    for k, v in grads.items():
+        assert torch.equal(v, torch.zeros_like(v)), k
+    rt, _ = run(scene, cam, Backend.TORCH, 2)
+    _assert_background_only(rt, cam)
+
+
+def _compare_cpu_torch(scene, cam, deg, weights=None):
+    weights = weights or _weights_for(cam)
+    rc, gc = run(scene, cam, Backend.CPU, deg, weights)
+    rr, gr = run(scene, cam, Backend.TORCH, deg, weights)
+    assert torch.equal(rc.radii, rr.radii)
+    assert_images_close(rc, rr, depth_scale=10.0)
+    for k in scene:
+        assert torch.isfinite(gc[k]).all(), k
+        assert rel_err(gc[k], gr[k]) < 1e-3, (k, rel_err(gc[k], gr[k]))
+    return rc, gc
+
+
+def test_huge_gaussian_covers_image():
+    cam = make_camera(64, 48)
+    scene = make_scene(20, 4, 1, (0.05, 0.2))
+    scene["means"][0] = _t([0.05, 0.1, -0.05])
+    scene["scales"][0] = _t([2.0, 2.5, 1.8])
+    scene["opacities"][0] = 0.7
+    rc, _ = _compare_cpu_torch(scene, cam, 1)
+    assert rc.radii[0] > max(cam.width, cam.height)
+    assert (rc.alpha > 0.3).all()
+
+
+@pytest.mark.parametrize("axes", [(0,), (1,), (2,), (0, 1), (0, 1, 2)])
+def test_degenerate_scale(axes):
+    cam = make_camera(32, 24)
+    scene = make_scene(30, 5, 2, (0.05, 0.3))
+    for a in axes:
+        scene["scales"][:10, a] = _t(1e-8)
+    scene["opacities"][:10] = _t(np.linspace(0.5, 0.99, 10))
+    rc, _ = _compare_cpu_torch(scene, cam, 2)
+    assert rc.visible[:10].any()  # the 0.3 px^2 screen blur keeps them visible
+    assert torch.isfinite(rc.conics).all()
+
+
+def test_opacity_zero_and_one():
+    cam = make_camera(32, 24)
+    scene = make_scene(30, 6, None, (0.05, 0.3))
+    scene["means"][0] = _t([0.0, 0.0, 0.0])   # image centre, in front of everything else ...
+    scene["means"][0, 1] = -1.5               # ... towards the camera
+    scene["scales"][0] = _t([1.0, 1.0, 1.0])
+    scene["opacities"][0] = 1.0
+    scene["opacities"][1:5] = 0.0
+    rc, gc = _compare_cpu_torch(scene, cam, None)
+    assert not rc.visible[1:5].any()
+    assert torch.equal(gc["opacities"][1:5], torch.zeros(4, dtype=torch.float64))
+    # the opaque one saturates at ALPHA_MAX in the middle (raw alpha > 0.99 there: no gradient
+    # through the clamp, which the reference agrees with above)
+    cy, cx = int(rc.means2d[0, 1]), int(rc.means2d[0, 0])
+    assert rc.alpha[cy, cx].item() >= float(ALPHA_MAX) - 1e-6
+    # and the zero-opacity Gaussians change nothing
+    keep = [0] + list(range(5, 30))
+    r2, _ = run({k: v[keep] for k, v in scene.items()}, cam, Backend.CPU, None)
+    assert torch.equal(r2.color, rc.color) and torch.equal(r2.alpha, rc.alpha)
+
+
+@pytest.mark.parametrize("deg", [None, 3])
+def test_nonfinite_means_are_culled(deg):
+    cam = make_camera(32, 24)
+    scene = make_scene(30, 7, deg, (0.05, 0.3))
+    inf, nan = float("inf"), float("nan")
+    bad = [[nan, 0.0, 0.0], [0.0, nan, nan], [inf, 0.0, 0.0], [0.0, inf, 0.0], [0.0, -inf, 0.0],
+           [inf, inf, inf], [0.0, inf, 0.6], [-inf, nan, inf]]
+    nbad = len(bad)
+    scene["means"][:nbad] = torch.tensor(bad, dtype=torch.float64)
+    weights = _weights_for(cam)
+    rc, gc = run(scene, cam, Backend.CPU, deg, weights)
+    assert not rc.visible[:nbad].any() and rc.visible[nbad:].any()
+    for name in ("color", "depth", "alpha"):
+        assert torch.isfinite(getattr(rc, name)).all(), name
+    # identical to rendering without them, and their own gradients are zero (not NaN)
+    good = {k: v[nbad:] for k, v in scene.items()}
+    r2, g2 = run(good, cam, Backend.CPU, deg, weights)
+    assert torch.equal(rc.color, r2.color) and torch.equal(rc.depth, r2.depth)
+    for k in scene:
+        assert torch.isfinite(gc[k]).all(), k
+        assert torch.equal(gc[k][nbad:], g2[k]), k
+        assert not gc[k][:nbad].any(), k
+
+
+@pytest.mark.parametrize("deg", [None, 2])
+def test_gaussian_at_camera_centre(deg):
+    cam = make_camera(32, 24)
+    scene = make_scene(10, 8, deg, (0.05, 0.3))
+    scene["means"][0] = _t(cam.center)
+    scene["scales"][0] = _t([0.5, 0.5, 0.5])
+    rc, gc = run(scene, cam, Backend.CPU, deg, _weights_for(cam))
+    assert rc.radii[0] == 0 and rc.visible[1:].any()
+    for name in ("color", "depth", "alpha", "means2d", "conics"):
+        assert torch.isfinite(getattr(rc, name)).all(), name
+    for k in scene:
+        assert torch.isfinite(gc[k]).all(), k
+    _compare_cpu_torch(scene, cam, deg)
+
+
+# ------------------------------------------------------------------------------------------
+# determinism, tiling, threads
+# ------------------------------------------------------------------------------------------
+
+DET_CASE = (2000, 64, 48, 3, 21, (0.02, 0.1))
+
+
+def _det_run(tile=16):
+    n, w, h, deg, seed, srange = DET_CASE
+    return run(make_scene(n, seed, deg, srange), make_camera(w, h), Backend.CPU, deg,
+               loss_weights(h, w, seed), tile=tile)
+
+
+def _assert_identical(a, b):
+    (ra, ga), (rb, gb) = a, b
+    for name in ("color", "depth", "alpha", "means2d", "radii", "conics"):
+        assert torch.equal(getattr(ra, name), getattr(rb, name)), name
+    for k in ga:
+        assert torch.equal(ga[k], gb[k]), k
+
+
+def test_cpu_runs_are_bit_identical():
+    _assert_identical(_det_run(), _det_run())
+
+
+def test_independent_of_thread_count():
+    """Gradients are reduced per (tile, Gaussian) instance without atomics, so the thread count
+    cannot change a single bit."""
+    before = numba.get_num_threads()
+    try:
+        a = _det_run()
+        numba.set_num_threads(1)
+        b = _det_run()
+    finally:
+        numba.set_num_threads(before)
+    _assert_identical(a, b)
+
+
+@pytest.mark.parametrize("tile", [8, 32])
+def test_independent_of_tile_size(tile):
+    (ra, ga), (rb, gb) = _det_run(16), _det_run(tile)
+    # per pixel the same Gaussians are composited in the same order with the same arithmetic
+    for name in ("color", "depth", "alpha"):
+        assert torch.allclose(getattr(ra, name), getattr(rb, name), rtol=0, atol=1e-6), name
+    # per-Gaussian gradients are summed over a different tiling: float32 re-association only
+    for k in ga:
+        assert rel_err(gb[k], ga[k]) < 1e-5, k
+
+
+# ------------------------------------------------------------------------------------------
+# the screen-space gradient densification reads
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("deg", [None, 3])
+def test_means2d_grad_retained(deg):
+    n, w, h = 300, 48, 32
+    scene = make_scene(n, 30, deg)
+    cam = make_camera(w, h)
+    weights = loss_weights(h, w, 30)
+    rc, _ = run(scene, cam, Backend.CPU, deg, weights, retain_means2d_grad=True)
+    rr, _ = run(scene, cam, Backend.TORCH, deg, weights, retain_means2d_grad=True)
+    gc, gr = rc.means2d.grad, rr.means2d.grad
+    assert gc is not None and gc.shape == (n, 2) and torch.isfinite(gc).all()
+    vis = rc.visible
+    assert vis.sum() > 50
+    assert (gc[vis].abs().sum(1) > 0).float().mean() > 0.9
+    assert not gc[~vis].any()
+    assert rel_err(gc, gr) < 1e-3
