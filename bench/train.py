@@ -32,7 +32,7 @@ def main():
     from auto3r.core.pipeline import reconstruct
     budgets = [3000] if args.quick else [int(b) for b in args.budgets.split(",")]
     seeds = [int(s) for s in args.seeds.split(",")]
-    opts = api.ScanOptions(out="", views=args.views, eval_views=args.eval_views, resolution=args.resolution)
+    opts = api.ScanOptions(out="", policy="fixed", views=args.views, eval_views=args.eval_views, resolution=args.resolution)
     cap = api.capture_views(opts)
     print(f"captured {len(cap.train)} + {len(cap.evals)} views in {cap.seconds:.1f}s", flush=True)
     records = []

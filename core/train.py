@@ -158,6 +158,8 @@ class Trainer:
             raise RuntimeError("no training views: add at least one view before training")
         t0 = time.perf_counter()
         if self._snapshot is None or self.step % self.config.snapshot_every == 0:
+            if self._snapshot is not None and not self._params_finite():
+                return self._recover("parameters")
             self._take_snapshot()
         i = self._next_view()
         view, gt = self.views[i], self._targets[i]
@@ -174,7 +176,7 @@ class Trainer:
                                                 res, view.camera.width, view.camera.height, self.extent,
                                                 self.gen)
         self.optimizer.step()
-        if not all(torch.isfinite(p).all() for p in self.gaussians.params.values()):
+        if not self._params_finite():
             return self._recover("parameters")
         self.step += 1
         self.seconds += time.perf_counter() - t0
@@ -194,6 +196,11 @@ class Trainer:
         return done
 
     # --- NaN/inf recovery ---------------------------------------------------------------
+    def _params_finite(self) -> bool:
+        # one reduction per tensor: a NaN/inf anywhere makes its sum non-finite
+        with torch.no_grad():
+            return bool(torch.isfinite(torch.stack([p.sum() for p in self.gaussians.params.values()])).all())
+
     def _take_snapshot(self):
         self._snapshot = (self.gaussians.state_dict(), self._opt_state_cpu(), self.step,
                           {k: v.clone() for k, v in self.sstate.items()})
@@ -251,6 +258,10 @@ class Trainer:
             raise ValueError(f"cannot read checkpoint {path}: {e}") from None
         if not isinstance(st, dict) or st.get("version") != 1:
             raise ValueError(f"{path} is not an Auto3R training checkpoint")
+        missing = sorted({"step", "extent", "gaussians", "optimizer", "strategy", "rng", "gen", "order",
+                          "torch_rng", "recoveries"} - set(st))
+        if missing:  # check before changing anything, so a bad file leaves the trainer as it was
+            raise ValueError(f"{path} is not a complete Auto3R training checkpoint (missing {', '.join(missing)})")
         self.step = st["step"]
         self.extent = st["extent"]
         self._restore(st["gaussians"], st["optimizer"], st["strategy"])

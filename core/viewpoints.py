@@ -51,3 +51,13 @@ def farthest_point_order(positions: np.ndarray, first: int = 0, k: int | None = 
         chosen.append(nxt)
         d = np.minimum(d, np.linalg.norm(pos - pos[nxt], axis=1))
     return chosen
+
+
+def candidate_directions(n: int, layout: str = "sphere") -> np.ndarray:
+    """The candidate pool's directions (paper: 256)."""
+    return fibonacci_directions(n, hemisphere=(layout == "hemisphere"))
+
+
+def test_directions(n: int, layout: str = "sphere") -> np.ndarray:
+    """The separate test pool: a rotated, shifted lattice that never coincides with candidates."""
+    return fibonacci_directions(n, hemisphere=(layout == "hemisphere"), offset=0.25, rotation=1.0)

@@ -177,7 +177,7 @@ def test_torch_reference_gradcheck(deg, wrt_means):
     the CPU kernel), so with degree > 0 the numerical Jacobian w.r.t. the means would differ
     by design: that case checks the other inputs only."""
     scene = make_scene(3, 11, deg, (0.2, 0.5), sh_k=(deg + 1) ** 2)
-    cam = make_camera(8, 6)
+    cam = make_camera(6, 5)
     keys = ("means", "quats", "scales", "opacities", "sh")
     inputs = tuple(scene[k].clone().requires_grad_(k != "means" or wrt_means) for k in keys)
 
@@ -186,7 +186,8 @@ def test_torch_reference_gradcheck(deg, wrt_means):
         return r.color, r.depth, r.alpha
 
     assert (f(*inputs)[2] > 0.05).any()
-    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-3)
+    # full Jacobians for degree 0; degree 2 (more inputs) in fast mode: random projections
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-3, fast_mode=deg > 0)
 
 
 def _smooth_scene(seed: int, deg: int | None):

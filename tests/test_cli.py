@@ -1,0 +1,127 @@
+"""The ``auto3r`` command line end to end: real bpy (Cycles) in a subprocess, real training."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import os
+from pathlib import Path
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = [pytest.mark.blender,
+              pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs the bpy module")]
+
+TINY = ["--views", "4", "--eval-views", "2", "--resolution", "32", "--iterations", "60", "--samples", "4"]
+OUTPUTS = ("asset.ply", "asset.splat", "captures/train/cameras.json", "captures/eval/cameras.json",
+           "metrics.json", "compare.png")
+
+
+def _command() -> list[str]:
+    script = Path(sys.executable).with_name("auto3r")
+    if script.is_file() and os.access(script, os.X_OK):
+        return [str(script)]
+    return [sys.executable, "-m", "auto3r.auto3r_addon.cli"]
+
+
+def auto3r(*args, cwd=None, timeout=240) -> subprocess.CompletedProcess:
+    # one numba thread: on a shared 2-core machine oversubscribed numba threads are several times
+    # slower (results do not depend on the thread count; see test_train.py)
+    env = {**os.environ, "NUMBA_NUM_THREADS": "1"}
+    return subprocess.run(_command() + [str(a) for a in args], capture_output=True, text=True,
+                          timeout=timeout, cwd=cwd, env=env)
+
+
+def _check_scan(out: Path, views: int, eval_views: int, iterations: int) -> dict:
+    for rel in OUTPUTS + ("checkpoint.pt",):
+        assert (out / rel).is_file() and (out / rel).stat().st_size > 0, rel
+    assert len(list((out / "captures" / "train").glob("*.png"))) == views
+    assert len(list((out / "captures" / "eval").glob("*.png"))) == eval_views
+    assert [p for p in out.rglob("*") if p.name.startswith(".") or p.name.endswith(".tmp")] == []
+    m = json.loads((out / "metrics.json").read_text())
+    for key in ("psnr_mean", "psnr_worst5", "ssim_mean", "ssim_worst5", "seconds"):
+        assert isinstance(m[key], float) and math.isfinite(m[key]), (key, m.get(key))
+    assert m["iterations"] == iterations and m["views"] == views and m["n_eval_views"] == eval_views
+    assert m["completed"] is True and m["nan_recoveries"] == 0
+    assert isinstance(m["gaussians"], int) and m["gaussians"] > 0
+    assert 0 < m["ssim_mean"] <= 1 and m["psnr_worst5"] <= m["psnr_mean"]
+    from auto3r.core.asset_io import read_ply, read_splat
+    assert read_ply(out / "asset.ply").means.shape == (m["gaussians"], 3)
+    assert read_splat(out / "asset.splat").means.shape == (m["gaussians"], 3)
+    from PIL import Image
+    with Image.open(out / "compare.png") as im:
+        assert im.mode == "RGB" and im.size[0] > 0
+    return m
+
+
+def test_tiny_scan_of_the_default_object(tmp_path):
+    out = tmp_path / "scan"
+    r = auto3r("scan", "--out", out, *TINY, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "error" not in r.stderr.lower(), r.stderr
+    assert "PSNR" in r.stdout
+    m = _check_scan(out, views=4, eval_views=2, iterations=60)
+    assert m["object"] == "suzanne" and m["psnr_mean"] > 10
+
+
+def test_scan_of_a_mesh_file(tmp_path):
+    ext = ".stl"  # the OBJ importer is exercised by the bad-input cases below
+    import trimesh
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+    mesh.apply_translation([0.3, -0.2, 0.1])
+    path = tmp_path / f"ball{ext}"
+    mesh.export(path)
+    out = tmp_path / "scan"
+    r = auto3r("scan", "--out", out, "--object", path, "--views", "4", "--eval-views", "1",
+               "--resolution", "32", "--iterations", "20", "--samples", "2", "--init-points", "500",
+               cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    m = _check_scan(out, views=4, eval_views=1, iterations=20)
+    assert m["object"] == str(path)
+    assert m["object_radius"] == pytest.approx(0.5, rel=0.02)
+    assert m["camera_distance"] > m["object_radius"] and m["gaussians"] > 0
+    assert m["options"]["init_points"] == 500
+
+
+# --- bad input: exit status 2, one "auto3r: error:" line, nothing written -----------------------
+
+def _bad_cases(tmp: Path) -> dict:
+    (tmp / "model.fbx").write_bytes(b"Kaydara FBX Binary  \x00")
+    (tmp / "points.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")  # vertices, no faces
+    (tmp / "empty.obj").write_text("")
+    (tmp / "a_file").write_text("not a folder\n")
+    return {
+        "missing mesh": (["--object", tmp / "no_such_mesh.obj"], "not found"),
+        "unsupported extension": (["--object", tmp / "model.fbx"], "unsupported file type"),
+        "mesh without faces": (["--object", tmp / "points.obj"], "empty mesh"),
+        "empty obj file": (["--object", tmp / "empty.obj"], "no mesh"),
+        "out under a file": (["--out", tmp / "a_file" / "scan"], "output folder"),
+        "out under /proc": (["--out", "/proc/auto3r-no-such-dir/scan"], "output folder"),
+        "camera inside the object": (["--distance", "0.5"], "inside the object"),
+        "zero views": (["--views", "0"], "--views"),
+    }
+
+
+CASE_IDS = ["missing mesh", "unsupported extension", "mesh without faces", "empty obj file",
+            "out under a file", "out under /proc", "camera inside the object", "zero views"]
+
+
+@pytest.mark.parametrize("case", CASE_IDS)
+def test_bad_input_fails_cleanly(tmp_path, case):
+    args, fragment = _bad_cases(tmp_path)[case]
+    before = sorted(p.name for p in tmp_path.iterdir())
+    out = tmp_path / "scan"
+    if "--out" not in args:
+        args = ["--out", out] + args
+    # tiny settings first, so the case's own option wins where it repeats one
+    r = auto3r("scan", *TINY, *args, cwd=tmp_path)
+    assert r.returncode == 2, (r.returncode, r.stdout[-2000:], r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith("auto3r: error: ") and fragment in lines[0], lines[0]
+    assert "Traceback" not in r.stdout
+    # nothing half-written: the output folder holds no file (it may exist, empty)
+    assert not out.exists() or list(out.rglob("*")) == [], sorted(map(str, out.rglob("*")))
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != "scan") == before

@@ -1,0 +1,483 @@
+"""Training, densification, checkpoints, NaN recovery and the reconstruction pipeline (core only,
+no bpy) on a small synthetic but real data set: views of a known Gaussian scene rendered by the
+project's own renderer."""
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from auto3r.core import fileio
+from auto3r.core import gaussians as G
+from auto3r.core.asset_io import read_ply
+from auto3r.core.cameras import Camera, look_at
+from auto3r.core.densify import DefaultStrategy
+from auto3r.core.losses import photometric_loss
+from auto3r.core.pipeline import evaluate, reconstruct, write_outputs
+from auto3r.core.render import render
+from auto3r.core.train import Trainer, TrainConfig, TrainingDiverged
+from auto3r.core.viewpoints import fibonacci_directions
+from auto3r.core.views import View
+
+RES = 32
+DIST = 3.0
+FOV_DEG = 50.0
+BOX_MIN, BOX_MAX = [-1.1] * 3, [1.1] * 3
+EXTENT = 1.1 * DIST
+N_TRAIN, N_EVAL = 8, 4
+ITERS = 200  # pipeline / convergence run
+
+
+@pytest.fixture(scope="module", autouse=True)
+def single_thread():
+    """One numba / torch thread: the kernels are deterministic for any thread count (checked in
+    test_thread_count_does_not_change_results), and on a shared 2-core machine oversubscribed
+    numba threads make training several times slower."""
+    import numba
+    before = numba.get_num_threads(), torch.get_num_threads()
+    numba.set_num_threads(1)
+    torch.set_num_threads(1)
+    yield
+    numba.set_num_threads(before[0])
+    torch.set_num_threads(before[1])
+
+
+# --- synthetic data set -------------------------------------------------------------------------
+
+def _ground_truth_scene(n: int = 300, seed: int = 123):
+    """n opaque coloured Gaussians on a sphere of radius 0.8 about the origin."""
+    g = torch.Generator().manual_seed(seed)
+    d = torch.randn(n, 3, generator=g)
+    d = d / d.norm(dim=1, keepdim=True)
+    return dict(means=0.8 * d, quats=torch.randn(n, 4, generator=g), scales=torch.full((n, 3), 0.12),
+                opacities=torch.full((n,), 0.9), colors=0.1 + 0.8 * torch.rand(n, 3, generator=g))
+
+
+def _capture(scene, directions, prefix):
+    views = []
+    for i, d in enumerate(directions):
+        cam = Camera.from_fov(look_at(DIST * d, np.zeros(3)), RES, RES, FOV_DEG)
+        with torch.no_grad():
+            r = render(scene["means"], scene["quats"], scene["scales"], scene["opacities"], cam,
+                       colors=scene["colors"], background=(0.0, 0.0, 0.0))
+        a = r.alpha.numpy()
+        safe = np.maximum(a, 1e-6)
+        rgb = np.clip(r.color.numpy() / safe[..., None], 0, 1)  # straight colour
+        depth = np.where(a > 0.5, r.depth.numpy() / safe, 0.0)   # planar z, 0 = background
+        views.append(View(cam, rgb, a, depth, f"{prefix}_{i:03d}"))
+    return views
+
+
+@pytest.fixture(scope="module")
+def data():
+    scene = _ground_truth_scene()
+    train = _capture(scene, fibonacci_directions(N_TRAIN), "train")
+    evals = _capture(scene, fibonacci_directions(N_EVAL, offset=0.25, rotation=1.0), "eval")
+    for v in train + evals:  # the object is seen, and not everywhere
+        assert 0.2 < v.alpha.mean() < 0.8
+    # held-out cameras are not training cameras
+    tc = np.array([v.camera.center for v in train])
+    for v in evals:
+        assert np.linalg.norm(tc - v.camera.center, axis=1).min() > 0.1
+    return train, evals
+
+
+def _small_config(seed: int = 0, **kw) -> TrainConfig:
+    """40 iterations whose schedule (unscaled: reference = budget) densifies at steps 10, 20, 30,
+    resets opacities at 25, prunes big Gaussians from 15 on and reaches SH degree 3 at 30."""
+    strategy = DefaultStrategy(densify_from=5, densify_until=35, densify_every=10, reset_every=25,
+                               prune_big_after=15, grow_scale=0.05)
+    c = dict(iterations=40, reference_iterations=40, min_densify_every=1, init_points=300, seed=seed,
+             sh_every=10, strategy=strategy)
+    c.update(kw)
+    return TrainConfig(**c)
+
+
+def _trainer(views, **kw) -> Trainer:
+    return Trainer(_small_config(**kw), BOX_MIN, BOX_MAX, EXTENT, views)
+
+
+def _params(t: Trainer) -> dict:
+    return {k: v.detach().clone() for k, v in t.gaussians.params.items()}
+
+
+def _assert_identical(a: dict, b: dict):
+    for k in G.PARAM_NAMES:
+        assert a[k].shape == b[k].shape, k
+        assert torch.equal(a[k], b[k]), f"{k} differs"
+
+
+@pytest.fixture(scope="module")
+def reference_run(data, tmp_path_factory):
+    """Seed 0, 40 steps on 6 views; parameters at step 12, a checkpoint at step 15, the end state."""
+    train, _ = data
+    folder = tmp_path_factory.mktemp("ckpt")
+    t = _trainer(train[:6])
+    infos = []
+    t.train(12, infos.append)
+    at12 = _params(t)
+    t.train(3, infos.append)
+    ckpt = t.save_checkpoint(folder / "run.ckpt")
+    t.train(25, infos.append)
+    return dict(trainer=t, infos=infos, at12=at12, final=_params(t), ckpt=ckpt, folder=folder)
+
+
+# --- training quality ---------------------------------------------------------------------------
+
+def _mean_train_loss(trainer: Trainer) -> float:
+    with torch.no_grad():
+        return float(np.mean([photometric_loss(trainer.render(v.camera).color, gt).item()
+                              for v, gt in zip(trainer.views, trainer._targets)]))
+
+
+def _pipeline_config() -> TrainConfig:
+    # the INRIA schedule scaled to 200 iterations (densify every 20 from 20 to 100, opacity
+    # resets every 20, SH degree +1 every 7); a Gaussian cap keeps the CPU time small
+    return TrainConfig(iterations=ITERS, init_points=300, seed=0,
+                       strategy=DefaultStrategy(max_gaussians=1000))
+
+
+@pytest.fixture(scope="module")
+def reconstruction(data):
+    train, evals = data
+    cfg = _pipeline_config()
+    untrained = Trainer(_pipeline_config(), BOX_MIN, BOX_MAX, EXTENT, train)
+    before, _ = evaluate(untrained, evals)
+    progress = []
+    result = reconstruct(train, evals, cfg, BOX_MIN, BOX_MAX, EXTENT, progress=progress.append,
+                         eval_every=100)
+    return dict(result=result, before=before, loss_before=_mean_train_loss(untrained), progress=progress)
+
+
+def test_training_reduces_loss_and_raises_heldout_psnr(reconstruction):
+    res = reconstruction["result"]
+    tr = res.trainer
+    assert tr.step == ITERS and res.metrics["iterations"] == ITERS and res.metrics["completed"]
+    loss_after = _mean_train_loss(tr)
+    assert loss_after < 0.5 * reconstruction["loss_before"], (reconstruction["loss_before"], loss_after)
+    before, after = reconstruction["before"]["psnr_mean"], res.metrics["psnr_mean"]
+    assert after > before + 5.0 and after > 18.0, (before, after)
+    assert res.metrics["ssim_mean"] > reconstruction["before"]["ssim_mean"]
+    assert res.metrics["n_eval_views"] == N_EVAL
+    # progress reports carry a falling loss; the curve records held-out PSNR during training
+    losses = [p["loss"] for p in reconstruction["progress"]]
+    assert len(losses) == 20 and np.mean(losses[-3:]) < 0.5 * np.mean(losses[:3])
+    assert [c["iteration"] for c in res.curve] == [100, 200]
+    assert res.curve[-1]["psnr_mean"] > before + 5.0
+    assert tr.sh_degree == 3
+    assert len(tr.gaussians) != 300  # densification ran
+    assert len(tr.gaussians) <= 1000 and tr.gaussians.finite_mask().all()
+
+
+# --- determinism (with densification) -----------------------------------------------------------
+
+def test_same_seed_is_bit_identical_including_densification(data, reference_run):
+    infos = reference_run["infos"]
+    grow = [i for i in infos if "cloned" in i]
+    assert [i["step"] for i in grow] == [11, 21, 31]  # densified after steps 10, 20, 30
+    assert sum(i["cloned"] for i in grow) > 0
+    assert sum(i["split"] for i in grow) > 0
+    # pruning beyond the split parents (transparent / too big Gaussians) happened too
+    assert any(i["pruned"] > i["split"] for i in grow)
+    assert [i["step"] for i in infos if i.get("reset")] == [26]
+    assert reference_run["trainer"].sh_degree == 3
+
+    t = _trainer(data[0][:6])
+    infos2 = []
+    t.train(40, infos2.append)
+    assert [(i["view"], i["n"], i["loss"]) for i in infos2] == [(i["view"], i["n"], i["loss"]) for i in infos]
+    _assert_identical(_params(t), reference_run["final"])
+
+
+def test_different_seed_gives_different_result(data, reference_run):
+    t = _trainer(data[0][:6], seed=1)
+    t.train(12)
+    other, ref = _params(t), reference_run["at12"]
+    assert any(other[k].shape != ref[k].shape or not torch.equal(other[k], ref[k]) for k in G.PARAM_NAMES)
+    assert other["means"].shape != ref["means"].shape or not torch.allclose(other["means"], ref["means"])
+
+
+def test_thread_count_does_not_change_results(data, reference_run):
+    import numba
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("one CPU thread only")
+    numba.set_num_threads(2)
+    torch.set_num_threads(2)
+    try:
+        t = _trainer(data[0][:6])
+        t.train(12)  # includes the first densification (after step 10)
+    finally:
+        numba.set_num_threads(1)
+        torch.set_num_threads(1)
+    _assert_identical(_params(t), reference_run["at12"])
+
+
+# --- views added while training -----------------------------------------------------------------
+
+def test_add_view_while_training(data):
+    train, _ = data
+    t = Trainer(_small_config(iterations=1000), BOX_MIN, BOX_MAX, EXTENT)
+    with pytest.raises(RuntimeError, match="no training views"):
+        t.train_step()
+    for v in train[:3]:
+        t.add_view(v)
+    seen = [t.train_step()["view"] for _ in range(5)]
+    assert set(seen) <= {0, 1, 2}
+    t.add_view(train[3])
+    assert len(t.views) == 4 and len(t._targets) == 4
+    np.testing.assert_array_equal(t._targets[3].numpy(), train[3].composite(t.config.background))
+    seen = [t.train_step()["view"] for _ in range(4)]
+    assert sorted(seen) == [0, 1, 2, 3]  # reshuffled including the new view: used at once
+    t.add_view(train[4])
+    seen = [t.train_step()["view"] for _ in range(5)]
+    assert 4 in seen and len(t.views) == 5
+    assert t.step == 14
+
+
+# --- checkpoints --------------------------------------------------------------------------------
+
+def test_checkpoint_round_trip_continues_identically(data, reference_run):
+    ckpt, folder = reference_run["ckpt"], reference_run["folder"]
+    # the save is atomic: just the checkpoint in the folder, no temporary files
+    assert sorted(os.listdir(folder)) == ["run.ckpt"]
+    fresh = _trainer(data[0][:6])
+    fresh.load_checkpoint(ckpt)
+    assert fresh.step == 15
+    fresh.train(25)
+    assert fresh.step == 40
+    _assert_identical(_params(fresh), reference_run["final"])
+
+
+def test_bad_checkpoint_files_give_value_error(data, reference_run, tmp_path):
+    good = reference_run["ckpt"].read_bytes()
+    files = {
+        "corrupt.ckpt": os.urandom(4096),
+        "truncated.ckpt": good[: len(good) // 2],
+        "empty.ckpt": b"",
+        "text.ckpt": b"this is not a checkpoint\n",
+    }
+    for name, blob in files.items():
+        (tmp_path / name).write_bytes(blob)
+    torch.save({"model": torch.zeros(3)}, tmp_path / "foreign.ckpt")          # another program's file
+    torch.save([1, 2, 3], tmp_path / "list.ckpt")
+    torch.save({"version": 1, "step": 3}, tmp_path / "incomplete.ckpt")        # right tag, wrong content
+    t = _trainer(data[0][:2])
+    t.train(2)
+    before, step = _params(t), t.step
+    for name in sorted(os.listdir(tmp_path)):
+        with pytest.raises(ValueError, match="checkpoint") as exc:
+            t.load_checkpoint(tmp_path / name)
+        msg = str(exc.value)
+        assert name in msg and "\n" not in msg, msg
+        # a failed load leaves the trainer as it was
+        assert t.step == step
+        _assert_identical(_params(t), before)
+    with pytest.raises(ValueError, match="checkpoint"):
+        t.load_checkpoint(tmp_path / "missing.ckpt")
+    t.train_step()  # still usable
+
+
+def test_checkpoint_save_is_atomic(data, tmp_path, monkeypatch):
+    t = _trainer(data[0][:2])
+    t.train(2)
+    path = t.save_checkpoint(tmp_path / "a.ckpt")
+    t.train(1)
+    t.save_checkpoint(path)  # overwrite in place
+    assert sorted(os.listdir(tmp_path)) == ["a.ckpt"]
+    t.train(1)
+
+    def broken_replace(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(fileio.os, "replace", broken_replace)
+    with pytest.raises(OSError):
+        t.save_checkpoint(path)
+    monkeypatch.undo()
+    # the old checkpoint is intact and no temporary file was left behind
+    assert sorted(os.listdir(tmp_path)) == ["a.ckpt"]
+    fresh = _trainer(data[0][:2])
+    fresh.load_checkpoint(path)
+    assert fresh.step == 3
+
+
+# --- NaN / inf recovery -------------------------------------------------------------------------
+
+def test_nan_recovery_and_divergence(data):
+    t = _trainer(data[0][:4], iterations=1000, snapshot_every=5, max_recoveries=2)
+    t.train(7)
+    lr0 = [g["lr"] for g in t.optimizer.param_groups]
+    with torch.no_grad():
+        t.gaussians.params["means"][:3] = float("nan")
+    with pytest.warns(RuntimeWarning, match="NaN/inf"):
+        info = t.train_step()
+    assert info["recovered"] and t.step == 5 and t.recoveries == 1
+    assert all(torch.isfinite(p).all() for p in t.gaussians.params.values())
+    assert t.config.lr_boost == 0.5
+    names = [g["name"] for g in t.optimizer.param_groups]
+    assert t.optimizer.param_groups[names.index("sh_dc")]["lr"] == pytest.approx(0.5 * lr0[names.index("sh_dc")])
+    # training goes on from the snapshot, with finite parameters and loss
+    for _ in range(6):
+        info = t.train_step()
+        assert math.isfinite(info["loss"]) and "recovered" not in info
+    assert t.step == 11
+    assert all(torch.isfinite(p).all() for p in t.gaussians.params.values())
+
+    # inf in another parameter: recovered once more (the limit is 2)
+    with torch.no_grad():
+        t.gaussians.params["log_scales"][0] = float("inf")
+    with pytest.warns(RuntimeWarning):
+        assert t.train_step()["recovered"]
+    assert t.recoveries == 2 and t.step == 10
+    # the third time is too many
+    with torch.no_grad():
+        t.gaussians.params["means"][:3] = float("nan")
+    with pytest.raises(TrainingDiverged, match="NaN/inf 3 times"):
+        t.train_step()
+
+
+# --- tensor surgery keeps Adam in step ----------------------------------------------------------
+
+def _optimizer_with_row_ids(gs: G.Gaussians):
+    opt = torch.optim.Adam([{"params": [gs.params[n]], "lr": 1e-3, "name": n} for n in G.PARAM_NAMES])
+    for p in gs.params.values():
+        p.grad = torch.ones_like(p)
+    opt.step()
+    opt.zero_grad(set_to_none=True)
+    # every row of every moment carries its row number (and the moment / parameter it belongs to)
+    for j, n in enumerate(G.PARAM_NAMES):
+        st = opt.state[gs.params[n]]
+        rows = torch.arange(len(gs), dtype=torch.float32).reshape(-1, *[1] * (gs.params[n].dim() - 1))
+        st["exp_avg"] = (rows + 1000 * j).expand_as(gs.params[n]).clone()
+        st["exp_avg_sq"] = (rows + 1000 * j + 0.5).expand_as(gs.params[n]).clone()
+    return opt
+
+
+def _check_bound(gs, opt):
+    assert len(opt.state) == len(G.PARAM_NAMES)  # no stale entries for replaced tensors
+    for group in opt.param_groups:
+        p = group["params"][0]
+        assert p is gs.params[group["name"]] and p.requires_grad and p.is_leaf
+        for key in ("exp_avg", "exp_avg_sq"):
+            assert opt.state[p][key].shape == p.shape
+
+
+def test_prune_append_reset_keep_adam_rows_aligned():
+    gen = torch.Generator().manual_seed(0)
+    gs = G.Gaussians.random_in_box(20, BOX_MIN, BOX_MAX, gen)
+    opt = _optimizer_with_row_ids(gs)
+    old = {n: v.detach().clone() for n, v in gs.params.items()}
+    keep = torch.zeros(20, dtype=torch.bool)
+    keep[[0, 3, 4, 9, 15, 19]] = True
+    kept_rows = torch.nonzero(keep).squeeze(1).float()
+
+    G.prune(gs, opt, keep)
+    assert len(gs) == 6
+    _check_bound(gs, opt)
+    for j, n in enumerate(G.PARAM_NAMES):
+        p = gs.params[n]
+        assert torch.equal(p.detach(), old[n][keep])
+        ea = opt.state[p]["exp_avg"].reshape(6, -1)
+        es = opt.state[p]["exp_avg_sq"].reshape(6, -1)
+        assert torch.equal(ea, (kept_rows + 1000 * j)[:, None].expand_as(ea))
+        assert torch.equal(es, (kept_rows + 1000 * j + 0.5)[:, None].expand_as(es))
+
+    extra = {n: torch.full((2, *gs.params[n].shape[1:]), 7.0) for n in G.PARAM_NAMES}
+    G.append(gs, opt, extra)
+    assert len(gs) == 8
+    _check_bound(gs, opt)
+    for j, n in enumerate(G.PARAM_NAMES):
+        p = gs.params[n]
+        assert torch.equal(p.detach()[:6], old[n][keep]) and torch.equal(p.detach()[6:], extra[n])
+        ea = opt.state[p]["exp_avg"].reshape(8, -1)
+        assert torch.equal(ea[:6], (kept_rows + 1000 * j)[:, None].expand(6, ea.shape[1]))
+        assert torch.equal(ea[6:], torch.zeros_like(ea[6:]))  # new rows start with fresh moments
+        assert torch.equal(opt.state[p]["exp_avg_sq"].reshape(8, -1)[6:], torch.zeros(2, ea.shape[1]))
+
+    with torch.no_grad():
+        gs.params["logit_opacity"][:4] = 5.0
+        gs.params["logit_opacity"][4:] = -6.0
+    before = {n: (gs.params[n].detach().clone(), opt.state[gs.params[n]]["exp_avg"].clone()) for n in G.PARAM_NAMES}
+    G.reset_opacity(gs, opt, 0.01)
+    _check_bound(gs, opt)
+    cap = G.inverse_sigmoid(0.01)
+    lo = gs.params["logit_opacity"].detach()
+    assert torch.allclose(lo[:4], torch.full((4,), cap)) and torch.equal(lo[4:], torch.full((4,), -6.0))
+    assert torch.equal(opt.state[gs.params["logit_opacity"]]["exp_avg"], torch.zeros(8))
+    assert torch.equal(opt.state[gs.params["logit_opacity"]]["exp_avg_sq"], torch.zeros(8))
+    for n in G.PARAM_NAMES:
+        if n != "logit_opacity":
+            assert torch.equal(gs.params[n].detach(), before[n][0])
+            assert torch.equal(opt.state[gs.params[n]]["exp_avg"], before[n][1])
+
+    # the optimizer still steps the new tensors
+    for p in gs.params.values():
+        p.grad = torch.ones_like(p)
+    ref = gs.params["means"].detach().clone()
+    opt.step()
+    assert not torch.equal(gs.params["means"].detach(), ref)
+
+
+# --- schedules ----------------------------------------------------------------------------------
+
+def test_strategy_scaled_and_sh_schedule():
+    base = DefaultStrategy()
+    s = base.scaled(0.1)
+    assert (s.densify_from, s.densify_until, s.densify_every, s.reset_every, s.prune_big_after) == \
+        (50, 1500, 10, 300, 300)
+    assert s.grad_threshold == base.grad_threshold and s.max_gaussians == base.max_gaussians
+    assert base.densify_from == 500  # not modified in place
+    tiny = base.scaled(0.001, min_every=20)
+    assert (tiny.densify_from, tiny.densify_every, tiny.reset_every, tiny.densify_until) == (20, 20, 20, 20)
+    cfg = TrainConfig(iterations=300)
+    assert cfg.scaled_strategy() == base.scaled(0.01, cfg.min_densify_every)
+    assert cfg.scaled_strategy().densify_every == 20 and cfg.scaled_strategy().densify_until == 150
+
+    t = Trainer(TrainConfig(iterations=300, init_points=10), BOX_MIN, BOX_MAX, EXTENT)
+    degrees = []
+    for step in (0, 9, 10, 19, 20, 29, 30, 150, 300):
+        t.step = step
+        degrees.append(t.sh_degree)
+    assert degrees == [0, 0, 1, 1, 2, 2, 3, 3, 3]
+    t2 = Trainer(TrainConfig(iterations=300, init_points=10, sh_degree=1), BOX_MIN, BOX_MAX, EXTENT)
+    t2.step = 300
+    assert t2.sh_degree == 1
+
+
+# --- the pipeline -------------------------------------------------------------------------------
+
+def test_reconstruct_and_write_outputs(data, reconstruction, tmp_path):
+    train, evals = data
+    res = reconstruction["result"]
+    out = tmp_path / "scan"
+    metrics = write_outputs(out, res, train, evals, extra={"note": "synthetic"})
+    for rel in ("asset.ply", "asset.splat", "captures/train/cameras.json", "captures/eval/cameras.json",
+                "metrics.json", "compare.png"):
+        assert (out / rel).is_file() and (out / rel).stat().st_size > 0, rel
+    assert len(list((out / "captures" / "train").glob("train_*.png"))) == N_TRAIN
+    assert len(list((out / "captures" / "eval").glob("eval_*.png"))) == N_EVAL
+    leftovers = [p for p in out.rglob("*") if p.name.startswith(".") or p.name.endswith(".tmp")]
+    assert leftovers == []
+    m = json.loads((out / "metrics.json").read_text())
+    for key in ("psnr_mean", "psnr_worst5", "ssim_mean", "ssim_worst5", "seconds"):
+        assert isinstance(m[key], float) and math.isfinite(m[key]), key
+    assert m["psnr_worst5"] <= m["psnr_mean"] and m["ssim_worst5"] <= m["ssim_mean"]
+    assert m["views"] == N_TRAIN and m["iterations"] == ITERS and m["seconds"] > 0
+    n = len(res.trainer.gaussians)
+    assert m["gaussians"] == n and metrics["gaussians"] == n and m["note"] == "synthetic"
+    asset = read_ply(out / "asset.ply")
+    assert asset.means.shape == (n, 3) and asset.sh_rest.shape == (n, 15, 3)
+    np.testing.assert_array_equal(asset.means, res.trainer.gaussians.means.detach().numpy())
+    assert (out / "asset.splat").stat().st_size == 32 * n
+    from PIL import Image
+    with Image.open(out / "compare.png") as im:
+        assert im.size == (3 * RES + 4, N_EVAL * RES + 2 * (N_EVAL - 1))
+
+
+def test_reconstruct_refuses_overlapping_eval_views(data):
+    train, evals = data
+    with pytest.raises(ValueError, match="overlap"):
+        reconstruct(train[:3], [evals[0], train[1]], _small_config(), BOX_MIN, BOX_MAX, EXTENT)
