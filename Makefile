@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 OUT     ?= out/demo
 
-.PHONY: demo test venv bench extension clean
+.PHONY: demo test venv bench bench-active extension clean
 
 $(STAMP): requirements.txt requirements-dev.txt pyproject.toml
 	@command -v $(PY) >/dev/null || { echo "error: $(PY) not found: install Python 3.11"; exit 1; }
@@ -34,3 +34,8 @@ extension: $(STAMP)
 
 clean:
 	rm -rf $(VENV) dist build out
+
+## Active-reconstruction benchmark (quick preset, ~30 min on 2 cores); pybullet only for its meshes
+bench-active: $(STAMP)
+	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies random,coverage,fisherrf --seeds 0,1 --preset quick --out out/bench/active

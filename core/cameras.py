@@ -110,7 +110,12 @@ class Camera:
 
     @property
     def w2c(self) -> np.ndarray:
-        return np.linalg.inv(self.c2w)
+        """World-to-camera (rigid inverse of c2w: R^T, -R^T t)."""
+        R, t = self.c2w[:3, :3], self.c2w[:3, 3]
+        out = np.eye(4)
+        out[:3, :3] = R.T
+        out[:3, 3] = -R.T @ t
+        return out
 
     @property
     def center(self) -> np.ndarray:

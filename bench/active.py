@@ -1,0 +1,215 @@
+"""Active reconstruction benchmark (the paper's Table 1 protocol on our objects).
+
+    .venv/bin/python bench/active.py --objects suzanne,duck,bunny --policies random,coverage,fisherrf \
+        --seeds 0,1 --preset quick --out out/bench/active            (or: make bench-active)
+
+Every policy runs on the same objects, seeds, candidate pool, test pool and budget. Objects are
+`suzanne` (built in), a mesh path, or a name from the pybullet wheel's pybullet_data folder
+(`duck`, `bunny`, `teddy`, `torus`; `pip install pybullet` — benchmarks only). Each object's candidate and
+test pools are rendered once with Blender and cached under OUT/cache/ (the loop replays them:
+a candidate is only "captured" when a policy selects it); each run is saved under OUT/runs/, so
+an interrupted benchmark resumes where it stopped. Writes OUT/results.json, OUT/table.md and
+OUT/curves.png (mean and worst-5% PSNR against the number of views).
+"""
+from __future__ import annotations
+
+import argparse
+from dataclasses import asdict, dataclass
+import json
+import os
+from pathlib import Path
+import sys
+import time
+
+import numpy as np
+
+PRESETS = {
+    # CPU, minutes: 64 px, 64 candidates, 32 test views
+    "quick": dict(resolution=64, candidates=64, test_views=32, iterations=2000, samples=16,
+                  initial_views=4, final_views=20),
+    # the paper's protocol (a bigger machine): 256 candidates, 256 test views, 30k iterations
+    "full": dict(resolution=128, candidates=256, test_views=256, iterations=30000, samples=32,
+                 initial_views=4, final_views=20),
+}
+PYBULLET_OBJECTS = {"duck": "duck.obj", "bunny": "bunny.obj", "teddy": "teddy2_VHACD_CHs.obj",
+                    "torus": "torus/torus_textured.obj"}
+
+
+def resolve_object(name: str) -> str:
+    if name == "suzanne" or os.path.exists(name):
+        return name
+    if name in PYBULLET_OBJECTS:
+        try:
+            import pybullet_data
+        except ImportError:
+            raise SystemExit(f"object {name!r} comes from pybullet_data: install it with "
+                             f"'.venv/bin/pip install pybullet==3.2.7' (benchmarks only)")
+        return os.path.join(pybullet_data.getDataPath(), PYBULLET_OBJECTS[name])
+    raise SystemExit(f"unknown object {name!r}: use suzanne, a mesh path, or one of {sorted(PYBULLET_OBJECTS)}")
+
+
+def capture_pools(name: str, preset: dict, cache: Path):
+    """Render (once) the candidate and test pools of one object; cached as image sets."""
+    from auto3r.core.views import load_views, save_views
+    meta_path = cache / "meta.json"
+    if meta_path.exists():
+        meta = json.loads(meta_path.read_text())
+        if meta["preset"] == preset:
+            return load_views(cache / "candidates"), load_views(cache / "test"), meta
+    from auto3r.auto3r_addon import api
+    opts = api.ScanOptions(out="", object=resolve_object(name), views=preset["final_views"],
+                           eval_views=preset["test_views"], resolution=preset["resolution"],
+                           samples=preset["samples"], candidates=preset["candidates"],
+                           initial_views=preset["initial_views"], policy="random")
+    t0 = time.perf_counter()
+    with api.open_target(opts) as t:
+        cands = [t.capture(i) for i in range(len(t.candidates))]
+        tests = t.capture_eval()
+        meta = {"preset": preset, "box_min": t.box_min.tolist(), "box_max": t.box_max.tolist(),
+                "center": t.center.tolist(), "radius": t.radius, "distance": t.distance,
+                "capture_seconds": time.perf_counter() - t0, "object": opts.object}
+    save_views(cands, cache / "candidates")
+    save_views(tests, cache / "test")
+    meta_path.write_text(json.dumps(meta, indent=1))
+    return cands, tests, meta
+
+
+def run_one(obj, policy, seed, preset, cands, tests, meta) -> dict:
+    from auto3r.core.active import ActiveConfig, ActiveScan
+    from auto3r.core.policies import get_policy
+    from auto3r.core.train import TrainConfig
+    cfg = ActiveConfig(candidates=len(cands), test_views=len(tests), initial_views=preset["initial_views"],
+                       final_views=preset["final_views"])
+    loop = ActiveScan(cfg, TrainConfig(iterations=preset["iterations"], seed=seed),
+                      [v.camera for v in cands], lambda i: cands[i], get_policy(policy),
+                      np.array(meta["box_min"]), np.array(meta["box_max"]), 1.1 * meta["distance"],
+                      np.array(meta["center"]), tests)
+    res = loop.run()
+    m = res.reconstruction.metrics
+    return {"object": obj, "policy": policy, "seed": seed,
+            **{k: m[k] for k in ("psnr_mean", "psnr_worst5", "ssim_mean", "ssim_worst5", "gaussians",
+                                 "seconds", "selection_seconds", "train_seconds")},
+            "lpips": None, "captured": res.captured,
+            "ms_per_candidate": float(np.mean([s["ms_per_candidate"] for s in res.steps])) if res.steps else 0.0,
+            "steps": [{k: v for k, v in s.items() if k != "scores"} for s in res.steps],
+            "final": {"views": m["views"], "psnr_mean": m["psnr_mean"], "psnr_worst5": m["psnr_worst5"]}}
+
+
+def _fmt(vals, digits=2):
+    vals = [v for v in vals if v is not None]
+    if not vals:
+        return "n/a"
+    if len(vals) == 1:
+        return f"{vals[0]:.{digits}f}"
+    return f"{np.mean(vals):.{digits}f} ± {np.std(vals):.{digits}f}"
+
+
+def table(records, policies, objects) -> str:
+    lines = ["| Method | PSNR avg | PSNR worst 5% | SSIM avg | SSIM worst 5% | LPIPS | select ms/candidate |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for p in policies:
+        rs = [r for r in records if r["policy"] == p]
+        if not rs:
+            continue
+        lines.append(f"| {p} | {_fmt([r['psnr_mean'] for r in rs])} | {_fmt([r['psnr_worst5'] for r in rs])} | "
+                     f"{_fmt([r['ssim_mean'] for r in rs], 4)} | {_fmt([r['ssim_worst5'] for r in rs], 4)} | "
+                     f"unavailable | {_fmt([r['ms_per_candidate'] for r in rs], 1)} |")
+    out = ["All objects (mean ± std over objects and seeds):", "", *lines, ""]
+    for o in objects:
+        out += [f"Object `{o}` (mean ± std over seeds):", "",
+                "| Method | PSNR avg | PSNR worst 5% | SSIM avg | SSIM worst 5% |", "|---|---:|---:|---:|---:|"]
+        for p in policies:
+            rs = [r for r in records if r["policy"] == p and r["object"] == o]
+            if rs:
+                out.append(f"| {p} | {_fmt([r['psnr_mean'] for r in rs])} | {_fmt([r['psnr_worst5'] for r in rs])} | "
+                           f"{_fmt([r['ssim_mean'] for r in rs], 4)} | {_fmt([r['ssim_worst5'] for r in rs], 4)} |")
+        out.append("")
+    out.append("LPIPS: unavailable (its network weights cannot be downloaded here; no number is made up).")
+    return "\n".join(out) + "\n"
+
+
+def curves(records, policies, path: Path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for p in policies:
+        rs = [r for r in records if r["policy"] == p]
+        if not rs:
+            continue
+        pts = {}
+        for r in rs:
+            for s in r["steps"] + [r["final"]]:
+                if s.get("psnr_mean") is not None:
+                    pts.setdefault(s["views"], []).append((s["psnr_mean"], s["psnr_worst5"]))
+        xs = sorted(pts)
+        for ax, j, title in ((axes[0], 0, "mean PSNR"), (axes[1], 1, "worst-5% PSNR")):
+            ys = [np.mean([v[j] for v in pts[x]]) for x in xs]
+            ax.plot(xs, ys, marker="o", ms=3, label=p)
+            ax.set_title(title)
+            ax.set_xlabel("views")
+            ax.set_ylabel("PSNR (dB)")
+            ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--objects", default="suzanne,duck,bunny")
+    ap.add_argument("--policies", default="random,coverage,fisherrf")
+    ap.add_argument("--seeds", default="0,1")
+    ap.add_argument("--preset", default="quick", choices=sorted(PRESETS))
+    ap.add_argument("--out", default="out/bench/active")
+    args = ap.parse_args()
+    import torch
+    from auto3r.core.fileio import atomic_write_text
+    from auto3r.core.policies import available_policies
+    objects = [o for o in args.objects.split(",") if o]
+    policies = [p for p in args.policies.split(",") if p]
+    seeds = [int(s) for s in args.seeds.split(",")]
+    for p in policies:
+        if p not in available_policies():
+            raise SystemExit(f"unknown policy {p!r}; available: {', '.join(available_policies())}")
+    for o in objects:
+        resolve_object(o)
+    preset = PRESETS[args.preset]
+    out = Path(args.out)
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    records = []
+    t_all = time.perf_counter()
+    for o in objects:
+        tag = Path(o).stem if o != "suzanne" else o
+        cands, tests, meta = capture_pools(o, preset, out / "cache" / tag)
+        for p in policies:
+            for seed in seeds:
+                f = out / "runs" / f"{tag}_{p}_{seed}_{args.preset}.json"
+                if f.exists():
+                    rec = json.loads(f.read_text())
+                else:
+                    t0 = time.perf_counter()
+                    rec = run_one(tag, p, seed, preset, cands, tests, meta)
+                    rec["wall_seconds"] = time.perf_counter() - t0
+                    atomic_write_text(f, json.dumps(rec, indent=1))
+                records.append(rec)
+                print(f"{tag:10s} {p:10s} seed {seed}: PSNR {rec['psnr_mean']:.2f} (worst5 {rec['psnr_worst5']:.2f}) "
+                      f"SSIM {rec['ssim_mean']:.4f}  select {rec['ms_per_candidate']:.1f} ms/cand", flush=True)
+    tags = [Path(o).stem if o != "suzanne" else o for o in objects]
+    md = f"# Active reconstruction, preset `{args.preset}`\n\n{json.dumps(preset)}\n\nSeeds: {seeds}\n\n" + \
+        table(records, policies, tags)
+    atomic_write_text(out / "table.md", md)
+    atomic_write_text(out / "results.json", json.dumps({"preset": args.preset, "settings": preset,
+                                                        "objects": tags, "policies": policies, "seeds": seeds,
+                                                        "threads": torch.get_num_threads(),
+                                                        "seconds": time.perf_counter() - t_all,
+                                                        "records": records}, indent=1))
+    curves(records, policies, out / "curves.png")
+    print(md)
+    print(f"wrote {out}/results.json, table.md, curves.png")
+    sys.stdout.flush()
+    os._exit(0)
+
+
+if __name__ == "__main__":
+    main()

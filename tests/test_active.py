@@ -1,0 +1,230 @@
+"""The active loop, the schedule, the policies' contract and FisherRF's Fisher information.
+
+The loop is driven by a capture source that replays real Cycles renders of the default object
+(tests/data/replay_suzanne, made by tests/data/make_replay.py with the project's capture code).
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from auto3r.core import viewpoints as VP
+from auto3r.core.active import PAPER_SCHEDULE, ActiveConfig, ActiveScan, view_schedule
+from auto3r.core.cameras import Camera, look_at
+from auto3r.core.fisher import fisher_diag
+from auto3r.core.policies import SelectionContext, available_policies, get_policy, select
+from auto3r.core.render import Backend, render
+from auto3r.core.train import Trainer, TrainConfig
+from auto3r.core.views import load_views
+
+from conftest import DATA
+
+REPLAY = DATA / "replay_suzanne"
+
+
+@pytest.fixture(scope="module")
+def replay():
+    cands = load_views(REPLAY / "candidates")
+    tests = load_views(REPLAY / "test")
+    meta = json.loads((REPLAY / "meta.json").read_text())
+    return cands, tests, meta
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # fast and deterministic on a shared 2-core machine
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _scan(replay, policy, seed=0, iterations=240, final=8, calls=None, **kw):
+    cands, tests, meta = replay
+
+    def capture(i):
+        if calls is not None:
+            calls.append(i)
+        return cands[i]
+
+    cfg = ActiveConfig(candidates=len(cands), test_views=len(tests), initial_views=3, final_views=final, **kw)
+    tc = TrainConfig(iterations=iterations, seed=seed, init_points=800)
+    return ActiveScan(cfg, tc, [v.camera for v in cands], capture, get_policy(policy),
+                      np.array(meta["box_min"]), np.array(meta["box_max"]), 1.1 * meta["distance"],
+                      np.array(meta["center"]), tests)
+
+
+# --- schedule -------------------------------------------------------------------------------
+
+def test_schedule_matches_paper_and_scales():
+    assert view_schedule(30000, 4, 20) == PAPER_SCHEDULE
+    s = view_schedule(3000, 4, 20)
+    assert len(s) == 16 and s == sorted(set(s))
+    assert all(abs(a - b / 10) <= 1 for a, b in zip(s, PAPER_SCHEDULE))
+    assert view_schedule(1000, 4, 4) == []
+    with pytest.raises(ValueError, match="too few"):
+        view_schedule(10, 4, 20)
+    with pytest.raises(ValueError):
+        view_schedule(1000, 5, 4)
+
+
+def test_pools_are_disjoint_and_shaped():
+    for layout in ("sphere", "hemisphere"):
+        c = VP.candidate_directions(256, layout)
+        t = VP.test_directions(256, layout)
+        assert c.shape == t.shape == (256, 3)
+        assert np.allclose(np.linalg.norm(c, axis=1), 1)
+        # no test direction coincides with a candidate
+        assert (c @ t.T).max() < 1 - 1e-6
+        if layout == "hemisphere":
+            assert c[:, 2].min() >= 0 and t[:, 2].min() >= 0
+
+
+# --- the loop -------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("policy", ["random", "coverage", "fisherrf"])
+def test_loop_with_replayed_renders(replay, policy):
+    calls = []
+    scan = _scan(replay, policy, calls=calls)
+    res = scan.run()
+    cands, tests, _ = replay
+    m = res.reconstruction.metrics
+    assert m["views"] == 8 and m["iterations"] == 240 and m["completed"]
+    assert len(res.captured) == 8 == len(set(res.captured)) and calls == res.captured
+    assert res.captured[:3] == scan.initial_indices() and res.captured[0] == 0
+    assert [s["iteration"] for s in res.steps] == scan.schedule
+    for s in res.steps:
+        # scores were given for exactly the not-yet-captured candidates, and the pick is the argmax
+        done_before = set(res.captured[: s["views"]])
+        assert set(s["scores"]) == set(range(len(cands))) - done_before
+        assert s["selected"] not in done_before
+        assert s["selected"] == max(s["scores"], key=lambda k: (s["scores"][k], -k))
+        assert np.isfinite(s["psnr_mean"]) and s["selection_ms"] >= 0
+    assert np.isfinite(m["psnr_mean"]) and m["psnr_mean"] > 12
+    # test views are never candidates: no test camera equals a candidate camera
+    cc = np.stack([v.camera.center for v in cands])
+    for t in tests:
+        assert np.linalg.norm(cc - t.camera.center, axis=1).min() > 1e-3
+
+
+@pytest.mark.parametrize("policy", ["random", "fisherrf"])
+def test_loop_is_deterministic(replay, policy):
+    a = _scan(replay, policy, seed=3, iterations=120, final=5).run()
+    b = _scan(replay, policy, seed=3, iterations=120, final=5).run()
+    assert a.captured == b.captured
+    for k, v in a.reconstruction.trainer.gaussians.params.items():
+        assert torch.equal(v, b.reconstruction.trainer.gaussians.params[k])
+
+
+def test_random_policy_depends_on_seed(replay):
+    picks = {tuple(_scan(replay, "random", seed=s, iterations=60, final=6).run().captured) for s in range(4)}
+    assert len(picks) > 1
+
+
+def test_cancel_stops_the_loop(replay):
+    n = {"i": 0}
+
+    def stop():
+        n["i"] += 1
+        return n["i"] > 50
+
+    scan = _scan(replay, "coverage")
+    scan.should_stop = stop
+    res = scan.run()
+    assert res.cancelled and res.reconstruction.trainer.step < 240
+    assert not res.reconstruction.metrics["completed"]
+
+
+def test_config_errors(replay):
+    with pytest.raises(ValueError, match="layout"):
+        ActiveConfig(layout="cube").validate()
+    with pytest.raises(ValueError, match="candidates"):
+        _scan(replay, "random", final=30)
+    with pytest.raises(ValueError, match="unknown policy"):
+        get_policy("oracle")
+    assert {"random", "coverage", "fisherrf"} <= set(available_policies())
+
+
+# --- policy contract ------------------------------------------------------------------------
+
+def _context(replay, captured, seed=0):
+    cands, _, meta = replay
+    tr = Trainer(TrainConfig(iterations=100, seed=0, init_points=500), meta["box_min"], meta["box_max"],
+                 1.1 * meta["distance"], [cands[i] for i in captured])
+    tr.train(30)
+    avail = np.array([i for i in range(len(cands)) if i not in captured])
+    return SelectionContext(tr, [v.camera for v in cands], avail, list(captured), tr.step, 0,
+                            np.random.default_rng(seed), np.array(meta["center"]))
+
+
+@pytest.mark.parametrize("policy", ["random", "coverage", "fisherrf"])
+def test_policy_contract(replay, policy):
+    captured = [0, 5, 11]
+    ctx = _context(replay, captured)
+    idx, scores, dt = select(get_policy(policy), ctx)
+    assert idx in ctx.available and idx not in captured
+    assert scores.shape == (len(ctx.available),) and np.all(np.isfinite(scores))
+    # same inputs, same seed -> same scores
+    _, again, _ = select(get_policy(policy), _context(replay, captured))
+    np.testing.assert_array_equal(scores, again)
+
+
+def test_coverage_picks_the_farthest_direction(replay):
+    ctx = _context(replay, [0])
+    idx, _, _ = select(get_policy("coverage"), ctx)
+    c = np.array(ctx.center)
+    d = lambda i: (ctx.candidates[i].center - c) / np.linalg.norm(ctx.candidates[i].center - c)
+    angles = [np.arccos(np.clip(d(i) @ d(0), -1, 1)) for i in ctx.available]
+    assert np.isclose(np.arccos(np.clip(d(idx) @ d(0), -1, 1)), max(angles))
+
+
+def test_select_rejects_empty_pool(replay):
+    ctx = _context(replay, [0])
+    ctx.available = np.array([], int)
+    with pytest.raises(ValueError, match="no candidate"):
+        select(get_policy("random"), ctx)
+
+
+# --- FisherRF's Fisher information against brute-force autograd ---------------------------
+
+@pytest.mark.parametrize("degree", [0, 2, 3])
+def test_fisher_matches_bruteforce_autograd(degree):
+    g = torch.Generator().manual_seed(degree)
+    n = 6
+    means = (torch.randn(n, 3, generator=g) * 0.3).double().requires_grad_()
+    quats = torch.randn(n, 4, generator=g).double()
+    ls = (torch.rand(n, 3, generator=g) * 0.5 - 2.0).double().requires_grad_()
+    lo = torch.randn(n, generator=g).double().requires_grad_()
+    sh = (torch.randn(n, 16, 3, generator=g) * 0.3).double()
+    sh[:, 0] += 0.5
+    sh.requires_grad_()
+    cam = Camera.from_fov(look_at([0, -3, 0.5], [0, 0, 0]), 12, 10, 40)
+    img = render(means, quats, torch.exp(ls), torch.sigmoid(lo), cam, sh=sh, sh_degree=degree,
+                 backend=Backend.TORCH).color
+    params = [means, ls, lo, sh]
+    H = [torch.zeros_like(p) for p in params]
+    for y in range(cam.height):
+        for x in range(cam.width):
+            for c in range(3):
+                grads = torch.autograd.grad(img[y, x, c], params, retain_graph=True, allow_unused=True)
+                for h, gr in zip(H, grads):
+                    if gr is not None:
+                        h += gr ** 2
+    ref = np.concatenate([H[0].numpy(), H[1].numpy(), H[2].numpy()[:, None], H[3].reshape(n, 48).numpy()], 1)
+    got = fisher_diag(means.detach().numpy(), quats.numpy(), ls.detach().numpy(), lo.detach().numpy(),
+                      sh.detach().numpy(), cam, degree)
+    assert got.shape == (n, 55)
+    for sl in (slice(0, 3), slice(3, 6), slice(6, 7), slice(7, 55)):
+        assert np.abs(got[:, sl] - ref[:, sl]).sum() <= 1e-4 * np.abs(ref[:, sl]).sum() + 1e-9
+    assert ref[:, :7].sum() > 0
+
+
+def test_fisher_zero_gaussians():
+    cam = Camera.from_fov(look_at([0, -3, 0], [0, 0, 0]), 8, 8, 40)
+    z = np.zeros((0, 3), np.float32)
+    out = fisher_diag(z, np.zeros((0, 4), np.float32), z, np.zeros(0, np.float32),
+                      np.zeros((0, 16, 3), np.float32), cam, 3)
+    assert out.shape == (0, 55)
