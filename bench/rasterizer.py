@@ -6,11 +6,12 @@ tangent to it with scales 0.7 x the mean nearest-neighbour spacing, opacities ~U
 seen by a 40 degree camera at distance 3.5.
 
 Every (configuration, backend) runs in its own subprocess, with the thread count fixed before
-numba/torch are imported, so that its peak memory can be measured on its own: the kernel's
-peak-RSS high-water mark is reset (Linux /proc/self/clear_refs, "5") after the scene is built,
-and peak memory = VmHWM after the runs - VmRSS before them (falls back to ru_maxrss deltas where
-clear_refs is not available; the method is recorded). tracemalloc would miss torch's and numba's
-allocations.
+numba/torch are imported, so that its peak memory can be measured on its own (psutil is not
+installed; tracemalloc would miss torch's and numba's allocations): after the warm-up the freed
+heap is returned to the OS (glibc malloc_trim) and the peak-RSS high-water mark is reset (Linux
+/proc/self/clear_refs, "5"); peak memory = VmHWM after the timed runs - VmRSS before them, i.e.
+the extra resident memory one forward+backward needs beyond the scene and the loaded code.
+Where clear_refs is unavailable it falls back to ru_maxrss deltas; the method is recorded.
 
 The torch reference is skipped where one forward+backward is estimated (from the number of
 pixel-Gaussian pairs it evaluates and the rate measured on earlier configurations) to take
@@ -28,8 +29,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-
-REPO = Path(__file__).resolve().parents[1]
 
 HEADLINE = (128, 128, 20000)
 FULL = [(128, 128, 20000), (64, 64, 20000), (256, 256, 20000), (128, 128, 5000), (128, 128, 100000)]
@@ -58,12 +57,27 @@ def _proc_status() -> dict:
     return out
 
 
+def _malloc_trim() -> bool:
+    """Give the heap memory freed by earlier iterations back to the OS, so that the next
+    iteration's allocations show up in the resident set again."""
+    try:
+        import ctypes
+        return bool(ctypes.CDLL("libc.so.6").malloc_trim(0) or True)
+    except (OSError, AttributeError):
+        return False
+
+
 class PeakMemory:
     """Peak resident memory between start() and stop(), in bytes."""
 
     def start(self):
+        import gc
         import resource
-        self.method = "VmHWM-after minus VmRSS-before, HWM reset via /proc/self/clear_refs"
+        gc.collect()
+        trimmed = _malloc_trim()
+        self.method = ("VmHWM after the timed runs minus VmRSS before them; after the warm-up, "
+                       + ("malloc_trim(0) returned freed heap to the OS and " if trimmed else "")
+                       + "the HWM was reset via /proc/self/clear_refs")
         try:
             with open("/proc/self/clear_refs", "w") as f:
                 f.write("5")
@@ -264,10 +278,8 @@ def worker(cfg: dict) -> dict:
     rec["peak_mem_method"] = pm.method
     rec["numba_threads"] = numba.get_num_threads()
     rec["torch_threads"] = torch.get_num_threads()
-    try:
+    if backend == "cpu":
         rec["numba_threading_layer"] = numba.threading_layer()
-    except ValueError:
-        rec["numba_threading_layer"] = None
     return rec
 
 

@@ -35,13 +35,13 @@ _jit = dict(nogil=True, cache=True, error_model="numpy")
 FAST = {"contract", "arcp", "reassoc", "nsz", "afn"}
 
 
-@nb.njit(**_jit)
+@nb.njit(parallel=True, **_jit)
 def _pixel_rects(means2d, conics, opacities, radii, width, height):
     """Per Gaussian: the inclusive pixel rectangle holding every pixel centre it can touch
     (3 sigma, or less where low opacity makes alpha < 1/255 sooner); x0 > x1 if none."""
     n = means2d.shape[0]
     rect = np.empty((n, 4), np.int32)
-    for g in range(n):
+    for g in nb.prange(n):
         rect[g, 0] = 1; rect[g, 1] = 0; rect[g, 2] = 1; rect[g, 3] = 0
         op = opacities[g]
         if radii[g] <= 0 or not op > ALPHA_MIN:
@@ -65,28 +65,88 @@ def _pixel_rects(means2d, conics, opacities, radii, width, height):
 
 
 @nb.njit(**_jit)
+def _depth_order(rect, depths):
+    """Indices of the Gaussians with a non-empty rect, sorted by depth, ties by index, NaN last:
+    the order of a stable argsort, by an LSD radix sort (3 x 11 bits) of order-preserving keys
+    made from the float32 bit patterns (-0.0 and +0.0 equal)."""
+    n = rect.shape[0]
+    d32 = np.empty(n, np.float32)
+    d32[:] = depths  # the kernels' precision (float32 inputs: an exact copy)
+    bits = d32.view(np.uint32)
+    m = 0
+    for g in range(n):
+        if rect[g, 0] <= rect[g, 1]:
+            m += 1
+    key = np.empty(m, np.int64)
+    idx = np.empty(m, np.int32)
+    j = 0
+    for g in range(n):
+        if rect[g, 0] > rect[g, 1]:
+            continue
+        d = d32[g]
+        b = np.int64(bits[g])
+        if d != d:
+            k = np.int64(0xFFFFFFFF)
+        elif d == 0:
+            k = np.int64(0x80000000)
+        elif b >= 0x80000000:  # negative: reverse the order of the magnitudes
+            k = np.int64(0xFFFFFFFF) - b
+        else:
+            k = b + np.int64(0x80000000)
+        key[j] = k
+        idx[j] = g
+        j += 1
+    key2 = np.empty(m, np.int64)
+    idx2 = np.empty(m, np.int32)
+    for shift in (0, 11, 22):
+        cnt = np.zeros(2049, np.int64)
+        for j in range(m):
+            cnt[((key[j] >> shift) & 0x7FF) + 1] += 1
+        if cnt.max() == m:
+            continue  # one digit value: this pass would not move anything
+        for v in range(2048):
+            cnt[v + 1] += cnt[v]
+        for j in range(m):
+            v = (key[j] >> shift) & 0x7FF
+            c = cnt[v]
+            key2[c] = key[j]
+            idx2[c] = idx[j]
+            cnt[v] = c + 1
+        key, key2 = key2, key
+        idx, idx2 = idx2, idx
+    return idx
+
+
+@nb.njit(**_jit)
 def _bin(rect, depths, width, height, tile):
     """Depth-sorted instance list per tile (offsets into ``inst``)."""
     n = rect.shape[0]
     ntx = (width + tile - 1) // tile
     nty = (height + tile - 1) // tile
     counts = np.zeros(ntx * nty + 1, np.int64)
+    # tile range of each rect (pixel coordinates are >= 0; a shift for power-of-two tiles)
+    trect = np.empty((n, 4), np.int32)
+    shift = -1
+    if tile > 0 and tile & (tile - 1) == 0:
+        shift = 0
+        while (1 << shift) < tile:
+            shift += 1
     for g in range(n):
         if rect[g, 0] > rect[g, 1]:
             continue
-        for ty in range(rect[g, 2] // tile, rect[g, 3] // tile + 1):
-            for tx in range(rect[g, 0] // tile, rect[g, 1] // tile + 1):
+        for j in range(4):
+            trect[g, j] = rect[g, j] >> shift if shift >= 0 else rect[g, j] // tile
+        for ty in range(trect[g, 2], trect[g, 3] + 1):
+            for tx in range(trect[g, 0], trect[g, 1] + 1):
                 counts[ty * ntx + tx + 1] += 1
     offsets = np.cumsum(counts)
     inst = np.empty(offsets[-1], np.int32)
     cursor = offsets[:-1].copy()
-    order = np.argsort(depths, kind="mergesort")  # stable: deterministic ties
-    for k in range(n):
+    order = _depth_order(rect, depths)  # stable: deterministic ties
+    for k in range(order.shape[0]):
         g = order[k]
-        if rect[g, 0] > rect[g, 1]:
-            continue
-        for ty in range(rect[g, 2] // tile, rect[g, 3] // tile + 1):
-            for tx in range(rect[g, 0] // tile, rect[g, 1] // tile + 1):
+        for ty in range(trect[g, 2], trect[g, 3] + 1):
+            for tx in range(trect[g, 0], trect[g, 1] + 1):
                 t = ty * ntx + tx
                 inst[cursor[t]] = g
                 cursor[t] += 1
@@ -147,6 +207,19 @@ def _row_span(mx, my, ca, cb, cc, pt, py, x0, x1):
     return dy, a, b
 
 
+# Boxes narrower than this many pixels are scanned whole: the per-pixel test is cheaper than the
+# square root and divisions of the exact span (same pixels pass either way, same results).
+SPAN_MIN_WIDTH = 7
+
+
+@nb.njit(inline="always", **_jit)
+def _row_range(mx, my, ca, cb, cc, pt, py, x0, x1):
+    """(dy, xa, xb): the pixels of row ``py`` in [x0, x1] worth testing against the ellipse."""
+    if x1 - x0 + 1 >= SPAN_MIN_WIDTH:
+        return _row_span(mx, my, ca, cb, cc, pt, py, x0, x1)
+    return my - (py + np.float32(0.5)), x0, x1
+
+
 # per-pixel forward state columns
 _SC0, _SC1, _SC2, _SD, _ST = range(5)
 
@@ -180,7 +253,7 @@ def _forward(offsets, rec, irect, width, height, tile):
             op = rec[k, _OP]; pt = rec[k, _PT]
             cr = rec[k, _R]; cg = rec[k, _G]; cbl = rec[k, _B]; cz = rec[k, _Z]
             for py in range(y0, y1 + 1):
-                dy, xa, xb = _row_span(mx, my, ca, cb, cc, pt, py, x0, x1)
+                dy, xa, xb = _row_range(mx, my, ca, cb, cc, pt, py, x0, x1)
                 row = (py - oy) * tile - ox
                 for px in range(xa, xb + 1):
                     i = row + px
@@ -257,7 +330,7 @@ def _backward(offsets, rec, irect, last, trans, g_color, g_depth, g_alpha, width
             s_cc = np.float32(0); s_op = np.float32(0); s_r = np.float32(0); s_g = np.float32(0)
             s_b = np.float32(0); s_z = np.float32(0)
             for py in range(y0, y1 + 1):
-                dy, xa, xb = _row_span(mx, my, ca, cb, cc, pt, py, x0, x1)
+                dy, xa, xb = _row_range(mx, my, ca, cb, cc, pt, py, x0, x1)
                 row = (py - oy) * tile - ox
                 for px in range(xa, xb + 1):
                     i = row + px

@@ -328,6 +328,44 @@ def test_sh_kernels_match_torch(degree, exact_k):
     assert not gsh[:, (degree + 1) ** 2:].any()
 
 
+def _bin_reference(rect, depths, width, height, tile):
+    """Per tile, the Gaussians whose rect reaches it, in stable depth order (numpy)."""
+    order = np.argsort(depths, kind="stable")
+    ntx, nty = -(-width // tile), -(-height // tile)
+    lists = [[] for _ in range(ntx * nty)]
+    for g in order:
+        x0, x1, y0, y1 = rect[g]
+        if x0 > x1:
+            continue
+        for ty in range(y0 // tile, y1 // tile + 1):
+            for tx in range(x0 // tile, x1 // tile + 1):
+                lists[ty * ntx + tx].append(g)
+    return lists
+
+
+@pytest.mark.parametrize("kind", ["uniform", "ties", "signed", "special", "equal"])
+@pytest.mark.parametrize("tile", [16, 8, 12])
+def test_bin_matches_stable_sort(kind, tile):
+    """Tile binning (radix sort of the depth bits) = a stable argsort: ties by index, -0 == +0,
+    NaN last, negative depths ordered too."""
+    from auto3r.core.raster_cpu import _bin
+    g = np.random.default_rng(100 * len(kind) + tile)
+    n, w, h = 3000, 70, 50
+    d = {"uniform": lambda: g.uniform(0.01, 10, n), "ties": lambda: np.round(g.uniform(0, 3, n), 1),
+         "signed": lambda: g.normal(0, 3, n), "equal": lambda: np.full(n, 2.5),
+         "special": lambda: g.choice([0.0, -0.0, 1.0, -1.0, np.inf, -np.inf, np.nan, 1e-40, -1e-40, 3e38], n),
+         }[kind]().astype(np.float32)
+    x0 = g.integers(-5, w, n); y0 = g.integers(-5, h, n)
+    rect = np.stack([np.maximum(x0, 0), np.minimum(x0 + g.integers(-3, 40, n), w - 1),
+                     np.maximum(y0, 0), np.minimum(y0 + g.integers(0, 30, n), h - 1)], 1).astype(np.int32)
+    rect[g.uniform(size=n) < 0.2, 1] = -1  # culled
+    offsets, inst = _bin(rect, d, w, h, tile)
+    want = _bin_reference(rect, d, w, h, tile)
+    assert len(offsets) == len(want) + 1 and offsets[-1] == sum(map(len, want))
+    for t, lst in enumerate(want):
+        assert inst[offsets[t]:offsets[t + 1]].tolist() == lst, t
+
+
 # ------------------------------------------------------------------------------------------
 # edge cases
 # ------------------------------------------------------------------------------------------
