@@ -39,3 +39,8 @@ def summarize(psnrs, ssims) -> dict:
     return {"psnr_mean": float(np.mean(psnrs)), "psnr_worst5": worst_fraction(psnrs),
             "ssim_mean": float(np.mean(ssims)), "ssim_worst5": worst_fraction(ssims),
             "n_eval_views": len(psnrs)}
+
+
+# LPIPS needs pretrained AlexNet/VGG features; no such weights ship with the product and none
+# can be downloaded at run time, so it is reported as unavailable, never as a made-up number.
+LPIPS_UNAVAILABLE = "unavailable (LPIPS network weights are not available offline)"

@@ -46,6 +46,8 @@ def evaluate(trainer: Trainer, eval_views: list[View]) -> tuple[dict, list[np.nd
         ss.append(M.ssim(img, gt))
         imgs.append(img)
     out = M.summarize(ps, ss)
+    out["lpips_mean"] = out["lpips_worst5"] = None
+    out["lpips"] = M.LPIPS_UNAVAILABLE
     out["psnr_per_view"] = ps
     out["ssim_per_view"] = ss
     return out, imgs
