@@ -10,9 +10,10 @@ from . import register
 
 @register("fisherrf")
 class FisherRFPolicy:
-    def __init__(self, lam: float = 1e-6, resolution: int = 0):
+    def __init__(self, lam: float = 1e-6, resolution: int = 0, sh_rest: bool = True):
         self.lam = lam              # 1e-6 for objects (the paper's setting)
         self.resolution = resolution  # render candidates at this size (0 = the capture size)
+        self.sh_rest = sh_rest      # include the view-dependent SH coefficients (FisherRF does)
 
     def _params(self, trainer):
         p = {k: v.detach().cpu().numpy() for k, v in trainer.gaussians.params.items()}
@@ -31,4 +32,5 @@ class FisherRFPolicy:
         for v in tr.views:
             h_train += self._h(args, v.camera, tr)
         denom = h_train + self.lam
-        return np.array([(self._h(args, ctx.candidates[i], tr) / denom).sum() for i in ctx.available])
+        cols = slice(None) if self.sh_rest else slice(0, 10)  # means, scales, opacity, SH DC
+        return np.array([(self._h(args, ctx.candidates[i], tr) / denom)[:, cols].sum() for i in ctx.available])
