@@ -114,7 +114,8 @@ class ActiveScan:
         if self.config.eval_each_step and self.test_views:
             m, _ = evaluate(tr, self.test_views)
             rec.update(psnr_mean=m["psnr_mean"], psnr_worst5=m["psnr_worst5"], ssim_mean=m["ssim_mean"])
-        available = np.array([i for i in range(len(self.candidates)) if i not in set(self.captured)])
+        taken = set(self.captured)
+        available = np.array([i for i in range(len(self.candidates)) if i not in taken])
         ctx = SelectionContext(tr, self.candidates, available, list(self.captured), tr.step, step,
                                self.rng, self.center)
         idx, scores, dt = select(self.policy, ctx)
