@@ -41,7 +41,8 @@ class ScanOptions:
     hdri: str = "courtyard"
     distance: float = 0.0             # camera distance from the object centre; 0 = fit the view
     init_points: int = 5000
-    policy: str = "fisherrf"          # next-best-view policy, or "fixed" (well-spread, no selection)
+    policy: str = "coverage"          # next-best-view policy (best measured so far; auto3r once it
+    #                                   exists), or "fixed" (well-spread views, no selection)
     candidates: int = 64              # candidate pool (paper: 256)
     initial_views: int = 4            # camera 0 + farthest-point sampling
     layout: str = "sphere"            # "sphere" or "hemisphere" (objects on a table)

@@ -2,7 +2,7 @@
 
     auto3r scan --out DIR [--object suzanne|MESH] [--views N] [--resolution PX] [--iterations K]
                 [--seed S] [--eval-views M] [--samples N] [--hdri NAME] [--distance D]
-                [--policy fisherrf|coverage|random|fixed] [--candidates N] [--initial-views N]
+                [--policy coverage|fisherrf|random|fixed] [--candidates N] [--initial-views N]
                 [--layout sphere|hemisphere]
 
 Errors print one readable line and exit with status 2 (bad input) or 1 (unexpected).
@@ -31,8 +31,9 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--hdri", default="courtyard", help="Blender world HDRI: city courtyard forest interior night studio sunrise sunset")
     s.add_argument("--distance", type=float, default=0.0, help="camera distance from the object centre (default: fit the view)")
     s.add_argument("--init-points", type=int, default=5000, help="random initial Gaussians inside the object's bounds")
-    s.add_argument("--policy", default="fisherrf",
-                   help="next-best-view policy: fisherrf (default), coverage, random; or fixed (well-spread views, no selection)")
+    s.add_argument("--policy", default="coverage",
+                   help="next-best-view policy: coverage (default: best measured so far), fisherrf, random; "
+                        "or fixed (well-spread views, no selection)")
     s.add_argument("--candidates", type=int, default=64, help="candidate viewpoints (default 64; the paper uses 256)")
     s.add_argument("--initial-views", type=int, default=4, help="initial views: camera 0 + farthest-point sampling")
     s.add_argument("--layout", default="sphere", choices=["sphere", "hemisphere"],

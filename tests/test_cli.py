@@ -125,3 +125,29 @@ def test_bad_input_fails_cleanly(tmp_path, case):
     # nothing half-written: the output folder holds no file (it may exist, empty)
     assert not out.exists() or list(out.rglob("*")) == [], sorted(map(str, out.rglob("*")))
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "scan") == before
+
+
+@pytest.mark.parametrize("policy", ["fisherrf", "fixed"])
+def test_active_and_fixed_scans(tmp_path, policy):
+    out = tmp_path / "scan"
+    r = auto3r("scan", "--out", out, "--policy", policy, "--views", "6", "--candidates", "10",
+               "--eval-views", "2", "--resolution", "32", "--iterations", "200", "--samples", "4",
+               "--init-points", "800", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    m = _check_scan(out, views=6, eval_views=2, iterations=200)
+    if policy == "fixed":
+        assert "steps" not in m
+        return
+    assert len(m["steps"]) == 2 and len(m["captured"]) == 6 == len(set(m["captured"]))
+    for s in m["steps"]:
+        assert s["selected"] in m["captured"] and s["selection_ms"] > 0
+        assert math.isfinite(s["psnr_mean"]) and math.isfinite(s["psnr_worst5"])
+        assert len(s["scores"]) == 10 - s["views"]
+    assert "selected candidate" in r.stdout
+
+
+def test_unknown_policy_is_a_clear_error(tmp_path):
+    r = auto3r("scan", "--out", tmp_path / "scan", "--policy", "oracle", *TINY, cwd=tmp_path)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("auto3r: error:") and "policy" in lines[0]
