@@ -21,27 +21,6 @@ N_PARAMS = 55
 _TRIU = [(r, c) for r in range(5) for c in range(r, 5)]
 
 
-def sh_basis(dirs: np.ndarray, degree: int) -> np.ndarray:
-    """Real SH basis (N, 16) for unit directions, zero beyond ``degree``."""
-    x, y, z = dirs[:, 0], dirs[:, 1], dirs[:, 2]
-    b = np.zeros((len(dirs), 16), np.float64)
-    b[:, 0] = P.SH_C0
-    if degree >= 1:
-        b[:, 1], b[:, 2], b[:, 3] = -P.SH_C1 * y, P.SH_C1 * z, -P.SH_C1 * x
-    if degree >= 2:
-        xx, yy, zz = x * x, y * y, z * z
-        c2 = P.SH_C2
-        b[:, 4], b[:, 5], b[:, 6] = c2[0] * x * y, c2[1] * y * z, c2[2] * (2 * zz - xx - yy)
-        b[:, 7], b[:, 8] = c2[3] * x * z, c2[4] * (xx - yy)
-    if degree >= 3:
-        c3 = P.SH_C3
-        b[:, 9], b[:, 10] = c3[0] * y * (3 * xx - yy), c3[1] * x * y * z
-        b[:, 11], b[:, 12] = c3[2] * y * (4 * zz - xx - yy), c3[3] * z * (2 * zz - 3 * xx - 3 * yy)
-        b[:, 13], b[:, 14] = c3[4] * x * (4 * zz - xx - yy), c3[5] * z * (xx - yy)
-        b[:, 15] = c3[6] * x * (xx - 3 * yy)
-    return b
-
-
 def fisher_diag(means, quats, log_scales, logit_opacity, sh, camera: Camera, sh_degree: int,
                 background=(1.0, 1.0, 1.0)) -> np.ndarray:
     """(N, 55) diagonal Fisher information for one view (numpy float32 inputs)."""
@@ -82,7 +61,7 @@ def fisher_diag(means, quats, log_scales, logit_opacity, sh, camera: Camera, sh_
     out[:, 6] = A[:, 15] * (sig * (1 - sig)) ** 2
     d = means - camera.center[None].astype(np.float32)
     d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-    basis = sh_basis(d.astype(np.float64), sh_degree)
+    basis = P.sh_basis_all(np.ascontiguousarray(d, np.float64), sh_degree)
     live = (colors > 0).astype(np.float64)                       # clamped channels get no gradient
     h_sh = basis[:, :, None] ** 2 * A[:, 16, None, None] * live[:, None, :]  # (N, 16, 3)
     out[:, SH] = h_sh.reshape(n, 48)

@@ -210,6 +210,16 @@ def _sh_basis(x, y, z, degree, out):
 
 
 @nb.njit(parallel=True, **_jit)
+def sh_basis_all(dirs, degree):
+    """Real SH basis (N, 16) for unit directions (N, 3), zero beyond ``degree``."""
+    n = dirs.shape[0]
+    out = np.zeros((n, 16))
+    for g in nb.prange(n):
+        _sh_basis(dirs[g, 0], dirs[g, 1], dirs[g, 2], degree, out[g])
+    return out
+
+
+@nb.njit(parallel=True, **_jit)
 def sh_fwd(sh, means, campos, degree):
     """Colours (N,3) = clamp(SH(dir) + 0.5, 0); dir from the camera to each mean (not differentiated)."""
     n = sh.shape[0]
