@@ -38,7 +38,43 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--initial-views", type=int, default=4, help="initial views: camera 0 + farthest-point sampling")
     s.add_argument("--layout", default="sphere", choices=["sphere", "hemisphere"],
                    help="candidate layout: full sphere, or upper hemisphere for objects on a table")
+    d = sub.add_parser("uq-data", help="generate training data for the uncertainty networks (resumable)")
+    d.add_argument("--out", required=True, help="data folder (outside git); rerun to resume")
+    d.add_argument("--objects", type=int, required=True, help="procedural objects to generate")
+    d.add_argument("--start", type=int, default=0, help="index of the first object")
+    d.add_argument("--resolution", type=int, default=64)
+    d.add_argument("--views", type=int, default=60, help="random views per object (default 60)")
+    d.add_argument("--subsets", type=int, default=2, help="3DGS runs per object on random 2-25 view subsets")
+    d.add_argument("--iterations", type=int, default=1500, help="3DGS iterations per run")
+    d.add_argument("--seed", type=int, default=0)
+    t = sub.add_parser("uq-train", help="train the uncertainty networks on generated data (resumable)")
+    t.add_argument("--data", required=True, help="folder written by 'auto3r uq-data'")
+    t.add_argument("--out", required=True, help="weights file to write (.pt)")
+    t.add_argument("--backbone", default="light", choices=["light", "resnet50"])
+    t.add_argument("--epochs", type=int, default=30)
+    t.add_argument("--batch", type=int, default=32)
+    t.add_argument("--lr", type=float, default=1e-3)
+    t.add_argument("--minutes", type=float, default=0.0, help="stop (resumably) after this many minutes")
+    t.add_argument("--seed", type=int, default=0)
     return p
+
+
+def _uq_data(args) -> int:
+    from . import uqdata
+    from ..core.uqdata import UQDataConfig
+    cfg = UQDataConfig(resolution=args.resolution, views=args.views, subsets=args.subsets,
+                       iterations=args.iterations, seed=args.seed,
+                       snapshots=[max(1, args.iterations // 10), max(1, args.iterations // 3), args.iterations])
+    n = uqdata.generate(args.out, args.objects, cfg, start=args.start)
+    print(f"[auto3r] uq-data: {n} new objects in {args.out}", flush=True)
+    return 0
+
+
+def _uq_train(args) -> int:
+    from ..core import uqtrain
+    uqtrain.train(args.data, args.out, backbone=args.backbone, epochs=args.epochs, batch=args.batch,
+                  lr=args.lr, minutes=args.minutes, seed=args.seed)
+    return 0
 
 
 def _scan(args) -> int:
@@ -60,6 +96,10 @@ def run(argv=None) -> int:
     try:
         if args.command == "scan":
             return _scan(args)
+        if args.command == "uq-data":
+            return _uq_data(args)
+        if args.command == "uq-train":
+            return _uq_train(args)
     except (ValueError, OutputError, FileNotFoundError, TrainingDiverged) as e:
         if args.debug:
             raise

@@ -25,9 +25,16 @@ PAPER_SCHEDULE = [400, 900, 1500, 2200, 3000, 3900, 4900, 6000, 7200, 8500, 9900
 
 
 def view_schedule(iterations: int, initial_views: int = 4, final_views: int = 20,
-                  reference_iterations: int = 30000) -> list[int]:
+                  reference_iterations: int = 30000, warmup: int = 0) -> list[int]:
     """Iterations at which views are added: FisherRF's schedule (the gap grows by 100 x the
-    current view count, starting at 100 x the initial count) scaled to the budget."""
+    current view count, starting at 100 x the initial count) scaled to the budget.
+
+    ``warmup``: the first view is never added before this many iterations (capped at a quarter
+    of the budget). Scaled to a small budget, the paper's first additions would come after a few
+    dozen iterations, when the random initial Gaussians say nothing about the object yet; the
+    additions are then spread linearly between the warm-up and the scaled last addition. The
+    paper's 30k budget is unaffected by a warm-up below 400.
+    """
     n_add = final_views - initial_views
     if n_add < 0:
         raise ValueError(f"final views ({final_views}) < initial views ({initial_views})")
@@ -36,9 +43,14 @@ def view_schedule(iterations: int, initial_views: int = 4, final_views: int = 20
         t.append(cur)
         cur += 100 * (initial_views + k + 1)
     scale = iterations / reference_iterations
+    x = np.array(t, np.float64) * scale
+    w = min(int(warmup), iterations // 4)
+    if n_add and x[0] < w:
+        last = max(x[-1], w + n_add)
+        x = w + (x - x[0]) * ((last - w) / max(x[-1] - x[0], 1e-9)) if n_add > 1 else np.array([w], np.float64)
     out, prev = [], 0
-    for x in t:
-        s = max(prev + 1, int(round(x * scale)))
+    for v in x:
+        s = max(prev + 1, int(round(v)))
         out.append(s)
         prev = s
     if out and out[-1] >= iterations:
@@ -55,6 +67,7 @@ class ActiveConfig:
     layout: str = "sphere"         # "sphere" or "hemisphere" (objects on a table)
     eval_each_step: bool = True    # evaluate the test views at every selection step (for curves)
     schedule: list[int] | None = None  # explicit add-iterations; default: view_schedule(...)
+    warmup: int = 300              # no view is added before this iteration (capped at budget/4)
 
     def validate(self):
         if self.layout not in ("sphere", "hemisphere"):
@@ -91,7 +104,8 @@ class ActiveScan:
         self.progress = progress or (lambda info: None)
         self.should_stop = should_stop or (lambda: False)
         self.schedule = (list(config.schedule) if config.schedule is not None else
-                         view_schedule(train_config.iterations, config.initial_views, config.final_views))
+                         view_schedule(train_config.iterations, config.initial_views, config.final_views,
+                                       warmup=config.warmup))
         self.rng = np.random.default_rng(train_config.seed + 7919)
         self.trainer: Trainer | None = None
         self.captured: list[int] = []

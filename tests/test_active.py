@@ -71,6 +71,17 @@ def test_schedule_matches_paper_and_scales():
         view_schedule(1000, 5, 4)
 
 
+def test_schedule_warmup():
+    # the paper's budget is unchanged by a warm-up below its first addition
+    assert view_schedule(30000, 4, 20, warmup=300) == PAPER_SCHEDULE
+    s = view_schedule(2000, 4, 20, warmup=300)
+    plain = view_schedule(2000, 4, 20)
+    assert s[0] == 300 and s[-1] == plain[-1] and len(s) == 16 and s == sorted(set(s))
+    gaps = np.diff(s)
+    assert np.all(gaps >= 1) and gaps[-1] > gaps[0]  # still growing gaps
+    assert view_schedule(100, 4, 8, warmup=300)[0] == 25  # capped at a quarter of the budget
+
+
 def test_pools_are_disjoint_and_shaped():
     for layout in ("sphere", "hemisphere"):
         c = VP.candidate_directions(256, layout)

@@ -1,0 +1,86 @@
+"""Generate the uncertainty model's training data (Blender side; main thread).
+
+    auto3r uq-data --out DIR --objects N
+
+For object i (seeded by (seed, i)): a random procedural object (procedural.py) under a random
+bundled world HDRI (random rotation and strength), ``views`` random viewpoints on a sphere
+around it rendered with Cycles, then core.uqdata.object_samples trains 3DGS on random subsets
+and stores render/target pairs. One file per object, written atomically: rerunning the command
+resumes where it stopped. The benchmark objects (suzanne, duck, bunny) are never generated.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+import time
+from typing import Callable
+
+import bpy
+import numpy as np
+
+from ..core import uqdata as U
+from ..core import viewpoints as VP
+from ..core.cameras import look_at
+from ..core.fileio import ensure_writable_dir
+from . import scene as S
+from .capture import HDRI_NAMES, BlenderCapturer, RenderSettings
+from .procedural import build_random_object
+
+
+def random_directions(n: int, rng: np.random.Generator) -> np.ndarray:
+    d = rng.normal(size=(n, 3))
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def render_object(index: int, cfg: U.UQDataConfig):
+    """Build object ``index`` and render its views: (views, box_min, box_max, extent, radius, info)."""
+    rng = np.random.default_rng([cfg.seed, index])
+    S.reset_scene()
+    obj = build_random_object(rng, f"UQObject{index:05d}")
+    verts = S.evaluated_world_vertices(obj)
+    center, radius = S.object_bounds(obj)
+    pad = 0.02 * radius
+    settings = RenderSettings(resolution=cfg.resolution, samples=cfg.samples, hdri=str(rng.choice(HDRI_NAMES)),
+                              hdri_strength=float(rng.uniform(0.5, 1.8)),
+                              hdri_rotation_deg=float(rng.uniform(0, 360)), seed=index)
+    with BlenderCapturer(bpy.context.scene, settings) as cap:
+        fov = math.degrees(cap.camera(np.eye(4)).fov_x)
+        base = VP.fit_distance(radius, fov)
+        dists = base * rng.uniform(1.0, 1.3, cfg.views)
+        views = [cap.capture(cap.camera(look_at(center + r * d, center)), f"v{j:02d}")
+                 for j, (d, r) in enumerate(zip(random_directions(cfg.views, rng), dists))]
+    info = {"hdri": settings.hdri, "hdri_strength": settings.hdri_strength, "faces": len(obj.data.polygons),
+            "materials": len(obj.data.materials)}
+    return views, verts.min(0) - pad, verts.max(0) + pad, 1.1 * float(dists.mean()), radius, info
+
+
+def generate(out: str, objects: int, cfg: U.UQDataConfig | None = None, start: int = 0,
+             say: Callable[[str], None] = print, should_stop: Callable[[], bool] = lambda: False) -> int:
+    """Generate objects start..start+objects-1 that are not on disk yet; returns how many were made."""
+    cfg = cfg or U.UQDataConfig()
+    cfg.validate()
+    if objects < 1:
+        raise ValueError("--objects must be at least 1")
+    root = ensure_writable_dir(out)
+    (Path(root) / "objects").mkdir(exist_ok=True)
+    U.write_manifest(root, cfg)
+    made = 0
+    for i in range(start, start + objects):
+        path = U.object_path(root, i)
+        if path.exists():
+            continue
+        if should_stop():
+            break
+        t0 = time.perf_counter()
+        views, bmin, bmax, extent, radius, info = render_object(i, cfg)
+        t1 = time.perf_counter()
+        arrays = U.object_samples(views, bmin, bmax, extent, radius, cfg, seed=int(1_000_003 * cfg.seed + i),
+                                  should_stop=should_stop)
+        if arrays is None:
+            break
+        U.save_object(path, arrays)
+        made += 1
+        say(f"[auto3r] uq-data object {i}: {len(arrays['rgb'])} samples, mean SSIM "
+            f"{arrays['ssim'].mean():.3f}, {info['hdri']}, render {t1 - t0:.1f}s, "
+            f"train {time.perf_counter() - t1:.1f}s")
+    return made

@@ -1,0 +1,107 @@
+"""How well does each view score predict the true view error? (issue 4's uncertainty quality)
+
+    .venv/bin/python bench/uq_correlation.py --objects suzanne,duck,bunny --json out/bench/uq_corr.json
+
+For each object (held out: the uncertainty networks are trained on procedural objects only) and
+several scan stages (views trained on x iterations), every candidate view not trained on is
+scored by each method and compared with its true error, 1 - mean SSIM of the render against the
+ground-truth capture. Reports the Spearman rank correlation per object, stage and method, and
+the mean over stages. Candidate pools come from bench/active.py's cache (rendered once).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+STAGES = [(4, 300), (4, 1000), (8, 1000), (12, 1000)]  # (training views, iterations)
+METHODS = ["auto3r", "auto3r-no-depth-uq", "auto3r-no-depth-blend", "auto3r-depth2", "fisherrf", "coverage"]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--objects", default="suzanne,duck,bunny")
+    ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--preset", default="quick")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cache", default="out/bench/active/cache", help="bench/active.py's pool cache")
+    ap.add_argument("--json", default="out/bench/uq_correlation.json")
+    ap.add_argument("--weights", default=None, help="uncertainty model weights (default: shipped)")
+    args = ap.parse_args()
+    import torch
+    from scipy.stats import spearmanr
+    from active import PRESETS, capture_pools
+    from auto3r.core.fileio import atomic_write_text
+    from auto3r.core.metrics import ssim
+    from auto3r.core.policies import SelectionContext, get_policy
+    from auto3r.core.train import Trainer, TrainConfig
+    from auto3r.core.viewpoints import farthest_point_order
+
+    methods = [m for m in args.methods.split(",") if m]
+    pols = {m: get_policy(m, **({"weights": args.weights} if m.startswith("auto3r") and args.weights else {}))
+            for m in methods}
+    preset = PRESETS[args.preset]
+    results = {"stages": STAGES, "methods": methods, "preset": args.preset, "objects": {}}
+    t_all = time.perf_counter()
+    for o in [x for x in args.objects.split(",") if x]:
+        tag = Path(o).stem if o != "suzanne" else o
+        cands, _tests, meta = capture_pools(o, preset, Path(args.cache) / tag)
+        pos = np.stack([v.camera.center for v in cands])
+        order = farthest_point_order(pos, first=0, k=max(k for k, _ in STAGES))
+        per = []
+        for k, iters in STAGES:
+            train_idx = order[:k]
+            tc = TrainConfig(iterations=iters, seed=args.seed)
+            tr = Trainer(tc, np.array(meta["box_min"]), np.array(meta["box_max"]), 1.1 * meta["distance"],
+                         [cands[i] for i in train_idx])
+            tr.train(iters)
+            avail = np.array([i for i in range(len(cands)) if i not in set(train_idx)])
+            err = np.array([1 - ssim(tr.render_image(cands[i].camera), cands[i].composite()) for i in avail])
+            row = {"views": k, "iterations": iters, "mean_true_ssim": float(1 - err.mean()), "spearman": {},
+                   "ms_per_candidate": {}}
+            for m, pol in pols.items():
+                ctx = SelectionContext(tr, [v.camera for v in cands], avail, list(train_idx), iters, 0,
+                                       np.random.default_rng(args.seed), np.array(meta["center"]))
+                t0 = time.perf_counter()
+                s = np.asarray(pol.score(ctx), np.float64)
+                row["ms_per_candidate"][m] = (time.perf_counter() - t0) * 1e3 / len(avail)
+                row["spearman"][m] = float(spearmanr(s, err).statistic)
+            per.append(row)
+            print(f"{tag:8s} {k:2d} views {iters:5d} its (true SSIM {row['mean_true_ssim']:.3f}): " +
+                  "  ".join(f"{m} {row['spearman'][m]:+.3f}" for m in methods), flush=True)
+        mean = {m: float(np.mean([r["spearman"][m] for r in per])) for m in methods}
+        results["objects"][tag] = {"stages": per, "mean_spearman": mean}
+    results["mean_spearman"] = {m: float(np.mean([v["mean_spearman"][m] for v in results["objects"].values()]))
+                                for m in methods}
+    results["ms_per_candidate"] = {m: float(np.mean([r["ms_per_candidate"][m] for v in results["objects"].values()
+                                                     for r in v["stages"]])) for m in methods}
+    results["seconds"] = time.perf_counter() - t_all
+    results["threads"] = torch.get_num_threads()
+    lines = ["| Object | " + " | ".join(methods) + " |", "|---|" + "---:|" * len(methods)]
+    for tag, v in results["objects"].items():
+        lines.append(f"| {tag} | " + " | ".join(f"{v['mean_spearman'][m]:.3f}" for m in methods) + " |")
+    lines.append("| **mean** | " + " | ".join(f"**{results['mean_spearman'][m]:.3f}**" for m in methods) + " |")
+    lines.append("| ms/candidate | " + " | ".join(f"{results['ms_per_candidate'][m]:.1f}" for m in methods) + " |")
+    md = ("Spearman correlation between each method's view score and the true view error (1 - SSIM), "
+          f"mean over stages {STAGES} (views, iterations); preset {args.preset}, seed {args.seed}.\n\n" +
+          "\n".join(lines) + "\n")
+    results["table"] = md
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out, json.dumps(results, indent=1))
+    atomic_write_text(out.with_suffix(".md"), md)
+    print(md)
+    print(f"wrote {out} and {out.with_suffix('.md')}")
+    sys.stdout.flush()
+    os._exit(0)
+
+
+if __name__ == "__main__":
+    main()

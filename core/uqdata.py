@@ -1,0 +1,173 @@
+"""Training data for the Auto3R uncertainty networks (no bpy).
+
+For one object with ground-truth views (rendered by Blender, see auto3r_addon/uqdata.py):
+train 3DGS on random subsets of 2-25 views, snapshot it at several training stages (so every
+quality level of a real scan is seen), render views it was NOT trained on and pair each render
+with its targets:
+
+* R = 1 - SSIM(render, GT) per pixel (scikit-image's full Gaussian-window SSIM map, channels
+  averaged), clipped to [0, 1];
+* D = depth error: |z_render - z_gt| / (0.4 * object radius) clipped to [0, 1] where both see the
+  object, 1 where exactly one of them does (missing or spurious geometry), 0 where neither does.
+  z_render is the alpha-normalised expected depth (typically ~0.1 r behind the surface).
+
+One compressed ``.npz`` per object, written atomically, so generation resumes by skipping
+objects already on disk. Images are stored as uint8 (depth as float16).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+import io
+import json
+import os
+from pathlib import Path
+import time
+
+import numpy as np
+import torch
+
+from .fileio import atomic_write_bytes, atomic_write_text
+from .metrics import ssim_map
+from .train import Trainer, TrainConfig
+from .views import View
+
+FORMAT_VERSION = 1
+DEPTH_TAU = 0.4     # depth error normaliser, in object radii (3DGS expected depth is biased ~0.1 r)
+FG = 0.5            # alpha threshold for "sees the object"
+
+
+@dataclass
+class UQDataConfig:
+    resolution: int = 64
+    samples: int = 16               # Cycles samples per pixel of the ground truth
+    views: int = 60                 # random views per object (paper: 60)
+    subsets: int = 2                # 3DGS runs per object, each on a random 2-25 view subset
+    min_train: int = 2
+    max_train: int = 25
+    iterations: int = 1500          # 3DGS budget per run (schedules scale to it)
+    snapshots: list = field(default_factory=lambda: [150, 500, 1500])  # stages rendered
+    eval_per_snapshot: int = 8      # held-out views rendered per snapshot
+    init_points: int = 5000
+    seed: int = 0
+
+    def validate(self):
+        if not 2 <= self.min_train <= self.max_train:
+            raise ValueError("need 2 <= min_train <= max_train")
+        if self.views < self.max_train + self.eval_per_snapshot:
+            raise ValueError(f"{self.views} views cannot hold {self.max_train} training and "
+                             f"{self.eval_per_snapshot} held-out views")
+        if not self.snapshots or max(self.snapshots) > self.iterations or min(self.snapshots) < 1:
+            raise ValueError("snapshots must lie in 1..iterations")
+
+
+def depth_error_target(depth_r: np.ndarray, alpha_r: np.ndarray, depth_gt: np.ndarray,
+                       alpha_gt: np.ndarray, radius: float) -> np.ndarray:
+    """The D target (H, W) in [0, 1]; see the module docstring."""
+    fr, fg = alpha_r > FG, alpha_gt > FG
+    z_r = depth_r / np.maximum(alpha_r, 1e-6)
+    err = np.clip(np.abs(z_r - depth_gt) / (DEPTH_TAU * radius), 0.0, 1.0)
+    out = np.where(fr & fg, err, 0.0)
+    out[fr ^ fg] = 1.0
+    return out.astype(np.float32)
+
+
+def render_error_target(rgb: np.ndarray, gt_rgb: np.ndarray) -> np.ndarray:
+    """The R target (H, W): 1 - per-pixel SSIM, channels averaged, clipped to [0, 1]."""
+    return np.clip(1.0 - ssim_map(rgb, gt_rgb), 0.0, 1.0).astype(np.float32)
+
+
+def _u8(x):
+    return np.clip(np.rint(np.asarray(x) * 255.0), 0, 255).astype(np.uint8)
+
+
+def object_samples(views: list[View], box_min, box_max, extent: float, radius: float,
+                   cfg: UQDataConfig, seed: int, should_stop=lambda: False) -> dict | None:
+    """Run cfg.subsets 3DGS trainings on one object's views; returns the arrays to store
+    (None if stopped)."""
+    cfg.validate()
+    rng = np.random.default_rng(seed)
+    bg = np.ones(3, np.float32)
+    keys = ("rgb", "depth", "alpha", "gt_rgb", "gt_depth", "gt_alpha", "r_target", "d_target")
+    rows = {k: [] for k in keys}
+    meta = {k: [] for k in ("subset", "n_train", "iteration", "view", "ssim", "psnr")}
+    snaps = sorted(set(int(s) for s in cfg.snapshots))
+    for sub in range(cfg.subsets):
+        k = int(rng.integers(cfg.min_train, cfg.max_train + 1))
+        perm = rng.permutation(len(views))
+        train_idx, rest = perm[:k], perm[k:]
+        tc = TrainConfig(iterations=cfg.iterations, seed=int(rng.integers(1 << 30)), init_points=cfg.init_points)
+        tr = Trainer(tc, box_min, box_max, extent, [views[i] for i in train_idx])
+        for it in snaps:
+            while tr.step < it:
+                if should_stop():
+                    return None
+                tr.train_step()
+            for vi in rng.choice(rest, cfg.eval_per_snapshot, replace=False):
+                v = views[int(vi)]
+                with torch.no_grad():
+                    r = tr.render(v.camera)
+                rgb = r.color.clamp(0, 1).cpu().numpy()
+                dep, alp = r.depth.cpu().numpy(), r.alpha.clamp(0, 1).cpu().numpy()
+                gt = v.composite(bg)
+                rmap = render_error_target(rgb, gt)
+                rows["rgb"].append(_u8(rgb))
+                rows["depth"].append(dep.astype(np.float16))
+                rows["alpha"].append(_u8(alp))
+                rows["gt_rgb"].append(_u8(gt))
+                rows["gt_depth"].append(v.depth.astype(np.float16))
+                rows["gt_alpha"].append(_u8(v.alpha))
+                rows["r_target"].append(_u8(rmap))
+                rows["d_target"].append(_u8(depth_error_target(dep, alp, v.depth, v.alpha, radius)))
+                mse = float(np.mean((rgb - gt) ** 2))
+                meta["subset"].append(sub)
+                meta["n_train"].append(k)
+                meta["iteration"].append(it)
+                meta["view"].append(int(vi))
+                meta["ssim"].append(float(1.0 - rmap.mean()))
+                meta["psnr"].append(-10 * np.log10(max(mse, 1e-10)))
+    out = {k: np.stack(v) for k, v in rows.items()}
+    out.update({k: np.asarray(v) for k, v in meta.items()})
+    out["radius"] = np.float32(radius)
+    return out
+
+
+def save_object(path: Path, arrays: dict) -> Path:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, format_version=FORMAT_VERSION, **arrays)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def object_path(root: Path, index: int) -> Path:
+    return Path(root) / "objects" / f"obj_{index:05d}.npz"
+
+
+def is_validation(index: int) -> bool:
+    """Every 8th object is held out for validation (as in the paper)."""
+    return index % 8 == 7
+
+
+def write_manifest(root: Path, cfg: UQDataConfig, extra: dict | None = None) -> None:
+    root = Path(root)
+    p = root / "manifest.json"
+    if p.exists():
+        old = json.loads(p.read_text())
+        if old.get("config") != asdict(cfg):
+            raise ValueError(f"{root} holds data made with other settings ({p}); use another --out "
+                             f"or the same settings to resume")
+    atomic_write_text(p, json.dumps({"format_version": FORMAT_VERSION, "config": asdict(cfg),
+                                     "updated": time.strftime("%Y-%m-%d %H:%M:%S"), **(extra or {})},
+                                    indent=1))
+
+
+def list_objects(root: Path) -> list[Path]:
+    files = sorted((Path(root) / "objects").glob("obj_*.npz"))
+    if not files:
+        raise FileNotFoundError(f"no training data in {root}; generate it with 'auto3r uq-data --out {root}'")
+    return files
+
+
+def load_object(path: Path) -> dict:
+    with np.load(path) as z:
+        if int(z["format_version"]) != FORMAT_VERSION:
+            raise ValueError(f"{path}: data format {int(z['format_version'])}, expected {FORMAT_VERSION}")
+        return {k: z[k] for k in z.files}

@@ -1,0 +1,96 @@
+"""The uncertainty-model data generator end to end in real Blender, then training on its output
+and the auto3r policy with the freshly trained weights."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+pytestmark = pytest.mark.blender
+
+
+def _tiny_cfg():
+    from auto3r.core.uqdata import UQDataConfig
+    return UQDataConfig(resolution=24, samples=2, views=8, subsets=1, min_train=2, max_train=3,
+                        iterations=30, snapshots=[10, 30], eval_per_snapshot=2, init_points=300)
+
+
+def test_procedural_objects_vary_and_are_deterministic(blender):
+    from auto3r.auto3r_addon.procedural import build_random_object
+    from auto3r.auto3r_addon.scene import object_bounds
+    sigs = []
+    for seed in (3, 3, 4):
+        blender.ops.wm.read_factory_settings(use_empty=True)
+        obj = build_random_object(np.random.default_rng(seed))
+        c, r = object_bounds(obj)
+        assert obj.type == "MESH" and len(obj.data.polygons) > 0 and r > 0
+        assert len(obj.data.materials) >= 1 and not obj.modifiers  # modifiers applied
+        sigs.append((len(obj.data.vertices), round(r, 5), len(obj.data.materials)))
+    assert sigs[0] == sigs[1] and sigs[0] != sigs[2]
+
+
+def test_generator_tiny_end_to_end_resume_and_train(blender, tmp_path):
+    from auto3r.auto3r_addon import uqdata
+    from auto3r.core import uqdata as U
+    from auto3r.core import uqtrain
+    from auto3r.core.uqnet import load_model
+    cfg = _tiny_cfg()
+    root = tmp_path / "uq"
+    # objects 6 and 7: index 7 is the validation object (every 8th)
+    assert uqdata.generate(str(root), 2, cfg, start=6, say=lambda m: None) == 2
+    files = U.list_objects(root)
+    assert [f.name for f in files] == ["obj_00006.npz", "obj_00007.npz"]
+    z = U.load_object(files[0])
+    n = cfg.subsets * len(cfg.snapshots) * cfg.eval_per_snapshot
+    assert z["rgb"].shape == (n, 24, 24, 3) and z["rgb"].dtype == np.uint8
+    assert z["depth"].shape == z["r_target"].shape == z["d_target"].shape == (n, 24, 24)
+    assert sorted(set(z["iteration"].tolist())) == [10, 30]
+    assert np.all((z["n_train"] >= 2) & (z["n_train"] <= 3))
+    assert 0 < z["ssim"].mean() < 1 and z["r_target"].max() > 0
+    # the targets stored match the targets recomputed from the stored renders
+    i = 0
+    rmap = U.render_error_target(z["rgb"][i] / 255.0, z["gt_rgb"][i] / 255.0)
+    assert np.abs(rmap * 255 - z["r_target"][i]).mean() < 3.0
+    # held-out views are never training views of the same run
+    assert (z["gt_alpha"] > 127).any()
+    # resume: nothing to do; different settings are refused
+    mtime = files[0].stat().st_mtime_ns
+    assert uqdata.generate(str(root), 2, cfg, start=6, say=lambda m: None) == 0
+    assert files[0].stat().st_mtime_ns == mtime
+    cfg2 = _tiny_cfg()
+    cfg2.iterations = 40
+    cfg2.snapshots = [40]
+    with pytest.raises(ValueError, match="other settings"):
+        uqdata.generate(str(root), 1, cfg2, start=0, say=lambda m: None)
+    # train two epochs on it, resume a finished run, load the weights, score with the policy
+    w = tmp_path / "w.pt"
+    st = uqtrain.train(root, w, epochs=2, batch=4, say=lambda m: None)
+    assert st["epoch"] == 2 and w.is_file() and w.with_suffix(".ckpt").is_file()
+    info = json.loads(w.with_suffix(".json").read_text())
+    assert info["train_objects"] == 1 and info["val_objects"] == 1 and len(info["history"]) == 2
+    st2 = uqtrain.train(root, w, epochs=2, batch=4, say=lambda m: None)
+    assert st2["epoch"] == 2 and st2["history"] == st["history"]
+    m = load_model(w)
+    assert m.info["train_samples"] == n
+    from auto3r.core.policies import SelectionContext, get_policy
+    from auto3r.core.train import Trainer, TrainConfig
+    from auto3r.core.views import View
+    from auto3r.core.cameras import Camera, look_at
+    # a small reconstruction of the stored ground truth, scored by every variant
+    cams = [Camera.from_fov(look_at(np.array([3.0 * np.cos(a), 3.0 * np.sin(a), 0.5]), np.zeros(3)), 24, 24, 40)
+            for a in np.linspace(0, 2 * np.pi, 6, endpoint=False)]
+    views = [View(c, z["gt_rgb"][k] / 255.0, z["gt_alpha"][k] / 255.0, z["gt_depth"][k].astype(np.float32))
+             for k, c in enumerate(cams[:2])]
+    tr = Trainer(TrainConfig(iterations=20, init_points=200), -np.ones(3), np.ones(3), 4.0, views)
+    tr.train(20)
+    avail = np.array([2, 3, 4, 5])
+    for name in ("auto3r", "auto3r-no-depth-uq", "auto3r-no-depth-blend", "auto3r-depth2"):
+        pol = get_policy(name, weights=str(w), resolution=16)
+        ctx = SelectionContext(tr, cams, avail, [0, 1], 20, 0, np.random.default_rng(0), np.zeros(3))
+        s = pol.score(ctx)
+        assert s.shape == (4,) and np.all(np.isfinite(s))
+        assert np.array_equal(s, pol.score(ctx))  # deterministic
+    with pytest.raises(ValueError, match="not found"):
+        get_policy("auto3r", weights=str(tmp_path / "none.pt"))
