@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 OUT     ?= out/demo
 
-.PHONY: demo test venv bench bench-active extension clean
+.PHONY: demo test venv bench bench-active bench-ablation bench-uq uq-model extension clean
 
 $(STAMP): requirements.txt requirements-dev.txt pyproject.toml
 	@command -v $(PY) >/dev/null || { echo "error: $(PY) not found: install Python 3.11"; exit 1; }
@@ -38,4 +38,20 @@ clean:
 ## Active-reconstruction benchmark (quick preset, ~30 min on 2 cores); pybullet only for its meshes
 bench-active: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies random,coverage,fisherrf --seeds 0,1 --preset quick --out out/bench/active
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies random,coverage,fisherrf,auto3r --seeds 0,1,2 --preset quick --out out/bench/active
+
+## The paper's ablations of the Auto3R score (same cache and runs as bench-active)
+bench-ablation: $(STAMP)
+	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,auto3r-no-depth-uq,auto3r-no-depth-blend,auto3r-depth2 --seeds 0,1,2 --preset quick --out out/bench/active
+
+## Uncertainty quality (Spearman vs true view error) and selection speed
+bench-uq: $(STAMP)
+	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
+	$(BIN)/python bench/uq_correlation.py --objects suzanne,duck,bunny --json out/bench/uq_correlation.json
+	$(BIN)/python bench/select_speed.py --json out/bench/select_speed.json
+
+## Regenerate the uncertainty model: training data (resumable, outside git), then the weights
+uq-model: $(STAMP)
+	$(BIN)/auto3r uq-data --out data/uq --objects 120
+	$(BIN)/auto3r uq-train --data data/uq --out core/weights/auto3r_uq.pt --epochs 30

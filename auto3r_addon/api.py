@@ -41,8 +41,9 @@ class ScanOptions:
     hdri: str = "courtyard"
     distance: float = 0.0             # camera distance from the object centre; 0 = fit the view
     init_points: int = 5000
-    policy: str = "coverage"          # next-best-view policy (best measured so far; auto3r once it
-    #                                   exists), or "fixed" (well-spread views, no selection)
+    policy: str = "auto3r"            # next-best-view policy (see core/policies), or "fixed"
+    #                                   (well-spread views, no selection)
+    uq_weights: str = ""              # Auto3R uncertainty-model weights ("" = the shipped ones)
     candidates: int = 64              # candidate pool (paper: 256)
     initial_views: int = 4            # camera 0 + farthest-point sampling
     layout: str = "sphere"            # "sphere" or "hemisphere" (objects on a table)
@@ -160,6 +161,11 @@ def capture_views(opts: ScanOptions, say: Callable[[str], None] = lambda m: None
     return Captured(train, evals, t.box_min, t.box_max, t.center, t.radius, t.distance, time.perf_counter() - t0)
 
 
+def make_policy(opts: ScanOptions):
+    kw = {"weights": opts.uq_weights} if opts.policy.startswith("auto3r") and opts.uq_weights else {}
+    return get_policy(opts.policy, **kw)
+
+
 def train_config(opts: ScanOptions) -> TrainConfig:
     return TrainConfig(iterations=opts.iterations, seed=opts.seed, init_points=opts.init_points)
 
@@ -180,6 +186,7 @@ def scan(opts: ScanOptions, progress: Callable[[dict], None] | None = _log_progr
     """
     opts.validate()
     out = ensure_writable_dir(opts.out)  # fail before any expensive work
+    policy = None if opts.policy == "fixed" else make_policy(opts)  # bad weights fail here too
     say = (lambda m: progress({"stage": "info", "message": m})) if progress else (lambda m: None)
     t0 = time.perf_counter()
     extra = {"object": opts.object, "options": asdict(opts)}
@@ -192,7 +199,7 @@ def scan(opts: ScanOptions, progress: Callable[[dict], None] | None = _log_progr
                                  checkpoint=Path(out) / "checkpoint.pt")
         else:
             loop = ActiveScan(active_config(opts), train_config(opts), t.candidates,
-                              lambda i: _check_sees(t.capture(i)), get_policy(opts.policy), t.box_min,
+                              lambda i: _check_sees(t.capture(i)), policy, t.box_min,
                               t.box_max, 1.1 * t.distance, t.center, evals, progress, should_stop)
             active = loop.run()
             result = active.reconstruction

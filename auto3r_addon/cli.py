@@ -2,8 +2,11 @@
 
     auto3r scan --out DIR [--object suzanne|MESH] [--views N] [--resolution PX] [--iterations K]
                 [--seed S] [--eval-views M] [--samples N] [--hdri NAME] [--distance D]
-                [--policy coverage|fisherrf|random|fixed] [--candidates N] [--initial-views N]
-                [--layout sphere|hemisphere]
+                [--policy auto3r|auto3r-no-depth-uq|auto3r-no-depth-blend|auto3r-depth2|fisherrf|
+                          coverage|random|fixed] [--uq-weights FILE] [--candidates N]
+                [--initial-views N] [--layout sphere|hemisphere]
+    auto3r uq-data --out DIR --objects N [--start I] [--resolution PX] [--views N] ...
+    auto3r uq-train --data DIR --out WEIGHTS.pt [--epochs E] [--minutes M] [--backbone light|resnet50]
 
 Errors print one readable line and exit with status 2 (bad input) or 1 (unexpected).
 """
@@ -31,9 +34,11 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--hdri", default="courtyard", help="Blender world HDRI: city courtyard forest interior night studio sunrise sunset")
     s.add_argument("--distance", type=float, default=0.0, help="camera distance from the object centre (default: fit the view)")
     s.add_argument("--init-points", type=int, default=5000, help="random initial Gaussians inside the object's bounds")
-    s.add_argument("--policy", default="coverage",
-                   help="next-best-view policy: coverage (default: best measured so far), fisherrf, random; "
-                        "or fixed (well-spread views, no selection)")
+    s.add_argument("--policy", default="auto3r",
+                   help="next-best-view policy: auto3r (default; the data-driven uncertainty model), its "
+                        "ablations auto3r-no-depth-uq / auto3r-no-depth-blend / auto3r-depth2, fisherrf, "
+                        "coverage, random; or fixed (well-spread views, no selection)")
+    s.add_argument("--uq-weights", default="", help="Auto3R uncertainty-model weights (default: the shipped ones)")
     s.add_argument("--candidates", type=int, default=64, help="candidate viewpoints (default 64; the paper uses 256)")
     s.add_argument("--initial-views", type=int, default=4, help="initial views: camera 0 + farthest-point sampling")
     s.add_argument("--layout", default="sphere", choices=["sphere", "hemisphere"],
@@ -83,7 +88,7 @@ def _scan(args) -> int:
                            resolution=args.resolution, iterations=args.iterations, samples=args.samples,
                            seed=args.seed, hdri=args.hdri, distance=args.distance, init_points=args.init_points,
                            policy=args.policy, candidates=args.candidates, initial_views=args.initial_views,
-                           layout=args.layout)
+                           layout=args.layout, uq_weights=args.uq_weights)
     api.scan(opts)
     return 0
 

@@ -158,8 +158,8 @@ def curves(records, policies, path: Path):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--objects", default="suzanne,duck,bunny")
-    ap.add_argument("--policies", default="random,coverage,fisherrf")
-    ap.add_argument("--seeds", default="0,1")
+    ap.add_argument("--policies", default="random,coverage,fisherrf,auto3r")
+    ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--preset", default="quick", choices=sorted(PRESETS))
     ap.add_argument("--out", default="out/bench/active")
     args = ap.parse_args()

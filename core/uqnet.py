@@ -3,7 +3,7 @@
 * colour network: rendered RGB (3 channels)          -> U, predicted render uncertainty (1 - SSIM)
 * depth network:  normalised rendered depth + alpha  -> d, predicted depth error
 
-Backbones: ``light`` (default, a small U-Net, about 0.27M parameters per network, made for CPUs)
+Backbones: ``light`` (default, a small U-Net, about 0.5M parameters per network, made for CPUs)
 and ``resnet50`` (the paper's design: a ResNet-50 encoder without pool/fc, 1x1 conv 2048 -> 512,
 five stride-2 transposed convolutions 512 -> 256 -> 128 -> 64 -> 32 -> 1 with BatchNorm + ReLU,
 resized to the input). Outputs pass through a sigmoid, so they lie in [0, 1]. No pretrained
@@ -26,7 +26,8 @@ import torch.nn.functional as F
 WEIGHTS_FORMAT = "auto3r-uq/1"
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "auto3r_uq.pt"
 BACKBONES = ("light", "resnet50")
-LIGHT_WIDTHS = (12, 24, 48, 96)
+LIGHT_WIDTHS = (8, 16, 32, 64, 128)
+HEAD_BIAS = -2.0  # sigmoid(-2) = 0.12: start near the mean target (most pixels are well rendered)
 
 
 # --- inputs ---------------------------------------------------------------------------------
@@ -71,7 +72,7 @@ def _block(cin, cout):
 
 
 class LightUNet(nn.Module):
-    """A four-level U-Net; any input size (padded to a multiple of 8 internally)."""
+    """A U-Net (five levels by default); any input size (padded internally)."""
 
     def __init__(self, in_ch: int, widths=LIGHT_WIDTHS):
         super().__init__()
@@ -82,6 +83,7 @@ class LightUNet(nn.Module):
         self.down = nn.ModuleList([_block(w[i], w[i + 1]) for i in range(len(w) - 1)])
         self.up = nn.ModuleList([_block(w[i + 1] + w[i], w[i]) for i in reversed(range(len(w) - 1))])
         self.head = nn.Conv2d(w[0], 1, 1)
+        nn.init.constant_(self.head.bias, HEAD_BIAS)
 
     def forward(self, x):
         h, wd = x.shape[-2:]
@@ -138,6 +140,7 @@ class ResNet50UQ(nn.Module):
             if i < 4:
                 dec += [nn.BatchNorm2d(chans[i + 1]), nn.ReLU(inplace=True)]
         self.decoder = nn.Sequential(*dec)
+        nn.init.constant_(dec[-1].bias, HEAD_BIAS)
 
     def forward(self, x):
         h, w = x.shape[-2:]

@@ -96,7 +96,7 @@ def test_pools_are_disjoint_and_shaped():
 
 # --- the loop -------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("policy", ["random", "coverage", "fisherrf"])
+@pytest.mark.parametrize("policy", ["random", "coverage", "fisherrf", "auto3r"])
 def test_loop_with_replayed_renders(replay, policy):
     calls = []
     scan = _scan(replay, policy, calls=calls)
@@ -121,7 +121,7 @@ def test_loop_with_replayed_renders(replay, policy):
         assert np.linalg.norm(cc - t.camera.center, axis=1).min() > 1e-3
 
 
-@pytest.mark.parametrize("policy", ["random", "fisherrf"])
+@pytest.mark.parametrize("policy", ["random", "fisherrf", "auto3r"])
 def test_loop_is_deterministic(replay, policy):
     a = _scan(replay, policy, seed=3, iterations=120, final=5).run()
     b = _scan(replay, policy, seed=3, iterations=120, final=5).run()
@@ -171,7 +171,7 @@ def _context(replay, captured, seed=0):
                             np.random.default_rng(seed), np.array(meta["center"]))
 
 
-@pytest.mark.parametrize("policy", ["random", "coverage", "fisherrf"])
+@pytest.mark.parametrize("policy", ["random", "coverage", "fisherrf", "auto3r"])
 def test_policy_contract(replay, policy):
     captured = [0, 5, 11]
     ctx = _context(replay, captured)

@@ -127,7 +127,7 @@ def test_bad_input_fails_cleanly(tmp_path, case):
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "scan") == before
 
 
-@pytest.mark.parametrize("policy", ["fisherrf", "fixed"])
+@pytest.mark.parametrize("policy", ["auto3r", "fisherrf", "fixed"])
 def test_active_and_fixed_scans(tmp_path, policy):
     out = tmp_path / "scan"
     r = auto3r("scan", "--out", out, "--policy", policy, "--views", "6", "--candidates", "10",
@@ -144,6 +144,19 @@ def test_active_and_fixed_scans(tmp_path, policy):
         assert math.isfinite(s["psnr_mean"]) and math.isfinite(s["psnr_worst5"])
         assert len(s["scores"]) == 10 - s["views"]
     assert "selected candidate" in r.stdout
+
+
+@pytest.mark.parametrize("content", [b"", b"garbage, not torch"])
+def test_bad_uq_weights_are_a_clear_error_before_any_work(tmp_path, content):
+    w = tmp_path / "weights.pt"
+    if content:
+        w.write_bytes(content)
+    r = auto3r("scan", "--out", tmp_path / "scan", "--uq-weights", w, *TINY, cwd=tmp_path)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("auto3r: error:") and "weights" in lines[0]
+    assert "uq-train" in lines[0]
+    assert not (tmp_path / "scan" / "metrics.json").exists()
 
 
 def test_unknown_policy_is_a_clear_error(tmp_path):
