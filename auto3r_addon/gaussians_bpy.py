@@ -14,9 +14,12 @@ attributes:
 The object's custom property ``auto3r_sh_degree`` marks it as a Gaussian object.
 
 Loose vertices are not drawn in Object mode, so by default the object also gets a Geometry Nodes
-modifier (``Auto3R Points``) turning each vertex into a point of radius mean(scale), with a
-material reading ``Col`` (coloured in Material Preview / Rendered / Cycles; Solid mode draws the
-points in one colour). The mesh data itself is untouched by it.
+modifier (``Auto3R Points``) that draws each Gaussian with opacity > 0.05 as a small icosphere of
+radius mean(scale). Its faces take one of a shared palette of materials (``Auto3R Palette NNN``,
+5 levels per channel) picked by the INT point attribute ``palette`` (the quantised colour), so the
+colours show in the default Solid shading (Material colour); the palette materials read ``Col``
+for Material Preview, Rendered and Cycles, and the realised mesh keeps ``Col`` for Solid's
+Attribute colour. The mesh data itself is untouched by the modifier.
 """
 from __future__ import annotations
 
@@ -35,27 +38,48 @@ def _add_attribute(mesh, name: str, data_type: str, values: np.ndarray, key: str
 
 
 POINTS_GROUP = "Auto3R Gaussian Points"
-POINTS_MATERIAL = "Auto3R Gaussian"
+POINTS_MATERIAL = "Auto3R Gaussian"      # prefix of the palette materials
 POINTS_MODIFIER = "Auto3R Points"
+PALETTE_LEVELS = 5                       # per channel: 125 palette materials
+PALETTE_ATTRIBUTE = "palette"
+MIN_DRAW_OPACITY = 0.05
 
 
-def _points_material():
-    mat = bpy.data.materials.get(POINTS_MATERIAL)
-    if mat is None:
-        mat = bpy.data.materials.new(POINTS_MATERIAL)
-        if bpy.app.version < (5, 0, 0):  # always node-based from 5.0 (use_nodes is deprecated)
-            mat.use_nodes = True
-        nodes, links = mat.node_tree.nodes, mat.node_tree.links
-        bsdf = next(n for n in nodes if n.type == 'BSDF_PRINCIPLED')
-        attr = nodes.new("ShaderNodeAttribute")
-        attr.attribute_name = "Col"
-        attr.location = (bsdf.location.x - 300, bsdf.location.y)
-        links.new(attr.outputs["Color"], bsdf.inputs["Base Color"])
-    return mat
+def palette_index(rgb: np.ndarray) -> np.ndarray:
+    """(N,) int32 palette slot of sRGB colours in [0, 1] (PALETTE_LEVELS per channel)."""
+    q = np.clip(np.floor(np.asarray(rgb, np.float64) * PALETTE_LEVELS), 0, PALETTE_LEVELS - 1).astype(np.int32)
+    return (q[:, 0] * PALETTE_LEVELS + q[:, 1]) * PALETTE_LEVELS + q[:, 2]
+
+
+def _srgb_to_linear(c: float) -> float:
+    return c / 12.92 if c <= 0.04045 else ((c + 0.055) / 1.055) ** 2.4
+
+
+def palette_materials() -> list:
+    """The shared palette: material k has the viewport colour of palette slot k and reads ``Col``."""
+    mats = []
+    n = PALETTE_LEVELS
+    for k in range(n ** 3):
+        name = f"{POINTS_MATERIAL} Palette {k:03d}"
+        mat = bpy.data.materials.get(name)
+        if mat is None:
+            mat = bpy.data.materials.new(name)
+            if bpy.app.version < (5, 0, 0):  # always node-based from 5.0 (use_nodes is deprecated)
+                mat.use_nodes = True
+            r, g, b = (k // (n * n)) % n, (k // n) % n, k % n
+            mat.diffuse_color = (*[_srgb_to_linear((v + 0.5) / n) for v in (r, g, b)], 1.0)
+            nodes, links = mat.node_tree.nodes, mat.node_tree.links
+            bsdf = next(nd for nd in nodes if nd.type == 'BSDF_PRINCIPLED')
+            attr = nodes.new("ShaderNodeAttribute")
+            attr.attribute_name = "Col"
+            attr.location = (bsdf.location.x - 300, bsdf.location.y)
+            links.new(attr.outputs["Color"], bsdf.inputs["Base Color"])
+        mats.append(mat)
+    return mats
 
 
 def _points_node_group():
-    """Mesh to Points with radius = mean of the ``scale`` attribute, then the colour material."""
+    """Icosphere per Gaussian (radius = mean ``scale``), material index = ``palette``."""
     group = bpy.data.node_groups.get(POINTS_GROUP)
     if group is not None:
         return group
@@ -70,21 +94,51 @@ def _points_node_group():
     mean = nodes.new("ShaderNodeVectorMath")
     mean.operation = 'DOT_PRODUCT'
     mean.inputs[1].default_value = (1 / 3, 1 / 3, 1 / 3)
+    opacity = nodes.new("GeometryNodeInputNamedAttribute")
+    opacity.data_type = 'FLOAT'
+    opacity.inputs["Name"].default_value = "opacity"
+    visible = nodes.new("FunctionNodeCompare")
+    visible.data_type = 'FLOAT'
+    visible.operation = 'GREATER_THAN'
+    visible.inputs["B"].default_value = MIN_DRAW_OPACITY
     to_points = nodes.new("GeometryNodeMeshToPoints")
-    set_mat = nodes.new("GeometryNodeSetMaterial")
-    set_mat.inputs["Material"].default_value = _points_material()
-    links.new(scale.outputs["Attribute"], mean.inputs[0])
-    links.new(mean.outputs["Value"], to_points.inputs["Radius"])
+    ico = nodes.new("GeometryNodeMeshIcoSphere")
+    ico.inputs["Radius"].default_value = 1.0
+    ico.inputs["Subdivisions"].default_value = 1
+    instance = nodes.new("GeometryNodeInstanceOnPoints")
+    realize = nodes.new("GeometryNodeRealizeInstances")
+    palette = nodes.new("GeometryNodeInputNamedAttribute")
+    palette.data_type = 'INT'
+    palette.inputs["Name"].default_value = PALETTE_ATTRIBUTE
+    set_index = nodes.new("GeometryNodeSetMaterialIndex")
+    # Joining the (face-less) input mesh first, then setting the index, gives the output its material list (the palette)
+    # and its active colour attribute; realised instances alone would carry neither.
+    join = nodes.new("GeometryNodeJoinGeometry")
     links.new(g_in.outputs[0], to_points.inputs["Mesh"])
-    links.new(to_points.outputs["Points"], set_mat.inputs["Geometry"])
-    links.new(set_mat.outputs["Geometry"], g_out.inputs[0])
-    for i, node in enumerate((g_in, scale, mean, to_points, set_mat, g_out)):
-        node.location = (220 * i, 0)
+    links.new(opacity.outputs["Attribute"], visible.inputs["A"])
+    links.new(visible.outputs["Result"], to_points.inputs["Selection"])
+    links.new(scale.outputs["Attribute"], mean.inputs[0])
+    links.new(to_points.outputs["Points"], instance.inputs["Points"])
+    links.new(ico.outputs["Mesh"], instance.inputs["Instance"])
+    links.new(mean.outputs["Value"], instance.inputs["Scale"])
+    links.new(instance.outputs["Instances"], realize.inputs["Geometry"])
+    links.new(realize.outputs["Geometry"], join.inputs["Geometry"])
+    links.new(g_in.outputs[0], join.inputs["Geometry"])  # the last link is the first input
+    links.new(join.outputs["Geometry"], set_index.inputs["Geometry"])
+    links.new(palette.outputs["Attribute"], set_index.inputs["Material Index"])
+    links.new(set_index.outputs["Geometry"], g_out.inputs[0])
+    for i, node in enumerate((g_in, opacity, visible, to_points, scale, mean, ico, instance, realize,
+                              join, palette, set_index, g_out)):
+        node.location = (200 * i, 0)
     return group
 
 
 def add_points_display(obj):
-    """Add (once) the modifier that draws each Gaussian as a point; returns it."""
+    """Add (once) the modifier that draws each Gaussian as a coloured icosphere; returns it."""
+    mesh = obj.data
+    if len(mesh.materials) == 0:
+        for mat in palette_materials():
+            mesh.materials.append(mat)
     mod = obj.modifiers.get(POINTS_MODIFIER)
     if mod is None:
         mod = obj.modifiers.new(POINTS_MODIFIER, 'NODES')
@@ -92,12 +146,8 @@ def add_points_display(obj):
     return mod
 
 
-def create_gaussian_object(asset: GaussianAsset, name: str, collection=None, display_points: bool = True):
-    """Create a mesh object holding ``asset`` (see the module doc) and link it to ``collection``.
-
-    ``collection`` defaults to the scene's master collection; ``display_points`` adds the
-    points modifier. Returns the new object.
-    """
+def build_gaussian_mesh(asset: GaussianAsset, name: str):
+    """A new mesh datablock holding ``asset`` as points with the attributes of the module doc."""
     n = len(asset)
     mesh = bpy.data.meshes.new(name)
     try:
@@ -105,7 +155,8 @@ def create_gaussian_object(asset: GaussianAsset, name: str, collection=None, dis
         mesh.vertices.foreach_set("co", asset.means.ravel())
 
         col = mesh.color_attributes.new("Col", 'FLOAT_COLOR', 'POINT')
-        rgba = np.concatenate([asset.rgb, asset.opacity[:, None]], axis=1)
+        rgb = asset.rgb
+        rgba = np.concatenate([rgb, asset.opacity[:, None]], axis=1)
         col.data.foreach_set("color_srgb", rgba.ravel())  # Blender stores linear; converts for us
         mesh.color_attributes.active_color = col
         mesh.color_attributes.render_color_index = mesh.color_attributes.active_color_index
@@ -118,7 +169,23 @@ def create_gaussian_object(asset: GaussianAsset, name: str, collection=None, dis
         for c in range(3):
             for j in range(k):
                 _add_attribute(mesh, f"f_rest_{c * k + j}", 'FLOAT', asset.sh_rest[:, j, c], "value")
+        pal = mesh.attributes.new(PALETTE_ATTRIBUTE, 'INT', 'POINT')
+        pal.data.foreach_set("value", palette_index(rgb))
         mesh.update()
+    except BaseException:
+        bpy.data.meshes.remove(mesh)
+        raise
+    return mesh
+
+
+def create_gaussian_object(asset: GaussianAsset, name: str, collection=None, display_points: bool = True):
+    """Create a mesh object holding ``asset`` (see the module doc) and link it to ``collection``.
+
+    ``collection`` defaults to the scene's master collection; ``display_points`` adds the
+    points modifier. Returns the new object.
+    """
+    mesh = build_gaussian_mesh(asset, name)
+    try:
         obj = bpy.data.objects.new(name, mesh)
     except BaseException:
         bpy.data.meshes.remove(mesh)
@@ -128,6 +195,18 @@ def create_gaussian_object(asset: GaussianAsset, name: str, collection=None, dis
     if display_points:
         add_points_display(obj)
     return obj
+
+
+def update_gaussian_object(obj, asset: GaussianAsset) -> None:
+    """Replace the Gaussians of ``obj`` (live updates during a scan); keeps modifiers and materials."""
+    old = obj.data
+    mesh = build_gaussian_mesh(asset, old.name)
+    for mat in old.materials:
+        mesh.materials.append(mat)
+    obj.data = mesh
+    obj[SH_DEGREE_PROP] = asset.sh_degree
+    if old.users == 0:
+        bpy.data.meshes.remove(old)
 
 
 def is_gaussian_object(obj) -> bool:

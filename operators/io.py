@@ -1,12 +1,14 @@
-"""File operators: import a Gaussian asset (.ply / .splat) as a Blender object."""
+"""File operators: import / export a Gaussian asset (.ply / .splat), export the scan's captures."""
 from pathlib import Path
 
 import bpy
 from bpy.props import StringProperty
-from bpy_extras.io_utils import ImportHelper
+from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from ..auto3r_addon.gaussians_bpy import create_gaussian_object
-from ..core.asset_io import read_gaussians
+from ..auto3r_addon import jobs
+from ..auto3r_addon.gaussians_bpy import create_gaussian_object, gaussian_asset_from_object, is_gaussian_object
+from ..core.asset_io import read_gaussians, write_gaussians
+from ..core.fileio import OutputError
 
 
 class AUTO3R_OT_import_gaussians(bpy.types.Operator, ImportHelper):
@@ -36,4 +38,91 @@ class AUTO3R_OT_import_gaussians(bpy.types.Operator, ImportHelper):
         return {'FINISHED'}
 
 
-CLASSES = (AUTO3R_OT_import_gaussians,)
+def export_source(context):
+    """The Gaussian object to export: the active one, else the last scan's."""
+    obj = context.active_object
+    if is_gaussian_object(obj):
+        return obj
+    s = getattr(context.scene, "auto3r", None)
+    obj = bpy.data.objects.get(s.gaussians_object) if s is not None and s.gaussians_object else None
+    return obj if is_gaussian_object(obj) else None
+
+
+class AUTO3R_OT_export_gaussians(bpy.types.Operator, ExportHelper):
+    """Export a Gaussian object (the active one, else the last scan's) as INRIA .ply or .splat"""
+
+    bl_idname = "auto3r.export_gaussians"
+    bl_label = "Export Gaussians"
+    bl_options = {'REGISTER'}
+
+    filename_ext = ".ply"
+    check_extension = None  # .ply or .splat, chosen by the name
+    filter_glob: StringProperty(default="*.ply;*.splat", options={'HIDDEN'})
+
+    @classmethod
+    def poll(cls, context):
+        if export_source(context) is None:
+            cls.poll_message_set("No Gaussian object: run a scan or import Gaussians first")
+            return False
+        return True
+
+    def execute(self, context):
+        obj = export_source(context)
+        path = Path(bpy.path.abspath(self.filepath))
+        if path.suffix.lower() not in (".ply", ".splat"):
+            path = path.with_name(path.name + ".ply")
+        try:
+            asset = gaussian_asset_from_object(obj)
+            write_gaussians(path, asset)
+        except (ValueError, OSError, OutputError) as e:
+            self.report({'ERROR'}, f"could not export {obj.name!r} to {path}: {e}")
+            return {'CANCELLED'}
+        self.report({'INFO'}, f"Exported {len(asset)} Gaussians of {obj.name!r} to {path}")
+        return {'FINISHED'}
+
+
+class AUTO3R_OT_export_captures(bpy.types.Operator):
+    """Write the scan's captured views (RGBA PNG, depth .npy) and a nerfstudio transforms.json"""
+
+    bl_idname = "auto3r.export_captures"
+    bl_label = "Export Captures"
+    bl_options = {'REGISTER'}
+
+    directory: StringProperty(name="Folder", subtype='DIR_PATH')
+
+    @staticmethod
+    def _job(context):
+        job = jobs.current() or jobs.last_job(context.scene.name)
+        return job if job is not None and job.views else None
+
+    @classmethod
+    def poll(cls, context):
+        if cls._job(context) is None:
+            cls.poll_message_set("No captured views in this session: run a scan first")
+            return False
+        return True
+
+    def invoke(self, context, event):
+        if not self.directory:
+            self.directory = str(Path(self._job(context).params.out) / "captures_export") + "/"
+        context.window_manager.fileselect_add(self)
+        return {'RUNNING_MODAL'}
+
+    def execute(self, context):
+        from ..auto3r_addon.exports import write_transforms
+        job = self._job(context)
+        if not self.directory:
+            self.report({'ERROR'}, "choose a folder to export the captures to")
+            return {'CANCELLED'}
+        folder = Path(bpy.path.abspath(self.directory))
+        views = list(job.views)
+        try:
+            path = write_transforms(views, folder, job.captured[:len(views)])
+        except (ValueError, OSError, OutputError) as e:
+            self.report({'ERROR'}, f"could not export the captures: {e}")
+            return {'CANCELLED'}
+        self.report({'INFO'}, f"Exported {len(views)} captures and {path.name} to {folder}")
+        return {'FINISHED'}
+
+
+CLASSES = (AUTO3R_OT_import_gaussians, AUTO3R_OT_export_gaussians, AUTO3R_OT_export_captures)

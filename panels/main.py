@@ -1,22 +1,85 @@
 """The Auto3R sidebar panel (View3D > Sidebar > Auto3R)."""
 import bpy
 
-
-def _draw_scan_settings(layout, settings):
-    col = layout.column(align=True)
-    col.prop(settings, "output_dir")
-    col = layout.column(align=True)
-    col.prop(settings, "views")
-    col.prop(settings, "resolution")
-    col.prop(settings, "samples")
-    col = layout.column(align=True)
-    col.prop(settings, "iterations")
-    col.prop(settings, "eval_views")
-    col.prop(settings, "seed")
+from ..auto3r_addon import jobs
 
 
-def _draw_assets(layout):
-    layout.operator("auto3r.import_gaussians", icon='IMPORT')
+def _fmt_seconds(s):
+    if s is None:
+        return "--"
+    s = int(round(s))
+    return f"{s // 60}:{s % 60:02d}"
+
+
+def _draw_target(layout, context, s):
+    col = layout.column(align=True)
+    col.prop(s, "target")
+    if s.target is None:
+        obj = context.active_object
+        text = (f"Active: {obj.name}" if obj is not None and obj.type == 'MESH'
+                else "Select a mesh object" if obj is None else f"{obj.name!r} is not a mesh")
+        row = col.row()
+        row.alert = obj is None or obj.type != 'MESH'
+        row.label(text=text, icon='OBJECT_DATA')
+
+
+def _draw_candidates(layout, s):
+    col = layout.column(align=True)
+    col.prop(s, "layout")
+    col.prop(s, "candidates")
+    row = col.row(align=True)
+    row.prop(s, "auto_radius", text="Auto")
+    sub = row.row(align=True)
+    sub.enabled = not s.auto_radius
+    sub.prop(s, "radius", text="Radius")
+    layout.operator("auto3r.place_candidates", icon='OUTLINER_OB_CAMERA')
+
+
+def _draw_scan_settings(layout, s):
+    col = layout.column(align=True)
+    col.prop(s, "views")
+    col.prop(s, "quality")
+    if s.quality == 'CUSTOM':
+        col.prop(s, "resolution")
+        col.prop(s, "iterations")
+        col.prop(s, "samples")
+    else:
+        res, it, spp = jobs.PRESETS[s.quality]
+        col.label(text=f"{res} px, {it} iterations, {spp} samples")
+    col = layout.column(align=True)
+    col.prop(s, "method")
+    if s.method == 'AUTO3R' and s.bl_rna.properties["method"].default != 'AUTO3R':
+        col.label(text="Auto3R policy not installed: Coverage is used", icon='INFO')
+    col.prop(s, "output_dir")
+    col = layout.column(align=True)
+    col.prop(s, "eval_views")
+    col.prop(s, "live_every")
+    col.prop(s, "seed")
+
+
+def _draw_progress(layout, job):
+    p = job.progress
+    col = layout.column(align=True)
+    col.progress(factor=job.fraction(), type='BAR',
+                 text=f"Iteration {p.get('iteration', 0)} / {job.params.iterations}")
+    col.label(text=f"Step {p.get('step', 0)}   Views {len(job.captured)} / {job.params.views}")
+    col.label(text=f"Elapsed {_fmt_seconds(job.elapsed())}   Remaining {_fmt_seconds(job.remaining())}")
+    if p.get("psnr") is not None:
+        col.label(text=f"Held-out PSNR {p['psnr']:.2f} dB")
+    if job.message:
+        col.label(text=job.message)
+    layout.operator("auto3r.cancel_scan", icon='CANCEL')
+
+
+def _draw_legend(layout, job):
+    lo, hi = job.score_range
+    col = layout.column(align=True)
+    col.label(text="Candidate score (per step)")
+    row = col.row(align=True)
+    row.label(text=f"{lo:.3g}", icon='STRIP_COLOR_05')
+    row.label(text="", icon='STRIP_COLOR_09')
+    row.label(text=f"{hi:.3g}", icon='STRIP_COLOR_01')
+    col.label(text="Captured (numbered in order)", icon='STRIP_COLOR_04')
 
 
 class AUTO3R_PT_main(bpy.types.Panel):
@@ -30,9 +93,38 @@ class AUTO3R_PT_main(bpy.types.Panel):
         layout = self.layout
         layout.use_property_split = True
         layout.use_property_decorate = False
-        _draw_scan_settings(layout, context.scene.auto3r)
-        layout.separator()
-        _draw_assets(layout)
+        s = context.scene.auto3r
+        job = jobs.current()
+        settings = layout.column()
+        settings.enabled = job is None
+        _draw_target(settings, context, s)
+        box = settings.box()
+        box.label(text="Candidates", icon='CAMERA_DATA')
+        _draw_candidates(box, s)
+        box = settings.box()
+        box.label(text="Scan", icon='SETTINGS')
+        _draw_scan_settings(box, s)
+        box = layout.box()
+        if job is not None:
+            _draw_progress(box, job)
+        else:
+            row = box.row()
+            row.scale_y = 1.5
+            row.operator("auto3r.start_scan", icon='PLAY')
+            if s.status:
+                row = box.row()
+                row.alert = s.status.startswith("Error")
+                row.label(text=s.status)
+        shown = job or jobs.last_job(context.scene.name)
+        if shown is not None and shown.progress.get("step", 0) > 0:
+            _draw_legend(layout.box(), shown)
+        box = layout.box()
+        box.label(text="Assets", icon='EXPORT')
+        col = box.column(align=True)
+        col.operator("auto3r.export_gaussians", icon='EXPORT')
+        col.operator("auto3r.export_captures", icon='IMAGE_DATA')
+        col.operator("auto3r.import_gaussians", icon='IMPORT')
+        col.operator("auto3r.clear", icon='TRASH')
 
 
 CLASSES = (AUTO3R_PT_main,)
