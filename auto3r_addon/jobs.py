@@ -13,8 +13,10 @@
       writes asset.ply/.splat, captures,
       metrics.json (pure Python)  ---- done -->   final Gaussian object, clean-up
 
-In ``bpy.app.background`` (or ``threaded=False``) the very same worker function runs on the
-main thread: its capture callback renders directly and each update is applied as it is posted.
+In ``bpy.app.background`` the scan blocks: the same worker thread runs and the main thread
+serves it until the end (``blocking`` mode). ``inline`` mode runs the very same worker function
+on the main thread instead: its capture callback renders directly and each update is applied
+as it is posted.
 
 Captures are rendered in a private scene (``Auto3R Capture``) that links the target object, so
 the artist's scene keeps its render settings, world, camera and compositor. Every datablock is
@@ -248,6 +250,7 @@ class ScanJob:
         self._stop = threading.Event()
         self.thread: threading.Thread | None = None
         self.threaded = False
+        self.mode = ""
         self.running = False
         self.state = "IDLE"      # RUNNING, DONE, CANCELLED, ERROR
         self.message = ""
@@ -390,7 +393,6 @@ class ScanJob:
             traceback.print_exc()
             running = self.running
         if not running:
-            self._timer = None
             return None
         return 0.05 if not self.requests.empty() else 0.1
 
@@ -497,28 +499,43 @@ class ScanJob:
                 f"iteration {p.get('iteration', 0)}/{self.params.iterations}")
 
     # --- control --------------------------------------------------------------------------
-    def start(self, threaded: bool | None = None) -> "ScanJob":
+    def start(self, mode: str = "auto") -> "ScanJob":
+        """``background``: worker thread, a timer serves it, returns at once. ``blocking``: worker
+        thread, this (main) thread serves it until the end. ``inline``: the worker function runs
+        on this thread. ``auto``: blocking in ``bpy.app.background``, else background.
+
+        Blocking uses the worker thread too: torch runs several times slower on Blender's main
+        thread (intra-op threads contend with Blender's own), and it keeps one code path."""
         global _current
         if current() is not None:
             raise ScanError(f"a scan of {current().target_name!r} is already running; cancel it first")
-        if threaded is None:
-            threaded = not bpy.app.background
-        self.threaded = bool(threaded)
+        if mode == "auto":
+            mode = "blocking" if bpy.app.background else "background"
+        if mode not in ("background", "blocking", "inline"):
+            raise ValueError(f"unknown mode {mode!r}")
+        self.mode = mode
+        self.threaded = mode != "inline"
         self.running = True
         self.state = "RUNNING"
         self.message = ""
         self.t0 = time.perf_counter()
         _current = self
         self._write_props()
-        if self.threaded:
-            self.thread = threading.Thread(target=self._worker_main, name="auto3r-scan", daemon=True)
-            self.thread.start()
-            if not bpy.app.timers.is_registered(self._tick):
-                bpy.app.timers.register(self._tick, first_interval=0.1)
-                self._timer = self._tick
-        else:
+        if not self.threaded:
             self._worker_main()  # same worker code, captures rendered inline
             self._apply_updates()
+            return self
+        self.thread = threading.Thread(target=self._worker_main, name="auto3r-scan", daemon=True)
+        self.thread.start()
+        if mode == "background":
+            self._timer = self._tick  # one bound method, so is_registered() can find it
+            bpy.app.timers.register(self._timer, first_interval=0.1)
+        else:
+            try:
+                self.wait()
+            except KeyboardInterrupt:
+                self.cancel()
+                raise
         return self
 
     def cancel(self, wait: float = 2.0) -> bool:
@@ -656,14 +673,18 @@ def _redraw():
                 area.tag_redraw()
 
 
-def start_scan(scene, obj, params: ScanParams, threaded: bool | None = None) -> ScanJob:
-    """Start a scan of ``obj`` (threaded unless ``bpy.app.background``; ``threaded`` overrides).
-
-    Synchronous runs return when finished; threaded ones return at once (pump with
-    ``job.pump()`` or ``job.wait()`` when no timer runs, e.g. in the ``bpy`` module)."""
+def start_scan(scene, obj, params: ScanParams, mode: str = "auto") -> ScanJob:
+    """Scan ``obj``; see :meth:`ScanJob.start` for ``mode``. Blocking runs return when finished;
+    background ones at once (Blender's timer serves them; in the ``bpy`` module, which runs no
+    timers, call ``job.pump()`` or ``job.wait()``)."""
     if current() is not None:
         raise ScanError(f"a scan of {current().target_name!r} is already running; cancel it first")
-    return ScanJob(scene, obj, params).start(threaded)
+    return ScanJob(scene, obj, params).start(mode)
+
+
+def forget() -> None:
+    """Drop finished jobs (their datablock names mean nothing in another file)."""
+    _last.clear()
 
 
 def cancel_all(wait: float = 2.0) -> None:

@@ -96,6 +96,7 @@ def _cancel_on_load(*_args):
     """Opening another file invalidates every datablock the scan uses: stop it first."""
     from . import jobs
     jobs.cancel_all()
+    jobs.forget()
 
 
 def register():
@@ -108,6 +109,7 @@ def register():
 def unregister():
     from . import jobs
     jobs.cancel_all()
+    jobs.forget()
     if _cancel_on_load in bpy.app.handlers.load_pre:
         bpy.app.handlers.load_pre.remove(_cancel_on_load)
     del bpy.types.Scene.auto3r

@@ -87,8 +87,7 @@ class AUTO3R_OT_start_scan(bpy.types.Operator):
             params, note = jobs.params_from_settings(context.scene.auto3r)
             if note:
                 self.report({'WARNING'}, note)
-            threaded = {'AUTO': None, 'BACKGROUND': True, 'BLOCKING': False}[self.mode]
-            job = jobs.start_scan(context.scene, obj, params, threaded=threaded)
+            job = jobs.start_scan(context.scene, obj, params, mode=self.mode.lower())
         except (jobs.ScanError, ValueError) as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
