@@ -17,8 +17,16 @@ def make_asset(n=25, degree=1, seed=5):
                          rng.normal(size=(n, SH_REST_COUNT[degree], 3)))
 
 
+OPERATORS = ("import_gaussians", "export_gaussians", "export_captures", "place_candidates", "start_scan",
+             "cancel_scan", "clear")
+
+
 def operator_exists(bpy) -> bool:
     return hasattr(bpy.types, "AUTO3R_OT_import_gaussians") and "import_gaussians" in dir(bpy.ops.auto3r)
+
+
+def all_operators(bpy) -> list:
+    return [op for op in OPERATORS if op in dir(bpy.ops.auto3r) and hasattr(bpy.types, f"AUTO3R_OT_{op}")]
 
 
 @pytest.fixture
@@ -35,14 +43,18 @@ def test_register_unregister_twice(blender):
     for _ in range(2):
         auto3r.register()
         assert operator_exists(bpy)
+        assert all_operators(bpy) == list(OPERATORS)
         assert hasattr(bpy.types, "AUTO3R_PT_main")
         assert bpy.types.AUTO3R_PT_main.bl_category == "Auto3R"
         s = bpy.context.scene.auto3r
         assert (s.output_dir, s.views, s.resolution, s.iterations, s.samples, s.seed, s.eval_views) \
             == ("//auto3r_scan", 20, 128, 3000, 16, 0, 16)
+        assert (s.layout, s.candidates, s.auto_radius, s.quality) == ("SPHERE", 64, True, "STANDARD")
+        assert s.method in ("AUTO3R", "COVERAGE")  # Auto3R once its policy exists
         assert bpy.types.Scene.bl_rna.properties["auto3r"].fixed_type.identifier == "AUTO3R_PG_settings"
         auto3r.unregister()
         assert not operator_exists(bpy)
+        assert all_operators(bpy) == []
         assert not hasattr(bpy.types, "AUTO3R_PT_main")
         assert not hasattr(bpy.types, "AUTO3R_PG_settings")
         assert "auto3r" not in bpy.types.Scene.bl_rna.properties
@@ -120,7 +132,7 @@ def test_operator_matches_python_api(addon, tmp_path):
         if at.name.startswith("."):
             continue
         w, key = {"FLOAT": (1, "value"), "FLOAT_VECTOR": (3, "vector"), "QUATERNION": (4, "value"),
-                  "FLOAT_COLOR": (4, "color")}[at.data_type]
+                  "FLOAT_COLOR": (4, "color"), "INT": (1, "value")}[at.data_type]
         np.testing.assert_array_equal(read_attr(op.data, at.name, w, key),
                                       read_attr(api.data, at.name, w, key), err_msg=at.name)
 
@@ -144,21 +156,56 @@ def test_import_operator_reports_malformed_file(addon, tmp_path, content):
     assert (len(bpy.data.objects), len(bpy.data.meshes)) == (n_objects, n_meshes)
 
 
-def test_gaussian_object_draws_as_points(blender):
-    """Loose vertices are invisible in Object mode: the points modifier makes one point per Gaussian."""
-    from auto3r.auto3r_addon.gaussians_bpy import POINTS_MODIFIER, create_gaussian_object
+def test_gaussian_object_draws_in_colour(blender, tmp_path):
+    """Loose vertices are invisible in Object mode: the display modifier turns each visible
+    Gaussian into a small icosphere whose palette material shows its colour in Solid mode."""
+    from auto3r.auto3r_addon.gaussians_bpy import (MIN_DRAW_OPACITY, POINTS_MODIFIER, create_gaussian_object,
+                                                   palette_index)
     bpy = blender
     a = make_asset(9, degree=0)
     obj = create_gaussian_object(a, "pts")
     assert obj.name in bpy.context.scene.collection.objects
     assert obj.modifiers[POINTS_MODIFIER].type == 'NODES'
+    visible = a.opacity > MIN_DRAW_OPACITY
     evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
-    geometry = evaluated.evaluated_geometry()  # keep references: the point cloud lives in these
-    points = geometry.pointcloud
-    assert points is not None and len(points.points) == 9
-    assert "Col" in points.attributes and points.materials[0].name == "Auto3R Gaussian"
-    radius = np.empty(9, np.float32)
-    points.attributes["radius"].data.foreach_get("value", radius)
-    np.testing.assert_allclose(radius, a.scales.mean(axis=1), rtol=1e-5)
+    mesh = evaluated.to_mesh()
+    try:
+        assert len(mesh.polygons) == 20 * visible.sum()  # one icosahedron per visible Gaussian
+        index = np.empty(len(mesh.polygons), np.int32)
+        mesh.polygons.foreach_get("material_index", index)
+        np.testing.assert_array_equal(np.unique(index), np.unique(palette_index(a.rgb[visible])))
+        assert mesh.materials[int(index[0])].name.startswith("Auto3R Gaussian Palette")
+        assert mesh.color_attributes.active_color_name == "Col"
+    finally:
+        evaluated.to_mesh_clear()
     bare = create_gaussian_object(a, "bare", display_points=False)
     assert len(bare.modifiers) == 0
+
+
+@pytest.mark.parametrize("shading", ["MATERIAL", "VERTEX"])
+def test_gaussians_show_their_colour_in_solid_shading(blender, tmp_path, shading):
+    """Workbench (the Solid viewport's engine) draws a red asset red and a blue one blue."""
+    from PIL import Image
+    from auto3r.auto3r_addon.gaussians_bpy import create_gaussian_object
+    bpy = blender
+    rng = np.random.default_rng(1)
+    n = 400
+    for name, rgb, x in (("red", (0.9, 0.1, 0.1), -1.0), ("blue", (0.1, 0.2, 0.9), 1.0)):
+        means = rng.normal(scale=0.3, size=(n, 3)) + [x, 0, 0]
+        create_gaussian_object(GaussianAsset(means, np.full((n, 3), -3.0), np.tile([1.0, 0, 0, 0], (n, 1)),
+                                             np.full(n, 4.0), sh_dc_from_rgb(np.tile(rgb, (n, 1)))), name)
+    cam = bpy.data.objects.new("cam", bpy.data.cameras.new("cam"))
+    bpy.context.scene.collection.objects.link(cam)
+    cam.location, cam.rotation_euler = (0, -6, 0), (np.pi / 2, 0, 0)
+    s = bpy.context.scene
+    s.camera = cam
+    s.render.engine = 'BLENDER_WORKBENCH'
+    s.render.resolution_x, s.render.resolution_y = 64, 32
+    s.display.shading.light = 'FLAT'
+    s.display.shading.color_type = shading
+    s.render.filepath = str(tmp_path / "wb.png")
+    bpy.ops.render.render(write_still=True)
+    img = np.asarray(Image.open(tmp_path / "wb.png").convert("RGB"), np.float64)
+    left, right = img[8:24, 8:24].reshape(-1, 3), img[8:24, 40:56].reshape(-1, 3)
+    assert left.mean(0)[0] > left.mean(0)[2] + 60   # red on the left
+    assert right.mean(0)[2] > right.mean(0)[0] + 60  # blue on the right
