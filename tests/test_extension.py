@@ -20,7 +20,7 @@ INSTALL_SCRIPT = r'''
 import json, os, sys
 import bpy, addon_utils
 
-zip_path, ply_path = sys.argv[1], sys.argv[2]
+zip_path, ply_path, scan_dir = sys.argv[1], sys.argv[2], sys.argv[3]
 out = {"user_extensions": bpy.utils.user_resource("EXTENSIONS")}
 try:
     out["install"] = sorted(bpy.ops.extensions.package_install_files(
@@ -35,6 +35,20 @@ try:
     out["scene_settings"] = bpy.context.scene.auto3r.views
     out["import"] = sorted(bpy.ops.auto3r.import_gaussians(filepath=ply_path))
     out["imported_vertices"] = len(bpy.data.objects["tiny"].data.vertices)
+    # the panel's scan, from the installed extension (torch etc. come from the environment)
+    import importlib
+    scene_mod = importlib.import_module(module + ".auto3r_addon.scene")
+    jobs = sys.modules[module + ".auto3r_addon.jobs"]
+    target = scene_mod.build_default_object()
+    s = bpy.context.scene.auto3r
+    s.quality, s.resolution, s.iterations, s.samples = "CUSTOM", 32, 30, 4
+    s.views, s.candidates, s.eval_views, s.method, s.output_dir = 5, 6, 0, "RANDOM", scan_dir
+    out["place"] = sorted(bpy.ops.auto3r.place_candidates())
+    out["scan"] = sorted(bpy.ops.auto3r.start_scan())
+    job = jobs.last_job(bpy.context.scene.name)
+    out["scan_state"], out["scan_mode"], out["captured"] = job.state, job.mode, len(job.captured)
+    out["jobs_module"] = jobs.__name__
+    out["gaussians"] = len(bpy.data.objects[s.gaussians_object].data.vertices)
     addon_utils.disable(module)
     out["operator_after_disable"] = "import_gaussians" in dir(bpy.ops.auto3r)
 except Exception as e:  # reported to the test, which fails with it
@@ -65,10 +79,11 @@ def test_zip_contents(built_zip):
     names = set(zipfile.ZipFile(built_zip).namelist())
     for required in ("blender_manifest.toml", "__init__.py", "core/asset_io.py", "core/fileio.py",
                      "auto3r_addon/registration.py", "auto3r_addon/gaussians_bpy.py",
-                     "operators/io.py", "panels/main.py"):
+                     "operators/io.py", "operators/scan.py", "panels/main.py", "auto3r_addon/jobs.py",
+                     "auto3r_addon/candidates.py", "auto3r_addon/exports.py"):
         assert required in names, required
     unwanted = [n for n in names if n.startswith(("tests/", "bench/", ".venv/", ".git", "wheels/", ".ci/",
-                                                  "out/", "dist/"))
+                                                  "out/", "dist/", "docs/", "tools/"))
                 or "__pycache__" in n or n.endswith((".pyc", ".egg-info")) or "/" not in n and n in
                 ("Makefile", "pyproject.toml", "requirements.txt", "requirements-dev.txt")]
     assert not unwanted, unwanted
@@ -98,8 +113,8 @@ def test_install_into_fresh_blender_profile(built_zip, tmp_path):
         env[f"BLENDER_USER_{kind}"] = str(profile / kind.lower())
     script = tmp_path / "install.py"
     script.write_text(INSTALL_SCRIPT)
-    proc = subprocess.run([sys.executable, str(script), str(built_zip), str(ply)], env=env,
-                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    proc = subprocess.run([sys.executable, str(script), str(built_zip), str(ply), str(tmp_path / "scan")],
+                          env=env, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
     assert lines, f"no result (rc {proc.returncode}):\n{proc.stdout}\n{proc.stderr}"
     out = json.loads(lines[-1][len("RESULT "):])
@@ -112,4 +127,8 @@ def test_install_into_fresh_blender_profile(built_zip, tmp_path):
     assert out["operator"] and out["panel"] and out["scene_settings"] == 20
     assert out["operator_module"] == "bl_ext.user_default.auto3r.operators.io"
     assert out["import"] == ["FINISHED"] and out["imported_vertices"] == 3
+    assert out["place"] == ["FINISHED"] and out["scan"] == ["FINISHED"]
+    assert (out["scan_state"], out["scan_mode"], out["captured"]) == ("DONE", "blocking", 5)
+    assert out["jobs_module"] == "bl_ext.user_default.auto3r.auto3r_addon.jobs" and out["gaussians"] > 0
+    assert (tmp_path / "scan" / "asset.ply").is_file() and (tmp_path / "scan" / "captures" / "transforms.json").is_file()
     assert out["operator_after_disable"] is False
