@@ -326,18 +326,32 @@ class ScanJob:
             bpy.data.worlds.remove(world)
 
     def find_target(self):
-        """The target in the artist's scene (found by its tag if renamed); None if deleted."""
+        """The target in the artist's scene, found by its tag (renamed is fine) or, when an undo
+        dropped the tag, by its name; None if it was deleted."""
         scene = bpy.data.scenes.get(self.scene_name)
         if scene is None:
             return None
-        obj = scene.objects.get(self.target_name)
-        if obj is not None and obj.get(TARGET_TAG) == self.tag:
-            return obj
         for o in scene.objects:
             if o.get(TARGET_TAG) == self.tag:
                 self.target_name = o.name
                 return o
+        obj = scene.objects.get(self.target_name)
+        if obj is not None and obj.type == 'MESH' and TARGET_TAG not in obj:
+            obj[TARGET_TAG] = self.tag
+            return obj
         return None
+
+    def rebind_after_undo(self):
+        """Undo/redo re-creates every datablock: drop the capturer's references (without using
+        them) and build the capture scene again; a capture in flight is simply retried."""
+        stage, self._capture_stage = self._capture_stage, None
+        if stage is not None:
+            stage.capturer.__dict__.update(scene=None, camera_object=None, world=None, compositor=None)
+        obj = self.find_target()
+        scene = bpy.data.scenes.get(self.scene_name)
+        if obj is None or scene is None:
+            return  # the next capture reports the target as deleted
+        self._setup_capture(scene, obj)
 
     def _render(self, kind: str, index: int):
         """Render one requested view on the main thread (raises ScanError on a problem)."""
@@ -378,6 +392,8 @@ class ScanJob:
     def pump(self, max_requests: int = 1) -> bool:
         """Main-thread step: serve capture requests, apply updates, redraw. True while running."""
         for _ in range(max_requests):
+            if _render_busy():  # the artist is rendering (F12): serve the capture later
+                break
             try:
                 req = self.requests.get_nowait()
             except queue.Empty:
@@ -661,6 +677,19 @@ class ScanJob:
             except (OutputError, OSError) as e:
                 res["error"] = err or f"could not write the outputs: {e}"
         self._post("done", res)
+
+
+def _render_busy() -> bool:
+    try:
+        return bool(bpy.app.is_job_running('RENDER'))
+    except (AttributeError, TypeError):
+        return False
+
+
+def on_undo() -> None:
+    job = current()
+    if job is not None:
+        job.rebind_after_undo()
 
 
 def _redraw():

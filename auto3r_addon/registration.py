@@ -99,19 +99,31 @@ def _cancel_on_load(*_args):
     jobs.forget()
 
 
+@persistent
+def _rebind_on_undo(*_args):
+    """Undo/redo during a scan re-creates the datablocks the capture scene uses."""
+    from . import jobs
+    jobs.on_undo()
+
+
+_HANDLERS = (("load_pre", _cancel_on_load), ("undo_post", _rebind_on_undo), ("redo_post", _rebind_on_undo))
+
+
 def register():
     for cls in classes:
         bpy.utils.register_class(cls)
     bpy.types.Scene.auto3r = PointerProperty(type=AUTO3R_PG_settings)
-    bpy.app.handlers.load_pre.append(_cancel_on_load)
+    for name, fn in _HANDLERS:
+        getattr(bpy.app.handlers, name).append(fn)
 
 
 def unregister():
     from . import jobs
     jobs.cancel_all()
     jobs.forget()
-    if _cancel_on_load in bpy.app.handlers.load_pre:
-        bpy.app.handlers.load_pre.remove(_cancel_on_load)
+    for name, fn in _HANDLERS:
+        if fn in getattr(bpy.app.handlers, name):
+            getattr(bpy.app.handlers, name).remove(fn)
     del bpy.types.Scene.auto3r
     for cls in reversed(classes):
         bpy.utils.unregister_class(cls)

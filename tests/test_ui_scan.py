@@ -349,6 +349,28 @@ def test_cancel_mid_scan_keeps_partial_asset(addon, tmp_path):
     assert bpy.ops.auto3r.start_scan(mode='BLOCKING') == {'FINISHED'}
 
 
+def test_undo_during_a_scan(addon, tmp_path):
+    """Undo re-creates every datablock mid-scan: the capture scene is rebuilt, the scan goes on."""
+    bpy = addon
+    suzanne(bpy)
+    small(bpy, tmp_path / "scan", iterations=120)
+    bpy.ops.ed.undo_push(message="init")
+    bpy.ops.ed.undo_push(message="before")
+    bpy.ops.auto3r.place_candidates()
+    from auto3r.auto3r_addon import jobs
+    bpy.ops.auto3r.start_scan(mode='BACKGROUND')
+    job = jobs.current()
+    pump_until(job, lambda: len(job.captured) >= 2)
+    stage = job._capture_stage
+    bpy.ops.ed.undo()  # back to before Place Candidates: the candidates and capture scene go
+    assert "Auto3R Candidates" not in bpy.data.collections
+    assert job._capture_stage is not stage and "Auto3R Capture" in bpy.data.scenes  # rebuilt
+    pump_until(job, lambda: not job.running)
+    assert job.state == "DONE", job.message
+    assert len(job.captured) == 6 and "Auto3R Capture" not in bpy.data.scenes
+    assert bpy.data.objects[bpy.context.scene.auto3r.gaussians_object]
+
+
 def test_cancel_while_worker_waits_for_a_capture(addon, tmp_path):
     bpy = addon
     suzanne(bpy)
