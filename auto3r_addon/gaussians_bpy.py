@@ -200,13 +200,15 @@ def create_gaussian_object(asset: GaussianAsset, name: str, collection=None, dis
 def update_gaussian_object(obj, asset: GaussianAsset) -> None:
     """Replace the Gaussians of ``obj`` (live updates during a scan); keeps modifiers and materials."""
     old = obj.data
-    mesh = build_gaussian_mesh(asset, old.name)
+    name = old.name
+    mesh = build_gaussian_mesh(asset, name)
     for mat in old.materials:
         mesh.materials.append(mat)
     obj.data = mesh
     obj[SH_DEGREE_PROP] = asset.sh_degree
     if old.users == 0:
         bpy.data.meshes.remove(old)
+        mesh.name = name  # no growing .001, .002 ... suffixes
 
 
 def is_gaussian_object(obj) -> bool:

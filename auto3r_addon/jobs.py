@@ -38,9 +38,7 @@ import uuid
 import bpy
 import numpy as np
 
-from ..core.active import ActiveConfig, ActiveScan, view_schedule
 from ..core.fileio import OutputError, ensure_writable_dir
-from ..core.train import TrainConfig
 from . import candidates as C
 from . import exports
 
@@ -102,6 +100,7 @@ class ScanParams:
         for ok, msg in checks:
             if not ok:
                 raise ScanError(msg)
+        from ..core.active import view_schedule  # torch is imported when a scan starts, not on load
         try:
             view_schedule(self.iterations, self.initial_views, self.views)
         except ValueError as e:
@@ -273,7 +272,11 @@ class ScanJob:
         if _needs_placing(objs, obj, params):
             objs = place_candidates(scene, obj, params)
         center, radius, box_min, box_max = target_geometry(obj)
-        self._setup_capture(scene, obj)
+        try:
+            self._setup_capture(scene, obj)
+        except (RuntimeError, ValueError) as e:
+            self._teardown_capture()
+            raise ScanError(f"could not set up the capture scene: {e}") from None
         cap = self._capture_stage
         cams = C.cameras_from_objects(objs, cap.capturer.camera)
         from ..core import viewpoints as VP
@@ -612,7 +615,9 @@ class ScanJob:
         return req.view
 
     def _worker_main(self):
+        from ..core.active import ActiveConfig, ActiveScan
         from ..core.policies import get_policy
+        from ..core.train import TrainConfig
         plan, p = self.plan, self.plan.params
         loop = None
         err = None

@@ -209,3 +209,16 @@ def test_gaussians_show_their_colour_in_solid_shading(blender, tmp_path, shading
     left, right = img[8:24, 8:24].reshape(-1, 3), img[8:24, 40:56].reshape(-1, 3)
     assert left.mean(0)[0] > left.mean(0)[2] + 60   # red on the left
     assert right.mean(0)[2] > right.mean(0)[0] + 60  # blue on the right
+
+
+def test_register_does_not_import_torch():
+    """Enabling the extension stays quick: torch and numba load when a scan starts."""
+    import subprocess
+    import sys
+    code = ("import sys, os, bpy, auto3r\nauto3r.register()\n"
+            "print('HEAVY', sorted(m for m in ('torch', 'numba') if m in sys.modules))\n"
+            "sys.stdout.flush(); os._exit(0)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    line = [l for l in out.stdout.splitlines() if l.startswith("HEAVY")]
+    assert line, out.stdout + out.stderr
+    assert line[-1] == "HEAVY []"

@@ -253,6 +253,9 @@ def test_threaded_scan_by_hand(addon, tmp_path):
     assert not job.thread.is_alive()
     assert bpy.context.scene.auto3r.progress == 1.0
     assert (tmp_path / "scan" / "asset.ply").is_file()
+    g = bpy.context.scene.auto3r.gaussians_object
+    assert bpy.data.objects[g].data.name == g  # live updates replace the mesh, keeping its name
+    assert len([m for m in bpy.data.meshes if m.name.startswith(g)]) == 1
 
 
 class LayoutRecorder:
