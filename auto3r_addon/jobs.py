@@ -486,6 +486,18 @@ class ScanJob:
         self.running = False
         _last[self.scene_name] = self
         self._write_props()
+        self._push_undo()
+
+    def _push_undo(self):
+        """Record the scan's results as one undo step (the timer's edits belong to no operator,
+        so without it undoing the next operator would also drop them). Interactive Blender
+        only: headless there is no undo stack unless a script made one."""
+        if bpy.app.background:
+            return
+        try:
+            bpy.ops.ed.undo_push(message=f"Auto3R Scan of {self.target_name}")
+        except RuntimeError:
+            traceback.print_exc()
 
     def _write_props(self):
         scene = bpy.data.scenes.get(self.scene_name)
