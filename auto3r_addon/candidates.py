@@ -124,25 +124,27 @@ def candidate_objects(scene=None) -> list:
     return sorted(cams, key=lambda o: int(o[TAG]))
 
 
+def _remove(objs) -> None:
+    """Delete objects, then their data once unused, each kind in one ``batch_remove``
+    (safer than removing parents and children one by one)."""
+    objs = [o for o in objs if o is not None]
+    datas = {d for d in (o.data for o in objs) if d is not None}
+    if objs:
+        bpy.data.batch_remove(objs)
+    unused = [d for d in datas if d.users == 0]
+    if unused:
+        bpy.data.batch_remove(unused)
+
+
 def clear(scene=None) -> int:
     """Delete the candidate collection with its cameras, markers and labels; returns how many objects."""
     coll = bpy.data.collections.get(COLLECTION)
     if coll is None:
         return 0
     objs = list(coll.all_objects)
-    n = len(objs)
-    for o in objs:
-        data = o.data
-        bpy.data.objects.remove(o, do_unlink=True)
-        if data is not None and data.users == 0:
-            if isinstance(data, bpy.types.Camera):
-                bpy.data.cameras.remove(data)
-            elif isinstance(data, bpy.types.Mesh):
-                bpy.data.meshes.remove(data)
-            elif isinstance(data, bpy.types.Curve):
-                bpy.data.curves.remove(data)
-    bpy.data.collections.remove(coll)
-    return n
+    _remove(objs)
+    bpy.data.batch_remove([coll])
+    return len(objs)
 
 
 def place(scene, center, distance: float, count: int, layout: str = "sphere",
@@ -275,9 +277,4 @@ def reset_marks() -> None:
         cam["auto3r_captured"] = False
         cam["auto3r_capture_order"] = 0
         _set_marker(i, _material(UNSCORED_MATERIAL, UNSCORED_SRGB), UNSCORED_SRGB)
-        label = bpy.data.objects.get(f"{LABEL_PREFIX}{i:03d}")
-        if label is not None:
-            curve = label.data
-            bpy.data.objects.remove(label, do_unlink=True)
-            if curve is not None and curve.users == 0:
-                bpy.data.curves.remove(curve)
+        _remove([bpy.data.objects.get(f"{LABEL_PREFIX}{i:03d}")])

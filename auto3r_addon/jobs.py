@@ -316,6 +316,11 @@ class ScanJob:
         stage, self._capture_stage = self._capture_stage, None
         if stage is None:
             return
+        cs = bpy.data.scenes.get(stage.scene_name)
+        if cs is not None:
+            # turning persistent data off frees the Cycles session kept between captures, so no
+            # render engine outlives the scene (and its pointers into it)
+            cs.render.use_persistent_data = False
         try:
             stage.capturer.close()
         except Exception:  # noqa: BLE001 - clean-up must go on

@@ -149,10 +149,7 @@ class AUTO3R_OT_clear(bpy.types.Operator):
         if self.gaussians and s.gaussians_object:
             obj = bpy.data.objects.get(s.gaussians_object)
             if obj is not None:
-                mesh = obj.data
-                bpy.data.objects.remove(obj, do_unlink=True)
-                if mesh.users == 0:
-                    bpy.data.meshes.remove(mesh)
+                C._remove([obj])
                 removed.append(s.gaussians_object)
             s.gaussians_object = ""
         s.status = ""
