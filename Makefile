@@ -53,5 +53,6 @@ bench-uq: $(STAMP)
 
 ## Regenerate the uncertainty model: training data (resumable, outside git), then the weights
 uq-model: $(STAMP)
-	$(BIN)/auto3r uq-data --out data/uq --objects 120
-	$(BIN)/auto3r uq-train --data data/uq --out core/weights/auto3r_uq.pt --epochs 30
+	$(BIN)/auto3r uq-data --out data/uq --objects 34
+	$(BIN)/auto3r uq-data --out data/uq --objects 12 --start 1000
+	$(BIN)/auto3r uq-train --data data/uq --out core/weights/auto3r_uq.pt --epochs 24

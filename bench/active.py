@@ -74,14 +74,34 @@ def capture_pools(name: str, preset: dict, cache: Path):
     return cands, tests, meta
 
 
+class OracleError:
+    """Diagnostic only (never in the product): the candidate whose CURRENT render is worst against
+    its ground truth (1 - SSIM). The upper bound of any "pick the most uncertain view" policy
+    with a perfect uncertainty model, e.g. Auto3R's."""
+    name = "oracle-error"
+
+    def __init__(self, cands):
+        self.cands = cands
+
+    def score(self, ctx):
+        from auto3r.core.metrics import ssim
+        tr = ctx.trainer
+        return np.array([1 - ssim(tr.render_image(self.cands[i].camera), self.cands[i].composite())
+                         for i in ctx.available])
+
+
+def make_policy(policy, cands):
+    from auto3r.core.policies import get_policy
+    return OracleError(cands) if policy == OracleError.name else get_policy(policy)
+
+
 def run_one(obj, policy, seed, preset, cands, tests, meta) -> dict:
     from auto3r.core.active import ActiveConfig, ActiveScan
-    from auto3r.core.policies import get_policy
     from auto3r.core.train import TrainConfig
     cfg = ActiveConfig(candidates=len(cands), test_views=len(tests), initial_views=preset["initial_views"],
                        final_views=preset["final_views"])
     loop = ActiveScan(cfg, TrainConfig(iterations=preset["iterations"], seed=seed),
-                      [v.camera for v in cands], lambda i: cands[i], get_policy(policy),
+                      [v.camera for v in cands], lambda i: cands[i], make_policy(policy, cands),
                       np.array(meta["box_min"]), np.array(meta["box_max"]), 1.1 * meta["distance"],
                       np.array(meta["center"]), tests)
     res = loop.run()
@@ -170,7 +190,7 @@ def main():
     policies = [p for p in args.policies.split(",") if p]
     seeds = [int(s) for s in args.seeds.split(",")]
     for p in policies:
-        if p not in available_policies():
+        if p not in available_policies() + [OracleError.name]:
             raise SystemExit(f"unknown policy {p!r}; available: {', '.join(available_policies())}")
     for o in objects:
         resolve_object(o)

@@ -2,8 +2,8 @@
 
     .venv/bin/python bench/select_speed.py --json out/bench/select_speed.json
 
-The default object is captured at 128x128 (8 views), 3DGS is trained on them for 500
-iterations, then every policy scores the same 256 candidates (Fibonacci sphere, 128x128
+The default object is captured at 128x128 (8 views), 3DGS is trained on them for 1000 of
+3000 iterations (a mid-scan state), then every policy scores the same 256 candidates (Fibonacci sphere, 128x128
 cameras). Auto3R's time includes rendering each candidate, both networks and the score; it is
 measured with the candidates rendered at 64 px (the policy's default) and at the full 128 px.
 FisherRF renders and backpropagates each candidate. Repeats are timed after one warm-up call.
@@ -38,8 +38,8 @@ def main():
 
     opts = api.ScanOptions(out="", views=8, eval_views=1, resolution=args.resolution, samples=8, policy="fixed")
     cap = api.capture_views(opts)
-    tr = Trainer(TrainConfig(iterations=500), cap.box_min, cap.box_max, 1.1 * cap.distance, cap.train)
-    tr.train(500)
+    tr = Trainer(TrainConfig(iterations=3000), cap.box_min, cap.box_max, 1.1 * cap.distance, cap.train)
+    tr.train(1000)  # a mid-scan state: 1000 of a 3000-iteration budget
     cam0 = cap.train[0].camera
     fov = math.degrees(cam0.fov_x)
     cands = VP.orbit_cameras(VP.candidate_directions(args.candidates), cap.center, cap.distance,

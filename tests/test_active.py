@@ -239,3 +239,11 @@ def test_fisher_zero_gaussians():
     out = fisher_diag(z, np.zeros((0, 4), np.float32), z, np.zeros(0, np.float32),
                       np.zeros((0, 16, 3), np.float32), cam, 3)
     assert out.shape == (0, 55)
+
+
+def test_coverage_with_nothing_captured(replay):
+    cands, _, meta = replay
+    ctx = SelectionContext(None, [v.camera for v in cands], np.arange(len(cands)), [], 0, 0,
+                           np.random.default_rng(0), np.array(meta["center"]))
+    s = get_policy("coverage").score(ctx)
+    assert s.shape == (len(cands),) and np.all(s == 0)

@@ -18,6 +18,8 @@ class CoveragePolicy:
 
     def score(self, ctx):
         cand = _dirs([ctx.candidates[i] for i in ctx.available], ctx.center)
+        if not len(ctx.captured):
+            return np.zeros(len(cand))  # nothing captured yet: every direction is equally new
         got = _dirs([ctx.candidates[i] for i in ctx.captured], ctx.center)
         cos = np.clip(cand @ got.T, -1, 1)
         return np.arccos(cos).min(1)  # angle to the nearest captured view
