@@ -15,7 +15,7 @@ import numpy as np
 
 from .cameras import Camera
 from .pipeline import ReconstructionResult, evaluate
-from .policies import Policy, SelectionContext, select
+from .policies import Policy, SelectionCancelled, SelectionContext, select
 from .train import Trainer, TrainConfig
 from .viewpoints import farthest_point_order
 from .views import View
@@ -131,7 +131,7 @@ class ActiveScan:
         taken = set(self.captured)
         available = np.array([i for i in range(len(self.candidates)) if i not in taken])
         ctx = SelectionContext(tr, self.candidates, available, list(self.captured), tr.step, step,
-                               self.rng, self.center)
+                               self.rng, self.center, self.should_stop)
         idx, scores, dt = select(self.policy, ctx)
         t0 = time.perf_counter()
         tr.add_view(self._capture(idx))
@@ -156,8 +156,13 @@ class ActiveScan:
                 break
             if next_add < len(self.schedule) and tr.step >= self.schedule[next_add]:
                 ts = time.perf_counter()
-                self._select_and_add(next_add)
-                select_s += time.perf_counter() - ts
+                try:
+                    self._select_and_add(next_add)
+                except SelectionCancelled:  # cancelled while the policy was scoring
+                    cancelled = True
+                    break
+                finally:
+                    select_s += time.perf_counter() - ts
                 next_add += 1
                 continue
             info = tr.train_step()

@@ -15,7 +15,7 @@ from auto3r.core import viewpoints as VP
 from auto3r.core.active import PAPER_SCHEDULE, ActiveConfig, ActiveScan, view_schedule
 from auto3r.core.cameras import Camera, look_at
 from auto3r.core.fisher import fisher_diag
-from auto3r.core.policies import SelectionContext, available_policies, get_policy, select
+from auto3r.core.policies import SelectionCancelled, SelectionContext, available_policies, get_policy, select
 from auto3r.core.render import Backend, render
 from auto3r.core.train import Trainer, TrainConfig
 from auto3r.core.views import load_views
@@ -147,6 +147,34 @@ def test_cancel_stops_the_loop(replay):
     res = scan.run()
     assert res.cancelled and res.reconstruction.trainer.step < 240
     assert not res.reconstruction.metrics["completed"]
+
+
+@pytest.mark.parametrize("policy", ["fisherrf", "auto3r"])
+def test_cancel_during_selection(replay, policy):
+    """Cancel while the policy is scoring: the policy stops within one candidate (batch), the
+    loop ends cancelled and captures nothing more."""
+    flag = {"stop": False, "scored": 0}
+    inner = get_policy(policy, **({"batch": 4} if policy == "auto3r" else {}))
+
+    class Flipping:
+        name = policy
+
+        def score(self, ctx):
+            flag["stop"] = True          # the user presses Cancel as scoring starts
+            flag["scored"] += 1
+            return inner.score(ctx)
+
+    scan = _scan(replay, policy)
+    scan.policy = Flipping()
+    scan.should_stop = lambda: flag["stop"]
+    res = scan.run()
+    assert res.cancelled and flag["scored"] == 1 and not res.steps
+    assert len(res.captured) == scan.config.initial_views
+    # directly: a context whose flag is set makes the policy raise at once
+    ctx = _context(replay, [0, 5, 11])
+    ctx.should_stop = lambda: True
+    with pytest.raises(SelectionCancelled):
+        inner.score(ctx)
 
 
 def test_config_errors(replay):

@@ -1,7 +1,7 @@
 """View-selection policies behind one interface (see base.py). Each lives in its own module."""
 from __future__ import annotations
 
-from .base import Policy, SelectionContext, select
+from .base import Policy, SelectionCancelled, SelectionContext, select
 
 _REGISTRY = {}
 
@@ -34,4 +34,4 @@ def _load_builtin():
         pass
 
 
-__all__ = ["Policy", "SelectionContext", "select", "get_policy", "available_policies", "register"]
+__all__ = ["Policy", "SelectionCancelled", "SelectionContext", "select", "get_policy", "available_policies", "register"]

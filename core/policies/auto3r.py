@@ -28,7 +28,7 @@ def cached_model(weights=None, device="cpu"):
 class _Auto3RBase:
     variant = "full"
 
-    def __init__(self, weights: str | None = None, resolution: int = 64, batch: int = 64,
+    def __init__(self, weights: str | None = None, resolution: int = 64, batch: int = 32,
                  iteration_scale: bool = True):
         self.weights = weights            # None: the shipped weights
         self.resolution = resolution      # candidates are rendered at this size (0 = capture size)
@@ -56,6 +56,7 @@ class _Auto3RBase:
             it *= tr.config.reference_iterations / max(1, tr.config.iterations)
         out = []
         for i in range(0, len(ctx.available), self.batch):
+            ctx.check_stop()
             cams = [ctx.candidates[j] for j in ctx.available[i:i + self.batch]]
             rgb, dep, alp = self.render_candidates(tr, cams)
             U, d, D = model.predict(rgb, dep, alp, batch=self.batch)

@@ -5,9 +5,9 @@ captured yet), so it cannot pick a captured or a test view by construction.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 import time
-from typing import Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 
@@ -24,6 +24,16 @@ class SelectionContext:
     step: int                       # selection step (0 = first added view)
     rng: np.random.Generator        # the only randomness a policy may use
     center: np.ndarray              # object centre
+    should_stop: Callable[[], bool] = field(default=lambda: False)  # the scan's cancel flag
+
+    def check_stop(self) -> None:
+        """Policies call this between candidates: a cancelled scan stops within one candidate."""
+        if self.should_stop():
+            raise SelectionCancelled()
+
+
+class SelectionCancelled(Exception):
+    """The scan was cancelled while a policy was scoring."""
 
 
 class Policy(Protocol):

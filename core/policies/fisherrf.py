@@ -30,7 +30,12 @@ class FisherRFPolicy:
         args = self._params(tr)
         h_train = np.zeros((len(args[0]), 55))
         for v in tr.views:
+            ctx.check_stop()
             h_train += self._h(args, v.camera, tr)
         denom = h_train + self.lam
         cols = slice(None) if self.sh_rest else slice(0, 10)  # means, scales, opacity, SH DC
-        return np.array([(self._h(args, ctx.candidates[i], tr) / denom)[:, cols].sum() for i in ctx.available])
+        out = []
+        for i in ctx.available:
+            ctx.check_stop()
+            out.append((self._h(args, ctx.candidates[i], tr) / denom)[:, cols].sum())
+        return np.array(out)
