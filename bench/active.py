@@ -90,9 +90,16 @@ class OracleError:
                          for i in ctx.available])
 
 
+UQ_WEIGHTS = None  # --uq-weights: other uncertainty-model weights for the auto3r policies
+
+
 def make_policy(policy, cands):
     from auto3r.core.policies import get_policy
-    return OracleError(cands) if policy == OracleError.name else get_policy(policy)
+    if policy == OracleError.name:
+        return OracleError(cands)
+    if policy.startswith("auto3r") and UQ_WEIGHTS:
+        return get_policy(policy, weights=UQ_WEIGHTS)
+    return get_policy(policy)
 
 
 def run_one(obj, policy, seed, preset, cands, tests, meta) -> dict:
@@ -182,7 +189,11 @@ def main():
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--preset", default="quick", choices=sorted(PRESETS))
     ap.add_argument("--out", default="out/bench/active")
+    ap.add_argument("--uq-weights", default=None, help="uncertainty-model weights for the auto3r policies "
+                    "(default: the shipped ones; use another --out, runs are cached by policy name)")
     args = ap.parse_args()
+    global UQ_WEIGHTS
+    UQ_WEIGHTS = args.uq_weights
     import torch
     from auto3r.core.fileio import atomic_write_text
     from auto3r.core.policies import available_policies
