@@ -14,6 +14,8 @@ import math
 import bpy
 import numpy as np
 
+from .scene import principled_material
+
 PRIMITIVES = ("cube", "uv_sphere", "ico_sphere", "cylinder", "cone", "torus", "monkey")
 TEXTURES = ("solid", "noise", "voronoi", "wave", "checker", "magic")
 
@@ -73,15 +75,7 @@ def _random_color(rng: np.random.Generator) -> tuple:
 
 
 def random_material(name: str, rng: np.random.Generator) -> "bpy.types.Material":
-    mat = bpy.data.materials.new(name)
-    if bpy.app.version < (5, 0, 0):
-        mat.use_nodes = True
-    nt = mat.node_tree
-    nodes, links = nt.nodes, nt.links
-    nodes.clear()
-    out = nodes.new("ShaderNodeOutputMaterial")
-    bsdf = nodes.new("ShaderNodeBsdfPrincipled")
-    links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
+    mat, nodes, links, bsdf = principled_material(name)
     bsdf.inputs["Roughness"].default_value = float(rng.uniform(0.03, 1.0) ** 0.8)
     bsdf.inputs["Metallic"].default_value = float(rng.uniform(0.4, 1.0)) if rng.random() < 0.3 else 0.0
     for key in ("Coat Weight", "Clearcoat"):

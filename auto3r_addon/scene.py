@@ -51,8 +51,9 @@ def _make_active(obj) -> None:
     view_layer.objects.active = obj
 
 
-def _default_material(name: str) -> "bpy.types.Material":
-    """Principled BSDF whose base colour is a noise texture through a 4-colour ramp."""
+def principled_material(name: str):
+    """A new node material holding only Principled BSDF -> Material Output:
+    (material, nodes, links, bsdf)."""
     mat = bpy.data.materials.new(name)
     if bpy.app.version < (5, 0, 0):  # always node-based (and deprecated) in Blender 5.0
         mat.use_nodes = True
@@ -61,6 +62,13 @@ def _default_material(name: str) -> "bpy.types.Material":
     nodes.clear()
     out = nodes.new("ShaderNodeOutputMaterial")
     bsdf = nodes.new("ShaderNodeBsdfPrincipled")
+    links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
+    return mat, nodes, links, bsdf
+
+
+def _default_material(name: str) -> "bpy.types.Material":
+    """Principled BSDF whose base colour is a noise texture through a 4-colour ramp."""
+    mat, nodes, links, bsdf = principled_material(name)
     bsdf.inputs["Roughness"].default_value = 0.5
     if "Metallic" in bsdf.inputs:
         bsdf.inputs["Metallic"].default_value = 0.0
@@ -87,7 +95,6 @@ def _default_material(name: str) -> "bpy.types.Material":
     links.new(texco.outputs["Object"], noise.inputs["Vector"])
     links.new(noise.outputs["Fac"], ramp.inputs["Fac"])
     links.new(ramp.outputs["Color"], bsdf.inputs["Base Color"])
-    links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
     return mat
 
 
