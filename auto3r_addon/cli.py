@@ -2,11 +2,12 @@
 
     auto3r scan --out DIR [--object suzanne|MESH] [--views N] [--resolution PX] [--iterations K]
                 [--seed S] [--eval-views M] [--samples N] [--hdri NAME] [--distance D]
-                [--policy auto3r|auto3r-no-depth-uq|auto3r-no-depth-blend|auto3r-depth2|fisherrf|
-                          coverage|random|fixed] [--uq-weights FILE] [--candidates N]
-                [--initial-views N] [--layout sphere|hemisphere]
-    auto3r uq-data --out DIR --objects N [--start I] [--resolution PX] [--views N] ...
-    auto3r uq-train --data DIR --out WEIGHTS.pt [--epochs E] [--minutes M] [--backbone light|resnet50]
+                [--policy auto3r|auto3r-no-spacing|auto3r-no-depth-uq|auto3r-no-depth-blend|
+                          auto3r-depth2|fisherrf|coverage|random|fixed]
+                [--uq-weights FILE] [--candidates N] [--initial-views N] [--layout sphere|hemisphere]
+    auto3r uq-data --out DIR --objects N [--start I] [--mode subsets|active] [--resolution PX] ...
+    auto3r uq-train --data DIR[,DIR2] --out WEIGHTS.pt [--epochs E] [--minutes M]
+                    [--backbone light|resnet50] [--rank-weight W] [--init WEIGHTS.pt]
 
 Errors print one readable line and exit with status 2 (bad input) or 1 (unexpected).
 """
@@ -35,7 +36,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--distance", type=float, default=0.0, help="camera distance from the object centre (default: fit the view)")
     s.add_argument("--init-points", type=int, default=5000, help="random initial Gaussians inside the object's bounds")
     s.add_argument("--policy", default="auto3r",
-                   help="next-best-view policy: auto3r (default; the data-driven uncertainty model), its "
+                   help="next-best-view policy: auto3r (default; the data-driven uncertainty model), "
+                        "auto3r-no-spacing (the paper's plain argmax, without the view-spacing term), the "
                         "ablations auto3r-no-depth-uq / auto3r-no-depth-blend / auto3r-depth2, fisherrf, "
                         "coverage, random; or fixed (well-spread views, no selection)")
     s.add_argument("--uq-weights", default="", help="Auto3R uncertainty-model weights (default: the shipped ones)")
@@ -50,10 +52,18 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--resolution", type=int, default=64)
     d.add_argument("--views", type=int, default=60, help="random views per object (default 60)")
     d.add_argument("--subsets", type=int, default=2, help="3DGS runs per object on random 2-25 view subsets")
-    d.add_argument("--iterations", type=int, default=1500, help="3DGS iterations per run")
+    d.add_argument("--iterations", type=int, default=None,
+                   help="3DGS iterations per run (default 1500; 2000 in active mode, the quick benchmark's budget)")
+    d.add_argument("--mode", default="subsets", choices=["subsets", "active"],
+                   help="subsets: 3DGS on random 2-25 view subsets; active: replay the active loop's schedule "
+                        "with random additions (states a policy really scores)")
+    d.add_argument("--eval-per-snapshot", type=int, default=8, help="held-out views rendered per snapshot")
     d.add_argument("--seed", type=int, default=0)
     t = sub.add_parser("uq-train", help="train the uncertainty networks on generated data (resumable)")
-    t.add_argument("--data", required=True, help="folder written by 'auto3r uq-data'")
+    t.add_argument("--data", required=True, help="folder written by 'auto3r uq-data' (or several, comma-separated)")
+    t.add_argument("--rank-weight", type=float, default=0.0,
+                   help="weight of a within-snapshot ranking term (default 0: the paper's L1 loss only)")
+    t.add_argument("--init", default=None, help="start from these weights (fine-tune) instead of from scratch")
     t.add_argument("--out", required=True, help="weights file to write (.pt)")
     t.add_argument("--backbone", default="light", choices=["light", "resnet50"])
     t.add_argument("--epochs", type=int, default=30)
@@ -67,9 +77,10 @@ def _parser() -> argparse.ArgumentParser:
 def _uq_data(args) -> int:
     from . import uqdata
     from ..core.uqdata import UQDataConfig
+    its = args.iterations or (2000 if args.mode == "active" else 1500)
     cfg = UQDataConfig(resolution=args.resolution, views=args.views, subsets=args.subsets,
-                       iterations=args.iterations, seed=args.seed,
-                       snapshots=[max(1, args.iterations // 10), max(1, args.iterations // 3), args.iterations])
+                       iterations=its, seed=args.seed, mode=args.mode, eval_per_snapshot=args.eval_per_snapshot,
+                       snapshots=[max(1, its // 10), max(1, its // 3), its])
     n = uqdata.generate(args.out, args.objects, cfg, start=args.start)
     print(f"[auto3r] uq-data: {n} new objects in {args.out}", flush=True)
     return 0
@@ -78,7 +89,7 @@ def _uq_data(args) -> int:
 def _uq_train(args) -> int:
     from ..core import uqtrain
     uqtrain.train(args.data, args.out, backbone=args.backbone, epochs=args.epochs, batch=args.batch,
-                  lr=args.lr, minutes=args.minutes, seed=args.seed)
+                  lr=args.lr, minutes=args.minutes, seed=args.seed, rank_weight=args.rank_weight, init=args.init)
     return 0
 
 

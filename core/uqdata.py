@@ -11,6 +11,11 @@ with its targets:
   object, 1 where exactly one of them does (missing or spurious geometry), 0 where neither does.
   z_render is the alpha-normalised expected depth (typically ~0.1 r behind the surface).
 
+``mode="active"`` replays the active loop instead (core/active.py's schedule on the same budget):
+start from 4 farthest-point views, add random unseen views at the scan's add-iterations, and
+snapshot just before every 4th addition and at the end, the states in which a policy really
+scores candidates (the newest views barely trained, views of every age mixed).
+
 One compressed ``.npz`` per object, written atomically, so generation resumes by skipping
 objects already on disk. Images are stored as uint8 (depth as float16).
 """
@@ -29,11 +34,13 @@ import torch
 from .fileio import atomic_write_bytes, atomic_write_text
 from .metrics import ssim_map
 from .train import Trainer, TrainConfig
+from .viewpoints import farthest_point_order
 from .views import View
 
 FORMAT_VERSION = 1
 DEPTH_TAU = 0.4     # depth error normaliser, in object radii (3DGS expected depth is biased ~0.1 r)
 FG = 0.5            # alpha threshold for "sees the object"
+MODES = ("subsets", "active")
 
 
 @dataclass
@@ -49,8 +56,21 @@ class UQDataConfig:
     eval_per_snapshot: int = 8      # held-out views rendered per snapshot
     init_points: int = 5000
     seed: int = 0
+    mode: str = "subsets"           # "subsets" or "active" (replay the active loop's schedule)
+    initial_views: int = 4          # active mode: the scan's initial and final view counts
+    final_views: int = 20
+    warmup: int = 300               # active mode: as ActiveConfig.warmup
 
     def validate(self):
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.mode == "active":
+            if not 1 <= self.initial_views <= self.final_views:
+                raise ValueError("need 1 <= initial_views <= final_views")
+            if self.views < self.final_views + self.eval_per_snapshot:
+                raise ValueError(f"{self.views} views cannot hold {self.final_views} scanned and "
+                                 f"{self.eval_per_snapshot} held-out views")
+            return
         if not 2 <= self.min_train <= self.max_train:
             raise ValueError("need 2 <= min_train <= max_train")
         if self.views < self.max_train + self.eval_per_snapshot:
@@ -80,18 +100,78 @@ def _u8(x):
     return np.clip(np.rint(np.asarray(x) * 255.0), 0, 255).astype(np.uint8)
 
 
+def _new_rows():
+    keys = ("rgb", "depth", "alpha", "gt_rgb", "gt_depth", "gt_alpha", "r_target", "d_target")
+    return ({k: [] for k in keys},
+            {k: [] for k in ("subset", "n_train", "iteration", "view", "ssim", "psnr")})
+
+
+def _snapshot(tr: Trainer, views: list[View], eval_idx, radius: float, rows: dict, meta: dict, sub: int):
+    """Render the held-out views ``eval_idx`` from the current Gaussians and store render/target pairs."""
+    bg = np.ones(3, np.float32)
+    for vi in eval_idx:
+        v = views[int(vi)]
+        with torch.no_grad():
+            r = tr.render(v.camera)
+        rgb = r.color.clamp(0, 1).cpu().numpy()
+        dep, alp = r.depth.cpu().numpy(), r.alpha.clamp(0, 1).cpu().numpy()
+        gt = v.composite(bg)
+        rmap = render_error_target(rgb, gt)
+        rows["rgb"].append(_u8(rgb))
+        rows["depth"].append(dep.astype(np.float16))
+        rows["alpha"].append(_u8(alp))
+        rows["gt_rgb"].append(_u8(gt))
+        rows["gt_depth"].append(v.depth.astype(np.float16))
+        rows["gt_alpha"].append(_u8(v.alpha))
+        rows["r_target"].append(_u8(rmap))
+        rows["d_target"].append(_u8(depth_error_target(dep, alp, v.depth, v.alpha, radius)))
+        mse = float(np.mean((rgb - gt) ** 2))
+        meta["subset"].append(sub)
+        meta["n_train"].append(len(tr.views))
+        meta["iteration"].append(tr.step)
+        meta["view"].append(int(vi))
+        meta["ssim"].append(float(1.0 - rmap.mean()))
+        meta["psnr"].append(-10 * np.log10(max(mse, 1e-10)))
+
+
+def _active_run(views, box_min, box_max, extent, radius, cfg, rng, rows, meta, sub, should_stop) -> bool:
+    """One replay of the active loop with random additions; False if stopped."""
+    from .active import view_schedule
+    pos = np.stack([v.camera.center for v in views])
+    first = int(rng.integers(len(views)))
+    taken = farthest_point_order(pos, first=first, k=cfg.initial_views)
+    sched = view_schedule(cfg.iterations, cfg.initial_views, cfg.final_views, warmup=cfg.warmup)
+    stages = set(range(0, len(sched), 4))
+    tc = TrainConfig(iterations=cfg.iterations, seed=int(rng.integers(1 << 30)), init_points=cfg.init_points)
+    tr = Trainer(tc, box_min, box_max, extent, [views[i] for i in taken])
+    for k, it in enumerate(sched + [cfg.iterations]):
+        while tr.step < it:
+            if should_stop():
+                return False
+            tr.train_step()
+        rest = np.array([i for i in range(len(views)) if i not in taken])
+        if k in stages or k == len(sched):
+            _snapshot(tr, views, rng.choice(rest, cfg.eval_per_snapshot, replace=False), radius, rows, meta, sub)
+        if k < len(sched):
+            nxt = int(rng.choice(rest))
+            taken.append(nxt)
+            tr.add_view(views[nxt])
+    return True
+
+
 def object_samples(views: list[View], box_min, box_max, extent: float, radius: float,
                    cfg: UQDataConfig, seed: int, should_stop=lambda: False) -> dict | None:
     """Run cfg.subsets 3DGS trainings on one object's views; returns the arrays to store
     (None if stopped)."""
     cfg.validate()
     rng = np.random.default_rng(seed)
-    bg = np.ones(3, np.float32)
-    keys = ("rgb", "depth", "alpha", "gt_rgb", "gt_depth", "gt_alpha", "r_target", "d_target")
-    rows = {k: [] for k in keys}
-    meta = {k: [] for k in ("subset", "n_train", "iteration", "view", "ssim", "psnr")}
+    rows, meta = _new_rows()
     snaps = sorted(set(int(s) for s in cfg.snapshots))
     for sub in range(cfg.subsets):
+        if cfg.mode == "active":
+            if not _active_run(views, box_min, box_max, extent, radius, cfg, rng, rows, meta, sub, should_stop):
+                return None
+            continue
         k = int(rng.integers(cfg.min_train, cfg.max_train + 1))
         perm = rng.permutation(len(views))
         train_idx, rest = perm[:k], perm[k:]
@@ -102,29 +182,7 @@ def object_samples(views: list[View], box_min, box_max, extent: float, radius: f
                 if should_stop():
                     return None
                 tr.train_step()
-            for vi in rng.choice(rest, cfg.eval_per_snapshot, replace=False):
-                v = views[int(vi)]
-                with torch.no_grad():
-                    r = tr.render(v.camera)
-                rgb = r.color.clamp(0, 1).cpu().numpy()
-                dep, alp = r.depth.cpu().numpy(), r.alpha.clamp(0, 1).cpu().numpy()
-                gt = v.composite(bg)
-                rmap = render_error_target(rgb, gt)
-                rows["rgb"].append(_u8(rgb))
-                rows["depth"].append(dep.astype(np.float16))
-                rows["alpha"].append(_u8(alp))
-                rows["gt_rgb"].append(_u8(gt))
-                rows["gt_depth"].append(v.depth.astype(np.float16))
-                rows["gt_alpha"].append(_u8(v.alpha))
-                rows["r_target"].append(_u8(rmap))
-                rows["d_target"].append(_u8(depth_error_target(dep, alp, v.depth, v.alpha, radius)))
-                mse = float(np.mean((rgb - gt) ** 2))
-                meta["subset"].append(sub)
-                meta["n_train"].append(k)
-                meta["iteration"].append(it)
-                meta["view"].append(int(vi))
-                meta["ssim"].append(float(1.0 - rmap.mean()))
-                meta["psnr"].append(-10 * np.log10(max(mse, 1e-10)))
+            _snapshot(tr, views, rng.choice(rest, cfg.eval_per_snapshot, replace=False), radius, rows, meta, sub)
     out = {k: np.stack(v) for k, v in rows.items()}
     out.update({k: np.asarray(v) for k, v in meta.items()})
     out["radius"] = np.float32(radius)
@@ -151,7 +209,8 @@ def write_manifest(root: Path, cfg: UQDataConfig, extra: dict | None = None) -> 
     p = root / "manifest.json"
     if p.exists():
         old = json.loads(p.read_text())
-        if old.get("config") != asdict(cfg):
+        # settings added later read as their defaults in older manifests
+        if {**asdict(UQDataConfig()), **old.get("config", {})} != asdict(cfg):
             raise ValueError(f"{root} holds data made with other settings ({p}); use another --out "
                              f"or the same settings to resume")
     atomic_write_text(p, json.dumps({"format_version": FORMAT_VERSION, "config": asdict(cfg),

@@ -94,3 +94,29 @@ def test_generator_tiny_end_to_end_resume_and_train(blender, tmp_path):
         assert np.array_equal(s, pol.score(ctx))  # deterministic
     with pytest.raises(ValueError, match="not found"):
         get_policy("auto3r", weights=str(tmp_path / "none.pt"))
+
+
+def test_generator_active_mode_replays_the_scan_schedule(blender, tmp_path):
+    from auto3r.auto3r_addon import uqdata
+    from auto3r.core import uqdata as U
+    from auto3r.core.active import view_schedule
+    from auto3r.core import uqtrain
+    cfg = U.UQDataConfig(resolution=24, samples=2, views=10, subsets=1, iterations=60, eval_per_snapshot=3,
+                         init_points=300, mode="active", initial_views=2, final_views=6, warmup=10)
+    root = tmp_path / "uqa"
+    assert uqdata.generate(str(root), 1, cfg, start=3, say=lambda m: None) == 1
+    z = U.load_object(U.object_path(root, 3))
+    sched = view_schedule(60, 2, 6, warmup=10)
+    # snapshots just before every 4th addition (here only the first) and at the end
+    stages = sorted(set(z["iteration"].tolist()))
+    assert stages == [sched[0], 60]
+    assert z["n_train"][z["iteration"] == sched[0]].tolist() == [2] * 3
+    assert z["n_train"][z["iteration"] == 60].tolist() == [6] * 3
+    assert z["rgb"].shape == (6, 24, 24, 3) and 0 < z["ssim"].mean() < 1
+    # another mode in the same folder is refused; the dataset loader groups by snapshot
+    with pytest.raises(ValueError, match="other settings"):
+        uqdata.generate(str(root), 1, _tiny_cfg(), start=0, say=lambda m: None)
+    uqdata.generate(str(root), 1, cfg, start=7, say=lambda m: None)
+    ds = uqtrain.load_dataset(root, "train")
+    assert ds["groups"] == 2 and ds["group"].tolist() == [0] * 3 + [1] * 3
+    assert torch.allclose(ds["lam2"][3:], torch.full((3,), 60 * 30000 / 60 / 40000))
