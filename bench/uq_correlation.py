@@ -45,8 +45,9 @@ def main():
     from auto3r.core.viewpoints import farthest_point_order
 
     methods = [m for m in args.methods.split(",") if m]
-    pols = {m: get_policy(m, **({"weights": args.weights} if m.startswith("auto3r") and args.weights else {}))
-            for m in methods}
+    # the networks' view score itself: without the auto3r policy's view-spacing term
+    pols = {m: get_policy(m, **({"spacing_deg": 0.0, **({"weights": args.weights} if args.weights else {})}
+                                if m.startswith("auto3r") else {})) for m in methods}
     preset = PRESETS[args.preset]
     results = {"stages": STAGES, "methods": methods, "preset": args.preset, "objects": {}}
     t_all = time.perf_counter()

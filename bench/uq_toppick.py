@@ -40,8 +40,9 @@ def main():
     from auto3r.core.train import Trainer, TrainConfig
     from auto3r.core.viewpoints import farthest_point_order
     names = [p for p in args.policies.split(",") if p]
-    pols = {n: get_policy(n, **({"weights": args.weights} if n.startswith("auto3r") and args.weights else {}))
-            for n in names}
+    # the networks' view score itself: without the auto3r policy's view-spacing term
+    pols = {n: get_policy(n, **({"spacing_deg": 0.0, **({"weights": args.weights} if args.weights else {})}
+                                if n.startswith("auto3r") else {})) for n in names}
     rows = []
     for o in [x for x in args.objects.split(",") if x]:
         cands, _, meta = capture_pools(o, PRESETS["quick"], Path(args.cache) / o)

@@ -177,3 +177,61 @@ def test_shipped_weights_load_and_fit_budget():
     assert m.backbone == "light" and m.info["train_objects"] > 0 and "val" in m.info
     card = p.parent / "MODEL_CARD.md"
     assert card.is_file() and "Spearman" in card.read_text()
+
+
+# --- ranking term ------------------------------------------------------------------------------
+
+def test_ranking_loss_orders_views_within_snapshots_only():
+    from auto3r.core.uqtrain import ranking_loss
+    err = torch.tensor([0.1, 0.2, 0.3, 0.1, 0.3])
+    g = torch.tensor([4, 4, 4, 9, 9])
+    right = ranking_loss(torch.tensor([0.1, 0.2, 0.3, 0.0, 1.0]), err, g)
+    wrong = ranking_loss(torch.tensor([0.3, 0.2, 0.1, 1.0, 0.0]), err, g)
+    assert right < 0.1 < 1.0 < wrong
+    # only the order inside each snapshot counts: shifting one snapshot's scores changes nothing
+    shifted = ranking_loss(torch.tensor([0.1, 0.2, 0.3, 5.0, 6.0]), err, g)
+    assert torch.isclose(shifted, right)
+    # the gradient raises the worse view's score and lowers the better one's
+    s = torch.tensor([0.5, 0.4], requires_grad=True)
+    ranking_loss(s, torch.tensor([0.1, 0.2]), torch.tensor([0, 0])).backward()
+    assert s.grad[0] > 0 > s.grad[1]
+    # no pair with a real error gap: zero loss, still differentiable
+    z = ranking_loss(torch.tensor([0.1, 0.2], requires_grad=True), torch.tensor([0.2, 0.2]), torch.tensor([0, 0]))
+    assert z.item() == 0 and z.requires_grad
+
+
+def test_group_batches_keep_snapshots_whole_and_cover_everything():
+    from auto3r.core.uqtrain import group_batches, within_snapshot_spearman
+    g = torch.tensor([0] * 8 + [1] * 8 + [2] * 12 + [3] * 8)
+    bs = group_batches(g, 16, np.random.default_rng(0))
+    assert sorted(torch.cat(bs).tolist()) == list(range(len(g)))
+    for b in bs:
+        for k in set(g[b].tolist()):
+            assert (g[b] == k).sum() == (g == k).sum()
+    err = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6] * 2)
+    grp = np.array([0] * 6 + [1] * 6)
+    rho, hit = within_snapshot_spearman(err.copy(), err, grp)
+    assert rho == pytest.approx(1.0) and hit == 1.0
+    rho, hit = within_snapshot_spearman(-err, err, grp)
+    assert rho == pytest.approx(-1.0) and hit == 0.0
+
+
+def test_view_spacing_damps_views_next_to_captured_ones():
+    from auto3r.core.policies.auto3r import spacing
+    from auto3r.core.viewpoints import fibonacci_directions
+    dirs = fibonacci_directions(64)
+    c = np.array([1.0, 2.0, 3.0])
+    pos = c + 2.5 * dirs                      # angles are measured from the object centre
+    assert np.array_equal(spacing(pos, [], c, 20), np.ones(64))
+    f = spacing(pos, pos[[3]], c, 20)
+    ang = np.degrees(np.arccos(np.clip(dirs @ dirs[3], -1, 1)))
+    assert f[3] == pytest.approx(0.0, abs=1e-12)
+    assert np.all(np.diff(f[np.argsort(ang)]) >= -1e-12)       # monotone in the angle
+    k = int(np.argmin(np.abs(ang - 25)))
+    assert 0.4 < f[k] < 0.7 and f[ang > 90].min() > 0.99
+    # the nearest captured view counts; farther captured views do not lower the factor further
+    f2 = spacing(pos, pos[[3, int(np.argmin(dirs @ dirs[3]))]], c, 20)
+    assert np.allclose(f2[ang < 60], f[ang < 60])
+    # the plain paper argmax is a registered variant
+    from auto3r.core.policies import available_policies
+    assert "auto3r-no-spacing" in available_policies()

@@ -1,6 +1,12 @@
 """Auto3R (the paper's policy): render every available candidate from the current Gaussians,
 predict colour and depth uncertainty with the two networks (core/uqnet.py), score each view
-(core/uqscore.py) and take the argmax. Variants are the paper's ablations."""
+(core/uqscore.py) and take the argmax. Variants are the paper's ablations.
+
+One addition to the paper: the score is multiplied by a view-spacing term (``spacing``), which
+damps candidates close to a captured view (like GauSS-MI's (1 - overlap) factor; the paper asks
+the model to avoid "redundant views"). The candidates scored early in a short scan come from a
+barely trained reconstruction, and the plain argmax keeps picking big-silhouette views next to
+each other; ``auto3r-no-spacing`` is the paper's plain argmax, for comparison."""
 from __future__ import annotations
 
 import functools
@@ -12,6 +18,8 @@ import torch
 from ..uqnet import DEFAULT_WEIGHTS, load_model
 from ..uqscore import view_scores
 from . import register
+
+SPACING_DEG = 20.0
 
 
 @functools.lru_cache(maxsize=4)
@@ -27,13 +35,16 @@ def cached_model(weights=None, device="cpu"):
 
 class _Auto3RBase:
     variant = "full"
+    default_spacing_deg = SPACING_DEG
 
     def __init__(self, weights: str | None = None, resolution: int = 64, batch: int = 32,
-                 iteration_scale: bool = True):
+                 iteration_scale: bool = True, spacing_deg: float | None = None):
         self.weights = weights            # None: the shipped weights
         self.resolution = resolution      # candidates are rendered at this size (0 = capture size)
         self.batch = batch
         self.iteration_scale = iteration_scale  # lam2 uses the iteration on the paper's 30k scale
+        # damp views close to a captured one (see spacing); 0 = the paper's plain argmax
+        self.spacing_deg = float(self.default_spacing_deg if spacing_deg is None else spacing_deg)
         cached_model(weights)             # fail early with a clear error if the weights are bad
 
     @torch.no_grad()
@@ -48,20 +59,41 @@ class _Auto3RBase:
             alp.append(r.alpha.clamp(0, 1).float().cpu())
         return torch.stack(rgb), torch.stack(dep), torch.stack(alp)
 
-    def score(self, ctx):
+    def raw_scores(self, ctx, idx) -> np.ndarray:
         tr = ctx.trainer
         model = cached_model(self.weights, tr.device)
         it = float(ctx.iteration)
         if self.iteration_scale:
             it *= tr.config.reference_iterations / max(1, tr.config.iterations)
         out = []
-        for i in range(0, len(ctx.available), self.batch):
+        for i in range(0, len(idx), self.batch):
             ctx.check_stop()
-            cams = [ctx.candidates[j] for j in ctx.available[i:i + self.batch]]
+            cams = [ctx.candidates[j] for j in idx[i:i + self.batch]]
             rgb, dep, alp = self.render_candidates(tr, cams)
             U, d, D = model.predict(rgb, dep, alp, batch=self.batch)
             out.append(view_scores(U, d, D, it, self.variant))
         return torch.cat(out).double().numpy()
+
+    def score(self, ctx):
+        s = self.raw_scores(ctx, list(ctx.available))
+        if self.spacing_deg <= 0:
+            return s
+        return s * spacing([ctx.candidates[j].center for j in ctx.available],
+                           [ctx.candidates[j].center for j in ctx.captured], ctx.center, self.spacing_deg)
+
+
+def spacing(centers, captured, center, sigma_deg: float) -> np.ndarray:
+    """1 - exp((cos theta - 1) / sigma^2) (~ 1 - exp(-theta^2 / 2 sigma^2)), theta the angle (seen
+    from the object centre) to the nearest captured view: a view next to a captured one adds
+    little that is new. sigma 20 deg: 0.54 at 25 deg (about the spacing of 64 candidates), 0.91
+    at 45 deg."""
+    def unit(x):
+        x = np.asarray(x, np.float64).reshape(-1, 3) - np.asarray(center, np.float64)
+        return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+    if len(captured) == 0:
+        return np.ones(len(centers))
+    cos = (unit(centers) @ unit(captured).T).max(1)
+    return 1.0 - np.exp((cos - 1.0) / np.radians(sigma_deg) ** 2)
 
 
 @register("auto3r")
@@ -82,3 +114,10 @@ class Auto3RNoDepthBlend(_Auto3RBase):
 @register("auto3r-depth2")
 class Auto3RDepth2(_Auto3RBase):
     variant = "depth2"
+
+
+@register("auto3r-no-spacing")
+class Auto3RNoSpacing(_Auto3RBase):
+    """The paper's plain argmax of the full score (no view-spacing term)."""
+    variant = "full"
+    default_spacing_deg = 0.0
