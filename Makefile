@@ -38,12 +38,13 @@ clean:
 ## Active-reconstruction benchmark (quick preset, ~30 min on 2 cores); pybullet only for its meshes
 bench-active: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies random,coverage,fisherrf,auto3r --seeds 0,1,2 --preset quick --out out/bench/active
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies random,coverage,fisherrf,auto3r --seeds 0,1,2,3,4,5,6,7,8,9 --preset quick --out out/bench/active
 
-## The paper's ablations of the Auto3R score (same cache and runs as bench-active)
+## The paper's ablations of the Auto3R score, the plain argmax without the view-spacing term, and
+## the oracle diagnostic (same cache and runs as bench-active)
 bench-ablation: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,auto3r-no-depth-uq,auto3r-no-depth-blend,auto3r-depth2 --seeds 0,1,2 --preset quick --out out/bench/active
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,auto3r-no-spacing,auto3r-no-depth-uq,auto3r-no-depth-blend,auto3r-depth2,oracle-error --seeds 0,1,2,3,4,5,6,7,8,9 --preset quick --out out/bench/active
 
 ## Uncertainty quality (Spearman vs true view error) and selection speed
 bench-uq: $(STAMP)

@@ -91,14 +91,15 @@ class OracleError:
 
 
 UQ_WEIGHTS = None  # --uq-weights: other uncertainty-model weights for the auto3r policies
+AUTO3R_OPTS: dict = {}  # --auto3r-opt KEY=VALUE: options of the auto3r policies (e.g. spacing_deg=30)
 
 
 def make_policy(policy, cands):
     from auto3r.core.policies import get_policy
     if policy == OracleError.name:
         return OracleError(cands)
-    if policy.startswith("auto3r") and UQ_WEIGHTS:
-        return get_policy(policy, weights=UQ_WEIGHTS)
+    if policy.startswith("auto3r") and (UQ_WEIGHTS or AUTO3R_OPTS):
+        return get_policy(policy, **({"weights": UQ_WEIGHTS} if UQ_WEIGHTS else {}), **AUTO3R_OPTS)
     return get_policy(policy)
 
 
@@ -131,6 +132,25 @@ def _fmt(vals, digits=2):
     return f"{np.mean(vals):.{digits}f} ± {np.std(vals):.{digits}f}"
 
 
+def paired(records, policies, reference: str) -> list[str]:
+    """Each policy against ``reference`` on the same (object, seed) runs: the mean difference of
+    mean and worst-5 % PSNR with its standard error, and how many runs the reference won."""
+    by = {(r["policy"], r["object"], r["seed"]): r for r in records}
+    out = [f"Paired with `{reference}` (same object and seed; {reference} minus the method, mean ± standard error):", "",
+           "| Method | runs | d PSNR avg | d PSNR worst 5% | runs won by " + reference + " (avg) |", "|---|---:|---:|---:|---:|"]
+    for p in policies:
+        keys = [(o, s) for (q, o, s) in by if q == p and (reference, o, s) in by]
+        if p == reference or len(keys) < 2:
+            continue
+        cell = []
+        for m in ("psnr_mean", "psnr_worst5"):
+            d = np.array([by[(reference, *k)][m] - by[(p, *k)][m] for k in keys])
+            cell.append(f"{d.mean():+.2f} ± {d.std(ddof=1) / np.sqrt(len(d)):.2f}")
+        won = sum(by[(reference, *k)]["psnr_mean"] > by[(p, *k)]["psnr_mean"] for k in keys)
+        out.append(f"| {p} | {len(keys)} | {cell[0]} | {cell[1]} | {won} / {len(keys)} |")
+    return out + [""]
+
+
 def table(records, policies, objects) -> str:
     lines = ["| Method | PSNR avg | PSNR worst 5% | SSIM avg | SSIM worst 5% | LPIPS | select ms/candidate |",
              "|---|---:|---:|---:|---:|---:|---:|"]
@@ -142,6 +162,8 @@ def table(records, policies, objects) -> str:
                      f"{_fmt([r['ssim_mean'] for r in rs], 4)} | {_fmt([r['ssim_worst5'] for r in rs], 4)} | "
                      f"unavailable | {_fmt([r['ms_per_candidate'] for r in rs], 1)} |")
     out = ["All objects (mean ± std over objects and seeds):", "", *lines, ""]
+    if "auto3r" in policies:
+        out += paired(records, policies, "auto3r")
     for o in objects:
         out += [f"Object `{o}` (mean ± std over seeds):", "",
                 "| Method | PSNR avg | PSNR worst 5% | SSIM avg | SSIM worst 5% |", "|---|---:|---:|---:|---:|"]
@@ -191,9 +213,17 @@ def main():
     ap.add_argument("--out", default="out/bench/active")
     ap.add_argument("--uq-weights", default=None, help="uncertainty-model weights for the auto3r policies "
                     "(default: the shipped ones; use another --out, runs are cached by policy name)")
+    ap.add_argument("--auto3r-opt", action="append", default=[], metavar="KEY=VALUE",
+                    help="an option of the auto3r policies, e.g. spacing_deg=30 (use another --out)")
     args = ap.parse_args()
     global UQ_WEIGHTS
     UQ_WEIGHTS = args.uq_weights
+    for kv in args.auto3r_opt:
+        k, _, v = kv.partition("=")
+        try:
+            AUTO3R_OPTS[k] = float(v)
+        except ValueError:
+            raise SystemExit(f"--auto3r-opt {kv!r}: expected KEY=NUMBER, e.g. spacing_deg=30")
     import torch
     from auto3r.core.fileio import atomic_write_text
     from auto3r.core.policies import available_policies
