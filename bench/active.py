@@ -71,7 +71,8 @@ def capture_pools(name: str, preset: dict, cache: Path):
     save_views(cands, cache / "candidates")
     save_views(tests, cache / "test")
     meta_path.write_text(json.dumps(meta, indent=1))
-    return cands, tests, meta
+    # every run sees the pools as stored (8-bit PNG), also the runs of the call that rendered them
+    return load_views(cache / "candidates"), load_views(cache / "test"), meta
 
 
 class OracleError:
