@@ -95,13 +95,18 @@ UQ_WEIGHTS = None  # --uq-weights: other uncertainty-model weights for the auto3
 AUTO3R_OPTS: dict = {}  # --auto3r-opt KEY=VALUE: options of the auto3r policies (e.g. spacing_deg=30)
 
 
+def policy_kwargs(policy: str, weights=None, **opts) -> dict:
+    """Keyword arguments of get_policy: weights and options go to the auto3r policies only."""
+    if not policy.startswith("auto3r"):
+        return {}
+    return {**({"weights": weights} if weights else {}), **opts}
+
+
 def make_policy(policy, cands):
     from auto3r.core.policies import get_policy
     if policy == OracleError.name:
         return OracleError(cands)
-    if policy.startswith("auto3r") and (UQ_WEIGHTS or AUTO3R_OPTS):
-        return get_policy(policy, **({"weights": UQ_WEIGHTS} if UQ_WEIGHTS else {}), **AUTO3R_OPTS)
-    return get_policy(policy)
+    return get_policy(policy, **policy_kwargs(policy, UQ_WEIGHTS, **AUTO3R_OPTS))
 
 
 def run_one(obj, policy, seed, preset, cands, tests, meta) -> dict:

@@ -37,7 +37,7 @@ def main():
     args = ap.parse_args()
     import torch
     from scipy.stats import spearmanr
-    from active import PRESETS, capture_pools
+    from active import PRESETS, capture_pools, policy_kwargs
     from auto3r.core.fileio import atomic_write_text
     from auto3r.core.metrics import ssim
     from auto3r.core.policies import SelectionContext, get_policy
@@ -46,8 +46,7 @@ def main():
 
     methods = [m for m in args.methods.split(",") if m]
     # the networks' view score itself: without the auto3r policy's view-spacing term
-    pols = {m: get_policy(m, **({"spacing_deg": 0.0, **({"weights": args.weights} if args.weights else {})}
-                                if m.startswith("auto3r") else {})) for m in methods}
+    pols = {m: get_policy(m, **policy_kwargs(m, args.weights, spacing_deg=0.0)) for m in methods}
     preset = PRESETS[args.preset]
     results = {"stages": STAGES, "methods": methods, "preset": args.preset, "objects": {}}
     t_all = time.perf_counter()

@@ -33,7 +33,7 @@ def main():
     ap.add_argument("--json", default="out/bench/uq_toppick.json")
     args = ap.parse_args()
     from scipy.stats import spearmanr
-    from active import PRESETS, capture_pools
+    from active import PRESETS, capture_pools, policy_kwargs
     from auto3r.core.fileio import atomic_write_text
     from auto3r.core.metrics import ssim
     from auto3r.core.policies import SelectionContext, get_policy
@@ -41,8 +41,7 @@ def main():
     from auto3r.core.viewpoints import farthest_point_order
     names = [p for p in args.policies.split(",") if p]
     # the networks' view score itself: without the auto3r policy's view-spacing term
-    pols = {n: get_policy(n, **({"spacing_deg": 0.0, **({"weights": args.weights} if args.weights else {})}
-                                if n.startswith("auto3r") else {})) for n in names}
+    pols = {n: get_policy(n, **policy_kwargs(n, args.weights, spacing_deg=0.0)) for n in names}
     rows = []
     for o in [x for x in args.objects.split(",") if x]:
         cands, _, meta = capture_pools(o, PRESETS["quick"], Path(args.cache) / o)

@@ -17,7 +17,6 @@ import os
 from pathlib import Path
 
 import numpy as np
-import torch
 
 
 def main():
@@ -32,8 +31,6 @@ def main():
     from auto3r.core.uqscore import VARIANTS, view_scores
     weights = args.weights or os.path.relpath(DEFAULT_WEIGHTS)
     model = load_model(weights)
-    model.color.eval()
-    model.depth.eval()
     scores, errs, groups, n_obj = {v: [] for v in VARIANTS}, [], [], 0
     for k, split in enumerate(("train", "val")):
         try:
@@ -41,13 +38,7 @@ def main():
         except ValueError:
             continue                     # a split with no objects
         n_obj += ds["objects"]
-        U, d = [], []
-        with torch.no_grad():
-            for i in range(0, len(ds["rgb"]), 128):
-                xc, xd, _, _ = T._batch_inputs(ds, torch.arange(i, min(len(ds["rgb"]), i + 128)))
-                U.append(model.color(xc)[:, 0])
-                d.append(model.depth(xd)[:, 0])
-        U, d = torch.cat(U), torch.cat(d)
+        U, d = (m[:, 0] for m in T.predict_maps(model, ds))
         for v in VARIANTS:
             scores[v].append(view_scores(U, d, ds["dn"], 0.0, v, lam2=ds["lam2"][:, None, None]).numpy())
         errs.append(1 - ds["ssim"].numpy())
@@ -55,13 +46,14 @@ def main():
     if not n_obj:
         raise SystemExit(f"no objects in {args.data}")
     err, grp = np.concatenate(errs), np.concatenate(groups)
+    fmt = lambda x: "n/a" if x is None else f"{x:.3f}"  # noqa: E731
     rows = []
     print(f"{n_obj} objects, {len(np.unique(grp))} snapshots, {len(err)} views ({weights})")
     print(f"{'variant':16s} {'Spearman':>9s} {'top-2 hit':>10s}")
     for v in VARIANTS:
         rho, hit = T.within_snapshot_spearman(np.concatenate(scores[v]), err, grp)
         rows.append({"variant": v, "spearman_within": rho, "top2_hit": hit})
-        print(f"{v:16s} {T._num(rho):>9s} {T._num(hit):>10s}")
+        print(f"{v:16s} {fmt(rho):>9s} {fmt(hit):>10s}")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out, json.dumps({"data": args.data, "weights": weights, "objects": n_obj,

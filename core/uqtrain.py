@@ -147,16 +147,27 @@ def _batch_inputs(ds, idx):
 
 
 @torch.no_grad()
-def evaluate(model: UQModel, ds: dict, batch: int = 128) -> dict:
+def predict_maps(model: UQModel, ds: dict, batch: int = 128) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both networks on every sample of ``ds``: the predicted U and d maps, (N, 1, H, W)."""
     model.eval()
+    U, d = [], []
+    for i in range(0, len(ds["rgb"]), batch):
+        xc, xd, _, _ = _batch_inputs(ds, torch.arange(i, min(len(ds["rgb"]), i + batch)))
+        U.append(model.color(xc))
+        d.append(model.depth(xd))
+    return torch.cat(U), torch.cat(d)
+
+
+@torch.no_grad()
+def evaluate(model: UQModel, ds: dict, batch: int = 128) -> dict:
+    U, D = predict_maps(model, ds, batch)
     lu, ld, pred_u, pred_m = 0.0, 0.0, [], []
     n = len(ds["rgb"])
     for i in range(0, n, batch):
         idx = torch.arange(i, min(n, i + batch))
-        xc, xd, r, d = _batch_inputs(ds, idx)
-        u, dd = model.color(xc), model.depth(xd)
-        lu += F.l1_loss(u, r, reduction="sum").item()
-        ld += F.l1_loss(dd, d, reduction="sum").item()
+        u, dd = U[idx], D[idx]
+        lu += F.l1_loss(u, ds["r"][idx][:, None], reduction="sum").item()
+        ld += F.l1_loss(dd, ds["d"][idx][:, None], reduction="sum").item()
         pred_u.append(u.mean((1, 2, 3)))
         pred_m.append(full_scores(u, dd, ds["dn"][idx], ds["lam2"][idx]))
     px = n * ds["rgb"].shape[1] * ds["rgb"].shape[2]
