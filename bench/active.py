@@ -91,6 +91,20 @@ class OracleError:
                          for i in ctx.available])
 
 
+class OracleErrorSpaced(OracleError):
+    """Diagnostic only: the oracle's true error times the auto3r policy's view-spacing factor, the
+    upper bound of the shipped auto3r policy (same spacing, perfect uncertainty model)."""
+    name = "oracle-error-spaced"
+
+    def score(self, ctx):
+        from auto3r.core.policies.auto3r import SPACING_DEG, spacing
+        cands = self.cands
+        return super().score(ctx) * spacing([cands[j].camera.center for j in ctx.available],
+                                            [cands[j].camera.center for j in ctx.captured],
+                                            ctx.center, SPACING_DEG)
+
+
+ORACLES = {c.name: c for c in (OracleError, OracleErrorSpaced)}
 UQ_WEIGHTS = None  # --uq-weights: other uncertainty-model weights for the auto3r policies
 AUTO3R_OPTS: dict = {}  # --auto3r-opt KEY=VALUE: options of the auto3r policies (e.g. spacing_deg=30)
 
@@ -104,8 +118,8 @@ def policy_kwargs(policy: str, weights=None, **opts) -> dict:
 
 def make_policy(policy, cands):
     from auto3r.core.policies import get_policy
-    if policy == OracleError.name:
-        return OracleError(cands)
+    if policy in ORACLES:
+        return ORACLES[policy](cands)
     return get_policy(policy, **policy_kwargs(policy, UQ_WEIGHTS, **AUTO3R_OPTS))
 
 
@@ -237,7 +251,7 @@ def main():
     policies = [p for p in args.policies.split(",") if p]
     seeds = [int(s) for s in args.seeds.split(",")]
     for p in policies:
-        if p not in available_policies() + [OracleError.name]:
+        if p not in available_policies() + list(ORACLES):
             raise SystemExit(f"unknown policy {p!r}; available: {', '.join(available_policies())}")
     for o in objects:
         resolve_object(o)

@@ -1,0 +1,122 @@
+"""Per decision of real scans: how close does each Auto3R score variant's pick come to the oracle's?
+
+    .venv/bin/python bench/uq_decisions.py --objects suzanne,duck,bunny --seeds 0,1,2 \
+        --json out/bench/uq_decisions.json
+
+Replays the `auto3r` policy's scans of bench/active.py (quick preset, same candidate cache, so the
+same trajectories as its runs) and at every selection step scores all available candidates with
+each variant of the score (full, no-depth-uq, no-depth-blend, depth2; all with the policy's
+view-spacing factor) and with the truth (1 - SSIM of the current render against the ground truth,
+times the same factor: the `oracle-error-spaced` diagnostic). Per decision and variant: the true
+error of the variant's pick as a fraction of the oracle pick's (1 = the oracle's choice) and its
+rank in the oracle's order (0 = the oracle's choice). Many paired decisions, so far less noise
+than end-of-scan PSNR, which one different pick early on changes for all later steps.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+import sys
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+VARIANTS = ("full", "no-depth-uq", "no-depth-blend", "depth2")
+
+
+class Probe:
+    """Picks like the `auto3r` policy; records every variant's and the oracle's view of each step."""
+    name = "auto3r"
+
+    def __init__(self, cands, weights=None):
+        from auto3r.core.policies.auto3r import Auto3RPolicy
+        self.cands, self.pol, self.rows = cands, Auto3RPolicy(weights=weights), []
+
+    @torch.no_grad()
+    def score(self, ctx):
+        from auto3r.core.metrics import ssim
+        from auto3r.core.policies.auto3r import cached_model, spacing
+        from auto3r.core.uqscore import view_scores
+        pol, tr, avail = self.pol, ctx.trainer, list(ctx.available)
+        it = float(ctx.iteration) * tr.config.reference_iterations / max(1, tr.config.iterations)
+        rgb, dep, alp = pol.render_candidates(tr, [ctx.candidates[j] for j in avail])
+        U, d, D = cached_model(pol.weights, tr.device).predict(rgb, dep, alp, batch=pol.batch)
+        sp = spacing([ctx.candidates[j].center for j in avail], [ctx.candidates[j].center for j in ctx.captured],
+                     ctx.center, pol.spacing_deg)
+        err = np.array([1 - ssim(tr.render_image(self.cands[j].camera), self.cands[j].composite()) for j in avail])
+        truth = err * sp
+        order = np.argsort(-truth)
+        best = int(order[0])
+        row = {"step": ctx.step, "views": len(ctx.captured), "candidates": len(avail)}
+        scores = {}
+        for v in VARIANTS:
+            s = view_scores(U, d, D, it, v).double().numpy() * sp
+            k = int(np.argmax(s))
+            scores[v] = s
+            row[v] = {"pick": int(avail[k]), "error_ratio": float(truth[k] / truth[best]),
+                      "oracle_rank": int(np.nonzero(order == k)[0][0])}
+        row["oracle_pick"] = int(avail[best])
+        self.rows.append(row)
+        return scores["full"]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--objects", default="suzanne,duck,bunny")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--cache", default="out/bench/active/cache")
+    ap.add_argument("--weights", default=None, help="uncertainty-model weights (default: shipped)")
+    ap.add_argument("--json", default="out/bench/uq_decisions.json")
+    args = ap.parse_args()
+    import active
+    from auto3r.core.fileio import atomic_write_text
+    out = Path(args.json)
+    done = json.loads(out.read_text()) if out.exists() else {"runs": {}}
+    for o in [x for x in args.objects.split(",") if x]:
+        cands, tests, meta = active.capture_pools(o, active.PRESETS["quick"], Path(args.cache) / o)
+        for seed in [int(s) for s in args.seeds.split(",")]:
+            key = f"{o}/{seed}"
+            if key in done["runs"]:
+                continue
+            probe = Probe(cands, args.weights)
+            orig = active.make_policy
+            active.make_policy = lambda policy, c: probe
+            try:
+                rec = active.run_one(o, "auto3r", seed, active.PRESETS["quick"], cands, tests, meta)
+            finally:
+                active.make_policy = orig
+            done["runs"][key] = {"psnr_mean": rec["psnr_mean"], "psnr_worst5": rec["psnr_worst5"],
+                                 "captured": rec["captured"], "decisions": probe.rows}
+            out.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(out, json.dumps(done))
+            print(f"{key}: PSNR {rec['psnr_mean']:.2f}; " + "  ".join(
+                f"{v} {np.mean([r[v]['error_ratio'] for r in probe.rows]):.3f}" for v in VARIANTS), flush=True)
+    runs = list(done["runs"].values())
+    rows = [r for run in runs for r in run["decisions"]]
+    lines = [f"{len(rows)} decisions in {len(runs)} scans (auto3r trajectories). Paired with `full`: the mean "
+             "of the per-scan mean difference, ± its standard error over scans; where the picks differ, "
+             "how often full's pick has the larger true error.", "",
+             "| variant | mean error ratio (1 = oracle) | oracle's pick | median oracle rank | "
+             "full minus variant (error ratio) | picks differing | full's pick worse-rendered |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for v in VARIANTS:
+        x = np.array([r[v]["error_ratio"] for r in rows])
+        per_scan = np.array([np.mean([r["full"]["error_ratio"] - r[v]["error_ratio"] for r in run["decisions"]])
+                             for run in runs])
+        se = per_scan.std(ddof=1) / np.sqrt(len(per_scan)) if len(per_scan) > 1 else 0.0
+        dif = [r for r in rows if r[v]["pick"] != r["full"]["pick"]]
+        won = sum(r["full"]["error_ratio"] > r[v]["error_ratio"] for r in dif)
+        lines.append(f"| {v} | {x.mean():.3f} | {np.mean([r[v]['oracle_rank'] == 0 for r in rows]):.0%} | "
+                     f"{np.median([r[v]['oracle_rank'] for r in rows]):.0f} | {per_scan.mean():+.4f} ± {se:.4f} | "
+                     f"{len(dif)} | {won} / {len(dif)} |")
+    md = "\n".join(lines) + "\n"
+    print(md)
+    done["table"] = md
+    atomic_write_text(out, json.dumps(done))
+
+
+if __name__ == "__main__":
+    main()
