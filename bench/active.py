@@ -143,6 +143,25 @@ def run_one(obj, policy, seed, preset, cands, tests, meta) -> dict:
             "final": {"views": m["views"], "psnr_mean": m["psnr_mean"], "psnr_worst5": m["psnr_worst5"]}}
 
 
+def import_runs(src: Path, preset_name: str, preset: dict, runs: Path) -> int:
+    """Write the records of an earlier results.json as cached runs where none is cached yet."""
+    from auto3r.core.fileio import atomic_write_text
+    try:
+        data = json.loads(src.read_text())
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"--import-runs {src}: cannot read it ({e})")
+    if data.get("preset") != preset_name or data.get("settings") != preset:
+        raise SystemExit(f"--import-runs {src}: its runs are of preset {data.get('preset')!r} "
+                         f"{data.get('settings')}, not {preset_name!r} {preset}")
+    n = 0
+    for rec in data.get("records", []):
+        f = runs / f"{rec['object']}_{rec['policy']}_{rec['seed']}_{preset_name}.json"
+        if not f.exists():
+            atomic_write_text(f, json.dumps(rec, indent=1))
+            n += 1
+    return n
+
+
 def _fmt(vals, digits=2):
     vals = [v for v in vals if v is not None]
     if not vals:
@@ -235,7 +254,14 @@ def main():
                     "(default: the shipped ones; use another --out, runs are cached by policy name)")
     ap.add_argument("--auto3r-opt", action="append", default=[], metavar="KEY=VALUE",
                     help="an option of the auto3r policies, e.g. spacing_deg=30 (use another --out)")
+    ap.add_argument("--import-runs", default=None, metavar="RESULTS_JSON",
+                    help="seed the run cache from an earlier results.json of the same preset (e.g. "
+                    "bench/results/active/results.json), so a benchmark grows across sessions; pools "
+                    "re-render bit-identically, so those runs are the runs this machine would make")
     args = ap.parse_args()
+    if args.import_runs and (args.uq_weights or args.auto3r_opt):
+        raise SystemExit("--import-runs: the imported runs used the shipped weights and default options; "
+                         "leave out --uq-weights and --auto3r-opt")
     global UQ_WEIGHTS
     UQ_WEIGHTS = args.uq_weights
     for kv in args.auto3r_opt:
@@ -258,6 +284,9 @@ def main():
     preset = PRESETS[args.preset]
     out = Path(args.out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
+    if args.import_runs:
+        print(f"imported {import_runs(Path(args.import_runs), args.preset, preset, out / 'runs')} runs "
+              f"from {args.import_runs}")
     records = []
     t_all = time.perf_counter()
     for o in objects:
