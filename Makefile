@@ -35,16 +35,19 @@ extension: $(STAMP)
 clean:
 	rm -rf $(VENV) dist build out
 
-## Active-reconstruction benchmark (quick preset, ~30 min on 2 cores); pybullet only for its meshes
+## Active reconstruction: the policies, 3 objects x 30 seeds (about an hour on 2 cores; runs are
+## cached in out/bench/active/runs, so it resumes)
+SEEDS30 := 0,1,2,3,4,5,6,7,8,9,10,11,12,13,14,15,16,17,18,19,20,21,22,23,24,25,26,27,28,29
 bench-active: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies random,coverage,fisherrf,auto3r --seeds 0,1,2,3,4,5,6,7,8,9 --preset quick --out out/bench/active
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies random,coverage,fisherrf,auto3r --seeds $(SEEDS30) --preset quick --out out/bench/active
 
-## The paper's ablations of the Auto3R score, the plain argmax without the view-spacing term, and
-## the oracle diagnostic (same cache and runs as bench-active)
+## The Auto3R score's ablations, the paper's plain argmax and the two oracles on the same pools and
+## runs (seeds 0-9), and every score variant's pick against the oracle's at each decision
 bench-ablation: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,auto3r-no-spacing,auto3r-no-depth-uq,auto3r-no-depth-blend,auto3r-depth2,oracle-error --seeds 0,1,2,3,4,5,6,7,8,9 --preset quick --out out/bench/active
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,auto3r-no-depth-uq,auto3r-no-depth-blend,auto3r-depth2,auto3r-no-spacing,oracle-error,oracle-error-spaced --seeds 0,1,2,3,4,5,6,7,8,9 --preset quick --out out/bench/active --report out/bench/active_ablation
+	$(BIN)/python bench/uq_decisions.py --objects suzanne,duck,bunny --seeds 0,1,2,3,4,5,6,7,8,9 --json out/bench/uq_decisions.json
 
 ## Uncertainty quality (Spearman vs true view error) and selection speed
 bench-uq: $(STAMP)

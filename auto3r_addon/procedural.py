@@ -1,11 +1,13 @@
 """Random procedural objects for the uncertainty model's training data (Blender side).
 
-An object is a composition of 1-4 primitives (cube, UV/ico sphere, cylinder, cone, torus,
-monkey) with random transforms and modifiers (bevel, subdivision, displacement by a noise
+An object is a composition of 1-4 primitives (cube, UV/ico sphere, cylinder, cone, torus, and
+an organic "blob": a fine ico sphere displaced by a clouds texture) with random transforms and modifiers (bevel, subdivision, displacement by a noise
 texture, twist/bend/taper), joined into one mesh. Every part gets a random Principled material:
 a solid colour or a procedural texture (noise, Voronoi, wave, checker, magic) through a random
 colour ramp, roughness from mirror-like to matte, and a chance of being metallic or coated, so
 non-Lambertian surfaces are covered. Deterministic under the generator it is given.
+Blender's monkey is left out on purpose: it is the benchmark's `suzanne`, and the uncertainty
+model is never trained on a benchmark object.
 """
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ import numpy as np
 
 from .scene import principled_material
 
-PRIMITIVES = ("cube", "uv_sphere", "ico_sphere", "cylinder", "cone", "torus", "monkey")
+PRIMITIVES = ("cube", "uv_sphere", "ico_sphere", "cylinder", "cone", "torus", "blob")
 TEXTURES = ("solid", "noise", "voronoi", "wave", "checker", "magic")
 
 
@@ -35,8 +37,12 @@ def _add_primitive(kind: str, rng: np.random.Generator):
                                vertices=int(rng.integers(5, 33)))
     elif kind == "torus":
         ops.primitive_torus_add(major_radius=0.4, minor_radius=float(rng.uniform(0.08, 0.2)))
-    elif kind == "monkey":
-        ops.primitive_monkey_add(size=1.0)
+    elif kind == "blob":
+        ops.primitive_ico_sphere_add(radius=0.5, subdivisions=5)
+        tex = bpy.data.textures.new("UQBlobClouds", "CLOUDS")
+        tex.noise_scale = float(rng.uniform(0.3, 0.8))
+        m = bpy.context.active_object.modifiers.new("Blob", "DISPLACE")
+        m.texture, m.strength, m.mid_level = tex, float(rng.uniform(0.15, 0.35)), 0.5
     else:
         raise ValueError(f"unknown primitive {kind!r}")
     return bpy.context.active_object
@@ -144,7 +150,7 @@ def build_random_object(rng: np.random.Generator, name: str = "UQObject") -> "bp
         s = rng.uniform(0.5, 1.0) * rng.uniform(0.5, 1.5, 3)
         obj.scale = tuple(float(x) for x in s)
         _add_modifiers(obj, rng)
-        if kind in ("uv_sphere", "ico_sphere", "torus", "monkey") or rng.random() < 0.4:
+        if kind in ("uv_sphere", "ico_sphere", "torus", "blob") or rng.random() < 0.4:
             obj.data.polygons.foreach_set("use_smooth", np.ones(len(obj.data.polygons), dtype=bool))
         obj.data.materials.append(random_material(f"{name}_mat{k}", rng))
         parts.append(obj)

@@ -250,6 +250,9 @@ def main():
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--preset", default="quick", choices=sorted(PRESETS))
     ap.add_argument("--out", default="out/bench/active")
+    ap.add_argument("--report", default=None, metavar="DIR",
+                    help="where results.json, table.md and curves.png go (default: --out; the run "
+                    "cache stays in --out, so several reports can share its runs)")
     ap.add_argument("--uq-weights", default=None, help="uncertainty-model weights for the auto3r policies "
                     "(default: the shipped ones; use another --out, runs are cached by policy name)")
     ap.add_argument("--auto3r-opt", action="append", default=[], metavar="KEY=VALUE",
@@ -308,15 +311,17 @@ def main():
     tags = [Path(o).stem if o != "suzanne" else o for o in objects]
     md = f"# Active reconstruction, preset `{args.preset}`\n\n{json.dumps(preset)}\n\nSeeds: {seeds}\n\n" + \
         table(records, policies, tags)
-    atomic_write_text(out / "table.md", md)
-    atomic_write_text(out / "results.json", json.dumps({"preset": args.preset, "settings": preset,
+    rep = Path(args.report or out)
+    rep.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(rep / "table.md", md)
+    atomic_write_text(rep / "results.json", json.dumps({"preset": args.preset, "settings": preset,
                                                         "objects": tags, "policies": policies, "seeds": seeds,
                                                         "threads": torch.get_num_threads(),
                                                         "seconds": time.perf_counter() - t_all,
                                                         "records": records}, indent=1))
-    curves(records, policies, out / "curves.png")
+    curves(records, policies, rep / "curves.png")
     print(md)
-    print(f"wrote {out}/results.json, table.md, curves.png")
+    print(f"wrote {rep}/results.json, table.md, curves.png")
     sys.stdout.flush()
     os._exit(0)
 

@@ -31,6 +31,18 @@ def test_procedural_objects_vary_and_are_deterministic(blender):
     assert sigs[0] == sigs[1] and sigs[0] != sigs[2]
 
 
+def test_blob_is_organic_and_no_benchmark_shape_is_a_primitive(blender):
+    from auto3r.auto3r_addon import procedural as P
+    assert "monkey" not in P.PRIMITIVES  # Blender's monkey is the benchmark's suzanne
+    blender.ops.wm.read_factory_settings(use_empty=True)
+    obj = P._add_primitive("blob", np.random.default_rng(0))
+    dg = blender.context.evaluated_depsgraph_get()
+    mesh = obj.evaluated_get(dg).to_mesh()
+    v = np.array([tuple(x.co) for x in mesh.vertices])
+    r = np.linalg.norm(v - v.mean(0), axis=1)
+    assert len(v) > 2000 and r.std() / r.mean() > 0.03  # displaced, not a sphere
+
+
 def test_generator_tiny_end_to_end_resume_and_train(blender, tmp_path):
     from auto3r.auto3r_addon import uqdata
     from auto3r.core import uqdata as U
