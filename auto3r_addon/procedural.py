@@ -1,8 +1,9 @@
 """Random procedural objects for the uncertainty model's training data (Blender side).
 
 An object is a composition of 1-4 primitives (cube, UV/ico sphere, cylinder, cone, torus, and
-an organic "blob": a fine ico sphere displaced by a clouds texture) with random transforms and modifiers (bevel, subdivision, displacement by a noise
-texture, twist/bend/taper), joined into one mesh. Every part gets a random Principled material:
+an organic "blob": a fine ico sphere displaced by a clouds texture) with random transforms and
+modifiers (bevel, subdivision, displacement by a noise texture, twist/bend/taper), joined into
+one mesh. Every part gets a random Principled material:
 a solid colour or a procedural texture (noise, Voronoi, wave, checker, magic) through a random
 colour ramp, roughness from mirror-like to matte, and a chance of being metallic or coated, so
 non-Lambertian surfaces are covered. Deterministic under the generator it is given.

@@ -281,7 +281,7 @@ def main():
     seeds = [int(s) for s in args.seeds.split(",")]
     for p in policies:
         if p not in available_policies() + list(ORACLES):
-            raise SystemExit(f"unknown policy {p!r}; available: {', '.join(available_policies())}")
+            raise SystemExit(f"unknown policy {p!r}; available: {', '.join(available_policies() + list(ORACLES))}")
     for o in objects:
         resolve_object(o)
     preset = PRESETS[args.preset]
