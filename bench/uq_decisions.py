@@ -37,17 +37,13 @@ class Probe:
 
     @torch.no_grad()
     def score(self, ctx):
-        from auto3r.core.metrics import ssim
-        from auto3r.core.policies.auto3r import cached_model, spacing
+        from active import OracleError
         from auto3r.core.uqscore import view_scores
-        pol, tr, avail = self.pol, ctx.trainer, list(ctx.available)
-        it = float(ctx.iteration) * tr.config.reference_iterations / max(1, tr.config.iterations)
-        rgb, dep, alp = pol.render_candidates(tr, [ctx.candidates[j] for j in avail])
-        U, d, D = cached_model(pol.weights, tr.device).predict(rgb, dep, alp, batch=pol.batch)
-        sp = spacing([ctx.candidates[j].center for j in avail], [ctx.candidates[j].center for j in ctx.captured],
-                     ctx.center, pol.spacing_deg)
-        err = np.array([1 - ssim(tr.render_image(self.cands[j].camera), self.cands[j].composite()) for j in avail])
-        truth = err * sp
+        pol, avail = self.pol, list(ctx.available)
+        U, d, D = pol.maps(ctx, avail)
+        it = pol.score_iteration(ctx)
+        sp = pol.spacing_factor(ctx)
+        truth = OracleError(self.cands).score(ctx) * sp
         order = np.argsort(-truth)
         best = int(order[0])
         row = {"step": ctx.step, "views": len(ctx.captured), "candidates": len(avail)}

@@ -59,27 +59,37 @@ class _Auto3RBase:
             alp.append(r.alpha.clamp(0, 1).float().cpu())
         return torch.stack(rgb), torch.stack(dep), torch.stack(alp)
 
-    def raw_scores(self, ctx, idx) -> np.ndarray:
+    def score_iteration(self, ctx) -> float:
+        """The iteration lam2 sees: on the paper's 30k scale unless iteration_scale is off."""
         tr = ctx.trainer
-        model = cached_model(self.weights, tr.device)
         it = float(ctx.iteration)
         if self.iteration_scale:
             it *= tr.config.reference_iterations / max(1, tr.config.iterations)
+        return it
+
+    def maps(self, ctx, idx):
+        """Render candidates ``idx`` and predict their (U, d, D) maps, each (len(idx), H, W)."""
+        tr = ctx.trainer
+        model = cached_model(self.weights, tr.device)
         out = []
         for i in range(0, len(idx), self.batch):
             ctx.check_stop()
             cams = [ctx.candidates[j] for j in idx[i:i + self.batch]]
-            rgb, dep, alp = self.render_candidates(tr, cams)
-            U, d, D = model.predict(rgb, dep, alp, batch=self.batch)
-            out.append(view_scores(U, d, D, it, self.variant))
-        return torch.cat(out).double().numpy()
+            out.append(model.predict(*self.render_candidates(tr, cams), batch=self.batch))
+        return tuple(torch.cat(m) for m in zip(*out))
+
+    def raw_scores(self, ctx, idx) -> np.ndarray:
+        U, d, D = self.maps(ctx, idx)
+        return view_scores(U, d, D, self.score_iteration(ctx), self.variant).double().numpy()
+
+    def spacing_factor(self, ctx) -> np.ndarray:
+        """The view-spacing factor of every available candidate (see spacing)."""
+        return spacing([ctx.candidates[j].center for j in ctx.available],
+                       [ctx.candidates[j].center for j in ctx.captured], ctx.center, self.spacing_deg)
 
     def score(self, ctx):
         s = self.raw_scores(ctx, list(ctx.available))
-        if self.spacing_deg <= 0:
-            return s
-        return s * spacing([ctx.candidates[j].center for j in ctx.available],
-                           [ctx.candidates[j].center for j in ctx.captured], ctx.center, self.spacing_deg)
+        return s if self.spacing_deg <= 0 else s * self.spacing_factor(ctx)
 
 
 def spacing(centers, captured, center, sigma_deg: float) -> np.ndarray:
