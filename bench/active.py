@@ -153,6 +153,9 @@ def import_runs(src: Path, preset_name: str, preset: dict, runs: Path) -> int:
     if data.get("preset") != preset_name or data.get("settings") != preset:
         raise SystemExit(f"--import-runs {src}: its runs are of preset {data.get('preset')!r} "
                          f"{data.get('settings')}, not {preset_name!r} {preset}")
+    if data.get("auto3r_options") or data.get("uq_weights"):
+        raise SystemExit(f"--import-runs {src}: its auto3r runs used other options or weights "
+                         f"({data.get('auto3r_options')}, {data.get('uq_weights')}); import only default runs")
     n = 0
     for rec in data.get("records", []):
         f = runs / f"{rec['object']}_{rec['policy']}_{rec['seed']}_{preset_name}.json"
@@ -243,11 +246,38 @@ def curves(records, policies, path: Path):
     fig.savefig(path, dpi=120)
 
 
+def parse_seeds(text: str) -> list[int]:
+    """'0-3,7' -> [0, 1, 2, 3, 7]."""
+    seeds = []
+    try:
+        for part in filter(None, text.split(",")):
+            a, sep, b = part.partition("-")
+            seeds += list(range(int(a), int(b) + 1)) if sep else [int(a)]
+    except ValueError:
+        raise SystemExit(f"--seeds {text!r}: expected numbers and ranges, e.g. 0-29 or 0,3,10-19")
+    if not seeds:
+        raise SystemExit("--seeds: no seed given")
+    return seeds
+
+
+def seed_ranges(seeds) -> str:
+    """[0, 1, 2, 3, 7] -> '0-3, 7'."""
+    out, seeds = [], sorted(set(seeds))
+    i = 0
+    while i < len(seeds):
+        j = i
+        while j + 1 < len(seeds) and seeds[j + 1] == seeds[j] + 1:
+            j += 1
+        out.append(f"{seeds[i]}-{seeds[j]}" if j > i else f"{seeds[i]}")
+        i = j + 1
+    return ", ".join(out)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--objects", default="suzanne,duck,bunny")
     ap.add_argument("--policies", default="random,coverage,fisherrf,auto3r")
-    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--seeds", default="0,1,2", help="comma-separated seeds and ranges, e.g. 0-29 or 0,3,10-19")
     ap.add_argument("--preset", default="quick", choices=sorted(PRESETS))
     ap.add_argument("--out", default="out/bench/active")
     ap.add_argument("--report", default=None, metavar="DIR",
@@ -261,6 +291,9 @@ def main():
                     help="seed the run cache from an earlier results.json of the same preset (e.g. "
                     "bench/results/active/results.json), so a benchmark grows across sessions; pools "
                     "re-render bit-identically, so those runs are the runs this machine would make")
+    ap.add_argument("--cached-only", action="store_true",
+                    help="run nothing: report the runs already in --out's cache, on the object-seed "
+                    "pairs that every policy has")
     args = ap.parse_args()
     if args.import_runs and (args.uq_weights or args.auto3r_opt):
         raise SystemExit("--import-runs: the imported runs used the shipped weights and default options; "
@@ -278,7 +311,7 @@ def main():
     from auto3r.core.policies import available_policies
     objects = [o for o in args.objects.split(",") if o]
     policies = [p for p in args.policies.split(",") if p]
-    seeds = [int(s) for s in args.seeds.split(",")]
+    seeds = parse_seeds(args.seeds)
     for p in policies:
         if p not in available_policies() + list(ORACLES):
             raise SystemExit(f"unknown policy {p!r}; available: {', '.join(available_policies() + list(ORACLES))}")
@@ -294,28 +327,42 @@ def main():
     t_all = time.perf_counter()
     for o in objects:
         tag = Path(o).stem if o != "suzanne" else o
-        cands, tests, meta = capture_pools(o, preset, out / "cache" / tag)
+        pools = None                       # rendered or loaded when a run needs them
         for p in policies:
             for seed in seeds:
                 f = out / "runs" / f"{tag}_{p}_{seed}_{args.preset}.json"
                 if f.exists():
                     rec = json.loads(f.read_text())
+                elif args.cached_only:
+                    continue
                 else:
+                    pools = pools or capture_pools(o, preset, out / "cache" / tag)
                     t0 = time.perf_counter()
-                    rec = run_one(tag, p, seed, preset, cands, tests, meta)
+                    rec = run_one(tag, p, seed, preset, *pools)
                     rec["wall_seconds"] = time.perf_counter() - t0
                     atomic_write_text(f, json.dumps(rec, indent=1))
                 records.append(rec)
                 print(f"{tag:10s} {p:10s} seed {seed}: PSNR {rec['psnr_mean']:.2f} (worst5 {rec['psnr_worst5']:.2f}) "
                       f"SSIM {rec['ssim_mean']:.4f}  select {rec['ms_per_candidate']:.1f} ms/cand", flush=True)
+    if args.cached_only:                   # a balanced table: the (object, seed) runs every policy has
+        have = {}
+        for r in records:
+            have.setdefault((r["object"], r["seed"]), set()).add(r["policy"])
+        records = [r for r in records if have[(r["object"], r["seed"])] >= set(policies)]
+        seeds = sorted({r["seed"] for r in records})
     tags = [Path(o).stem if o != "suzanne" else o for o in objects]
-    md = f"# Active reconstruction, preset `{args.preset}`\n\n{json.dumps(preset)}\n\nSeeds: {seeds}\n\n" + \
-        table(records, policies, tags)
+    note = " (--cached-only: the object-seed pairs every policy has a cached run of)" if args.cached_only else ""
+    if AUTO3R_OPTS or UQ_WEIGHTS:
+        note += f"\n\nauto3r policies run with {json.dumps(AUTO3R_OPTS)}" + \
+            (f", weights {UQ_WEIGHTS}" if UQ_WEIGHTS else "")
+    md = f"# Active reconstruction, preset `{args.preset}`\n\n{json.dumps(preset)}\n\n" \
+         f"Seeds: {seed_ranges(seeds)}{note}\n\n" + table(records, policies, tags)
     rep = Path(args.report or out)
     rep.mkdir(parents=True, exist_ok=True)
     atomic_write_text(rep / "table.md", md)
     atomic_write_text(rep / "results.json", json.dumps({"preset": args.preset, "settings": preset,
                                                         "objects": tags, "policies": policies, "seeds": seeds,
+                                                        "auto3r_options": AUTO3R_OPTS, "uq_weights": UQ_WEIGHTS,
                                                         "threads": torch.get_num_threads(),
                                                         "seconds": time.perf_counter() - t_all,
                                                         "records": records}, indent=1))

@@ -6,7 +6,7 @@ Per pixel, from the authors' released code (see the paper's eq. for l):
 
 U: predicted render uncertainty, d: predicted depth uncertainty, D: rendered depth normalised
 per view (uqnet.normalize_depth); lam0 = 0.5, lam1 = 0.8, lam2 = iteration / 40000. Ablations
-(the paper's Table 3): ``no-depth-uq`` drops the depth-uncertainty terms (M = U*D + lam1*U),
+(the paper's ablation table): ``no-depth-uq`` drops the depth-uncertainty terms (M = U*D + lam1*U),
 ``no-depth-blend`` keeps only the colour uncertainty (M = lam1*U), ``depth2`` blends with D^2.
 """
 from __future__ import annotations
