@@ -35,20 +35,20 @@ extension: $(STAMP)
 clean:
 	rm -rf $(VENV) dist build out
 
-## Active reconstruction: the policies, 3 objects x 30 seeds (about an hour on 2 cores; runs are
+## Active reconstruction: the policies, 3 objects x 30 seeds (about 1.5 hours on 2 cores; runs are
 ## cached in out/bench/active/runs, so it resumes)
 bench-active: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
 	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies random,coverage,fisherrf,auto3r --seeds 0-29 --preset quick --out out/bench/active
 
 ## The Auto3R score's ablations on the same pools and runs (seeds 0-29); the paper's plain argmax
-## and the two oracles (seeds 0-9); the ablations of the plain argmax (seeds 0-19); every score
-## variant's pick against the oracle's at each decision (about 2.5 hours on 2 cores, resumable)
+## and the two oracles (seeds 0-9); the ablations of the plain argmax (seeds 0-29); every score
+## variant's pick against the oracle's at each decision (about 3 hours on 2 cores, resumable)
 bench-ablation: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
 	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,auto3r-no-depth-uq,auto3r-no-depth-blend,auto3r-depth2 --seeds 0-29 --preset quick --out out/bench/active --report out/bench/active_ablation
 	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,auto3r-no-spacing,oracle-error,oracle-error-spaced --seeds 0-9 --preset quick --out out/bench/active --report out/bench/active_diagnostics
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,auto3r-no-depth-uq,auto3r-no-depth-blend,auto3r-depth2 --seeds 0-19 --preset quick --auto3r-opt spacing_deg=0 --out out/bench/active_nospacing
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,auto3r-no-depth-uq,auto3r-no-depth-blend,auto3r-depth2 --seeds 0-29 --preset quick --auto3r-opt spacing_deg=0 --out out/bench/active_nospacing
 	$(BIN)/python bench/uq_decisions.py --objects suzanne,duck,bunny --seeds 0,1,2,3,4,5,6,7,8,9 --json out/bench/uq_decisions.json
 
 ## Uncertainty quality (Spearman vs true view error) and selection speed
