@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import asdict, dataclass
+from itertools import groupby
 import json
 import os
 from pathlib import Path
@@ -262,15 +263,8 @@ def parse_seeds(text: str) -> list[int]:
 
 def seed_ranges(seeds) -> str:
     """[0, 1, 2, 3, 7] -> '0-3, 7'."""
-    out, seeds = [], sorted(set(seeds))
-    i = 0
-    while i < len(seeds):
-        j = i
-        while j + 1 < len(seeds) and seeds[j + 1] == seeds[j] + 1:
-            j += 1
-        out.append(f"{seeds[i]}-{seeds[j]}" if j > i else f"{seeds[i]}")
-        i = j + 1
-    return ", ".join(out)
+    runs = [[s for _, s in g] for _, g in groupby(enumerate(sorted(set(seeds))), lambda t: t[1] - t[0])]
+    return ", ".join(f"{r[0]}-{r[-1]}" if len(r) > 1 else f"{r[0]}" for r in runs)
 
 
 def main():
