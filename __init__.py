@@ -1,15 +1,35 @@
-"""Auto3R for Blender: extension entry point.
+"""Auto3R for Blender: extension entry point and registration.
 
 bpy is imported only inside register()/unregister(), so `import auto3r.core` works in plain
-Python (core/ is tested without Blender).
+Python (core/ is tested without Blender). Registration lives here, above the layers: the
+settings (auto3r_addon/), the operators (operators/) and the panel (panels/) each list their
+classes; ``classes()`` registers them in order and unregisters them in reverse. Errors
+propagate: a half-registered add-on must be visible, not silent.
 """
 
 
+def classes() -> tuple:
+    from .auto3r_addon import settings
+    from .operators import io, scan
+    from .panels import main
+    return (*settings.CLASSES, *io.CLASSES, *scan.CLASSES, *main.CLASSES)
+
+
 def register():
-    from .auto3r_addon import registration
-    registration.register()
+    import bpy
+    from .auto3r_addon import jobs, settings
+    for cls in classes():
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.auto3r = bpy.props.PointerProperty(type=settings.AUTO3R_PG_settings)
+    jobs.add_handlers()
 
 
 def unregister():
-    from .auto3r_addon import registration
-    registration.unregister()
+    import bpy
+    from .auto3r_addon import jobs
+    jobs.cancel_all()
+    jobs.forget()
+    jobs.remove_handlers()
+    del bpy.types.Scene.auto3r
+    for cls in reversed(classes()):
+        bpy.utils.unregister_class(cls)

@@ -22,8 +22,9 @@ import math
 import bpy
 import numpy as np
 
-from ..core import viewpoints as VP
-from ..core.cameras import Camera, look_at, opencv_from_opengl
+from ..core.scan import layouts as VP
+from ..core.cameras import Camera, look_at
+from ..core.mathutil import srgb_to_linear
 
 COLLECTION = "Auto3R Candidates"
 CAMERA_PREFIX = "Auto3R Cand "
@@ -47,7 +48,7 @@ LABEL_SRGB = (1.00, 0.85, 0.10)
 
 
 def _linear(c):
-    return tuple(v / 12.92 if v <= 0.04045 else ((v + 0.055) / 1.055) ** 2.4 for v in c)
+    return tuple(srgb_to_linear(v) for v in c)
 
 
 def ramp_srgb(t: float) -> tuple:
@@ -124,7 +125,7 @@ def candidate_objects(scene=None) -> list:
     return sorted(cams, key=lambda o: int(o[TAG]))
 
 
-def _remove(objs) -> None:
+def remove_objects(objs) -> None:
     """Delete objects, then their data once unused, each kind in one ``batch_remove``
     (safer than removing parents and children one by one)."""
     objs = [o for o in objs if o is not None]
@@ -142,12 +143,12 @@ def clear(scene=None) -> int:
     if coll is None:
         return 0
     objs = list(coll.all_objects)
-    _remove(objs)
+    remove_objects(objs)
     bpy.data.batch_remove([coll])
     return len(objs)
 
 
-def place(scene, center, distance: float, count: int, layout: str = "sphere",
+def place(scene, center, distance: float, count: int, layout="sphere",
           object_radius: float | None = None) -> list:
     """Replace the candidate collection by ``count`` cameras at ``distance`` from ``center``."""
     if count < 1:
@@ -186,13 +187,9 @@ def place(scene, center, distance: float, count: int, layout: str = "sphere",
         objs.append(cam)
     coll["auto3r_center"] = center.tolist()
     coll["auto3r_distance"] = float(distance)
-    coll["auto3r_layout"] = layout
+    coll["auto3r_layout"] = str(getattr(layout, "value", layout))
+    coll["auto3r_count"] = int(count)
     return objs
-
-
-def cameras_from_objects(objs, make_camera) -> list:
-    """Core cameras of candidate objects: ``make_camera(c2w_opencv)`` sets the intrinsics."""
-    return [make_camera(opencv_from_opengl(np.array(o.matrix_world, np.float64))) for o in objs]
 
 
 def _marker(i: int):
@@ -277,4 +274,4 @@ def reset_marks() -> None:
         cam["auto3r_captured"] = False
         cam["auto3r_capture_order"] = 0
         _set_marker(i, _material(UNSCORED_MATERIAL, UNSCORED_SRGB), UNSCORED_SRGB)
-        _remove([bpy.data.objects.get(f"{LABEL_PREFIX}{i:03d}")])
+        remove_objects([bpy.data.objects.get(f"{LABEL_PREFIX}{i:03d}")])

@@ -27,11 +27,12 @@ import bpy
 import numpy as np
 
 from ..core.cameras import Camera, focal_from_lens
+from ..core.scan.config import HDRI_NAMES, ScanConfig
 
+CAPTURE_SCENE = "Auto3R Capture"
 CAMERA_NAME = "Auto3R_CaptureCam"
 COMPOSITOR_NAME = "Auto3R_Capture_Compositor"
 WORLD_NAME = "Auto3R_World"
-HDRI_NAMES = ("city", "courtyard", "forest", "interior", "night", "studio", "sunrise", "sunset")
 BACKGROUND_DEPTH = 1e9  # Cycles' Depth pass reads 1e10 where nothing was hit
 
 _IS_BLENDER_5 = bpy.app.version >= (5, 0, 0)
@@ -65,6 +66,11 @@ class RenderSettings:
             raise ValueError("hdri_strength must be >= 0")
 
 
+def render_settings(config: ScanConfig) -> "RenderSettings":
+    """The capture settings of a (resolved) scan configuration."""
+    return RenderSettings(resolution=config.resolution, samples=config.samples, hdri=config.hdri, seed=config.seed)
+
+
 def hdri_path(name: str) -> str:
     """Absolute path of one of Blender's bundled world HDRIs (``studiolights/world/NAME.exr``)."""
     if name not in HDRI_NAMES:
@@ -79,17 +85,6 @@ def hdri_path(name: str) -> str:
             return light.path
     raise ValueError(f"Blender's bundled HDRI {name}.exr was not found; reinstall Blender "
                      f"or choose another HDRI")
-
-
-def check_camera_outside(camera, center, radius: float, margin: float = 0.0) -> None:
-    """``ValueError`` if the camera centre lies inside (or within ``margin`` of) the target's
-    bounding sphere. ``camera`` is a :class:`Camera` or a 3-vector position."""
-    pos = camera.center if isinstance(camera, Camera) else np.asarray(camera, dtype=np.float64).reshape(3)
-    d = float(np.linalg.norm(pos - np.asarray(center, dtype=np.float64).reshape(3)))
-    if d <= float(radius) + margin:
-        raise ValueError(f"camera at {np.round(pos, 3).tolist()} is inside the object's bounding "
-                         f"sphere (distance {d:.3g} <= radius {float(radius):.3g}); move the camera "
-                         f"further away (increase the scan distance)")
 
 
 # --- low-level helpers ---------------------------------------------------------------------
@@ -234,6 +229,12 @@ class BlenderCapturer:
         cy.max_bounces = int(st.max_bounces)
         for attr in ("diffuse_bounces", "glossy_bounces", "transmission_bounces"):
             setattr(cy, attr, min(getattr(cy, attr), int(st.max_bounces)))
+        # pinned, not left to the scene: a new scene's AUTOMATIC pattern differs from the factory
+        # scene's, and captures must not depend on the scene they are rendered in
+        try:
+            cy.sampling_pattern = "TABULATED_SOBOL"
+        except (TypeError, AttributeError):  # a Cycles without it: its only pattern
+            pass
         cy.pixel_filter_type = "BLACKMAN_HARRIS"
         cy.filter_width = float(st.filter_width)
         cy.use_denoising = bool(st.denoise)
@@ -260,6 +261,8 @@ class BlenderCapturer:
         vs.exposure = 0.0
         vs.gamma = 1.0
         vs.use_curve_mapping = False
+        if hasattr(vs, "use_white_balance"):
+            vs.use_white_balance = False
         if s.frame_current != s.frame_start:
             s.frame_current = s.frame_start
         self._setup_world()
@@ -473,7 +476,7 @@ class BlenderCapturer:
 
     def capture(self, camera: Camera, name: str = ""):
         """Render one :class:`~..core.views.View` (straight sRGB rgb, alpha, planar depth)."""
-        from ..core.views import View
+        from ..core.assets.captures import View
         rgb, alpha, depth = self.render_arrays(camera)
         return View(camera, rgb, alpha, depth, name)
 
@@ -504,6 +507,71 @@ class BlenderCapturer:
                 os.unlink(self._log)
 
     def __enter__(self) -> "BlenderCapturer":
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        self.close()
+        return False
+
+
+class CaptureStage:
+    """Captures of one target in a private scene (``Auto3R Capture``) that links it, so the
+    artist's scene keeps its render settings, world, camera and compositor. Main thread only;
+    datablocks are looked up by name, never held across timer ticks (undo replaces them)."""
+
+    def __init__(self, obj, settings: RenderSettings):
+        old = bpy.data.scenes.get(CAPTURE_SCENE)
+        if old is not None:
+            bpy.data.scenes.remove(old)
+        cs = bpy.data.scenes.new(CAPTURE_SCENE)
+        self.scene_name = cs.name
+        self.settings = settings
+        try:
+            cs.collection.objects.link(obj)
+            self.capturer = BlenderCapturer(cs, settings)
+        except (RuntimeError, ValueError) as e:
+            self.capturer = None
+            self.close()
+            raise RuntimeError(f"could not set up the capture scene: {e}") from None
+
+    @property
+    def alive(self) -> bool:
+        return self.capturer is not None and bpy.data.scenes.get(self.scene_name) is not None
+
+    def camera(self, c2w_opencv) -> Camera:
+        return self.capturer.camera(c2w_opencv)
+
+    def capture(self, camera: Camera, name: str):
+        return self.capturer.capture(camera, name)
+
+    def forget(self) -> None:
+        """After an undo: drop every datablock reference without using it (they are stale)."""
+        if self.capturer is not None:
+            self.capturer.__dict__.update(scene=None, camera_object=None, world=None, compositor=None)
+            self.capturer = None
+
+    def close(self) -> None:
+        """Remove the capture scene, its camera, compositor and temporary files."""
+        cs = bpy.data.scenes.get(self.scene_name)
+        if cs is not None:
+            # turning persistent data off frees the Cycles session kept between captures, so no
+            # render engine outlives the scene (and its pointers into it)
+            cs.render.use_persistent_data = False
+        cap, self.capturer = self.capturer, None
+        if cap is not None:
+            try:
+                cap.close()
+            except Exception:  # noqa: BLE001 - clean-up must go on
+                import traceback
+                traceback.print_exc()
+        cs = bpy.data.scenes.get(self.scene_name)
+        if cs is not None:
+            bpy.data.scenes.remove(cs)
+        world = bpy.data.worlds.get(WORLD_NAME)
+        if world is not None and world.users == 0:
+            bpy.data.worlds.remove(world)
+
+    def __enter__(self) -> "CaptureStage":
         return self
 
     def __exit__(self, *exc) -> bool:

@@ -1,10 +1,7 @@
 """The ``auto3r`` command line (installed into the venv as a console script).
 
-    auto3r scan --out DIR [--object suzanne|MESH] [--views N] [--resolution PX] [--iterations K]
-                [--seed S] [--eval-views M] [--samples N] [--hdri NAME] [--distance D]
-                [--policy auto3r|auto3r-no-spacing|auto3r-no-depth-uq|auto3r-no-depth-blend|
-                          auto3r-depth2|fisherrf|coverage|random|fixed]
-                [--uq-weights FILE] [--candidates N] [--initial-views N] [--layout sphere|hemisphere]
+    auto3r scan --out DIR [--object suzanne|MESH] [one flag per ScanConfig field: --views N,
+                --mode active|fixed, --policy NAME, --quality preview|standard|high, ...]
     auto3r uq-data --out DIR --objects N [--start I] [--mode subsets|active] [--resolution PX] ...
     auto3r uq-train --data DIR[,DIR2] --out WEIGHTS.pt [--epochs E] [--minutes M]
                     [--backbone light|resnet50] [--rank-weight W] [--init WEIGHTS.pt]
@@ -14,9 +11,14 @@ Errors print one readable line and exit with status 2 (bad input) or 1 (unexpect
 from __future__ import annotations
 
 import argparse
+from dataclasses import fields
+from enum import Enum
 import os
 import sys
 import warnings
+
+from ..core.scan.config import DEFAULT_OBJECT, ConfigError, ScanConfig, cli_flag
+from ..core.scan.protocol import ScanFailed
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -25,26 +27,9 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("scan", help="scan an object headlessly and write a Gaussian asset and a report")
     s.add_argument("--out", required=True, help="output folder")
-    s.add_argument("--object", default="suzanne", help="'suzanne' (built-in, textured) or a mesh file (.obj .glb .gltf .ply .stl)")
-    s.add_argument("--views", type=int, default=20, help="training views (default 20)")
-    s.add_argument("--eval-views", type=int, default=16, help="held-out evaluation views (default 16)")
-    s.add_argument("--resolution", type=int, default=128, help="image size in px (default 128)")
-    s.add_argument("--iterations", type=int, default=3000, help="training iterations (default 3000)")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--samples", type=int, default=32, help="Cycles samples per pixel (default 32)")
-    s.add_argument("--hdri", default="courtyard", help="Blender world HDRI: city courtyard forest interior night studio sunrise sunset")
-    s.add_argument("--distance", type=float, default=0.0, help="camera distance from the object centre (default: fit the view)")
-    s.add_argument("--init-points", type=int, default=5000, help="random initial Gaussians inside the object's bounds")
-    s.add_argument("--policy", default="auto3r",
-                   help="next-best-view policy: auto3r (default; the data-driven uncertainty model), "
-                        "auto3r-no-spacing (the paper's plain argmax, without the view-spacing term), the "
-                        "ablations auto3r-no-depth-uq / auto3r-no-depth-blend / auto3r-depth2, fisherrf, "
-                        "coverage, random; or fixed (well-spread views, no selection)")
-    s.add_argument("--uq-weights", default="", help="Auto3R uncertainty-model weights (default: the shipped ones)")
-    s.add_argument("--candidates", type=int, default=64, help="candidate viewpoints (default 64; the paper uses 256)")
-    s.add_argument("--initial-views", type=int, default=4, help="initial views: camera 0 + farthest-point sampling")
-    s.add_argument("--layout", default="sphere", choices=["sphere", "hemisphere"],
-                   help="candidate layout: full sphere, or upper hemisphere for objects on a table")
+    s.add_argument("--object", default=DEFAULT_OBJECT,
+                   help="'suzanne' (built-in, textured) or a mesh file (.obj .glb .gltf .ply .stl)")
+    add_config_arguments(s)
     d = sub.add_parser("uq-data", help="generate training data for the uncertainty networks (resumable)")
     d.add_argument("--out", required=True, help="data folder (outside git); rerun to resume")
     d.add_argument("--objects", type=int, required=True, help="procedural objects to generate")
@@ -74,9 +59,30 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """One flag per ScanConfig field (``eval_views`` -> ``--eval-views``): its help, type,
+    choices and default come from the dataclass, so no default is written twice."""
+    for f in fields(ScanConfig):
+        help_text = f.metadata["help"]
+        kw = {"dest": f.name, "default": f.default}
+        if isinstance(f.default, Enum):
+            kw.update(choices=[m.value for m in type(f.default)], default=f.default.value)
+        elif isinstance(f.default, bool):
+            kw.update(action=argparse.BooleanOptionalAction)
+        else:
+            kw.update(type=type(f.default) if f.default is not None else int)
+        if f.default not in (None, "") and not isinstance(f.default, bool):
+            help_text += f" (default {kw['default']})"
+        parser.add_argument(cli_flag(f.name), help=help_text, **kw)
+
+
+def config_from_args(args) -> ScanConfig:
+    return ScanConfig(**{f.name: getattr(args, f.name) for f in fields(ScanConfig)})
+
+
 def _uq_data(args) -> int:
     from . import uqdata
-    from ..core.uqdata import UQDataConfig
+    from ..core.uncertainty.data import UQDataConfig
     its = args.iterations or (2000 if args.mode == "active" else 1500)
     cfg = UQDataConfig(resolution=args.resolution, views=args.views, subsets=args.subsets,
                        iterations=its, seed=args.seed, mode=args.mode, eval_per_snapshot=args.eval_per_snapshot,
@@ -87,36 +93,35 @@ def _uq_data(args) -> int:
 
 
 def _uq_train(args) -> int:
-    from ..core import uqtrain
-    uqtrain.train(args.data, args.out, backbone=args.backbone, epochs=args.epochs, batch=args.batch,
-                  lr=args.lr, minutes=args.minutes, seed=args.seed, rank_weight=args.rank_weight, init=args.init)
+    from ..core.uncertainty import training as uqtrain
+    cfg = uqtrain.UQTrainConfig(backbone=args.backbone, epochs=args.epochs, batch=args.batch, lr=args.lr,
+                                minutes=args.minutes, seed=args.seed, rank_weight=args.rank_weight, init=args.init)
+    uqtrain.train(args.data, args.out, cfg)
     return 0
 
 
 def _scan(args) -> int:
+    config = config_from_args(args).validate()   # a bad flag fails before bpy is even imported
     from . import api
-    opts = api.ScanOptions(out=args.out, object=args.object, views=args.views, eval_views=args.eval_views,
-                           resolution=args.resolution, iterations=args.iterations, samples=args.samples,
-                           seed=args.seed, hdri=args.hdri, distance=args.distance, init_points=args.init_points,
-                           policy=args.policy, candidates=args.candidates, initial_views=args.initial_views,
-                           layout=args.layout, uq_weights=args.uq_weights)
-    api.scan(opts)
+    api.scan(config, args.out, args.object)
     return 0
+
+
+def _dispatch(args) -> int:
+    return {"scan": _scan, "uq-data": _uq_data, "uq-train": _uq_train}[args.command](args)
 
 
 def run(argv=None) -> int:
     args = _parser().parse_args(argv)
     from ..core.fileio import OutputError
-    from ..core.train import TrainingDiverged
+    from ..core.training.trainer import TrainingDiverged
     warnings.simplefilter("default", RuntimeWarning)
     try:
-        if args.command == "scan":
-            return _scan(args)
-        if args.command == "uq-data":
-            return _uq_data(args)
-        if args.command == "uq-train":
-            return _uq_train(args)
-    except (ValueError, OutputError, FileNotFoundError, TrainingDiverged) as e:
+        try:
+            return _dispatch(args)
+        except ConfigError as e:  # in the command line's words
+            raise ValueError(e.render({f.name: cli_flag(f.name) for f in fields(ScanConfig)})) from None
+    except (ValueError, OutputError, FileNotFoundError, TrainingDiverged, ScanFailed) as e:
         if args.debug:
             raise
         print(f"auto3r: error: {e}", file=sys.stderr)
@@ -130,7 +135,6 @@ def run(argv=None) -> int:
         print(f"auto3r: unexpected error: {type(e).__name__}: {e} (rerun with --debug for the traceback)",
               file=sys.stderr)
         return 1
-    return 2
 
 
 def main(argv=None):

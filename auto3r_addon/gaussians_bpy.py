@@ -26,7 +26,8 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from ..core.asset_io import GaussianAsset, SH_REST_COUNT
+from ..core.assets.formats import GaussianAsset, SH_REST_COUNT
+from ..core.mathutil import logit, srgb_to_linear
 
 SH_DEGREE_PROP = "auto3r_sh_degree"
 
@@ -51,10 +52,6 @@ def palette_index(rgb: np.ndarray) -> np.ndarray:
     return (q[:, 0] * PALETTE_LEVELS + q[:, 1]) * PALETTE_LEVELS + q[:, 2]
 
 
-def _srgb_to_linear(c: float) -> float:
-    return c / 12.92 if c <= 0.04045 else ((c + 0.055) / 1.055) ** 2.4
-
-
 def palette_materials() -> list:
     """The shared palette: material k has the viewport colour of palette slot k and reads ``Col``."""
     mats = []
@@ -67,7 +64,7 @@ def palette_materials() -> list:
             if bpy.app.version < (5, 0, 0):  # always node-based from 5.0 (use_nodes is deprecated)
                 mat.use_nodes = True
             r, g, b = (k // (n * n)) % n, (k // n) % n, k % n
-            mat.diffuse_color = (*[_srgb_to_linear((v + 0.5) / n) for v in (r, g, b)], 1.0)
+            mat.diffuse_color = (*[srgb_to_linear((v + 0.5) / n) for v in (r, g, b)], 1.0)
             nodes, links = mat.node_tree.nodes, mat.node_tree.links
             bsdf = next(nd for nd in nodes if nd.type == 'BSDF_PRINCIPLED')
             attr = nodes.new("ShaderNodeAttribute")
@@ -245,7 +242,7 @@ def gaussian_asset_from_object(obj) -> GaussianAsset:
         means=means.reshape(n, 3),
         scales_log=np.log(np.maximum(_get(mesh, "scale", 3, "vector"), 1e-30)),
         quats=_get(mesh, "rotation", 4, "value"),
-        opacity_logit=np.log(opacity / (1 - opacity)),
+        opacity_logit=logit(opacity),
         sh_dc=_get(mesh, "sh_dc", 3, "vector"),
         sh_rest=rest,
     )

@@ -1,219 +1,64 @@
-"""The scan job behind the UI: torch in a worker thread, bpy on the main thread only.
+"""The panel's scan job: the worker thread, its queues and the main-thread pump (no scan logic).
 
 ::
 
     worker thread (no bpy)                     main thread (bpy)
     ---------------------                      -----------------
-    ActiveScan.run()                            pump()  <- bpy.app.timers, or by hand in tests
-      capture(i) --- Request ---> requests -->    renders it (Cycles, capture scene), replies
-                 <-- View ------- reply     <--
+    core.scan.run_scan(...)                     pump()  <- bpy.app.timers, or by hand in tests
+      capture(pool, i) -- Request --> requests -->  renders it (CaptureStage), replies
+                   <--- View ------ reply    <--
       progress(info) ---------> updates    -->    progress props, marker colours, capture
       live Gaussians (numpy) -> updates    -->    marks, the live Gaussian object, redraw
       should_stop() <- threading.Event  <-- cancel()
-      writes asset.ply/.splat, captures,
-      metrics.json (pure Python)  ---- done -->   final Gaussian object, clean-up
+      write_outputs (pure Python) ---- done -->   final Gaussian object, clean-up
 
 In ``bpy.app.background`` the scan blocks: the same worker thread runs and the main thread
 serves it until the end (``blocking`` mode). ``inline`` mode runs the very same worker function
 on the main thread instead: its capture callback renders directly and each update is applied
-as it is posted.
-
-Captures are rendered in a private scene (``Auto3R Capture``) that links the target object, so
-the artist's scene keeps its render settings, world, camera and compositor. Every datablock is
-looked up by name when used, never held across timer ticks (undo invalidates references).
+as it is posted. The target, its candidates and the capture scene are set up by
+:mod:`.target` and :mod:`.capture`; the scan itself is :func:`~..core.scan.run_scan`.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
-import math
-import os
-from pathlib import Path
+from dataclasses import dataclass, field
 import queue
-import tempfile
 import threading
 import time
 import traceback
 import uuid
+from pathlib import Path
 
 import bpy
-import numpy as np
+from bpy.app.handlers import persistent
 
 from ..core.fileio import OutputError, ensure_writable_dir
+from ..core.scan.config import ConfigError, ScanConfig
+from ..core.scan.protocol import FG_MIN, CaptureCancelled, CaptureFailed, Pool, view_name
 from . import candidates as C
-from . import exports
+from .capture import CaptureStage, render_settings
+from .target import TargetError, check_target, needs_placing, place_candidates, scan_setup
 
-CAPTURE_SCENE = "Auto3R Capture"
 TARGET_TAG = "auto3r_scan_target"
 GAUSSIANS_SUFFIX = " Gaussians"
 RESULT_TAG = "auto3r_scan_of"
 POLL_S = 0.05                      # worker's wait granularity on a capture reply (cancel latency)
-
-# quality preset -> (resolution px, iterations, Cycles samples)
-PRESETS = {
-    "PREVIEW": (64, 1000, 8),
-    "STANDARD": (128, 3000, 16),
-    "HIGH": (256, 10000, 64),
-}
-# UI method -> policy name in core.policies (the registry decides what exists)
-METHODS = {"AUTO3R": "auto3r", "FISHERRF": "fisherrf", "RANDOM": "random", "COVERAGE": "coverage"}
-FALLBACK_POLICY = "coverage"
 
 
 class ScanError(RuntimeError):
     """A problem the user must fix; the message says what to do."""
 
 
-class ScanCancelled(Exception):
-    pass
+# what operators report as a one-line error (anything else is a bug and shows a traceback)
+USER_ERRORS = (ScanError, TargetError, ConfigError, OutputError, ValueError)
 
-
-@dataclass
-class ScanParams:
-    """Everything a scan needs, independent of the UI (``params_from_settings`` fills it)."""
-    out: str
-    views: int = 20
-    candidates: int = 64
-    layout: str = "sphere"            # "sphere" or "hemisphere"
-    distance: float = 0.0             # candidate radius (camera distance); 0 = auto from the bounds
-    resolution: int = 128
-    iterations: int = 3000
-    samples: int = 16
-    policy: str = "coverage"
-    eval_views: int = 16
-    initial_views: int = 4
-    seed: int = 0
-    init_points: int = 5000
-    hdri: str = "courtyard"
-    live_every: int = 300             # live Gaussian object update every this many iterations
-
-    def validate(self):
-        checks = [(self.views >= 1, "the view budget must be at least 1"),
-                  (self.candidates >= self.views, f"{self.candidates} candidates cannot provide "
-                   f"{self.views} views: raise the candidate count or lower the view budget"),
-                  (1 <= self.initial_views <= self.views, "initial views must be between 1 and the view budget"),
-                  (self.resolution >= 16, "resolution must be at least 16 px"),
-                  (self.iterations >= 1, "iterations must be at least 1"),
-                  (self.samples >= 1, "render samples must be at least 1"),
-                  (self.eval_views >= 0, "held-out views must be >= 0"),
-                  (self.layout in ("sphere", "hemisphere"), "layout must be sphere or hemisphere"),
-                  (self.distance >= 0 and math.isfinite(self.distance), "the candidate radius must be >= 0")]
-        for ok, msg in checks:
-            if not ok:
-                raise ScanError(msg)
-        from ..core.active import view_schedule  # torch is imported when a scan starts, not on load
-        try:
-            view_schedule(self.iterations, self.initial_views, self.views)
-        except ValueError as e:
-            raise ScanError(str(e).replace("--iterations", "the iterations")) from None
-
-
-def resolve_policy(method: str) -> tuple[str, str | None]:
-    """(policy name, note): a UI method whose policy is not registered falls back to coverage."""
-    from ..core.policies import available_policies
-    name = METHODS.get(method, method.lower())
-    avail = available_policies()
-    if name in avail:
-        return name, None
-    return FALLBACK_POLICY, (f"the {method.title()} policy is not available in this build; "
-                             f"using {FALLBACK_POLICY}")
-
-
-def output_dir(path: str) -> str:
-    """Absolute output folder; '//' paths in an unsaved file go to the temporary folder."""
-    if path.startswith("//") and not bpy.data.filepath:
-        return os.path.join(tempfile.gettempdir(), path[2:] or "auto3r_scan")
-    return os.path.abspath(bpy.path.abspath(path))
-
-
-def params_from_settings(settings) -> tuple[ScanParams, str | None]:
-    """(ScanParams from ``scene.auto3r``, note about a policy fallback or None)."""
-    if settings.quality == "CUSTOM":
-        res, iters, spp = settings.resolution, settings.iterations, settings.samples
-    else:
-        res, iters, spp = PRESETS[settings.quality]
-    policy, note = resolve_policy(settings.method)
-    p = ScanParams(out=output_dir(settings.output_dir), views=settings.views, candidates=settings.candidates,
-                   layout=settings.layout.lower(), distance=0.0 if settings.auto_radius else settings.radius,
-                   resolution=res, iterations=iters, samples=spp, policy=policy,
-                   eval_views=settings.eval_views, seed=settings.seed,
-                   live_every=max(1, settings.live_every))
-    return p, note
-
-
-# --- the target ---------------------------------------------------------------------------
-
-def check_target(obj) -> None:
-    """ScanError unless ``obj`` is a mesh object with a surface."""
-    from .scene import object_bounds
-    if obj is None:
-        raise ScanError("no target: select a mesh object (or set Target in the Auto3R panel)")
-    if obj.type != 'MESH':
-        raise ScanError(f"{obj.name!r} is a {obj.type.lower()} object, not a mesh; select a mesh object")
-    try:
-        object_bounds(obj)
-    except ValueError as e:
-        raise ScanError(str(e)) from None
-    mesh = obj.data
-    if len(mesh.polygons) == 0:
-        raise ScanError(f"{obj.name!r} has no faces (points or wires only); a scan needs a surface mesh")
-
-
-def target_geometry(obj):
-    """(centre, bounding radius, box min, box max) of the evaluated object in world space."""
-    from .scene import evaluated_world_vertices, object_bounds
-    center, radius = object_bounds(obj)
-    verts = evaluated_world_vertices(obj)
-    pad = 0.02 * radius
-    return center, radius, verts.min(0) - pad, verts.max(0) + pad
-
-
-def place_candidates(scene, obj, params: ScanParams) -> list:
-    """Candidate cameras around ``obj`` (replacing any previous ones); returns the camera objects."""
-    check_target(obj)
-    center, radius, _, _ = target_geometry(obj)
-    distance = params.distance or C.auto_distance(radius)
-    if distance <= radius:
-        raise ScanError(f"candidate radius {distance:.3g} is inside the object (bounding radius "
-                        f"{radius:.3g}); use a larger radius or Auto")
-    objs = C.place(scene, center, distance, params.candidates, params.layout, object_radius=radius)
-    bpy.data.collections[C.COLLECTION]["auto3r_target"] = obj.name
-    return objs
-
-
-def _needs_placing(objs, obj, params: ScanParams) -> bool:
-    """Place (again) unless the existing candidates match the target, count, layout and radius.
-    Cameras the artist moved by hand are kept."""
-    coll = bpy.data.collections.get(C.COLLECTION)
-    if not objs or coll is None or len(objs) != params.candidates:
-        return True
-    if coll.get("auto3r_target") != obj.name or coll.get("auto3r_layout") != params.layout:
-        return True
-    return bool(params.distance) and not math.isclose(coll.get("auto3r_distance", 0.0), params.distance,
-                                                      rel_tol=1e-6)
-
-
-# --- the job ------------------------------------------------------------------------------
 
 @dataclass
 class Request:
-    kind: str                   # "cand" or "eval"
+    pool: Pool
     index: int
     done: threading.Event = field(default_factory=threading.Event)
     view: object = None
     error: str | None = None
-
-
-@dataclass
-class Plan:
-    """What the worker gets: plain data, no bpy."""
-    params: ScanParams
-    cameras: list               # core Camera per candidate
-    eval_cameras: list
-    box_min: np.ndarray
-    box_max: np.ndarray
-    center: np.ndarray
-    extent: float
-    object_name: str
 
 
 _current: "ScanJob | None" = None
@@ -232,106 +77,59 @@ def last_job(scene_name: str) -> "ScanJob | None":
 class ScanJob:
     """One scan of one object. Create with :func:`start_scan`."""
 
-    def __init__(self, scene, obj, params: ScanParams):
-        params.validate()
+    def __init__(self, scene, obj, config: ScanConfig, out: str, live_every: int = 300):
+        self.config = config.validate().resolved()
         check_target(obj)
         try:
-            ensure_writable_dir(params.out)
+            ensure_writable_dir(out)
         except OutputError as e:
             raise ScanError(str(e).replace("choose another --out", "choose another Output Folder")) from None
-        self.params = params
-        self.scene_name = scene.name
-        self.target_name = obj.name
+        self.out, self.live_every = out, max(1, int(live_every))
+        self.scene_name, self.target_name = scene.name, obj.name
         self.gaussians_name = obj.name + GAUSSIANS_SUFFIX
         self.tag = uuid.uuid4().hex
         self.requests: queue.Queue = queue.Queue()
         self.updates: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self.thread: threading.Thread | None = None
-        self.threaded = False
-        self.mode = ""
-        self.running = False
-        self.state = "IDLE"      # RUNNING, DONE, CANCELLED, ERROR
-        self.message = ""
-        self.error: str | None = None
-        self.progress = {"stage": "setup", "iteration": 0, "iterations": params.iterations, "views": 0,
+        self.threaded, self.mode, self.running = False, "", False
+        self.state, self.message, self.error = "IDLE", "", None   # RUNNING, DONE, CANCELLED, ERROR
+        self.progress = {"stage": "setup", "iteration": 0, "iterations": self.config.iterations, "views": 0,
                          "step": 0, "psnr": None}
         self.captured: list[int] = []
         self.views: list = []              # captured training views (core View), capture order
         self.eval_views: list = []
         self.result: dict | None = None
         self.score_range = (0.0, 0.0)
-        self.t0 = time.perf_counter()
-        self.t_end: float | None = None
-        self._capture_stage = None
+        self.t0, self.t_end = time.perf_counter(), None
         self._timer = None
+        self._last_live = 0
         self.live_updates = 0
         self.files: list[str] = []
+        self._prepare(scene, obj)
 
+    # === main thread ===========================================================================
+    def _prepare(self, scene, obj):
         objs = C.candidate_objects(scene)
-        if _needs_placing(objs, obj, params):
-            objs = place_candidates(scene, obj, params)
-        center, radius, box_min, box_max = target_geometry(obj)
+        if needs_placing(objs, obj, self.config):
+            objs = place_candidates(scene, obj, self.config)
         try:
-            self._setup_capture(scene, obj)
-        except (RuntimeError, ValueError) as e:
+            self._capture_stage = CaptureStage(obj, render_settings(self.config))
+        except RuntimeError as e:
+            raise ScanError(str(e)) from None
+        try:
+            self.setup = scan_setup(obj, objs, self.config, self._capture_stage.camera)
+        except TargetError:
             self._teardown_capture()
-            raise ScanError(f"could not set up the capture scene: {e}") from None
-        cap = self._capture_stage
-        cams = C.cameras_from_objects(objs, cap.capturer.camera)
-        from ..core import viewpoints as VP
-        from ..core.cameras import look_at
-        dist = float(np.median([np.linalg.norm(c.center - center) for c in cams]))
-        for c in cams:
-            if np.linalg.norm(c.center - center) <= radius:
-                self._teardown_capture()
-                raise ScanError(f"candidate camera at {np.round(c.center, 3).tolist()} is inside the "
-                                f"object's bounding sphere; place the candidates again")
-        evals = [cap.capturer.camera(look_at(center + dist * d, center))
-                 for d in VP.test_directions(params.eval_views, params.layout)] if params.eval_views else []
-        self.plan = Plan(params, cams, evals, box_min, box_max, center, 1.1 * dist, obj.name)
+            raise
         self.candidate_names = [o.name for o in objs]
         obj[TARGET_TAG] = self.tag
         C.reset_marks()
 
-    # === main thread ===========================================================================
-    def _setup_capture(self, scene, obj):
-        from .capture import BlenderCapturer, RenderSettings
-        cs = bpy.data.scenes.get(CAPTURE_SCENE)
-        if cs is not None:
-            bpy.data.scenes.remove(cs)
-        cs = bpy.data.scenes.new(CAPTURE_SCENE)
-        cs.collection.objects.link(obj)
-        settings = RenderSettings(resolution=self.params.resolution, samples=self.params.samples,
-                                  hdri=self.params.hdri, seed=self.params.seed)
-
-        class Stage:
-            pass
-        stage = Stage()
-        stage.scene_name = cs.name
-        stage.capturer = BlenderCapturer(cs, settings)
-        self._capture_stage = stage
-
     def _teardown_capture(self):
         stage, self._capture_stage = self._capture_stage, None
-        if stage is None:
-            return
-        cs = bpy.data.scenes.get(stage.scene_name)
-        if cs is not None:
-            # turning persistent data off frees the Cycles session kept between captures, so no
-            # render engine outlives the scene (and its pointers into it)
-            cs.render.use_persistent_data = False
-        try:
-            stage.capturer.close()
-        except Exception:  # noqa: BLE001 - clean-up must go on
-            traceback.print_exc()
-        cs = bpy.data.scenes.get(stage.scene_name)
-        if cs is not None:
-            bpy.data.scenes.remove(cs)
-        from .capture import WORLD_NAME
-        world = bpy.data.worlds.get(WORLD_NAME)
-        if world is not None and world.users == 0:
-            bpy.data.worlds.remove(world)
+        if stage is not None:
+            stage.close()
 
     def find_target(self):
         """The target in the artist's scene, found by its tag (renamed is fine) or, when an undo
@@ -350,38 +148,35 @@ class ScanJob:
         return None
 
     def rebind_after_undo(self):
-        """Undo/redo re-creates every datablock: drop the capturer's references (without using
-        them) and build the capture scene again; a capture in flight is simply retried."""
+        """Undo/redo re-creates every datablock: drop the capture stage's references (without
+        using them) and build the capture scene again; a capture in flight is simply retried."""
         stage, self._capture_stage = self._capture_stage, None
         if stage is not None:
-            stage.capturer.__dict__.update(scene=None, camera_object=None, world=None, compositor=None)
+            stage.forget()
         obj = self.find_target()
-        scene = bpy.data.scenes.get(self.scene_name)
-        if obj is None or scene is None:
+        if obj is None or bpy.data.scenes.get(self.scene_name) is None:
             return  # the next capture reports the target as deleted
-        self._setup_capture(scene, obj)
+        self._capture_stage = CaptureStage(obj, render_settings(self.config))
 
-    def _render(self, kind: str, index: int):
+    def _render(self, pool: Pool, index: int):
         """Render one requested view on the main thread (raises ScanError on a problem)."""
         if self.find_target() is None:
             raise ScanError(f"the target object {self.target_name!r} was deleted during the scan; "
                             f"stopped (the partial asset is kept)")
         stage = self._capture_stage
-        if stage is None or bpy.data.scenes.get(stage.scene_name) is None:
+        if stage is None or not stage.alive:
             raise ScanError("the capture scene was removed during the scan (undo?); stopped")
-        cam = self.plan.cameras[index] if kind == "cand" else self.plan.eval_cameras[index]
+        cams = self.setup.candidates if pool is Pool.CANDIDATE else self.setup.test_cameras
         try:
-            view = stage.capturer.capture(cam, f"{kind}_{index:03d}")
+            view = stage.capture(cams[index], view_name(pool, index))
         except (RuntimeError, ReferenceError) as e:
             raise ScanError(f"capture failed: {e}") from None
-        if kind == "cand":
-            if view.alpha.max() < 0.5:
-                raise ScanError(f"candidate {index} does not see the object; place the candidates again")
+        if pool is Pool.TEST:
+            self.eval_views.append(view)
+        elif view.alpha.max() >= FG_MIN:  # else the scan stops: the view does not see the object
             self.captured.append(index)
             self.views.append(view)
             C.mark_captured(index, len(self.captured))
-        else:
-            self.eval_views.append(view)
         return view
 
     def _serve(self, req: Request):
@@ -389,7 +184,7 @@ class ScanJob:
             if self._stop.is_set():
                 req.error = "cancelled"
             else:
-                req.view = self._render(req.kind, req.index)
+                req.view = self._render(req.pool, req.index)
         except ScanError as e:
             req.error = str(e)
         except Exception as e:  # noqa: BLE001 - reported to the worker, which stops cleanly
@@ -430,11 +225,8 @@ class ScanJob:
             changed = True
             if kind == "progress":
                 self.progress.update(payload)
-            elif kind == "message":
-                self.message = payload
             elif kind == "scores":
-                step, scores = payload
-                self.score_range = C.apply_scores(step, scores)
+                self.score_range = C.apply_scores(*payload)
             elif kind == "gaussians":
                 self._show_gaussians(payload)
                 self.live_updates += 1
@@ -475,23 +267,24 @@ class ScanJob:
         self.error = res.get("error")
         self.state = "ERROR" if self.error else ("CANCELLED" if res.get("cancelled") else "DONE")
         self.t_end = time.perf_counter()
-        m = res.get("metrics") or {}
-        n = len(self.captured)
-        if self.state == "ERROR":
-            self.message = f"Error: {self.error}"
-        elif self.state == "CANCELLED":
-            self.message = (f"Cancelled after {n} views, iteration {self.progress.get('iteration', 0)}"
-                            + ("; partial asset in " + self.params.out if res.get("asset") is not None else ""))
-        else:
-            psnr = m.get("psnr_mean")
-            self.message = (f"Done: {n} views, {m.get('gaussians', '?')} Gaussians"
-                            + (f", held-out PSNR {psnr:.2f} dB" if psnr is not None else "")
-                            + f"; wrote {self.params.out}")
+        self.message = self._final_message(res)
         print(f"[auto3r] {self.message}", flush=True)
         self.running = False
         _last[self.scene_name] = self
         self._write_props()
         self._push_undo()
+
+    def _final_message(self, res: dict) -> str:
+        n = len(self.captured)
+        if self.state == "ERROR":
+            return f"Error: {self.error}"
+        if self.state == "CANCELLED":
+            return (f"Cancelled after {n} views, iteration {self.progress.get('iteration', 0)}"
+                    + ("; partial asset in " + self.out if res.get("asset") is not None else ""))
+        m = res.get("metrics") or {}
+        psnr = m.get("psnr_mean")
+        return (f"Done: {n} views, {m.get('gaussians', '?')} Gaussians"
+                + (f", held-out PSNR {psnr:.2f} dB" if psnr is not None else "") + f"; wrote {self.out}")
 
     def _push_undo(self):
         """Record the scan's results as one undo step (the timer's edits belong to no operator,
@@ -518,7 +311,7 @@ class ScanJob:
         if self.state in ("DONE",):
             return 1.0
         it = self.progress.get("iteration", 0) or 0
-        return max(0.0, min(1.0, it / max(1, self.params.iterations)))
+        return max(0.0, min(1.0, it / max(1, self.config.iterations)))
 
     def elapsed(self) -> float:
         return (self.t_end or time.perf_counter()) - self.t0
@@ -531,8 +324,8 @@ class ScanJob:
 
     def status_line(self) -> str:
         p = self.progress
-        return (f"step {p.get('step', 0)}, {len(self.captured)}/{self.params.views} views, "
-                f"iteration {p.get('iteration', 0)}/{self.params.iterations}")
+        return (f"step {p.get('step', 0)}, {len(self.captured)}/{self.config.views} views, "
+                f"iteration {p.get('iteration', 0)}/{self.config.iterations}")
 
     # --- control --------------------------------------------------------------------------
     def start(self, mode: str = "auto") -> "ScanJob":
@@ -613,91 +406,54 @@ class ScanJob:
         if not self.threaded:
             self._apply_updates()  # synchronous mode: we are the main thread
 
-    def _capture(self, kind: str, index: int):
+    def _capture(self, pool: Pool, index: int):
         if self._stop.is_set():
-            raise ScanCancelled()
+            raise CaptureCancelled()
+        req = Request(pool, index)
         if not self.threaded:
-            req = Request(kind, index)
             self._serve(req)
         else:
-            req = Request(kind, index)
             self.requests.put(req)
             while not req.done.wait(POLL_S):
                 if self._stop.is_set():
-                    raise ScanCancelled()
+                    raise CaptureCancelled()
         if req.error == "cancelled":
-            raise ScanCancelled()
+            raise CaptureCancelled()
         if req.error:
-            raise ScanError(req.error)
+            raise CaptureFailed(req.error)
         return req.view
 
+    def _on_progress(self, info: dict):
+        stage = info.get("stage")
+        if stage == "select":
+            self._post("scores", (int(info["step"]), dict(info["scores"])))
+            self._post("progress", {"step": int(info["step"]) + 1, "iteration": int(info["iteration"]),
+                                    "views": int(info["views"]) + 1, "psnr": info.get("psnr_mean")})
+        elif stage == "train":
+            self._post("progress", {"iteration": int(info["step"]), "views": int(info["views"]),
+                                    "gaussians": int(info["gaussians"]), "loss": info.get("loss")})
+            if info["step"] - self._last_live >= self.live_every:
+                self._last_live = info["step"]
+                self._post("gaussians", info["trainer"].gaussians.to_asset(sh_degree=0))
+
     def _worker_main(self):
-        from ..core.active import ActiveConfig, ActiveScan
-        from ..core.policies import get_policy
-        from ..core.train import TrainConfig
-        plan, p = self.plan, self.plan.params
-        loop = None
-        err = None
-        cancelled = False
-        active = None
-        t0 = time.perf_counter()
-        last_live = [0]
-
-        def progress(info: dict):
-            stage = info.get("stage")
-            if stage == "select":
-                rec = loop.steps[-1]
-                self._post("scores", (int(rec["step"]), dict(rec["scores"])))
-                self._post("progress", {"step": int(rec["step"]) + 1, "iteration": int(rec["iteration"]),
-                                        "views": int(rec["views"]) + 1, "psnr": rec.get("psnr_mean")})
-            elif stage == "train":
-                self._post("progress", {"iteration": int(info["step"]), "views": int(info["views"]),
-                                        "gaussians": int(info["gaussians"]), "loss": info.get("loss")})
-                if info["step"] - last_live[0] >= p.live_every and loop.trainer is not None:
-                    last_live[0] = info["step"]
-                    self._post("gaussians", loop.trainer.gaussians.to_asset(sh_degree=0))
-
+        from ..core.scan.loop import run_scan  # torch loads when a scan starts, not with the add-on
+        from ..core.scan.outputs import write_outputs
+        result, err = None, None
         try:
-            self._post("message", "capturing held-out views" if plan.eval_cameras else "capturing initial views")
-            evals = [self._capture("eval", i) for i in range(len(plan.eval_cameras))]
-            self._post("message", "")
-            acfg = ActiveConfig(candidates=len(plan.cameras), test_views=len(evals), initial_views=p.initial_views,
-                                final_views=p.views, layout=p.layout)
-            tcfg = TrainConfig(iterations=p.iterations, seed=p.seed, init_points=p.init_points)
-            loop = ActiveScan(acfg, tcfg, plan.cameras, lambda i: self._capture("cand", i), get_policy(p.policy),
-                              plan.box_min, plan.box_max, plan.extent, plan.center, evals, progress,
-                              self._stop.is_set)
-            active = loop.run()
-            cancelled = active.cancelled
-        except ScanCancelled:
-            cancelled = True
-        except ScanError as e:
-            err = str(e)
+            result = run_scan(self.config, self.setup, self._capture, self._on_progress, self._stop.is_set)
         except Exception as e:  # noqa: BLE001 - reported in the panel; partial work is kept
             traceback.print_exc()
             err = f"{type(e).__name__}: {e}"
-        res = {"cancelled": cancelled, "error": err, "asset": None, "files": [], "metrics": None}
-        trainer = loop.trainer if loop is not None else None
-        if trainer is not None and trainer.step > 0:
+        res = {"cancelled": bool(result and result.cancelled), "error": err or (result and result.error),
+               "asset": None, "files": [], "metrics": None}
+        if result is not None and result.trainer is not None and result.trainer.step > 0:
             try:
-                asset = trainer.gaussians.to_asset(sh_degree=trainer.config.sh_degree)
-                res["asset"] = asset
-                files = exports.write_asset(p.out, asset)
-                views = list(trainer.views)
-                if views:
-                    files.append(exports.write_transforms(views, Path(p.out) / "captures",
-                                                          list(loop.captured[:len(views)])))
-                metrics = dict(active.reconstruction.metrics) if active is not None else {
-                    "views": len(views), "iterations": trainer.step, "gaussians": len(trainer.gaussians)}
-                metrics.pop("psnr_per_view", None)
-                report = {**metrics, "object": plan.object_name, "params": asdict(p),
-                          "captured": list(loop.captured), "steps": loop.steps, "cancelled": cancelled,
-                          "error": err, "total_seconds": time.perf_counter() - t0}
-                files.append(exports.write_report(p.out, report))
-                res["metrics"] = metrics
-                res["files"] = [str(f) for f in files]
+                res["metrics"] = write_outputs(result, self.out, {"object": self.target_name})
+                res["asset"] = result.asset
+                res["files"] = [str(Path(self.out) / f) for f in res["metrics"]["files"]]
             except (OutputError, OSError) as e:
-                res["error"] = err or f"could not write the outputs: {e}"
+                res["error"] = res["error"] or f"could not write the outputs: {e}"
         self._post("done", res)
 
 
@@ -724,13 +480,13 @@ def _redraw():
                 area.tag_redraw()
 
 
-def start_scan(scene, obj, params: ScanParams, mode: str = "auto") -> ScanJob:
+def start_scan(scene, obj, config: ScanConfig, out: str, mode: str = "auto", live_every: int = 300) -> ScanJob:
     """Scan ``obj``; see :meth:`ScanJob.start` for ``mode``. Blocking runs return when finished;
     background ones at once (Blender's timer serves them; in the ``bpy`` module, which runs no
     timers, call ``job.pump()`` or ``job.wait()``)."""
     if current() is not None:
         raise ScanError(f"a scan of {current().target_name!r} is already running; cancel it first")
-    return ScanJob(scene, obj, params).start(mode)
+    return ScanJob(scene, obj, config, out, live_every).start(mode)
 
 
 def forget() -> None:
@@ -742,3 +498,30 @@ def cancel_all(wait: float = 2.0) -> None:
     job = current()
     if job is not None:
         job.cancel(wait)
+
+
+@persistent
+def _cancel_on_load(*_args):
+    """Opening another file invalidates every datablock the scan uses: stop it first."""
+    cancel_all()
+    forget()
+
+
+@persistent
+def _rebind_on_undo(*_args):
+    """Undo/redo during a scan re-creates the datablocks the capture scene uses."""
+    on_undo()
+
+
+_HANDLERS = (("load_pre", _cancel_on_load), ("undo_post", _rebind_on_undo), ("redo_post", _rebind_on_undo))
+
+
+def add_handlers() -> None:
+    for name, fn in _HANDLERS:
+        getattr(bpy.app.handlers, name).append(fn)
+
+
+def remove_handlers() -> None:
+    for name, fn in _HANDLERS:
+        if fn in getattr(bpy.app.handlers, name):
+            getattr(bpy.app.handlers, name).remove(fn)

@@ -11,6 +11,8 @@ from pathlib import Path
 import bpy
 import numpy as np
 
+from ..core.scan.setup import ObjectGeometry
+
 #: File types :func:`import_mesh` reads, extension -> human-readable name.
 SUPPORTED_MESH_EXTENSIONS = {
     ".obj": "Wavefront OBJ (with its MTL textures)",
@@ -245,6 +247,13 @@ def evaluated_world_vertices(obj) -> np.ndarray:
 def object_bounds(obj) -> tuple[np.ndarray, float]:
     """World-space bounding sphere of an object: (centre of the bounding box of its evaluated
     vertices, max vertex distance from that centre). ``ValueError`` if empty or zero-size."""
+    g = object_geometry(obj)
+    return g.center, g.radius
+
+
+def object_geometry(obj) -> ObjectGeometry:
+    """The scan's view of ``obj``: bounding sphere and vertex box of the evaluated object in world
+    space. ``ValueError`` if it is not a mesh, empty, zero-size or has non-finite vertices."""
     if obj is None or getattr(obj, "type", None) != "MESH":
         raise ValueError(f"{getattr(obj, 'name', obj)!r} is not a mesh object; select a mesh")
     pts = evaluated_world_vertices(obj)
@@ -258,4 +267,4 @@ def object_bounds(obj) -> tuple[np.ndarray, float]:
     if not radius > 1e-9 * scale:
         raise ValueError(f"object {obj.name!r} has zero size (all vertices at one point); "
                          f"scale it up or choose another object")
-    return center, radius
+    return ObjectGeometry(center, radius, pts.min(0), pts.max(0))

@@ -18,12 +18,14 @@ from typing import Callable
 import bpy
 import numpy as np
 
-from ..core import uqdata as U
-from ..core import viewpoints as VP
+from ..core.uncertainty import data as U
+from ..core.scan import layouts as VP
 from ..core.cameras import look_at
 from ..core.fileio import ensure_writable_dir
+from ..core.scan.setup import EXTENT_FACTOR, padded_box
 from . import scene as S
-from .capture import HDRI_NAMES, BlenderCapturer, RenderSettings
+from ..core.scan.config import HDRI_NAMES
+from .capture import BlenderCapturer, RenderSettings
 from .procedural import build_random_object
 
 
@@ -37,9 +39,8 @@ def render_object(index: int, cfg: U.UQDataConfig):
     rng = np.random.default_rng([cfg.seed, index])
     S.reset_scene()
     obj = build_random_object(rng, f"UQObject{index:05d}")
-    verts = S.evaluated_world_vertices(obj)
-    center, radius = S.object_bounds(obj)
-    pad = 0.02 * radius
+    geom = S.object_geometry(obj)
+    center, radius = geom.center, geom.radius
     settings = RenderSettings(resolution=cfg.resolution, samples=cfg.samples, hdri=str(rng.choice(HDRI_NAMES)),
                               hdri_strength=float(rng.uniform(0.5, 1.8)),
                               hdri_rotation_deg=float(rng.uniform(0, 360)), seed=index)
@@ -51,7 +52,7 @@ def render_object(index: int, cfg: U.UQDataConfig):
                  for j, (d, r) in enumerate(zip(random_directions(cfg.views, rng), dists))]
     info = {"hdri": settings.hdri, "hdri_strength": settings.hdri_strength, "faces": len(obj.data.polygons),
             "materials": len(obj.data.materials)}
-    return views, verts.min(0) - pad, verts.max(0) + pad, 1.1 * float(dists.mean()), radius, info
+    return views, *padded_box(geom), EXTENT_FACTOR * float(dists.mean()), radius, info
 
 
 def generate(out: str, objects: int, cfg: U.UQDataConfig | None = None, start: int = 0,

@@ -14,127 +14,22 @@ OUT/curves.png (mean and worst-5% PSNR against the number of views).
 from __future__ import annotations
 
 import argparse
-from dataclasses import asdict, dataclass
 from itertools import groupby
 import json
-import os
 from pathlib import Path
-import sys
 import time
 
 import numpy as np
 
-PRESETS = {
-    # CPU, minutes: 64 px, 64 candidates, 32 test views
-    "quick": dict(resolution=64, candidates=64, test_views=32, iterations=2000, samples=16,
-                  initial_views=4, final_views=20),
-    # the paper's protocol (a bigger machine): 256 candidates, 256 test views, 30k iterations
-    "full": dict(resolution=128, candidates=256, test_views=256, iterations=30000, samples=32,
-                 initial_views=4, final_views=20),
-}
-PYBULLET_OBJECTS = {"duck": "duck.obj", "bunny": "bunny.obj", "teddy": "teddy2_VHACD_CHs.obj",
-                    "torus": "torus/torus_textured.obj"}
+from common import ORACLES, PRESETS, capture_pools, finish, make_policy, object_tag, resolve_object, run_pooled
 
-
-def resolve_object(name: str) -> str:
-    if name == "suzanne" or os.path.exists(name):
-        return name
-    if name in PYBULLET_OBJECTS:
-        try:
-            import pybullet_data
-        except ImportError:
-            raise SystemExit(f"object {name!r} comes from pybullet_data: install it with "
-                             f"'.venv/bin/pip install pybullet==3.2.7' (benchmarks only)")
-        return os.path.join(pybullet_data.getDataPath(), PYBULLET_OBJECTS[name])
-    raise SystemExit(f"unknown object {name!r}: use suzanne, a mesh path, or one of {sorted(PYBULLET_OBJECTS)}")
-
-
-def capture_pools(name: str, preset: dict, cache: Path):
-    """Render (once) the candidate and test pools of one object; cached as image sets."""
-    from auto3r.core.views import load_views, save_views
-    meta_path = cache / "meta.json"
-    if meta_path.exists():
-        meta = json.loads(meta_path.read_text())
-        if meta["preset"] == preset:
-            return load_views(cache / "candidates"), load_views(cache / "test"), meta
-    from auto3r.auto3r_addon import api
-    opts = api.ScanOptions(out="", object=resolve_object(name), views=preset["final_views"],
-                           eval_views=preset["test_views"], resolution=preset["resolution"],
-                           samples=preset["samples"], candidates=preset["candidates"],
-                           initial_views=preset["initial_views"], policy="random")
-    t0 = time.perf_counter()
-    with api.open_target(opts) as t:
-        cands = [t.capture(i) for i in range(len(t.candidates))]
-        tests = t.capture_eval()
-        meta = {"preset": preset, "box_min": t.box_min.tolist(), "box_max": t.box_max.tolist(),
-                "center": t.center.tolist(), "radius": t.radius, "distance": t.distance,
-                "capture_seconds": time.perf_counter() - t0, "object": opts.object}
-    save_views(cands, cache / "candidates")
-    save_views(tests, cache / "test")
-    meta_path.write_text(json.dumps(meta, indent=1))
-    # every run sees the pools as stored (8-bit PNG), also the runs of the call that rendered them
-    return load_views(cache / "candidates"), load_views(cache / "test"), meta
-
-
-class OracleError:
-    """Diagnostic only (never in the product): the candidate whose CURRENT render is worst against
-    its ground truth (1 - SSIM). The upper bound of any "pick the most uncertain view" policy
-    with a perfect uncertainty model, e.g. Auto3R's."""
-    name = "oracle-error"
-
-    def __init__(self, cands):
-        self.cands = cands
-
-    def score(self, ctx):
-        from auto3r.core.metrics import ssim
-        tr = ctx.trainer
-        return np.array([1 - ssim(tr.render_image(self.cands[i].camera), self.cands[i].composite())
-                         for i in ctx.available])
-
-
-class OracleErrorSpaced(OracleError):
-    """Diagnostic only: the oracle's true error times the auto3r policy's view-spacing factor, the
-    upper bound of the shipped auto3r policy (same spacing, perfect uncertainty model)."""
-    name = "oracle-error-spaced"
-
-    def score(self, ctx):
-        from auto3r.core.policies.auto3r import SPACING_DEG, spacing
-        cands = self.cands
-        return super().score(ctx) * spacing([cands[j].camera.center for j in ctx.available],
-                                            [cands[j].camera.center for j in ctx.captured],
-                                            ctx.center, SPACING_DEG)
-
-
-ORACLES = {c.name: c for c in (OracleError, OracleErrorSpaced)}
 UQ_WEIGHTS = None  # --uq-weights: other uncertainty-model weights for the auto3r policies
 AUTO3R_OPTS: dict = {}  # --auto3r-opt KEY=VALUE: options of the auto3r policies (e.g. spacing_deg=30)
 
 
-def policy_kwargs(policy: str, weights=None, **opts) -> dict:
-    """Keyword arguments of get_policy: weights and options go to the auto3r policies only."""
-    if not policy.startswith("auto3r"):
-        return {}
-    return {**({"weights": weights} if weights else {}), **opts}
-
-
-def make_policy(policy, cands):
-    from auto3r.core.policies import get_policy
-    if policy in ORACLES:
-        return ORACLES[policy](cands)
-    return get_policy(policy, **policy_kwargs(policy, UQ_WEIGHTS, **AUTO3R_OPTS))
-
-
-def run_one(obj, policy, seed, preset, cands, tests, meta) -> dict:
-    from auto3r.core.active import ActiveConfig, ActiveScan
-    from auto3r.core.train import TrainConfig
-    cfg = ActiveConfig(candidates=len(cands), test_views=len(tests), initial_views=preset["initial_views"],
-                       final_views=preset["final_views"])
-    loop = ActiveScan(cfg, TrainConfig(iterations=preset["iterations"], seed=seed),
-                      [v.camera for v in cands], lambda i: cands[i], make_policy(policy, cands),
-                      np.array(meta["box_min"]), np.array(meta["box_max"]), 1.1 * meta["distance"],
-                      np.array(meta["center"]), tests)
-    res = loop.run()
-    m = res.reconstruction.metrics
+def run_one(obj, policy, seed, preset, pools) -> dict:
+    res = run_pooled(pools, preset, seed, make_policy(policy, pools.cands, UQ_WEIGHTS, **AUTO3R_OPTS))
+    m = res.metrics
     return {"object": obj, "policy": policy, "seed": seed,
             **{k: m[k] for k in ("psnr_mean", "psnr_worst5", "ssim_mean", "ssim_worst5", "gaussians",
                                  "seconds", "selection_seconds", "train_seconds")},
@@ -302,7 +197,7 @@ def main():
             raise SystemExit(f"--auto3r-opt {kv!r}: expected KEY=NUMBER, e.g. spacing_deg=30")
     import torch
     from auto3r.core.fileio import atomic_write_text
-    from auto3r.core.policies import available_policies
+    from auto3r.core.scan.policies import available_policies
     objects = [o for o in args.objects.split(",") if o]
     policies = [p for p in args.policies.split(",") if p]
     seeds = parse_seeds(args.seeds)
@@ -320,7 +215,7 @@ def main():
     records = []
     t_all = time.perf_counter()
     for o in objects:
-        tag = Path(o).stem if o != "suzanne" else o
+        tag = object_tag(o)
         pools = None                       # rendered or loaded when a run needs them
         for p in policies:
             for seed in seeds:
@@ -332,7 +227,7 @@ def main():
                 else:
                     pools = pools or capture_pools(o, preset, out / "cache" / tag)
                     t0 = time.perf_counter()
-                    rec = run_one(tag, p, seed, preset, *pools)
+                    rec = run_one(tag, p, seed, preset, pools)
                     rec["wall_seconds"] = time.perf_counter() - t0
                     atomic_write_text(f, json.dumps(rec, indent=1))
                 records.append(rec)
@@ -344,7 +239,7 @@ def main():
             have.setdefault((r["object"], r["seed"]), set()).add(r["policy"])
         records = [r for r in records if have[(r["object"], r["seed"])] >= set(policies)]
         seeds = sorted({r["seed"] for r in records})
-    tags = [Path(o).stem if o != "suzanne" else o for o in objects]
+    tags = [object_tag(o) for o in objects]
     note = " (--cached-only: the object-seed pairs every policy has a cached run of)" if args.cached_only else ""
     if AUTO3R_OPTS or UQ_WEIGHTS:
         note += f"\n\nauto3r policies run with {json.dumps(AUTO3R_OPTS)}" + \
@@ -363,8 +258,7 @@ def main():
     curves(records, policies, rep / "curves.png")
     print(md)
     print(f"wrote {rep}/results.json, table.md, curves.png")
-    sys.stdout.flush()
-    os._exit(0)
+    finish()
 
 
 if __name__ == "__main__":

@@ -139,7 +139,6 @@ def make_camera(w: int, h: int):
 
 def _ref_pairs(means2d, radii, width, height, rows_per_block=16) -> tuple[int, int]:
     """(total, largest block) pixel-Gaussian pairs the torch reference evaluates."""
-    import torch
     vis = radii > 0
     m, r = means2d[vis], radii[vis].to(means2d.dtype)
     total, largest = 0, 0
@@ -170,8 +169,8 @@ def _time_iters(fn, warmup: int, repeats: int, budget_s: float):
 def _stage_profile(scene, cam, repeats: int) -> dict:
     """Median ms per kernel stage of the CPU path, called directly (no torch glue)."""
     import numpy as np
-    from auto3r.core import project_cpu as P
-    from auto3r.core import raster_cpu as R
+    from auto3r.core.render import project_cpu as P
+    from auto3r.core.render import raster_cpu as R
 
     f = lambda t: np.ascontiguousarray(t.numpy(), dtype=np.float32)
     m, q, s, o, sh = (f(scene[k]) for k in ("means", "quats", "scales", "opacities", "sh"))

@@ -11,14 +11,12 @@ FisherRF renders and backpropagates each candidate. Repeats are timed after one 
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import os
-from pathlib import Path
-import sys
 import time
 
 import numpy as np
+
+from common import finish, write_json
 
 
 def main():
@@ -30,19 +28,18 @@ def main():
     args = ap.parse_args()
     import torch
     from auto3r.auto3r_addon import api
-    from auto3r.core import viewpoints as VP
-    from auto3r.core.cameras import look_at
-    from auto3r.core.fileio import atomic_write_text
-    from auto3r.core.policies import SelectionContext, get_policy
-    from auto3r.core.train import Trainer, TrainConfig
+    from auto3r.core.scan import layouts as VP
+    from auto3r.core.scan import Pool, ScanConfig, ScanMode
+    from auto3r.core.scan.policies import SelectionContext, get_policy
+    from auto3r.core.training.trainer import Trainer, TrainConfig
 
-    opts = api.ScanOptions(out="", views=8, eval_views=1, resolution=args.resolution, samples=8, policy="fixed")
-    cap = api.capture_views(opts)
-    tr = Trainer(TrainConfig(iterations=3000), cap.box_min, cap.box_max, 1.1 * cap.distance, cap.train)
+    config = ScanConfig(mode=ScanMode.FIXED, views=8, eval_views=1, resolution=args.resolution, samples=8)
+    with api.open_target(config) as (setup, capture):
+        train = [capture(Pool.CANDIDATE, i) for i in range(len(setup.candidates))]
+    tr = Trainer(TrainConfig(iterations=3000), setup.box_min, setup.box_max, setup.extent, train)
     tr.train(1000)  # a mid-scan state: 1000 of a 3000-iteration budget
-    cam0 = cap.train[0].camera
-    fov = math.degrees(cam0.fov_x)
-    cands = VP.orbit_cameras(VP.candidate_directions(args.candidates), cap.center, cap.distance,
+    fov = math.degrees(train[0].camera.fov_x)
+    cands = VP.orbit_cameras(VP.candidate_directions(args.candidates), setup.center, setup.distance,
                              args.resolution, args.resolution, fov)
     avail = np.arange(len(cands))
     configs = [("auto3r (render 64 px)", "auto3r", {"resolution": 64}),
@@ -53,7 +50,7 @@ def main():
     rows = []
     for label, name, kw in configs:
         pol = get_policy(name, **kw)
-        ctx = SelectionContext(tr, cands, avail, [], tr.step, 0, np.random.default_rng(0), cap.center)
+        ctx = SelectionContext(tr, cands, avail, [], tr.step, 0, np.random.default_rng(0), setup.center)
         pol.score(ctx)  # warm-up (numba compile, model load)
         ts = []
         for _ in range(args.repeats):
@@ -74,12 +71,9 @@ def main():
         lines.append(f"| {r['policy']} | {r['seconds_256']:.2f} | {r['ms_per_candidate']:.2f} | {r['vs_fisherrf']:.2f} |")
     md = "\n".join(lines) + "\n"
     res["table"] = md
-    out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps(res, indent=1))
+    write_json(args.json, res)
     print(md)
-    sys.stdout.flush()
-    os._exit(0)
+    finish()
 
 
 if __name__ == "__main__":

@@ -8,13 +8,10 @@ time excluded from the training time). Prints a table and writes JSON (one recor
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import sys
 import time
-from pathlib import Path
 
-import numpy as np
+from common import finish, write_json
 
 
 def main():
@@ -28,30 +25,34 @@ def main():
     ap.add_argument("--quick", action="store_true", help="only the 3000-iteration budget")
     args = ap.parse_args()
     import torch
+    from dataclasses import replace
     from auto3r.auto3r_addon import api
-    from auto3r.core.pipeline import reconstruct
+    from auto3r.core.scan import Pool, ScanConfig, ScanMode, run_scan
     budgets = [3000] if args.quick else [int(b) for b in args.budgets.split(",")]
     seeds = [int(s) for s in args.seeds.split(",")]
-    opts = api.ScanOptions(out="", policy="fixed", views=args.views, eval_views=args.eval_views, resolution=args.resolution)
-    cap = api.capture_views(opts)
-    print(f"captured {len(cap.train)} + {len(cap.evals)} views in {cap.seconds:.1f}s", flush=True)
+    base = ScanConfig(mode=ScanMode.FIXED, views=args.views, eval_views=args.eval_views, resolution=args.resolution)
+    t0 = time.perf_counter()
+    with api.open_target(base) as (setup, capture):
+        views = {Pool.CANDIDATE: [capture(Pool.CANDIDATE, i) for i in range(len(setup.candidates))],
+                 Pool.TEST: [capture(Pool.TEST, i) for i in range(len(setup.test_cameras))]}
+    print(f"captured {len(setup.candidates)} + {len(setup.test_cameras)} views in {time.perf_counter() - t0:.1f}s",
+          flush=True)
     records = []
     for seed in seeds:
         for budget in budgets:
-            opts.iterations, opts.seed = budget, seed
+            config = replace(base, iterations=budget, seed=seed, eval_every=max(1, budget // 10))
             t0 = time.perf_counter()
-            res = reconstruct(cap.train, cap.evals, api.train_config(opts), cap.box_min, cap.box_max,
-                              extent=1.1 * cap.distance, eval_every=max(1, budget // 10))
+            res = run_scan(config, setup, lambda pool, i: views[pool][i])
             m = res.metrics
-            rec = {"object": "suzanne", "views": len(cap.train), "resolution": args.resolution,
-                   "iterations": budget, "seed": seed, "train_seconds": m["seconds"],
+            rec = {"object": "suzanne", "views": m["views"], "resolution": args.resolution,
+                   "iterations": budget, "seed": seed, "train_seconds": m["train_seconds"],
                    "wall_seconds_incl_eval": time.perf_counter() - t0,
                    "psnr_mean": m["psnr_mean"], "psnr_worst5": m["psnr_worst5"],
                    "ssim_mean": m["ssim_mean"], "ssim_worst5": m["ssim_worst5"],
                    "gaussians": m["gaussians"], "curve": res.curve, "threads": torch.get_num_threads(),
                    "loadavg": os.getloadavg()}
             records.append(rec)
-            print(f"budget {budget} seed {seed}: {m['seconds']:.1f}s  PSNR {m['psnr_mean']:.2f} "
+            print(f"budget {budget} seed {seed}: {m['train_seconds']:.1f}s  PSNR {m['psnr_mean']:.2f} "
                   f"(worst5 {m['psnr_worst5']:.2f})  SSIM {m['ssim_mean']:.4f}  {m['gaussians']} gaussians", flush=True)
     print("\n| iterations | seed | train s | PSNR mean | PSNR worst5 | SSIM mean | Gaussians |")
     print("|---:|---:|---:|---:|---:|---:|---:|")
@@ -62,12 +63,9 @@ def main():
     big = [r for r in records if r["seed"] == seeds[0]][-1]
     for c in big["curve"]:
         print(f"  {c['train_seconds']:7.1f}s  it {c['iteration']:5d}  PSNR {c['psnr_mean']:.2f}  worst5 {c['psnr_worst5']:.2f}")
-    out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"benchmark": "train", "records": records}, indent=1))
-    print(f"wrote {out}")
-    sys.stdout.flush()
-    os._exit(0)
+    write_json(args.json, {"benchmark": "train", "records": records})
+    print(f"wrote {args.json}")
+    finish()
 
 
 if __name__ == "__main__":

@@ -11,15 +11,12 @@ the mean over stages. Candidate pools come from bench/active.py's cache (rendere
 from __future__ import annotations
 
 import argparse
-import json
-import os
 from pathlib import Path
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import PRESETS, capture_pools, context, finish, policy_kwargs, trained_state, view_errors, write_json
 
 STAGES = [(4, 300), (4, 1000), (8, 1000), (12, 1000)]  # (training views, iterations)
 METHODS = ["auto3r", "auto3r-no-depth-uq", "auto3r-no-depth-blend", "auto3r-depth2", "fisherrf", "coverage"]
@@ -37,12 +34,7 @@ def main():
     args = ap.parse_args()
     import torch
     from scipy.stats import spearmanr
-    from active import PRESETS, capture_pools, policy_kwargs
-    from auto3r.core.fileio import atomic_write_text
-    from auto3r.core.metrics import ssim
-    from auto3r.core.policies import SelectionContext, get_policy
-    from auto3r.core.train import Trainer, TrainConfig
-    from auto3r.core.viewpoints import farthest_point_order
+    from auto3r.core.scan.policies import get_policy
 
     methods = [m for m in args.methods.split(",") if m]
     # the networks' view score itself: without the auto3r policy's view-spacing term
@@ -52,23 +44,15 @@ def main():
     t_all = time.perf_counter()
     for o in [x for x in args.objects.split(",") if x]:
         tag = Path(o).stem if o != "suzanne" else o
-        cands, _tests, meta = capture_pools(o, preset, Path(args.cache) / tag)
-        pos = np.stack([v.camera.center for v in cands])
-        order = farthest_point_order(pos, first=0, k=max(k for k, _ in STAGES))
+        pools = capture_pools(o, preset, Path(args.cache) / tag)
         per = []
         for k, iters in STAGES:
-            train_idx = order[:k]
-            tc = TrainConfig(iterations=iters, seed=args.seed)
-            tr = Trainer(tc, np.array(meta["box_min"]), np.array(meta["box_max"]), 1.1 * meta["distance"],
-                         [cands[i] for i in train_idx])
-            tr.train(iters)
-            avail = np.array([i for i in range(len(cands)) if i not in set(train_idx)])
-            err = np.array([1 - ssim(tr.render_image(cands[i].camera), cands[i].composite()) for i in avail])
+            tr, train_idx, avail = trained_state(pools, k, iters, args.seed)
+            err = view_errors(tr, pools.cands, avail)
             row = {"views": k, "iterations": iters, "mean_true_ssim": float(1 - err.mean()), "spearman": {},
                    "ms_per_candidate": {}}
             for m, pol in pols.items():
-                ctx = SelectionContext(tr, [v.camera for v in cands], avail, list(train_idx), iters, 0,
-                                       np.random.default_rng(args.seed), np.array(meta["center"]))
+                ctx = context(pools, tr, train_idx, avail, args.seed)
                 t0 = time.perf_counter()
                 s = np.asarray(pol.score(ctx), np.float64)
                 row["ms_per_candidate"][m] = (time.perf_counter() - t0) * 1e3 / len(avail)
@@ -93,14 +77,11 @@ def main():
           f"mean over stages {STAGES} (views, iterations); preset {args.preset}, seed {args.seed}.\n\n" +
           "\n".join(lines) + "\n")
     results["table"] = md
-    out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps(results, indent=1))
-    atomic_write_text(out.with_suffix(".md"), md)
+    out = write_json(args.json, results)
+    out.with_suffix(".md").write_text(md)
     print(md)
     print(f"wrote {out} and {out.with_suffix('.md')}")
-    sys.stdout.flush()
-    os._exit(0)
+    finish()
 
 
 if __name__ == "__main__":

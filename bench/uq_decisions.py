@@ -17,12 +17,11 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-import sys
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import PRESETS, OracleError, capture_pools, run_pooled, write_json
 
 VARIANTS = ("full", "no-depth-uq", "no-depth-blend", "depth2")
 
@@ -32,13 +31,12 @@ class Probe:
     name = "auto3r"
 
     def __init__(self, cands, weights=None):
-        from auto3r.core.policies.auto3r import Auto3RPolicy
+        from auto3r.core.scan.policies.auto3r import Auto3RPolicy
         self.cands, self.pol, self.rows = cands, Auto3RPolicy(weights=weights), []
 
     @torch.no_grad()
     def score(self, ctx):
-        from active import OracleError
-        from auto3r.core.uqscore import view_scores
+        from auto3r.core.uncertainty.score import view_scores
         pol, avail = self.pol, list(ctx.available)
         U, d, D = pol.maps(ctx, avail)
         it = pol.score_iteration(ctx)
@@ -67,28 +65,21 @@ def main():
     ap.add_argument("--weights", default=None, help="uncertainty-model weights (default: shipped)")
     ap.add_argument("--json", default="out/bench/uq_decisions.json")
     args = ap.parse_args()
-    import active
-    from auto3r.core.fileio import atomic_write_text
     out = Path(args.json)
     done = json.loads(out.read_text()) if out.exists() else {"runs": {}}
     for o in [x for x in args.objects.split(",") if x]:
-        cands, tests, meta = active.capture_pools(o, active.PRESETS["quick"], Path(args.cache) / o)
+        pools = capture_pools(o, PRESETS["quick"], Path(args.cache) / o)
         for seed in [int(s) for s in args.seeds.split(",")]:
             key = f"{o}/{seed}"
             if key in done["runs"]:
                 continue
-            probe = Probe(cands, args.weights)
-            orig = active.make_policy
-            active.make_policy = lambda policy, c: probe
-            try:
-                rec = active.run_one(o, "auto3r", seed, active.PRESETS["quick"], cands, tests, meta)
-            finally:
-                active.make_policy = orig
-            done["runs"][key] = {"psnr_mean": rec["psnr_mean"], "psnr_worst5": rec["psnr_worst5"],
-                                 "captured": rec["captured"], "decisions": probe.rows}
-            out.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(out, json.dumps(done))
-            print(f"{key}: PSNR {rec['psnr_mean']:.2f}; " + "  ".join(
+            probe = Probe(pools.cands, args.weights)
+            res = run_pooled(pools, PRESETS["quick"], seed, probe)
+            m = res.metrics
+            done["runs"][key] = {"psnr_mean": m["psnr_mean"], "psnr_worst5": m["psnr_worst5"],
+                                 "captured": res.captured, "decisions": probe.rows}
+            write_json(out, done)
+            print(f"{key}: PSNR {m['psnr_mean']:.2f}; " + "  ".join(
                 f"{v} {np.mean([r[v]['error_ratio'] for r in probe.rows]):.3f}" for v in VARIANTS), flush=True)
     runs = list(done["runs"].values())
     rows = [r for run in runs for r in run["decisions"]]
@@ -111,7 +102,7 @@ def main():
     md = "\n".join(lines) + "\n"
     print(md)
     done["table"] = md
-    atomic_write_text(out, json.dumps(done))
+    write_json(out, done)
 
 
 if __name__ == "__main__":

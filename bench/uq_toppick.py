@@ -12,14 +12,11 @@ Candidate pools come from bench/active.py's cache.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 from pathlib import Path
-import sys
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import PRESETS, capture_pools, context, finish, policy_kwargs, trained_state, view_errors, write_json
 
 STAGES = [(4, 400), (8, 800), (12, 1000)]
 
@@ -33,32 +30,20 @@ def main():
     ap.add_argument("--json", default="out/bench/uq_toppick.json")
     args = ap.parse_args()
     from scipy.stats import spearmanr
-    from active import PRESETS, capture_pools, policy_kwargs
-    from auto3r.core.fileio import atomic_write_text
-    from auto3r.core.metrics import ssim
-    from auto3r.core.policies import SelectionContext, get_policy
-    from auto3r.core.train import Trainer, TrainConfig
-    from auto3r.core.viewpoints import farthest_point_order
+    from auto3r.core.scan.policies import get_policy
     names = [p for p in args.policies.split(",") if p]
     # the networks' view score itself: without the auto3r policy's view-spacing term
     pols = {n: get_policy(n, **policy_kwargs(n, args.weights, spacing_deg=0.0)) for n in names}
     rows = []
     for o in [x for x in args.objects.split(",") if x]:
-        cands, _, meta = capture_pools(o, PRESETS["quick"], Path(args.cache) / o)
-        order = farthest_point_order(np.stack([v.camera.center for v in cands]), first=0,
-                                     k=max(k for k, _ in STAGES))
+        pools = capture_pools(o, PRESETS["quick"], Path(args.cache) / o)
         for k, iters in STAGES:
-            idx = order[:k]
-            tr = Trainer(TrainConfig(iterations=2000, seed=0), np.array(meta["box_min"]), np.array(meta["box_max"]),
-                         1.1 * meta["distance"], [cands[i] for i in idx])
-            tr.train(iters)
-            avail = np.array([i for i in range(len(cands)) if i not in set(idx)])
-            err = np.array([1 - ssim(tr.render_image(cands[i].camera), cands[i].composite()) for i in avail])
-            area = np.array([tr.render(cands[i].camera).alpha.mean().item() for i in avail])
+            tr, idx, avail = trained_state(pools, k, iters, 0, budget=2000)
+            err = view_errors(tr, pools.cands, avail)
+            area = np.array([tr.render(pools.cands[i].camera).alpha.mean().item() for i in avail])
             worst5 = set(np.argsort(-err)[:5].tolist())
             for n, pol in pols.items():
-                ctx = SelectionContext(tr, [v.camera for v in cands], avail, list(idx), iters, 0,
-                                       np.random.default_rng(0), np.array(meta["center"]))
+                ctx = context(pools, tr, idx, avail)
                 s = np.asarray(pol.score(ctx), np.float64)
                 r = {"object": o, "views": k, "iterations": iters, "policy": n, "candidates": len(avail),
                      "pick_rank": int((err > err[np.argmax(s)]).sum()),
@@ -78,11 +63,8 @@ def main():
                      f"{np.mean([r['spearman_error'] for r in rs]):+.2f} | {np.mean([r['spearman_area'] for r in rs]):+.2f} |")
     md = "\n".join(lines) + "\n"
     print(md)
-    out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps({"stages": STAGES, "rows": rows, "table": md}, indent=1))
-    sys.stdout.flush()
-    os._exit(0)
+    write_json(args.json, {"stages": STAGES, "rows": rows, "table": md})
+    finish()
 
 
 if __name__ == "__main__":

@@ -25,10 +25,10 @@ def main():
     ap.add_argument("--weights", default=None, help="uncertainty-model weights (default: the shipped ones)")
     ap.add_argument("--json", default="out/bench/uq_variants.json")
     args = ap.parse_args()
-    from auto3r.core import uqtrain as T
+    from auto3r.core.uncertainty import training as T
     from auto3r.core.fileio import atomic_write_text
-    from auto3r.core.uqnet import DEFAULT_WEIGHTS, load_model
-    from auto3r.core.uqscore import VARIANTS, view_scores
+    from auto3r.core.uncertainty.network import DEFAULT_WEIGHTS, load_model
+    from auto3r.core.uncertainty.score import VARIANTS, view_scores
     weights = args.weights or os.path.relpath(DEFAULT_WEIGHTS)
     model = load_model(weights)
     scores, errs, groups, n_obj = {v: [] for v in VARIANTS}, [], [], 0

@@ -5,9 +5,12 @@ folder, flushed, then renamed over the target, so a crash never leaves a half-wr
 """
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 import tempfile
+
+import numpy as np
 
 
 class OutputError(RuntimeError):
@@ -86,3 +89,21 @@ def ensure_writable_dir(path: str | os.PathLike) -> Path:
     except OSError as e:
         raise OutputError(f"output folder {path} is not writable ({e.strerror or e}); choose another --out") from None
     return path
+
+
+def to_jsonable(x):
+    """``x`` with numpy values as plain Python and non-finite floats as None (valid JSON)."""
+    if isinstance(x, dict):
+        return {str(k): to_jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if math.isfinite(v) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.ndarray):
+        return to_jsonable(x.tolist())
+    if hasattr(x, "value") and isinstance(getattr(x, "value"), str):  # str enums
+        return x.value
+    return x

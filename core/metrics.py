@@ -18,6 +18,12 @@ def ssim(img: np.ndarray, gt: np.ndarray) -> float:
                                        gaussian_weights=True, sigma=1.5, use_sample_covariance=False))
 
 
+def view_error(render: np.ndarray, view) -> float:
+    """The true error of a view's current render: 1 - SSIM against its ground truth (a
+    :class:`~.assets.captures.View`, composited over white). Oracles and benchmarks rank by it."""
+    return 1.0 - ssim(render, view.composite())
+
+
 def ssim_map(img: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """Per-pixel SSIM (H, W), channels averaged (scikit-image's full map)."""
     from skimage.metrics import structural_similarity

@@ -7,7 +7,8 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..auto3r_addon import jobs
 from ..auto3r_addon.gaussians_bpy import create_gaussian_object, gaussian_asset_from_object, is_gaussian_object
-from ..core.asset_io import read_gaussians, write_gaussians
+from ..core.assets.captures import write_captures
+from ..core.assets.formats import read_gaussians, write_gaussians
 from ..core.fileio import OutputError
 
 
@@ -104,12 +105,11 @@ class AUTO3R_OT_export_captures(bpy.types.Operator):
 
     def invoke(self, context, event):
         if not self.directory:
-            self.directory = str(Path(self._job(context).params.out) / "captures_export") + "/"
+            self.directory = str(Path(self._job(context).out) / "captures_export") + "/"
         context.window_manager.fileselect_add(self)
         return {'RUNNING_MODAL'}
 
     def execute(self, context):
-        from ..auto3r_addon.exports import write_transforms
         job = self._job(context)
         if not self.directory:
             self.report({'ERROR'}, "choose a folder to export the captures to")
@@ -117,11 +117,11 @@ class AUTO3R_OT_export_captures(bpy.types.Operator):
         folder = Path(bpy.path.abspath(self.directory))
         views = list(job.views)
         try:
-            path = write_transforms(views, folder, job.captured[:len(views)])
+            write_captures(views, list(job.eval_views), folder, job.captured[:len(views)])
         except (ValueError, OSError, OutputError) as e:
             self.report({'ERROR'}, f"could not export the captures: {e}")
             return {'CANCELLED'}
-        self.report({'INFO'}, f"Exported {len(views)} captures and {path.name} to {folder}")
+        self.report({'INFO'}, f"Exported {len(views)} captures and transforms.json to {folder}")
         return {'FINISHED'}
 
 

@@ -1,9 +1,11 @@
-"""Scan operators: Place Candidates, Start Scan, Cancel, Clear (logic in auto3r_addon.jobs)."""
+"""Scan operators: Place Candidates, Start Scan, Cancel, Clear (logic in auto3r_addon/)."""
 import bpy
 from bpy.props import BoolProperty, EnumProperty
 
 from ..auto3r_addon import candidates as C
 from ..auto3r_addon import jobs
+from ..auto3r_addon.settings import config_from_settings
+from ..auto3r_addon.target import place_candidates
 
 
 def scan_target(context):
@@ -45,9 +47,9 @@ class AUTO3R_OT_place_candidates(bpy.types.Operator):
         obj = scan_target(context)
         settings = context.scene.auto3r
         try:
-            params, _note = jobs.params_from_settings(settings)
-            objs = jobs.place_candidates(context.scene, obj, params)
-        except (jobs.ScanError, ValueError) as e:
+            config, _out, _note = config_from_settings(settings)
+            objs = place_candidates(context.scene, obj, config)
+        except jobs.USER_ERRORS as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
         coll = bpy.data.collections[C.COLLECTION]
@@ -84,16 +86,17 @@ class AUTO3R_OT_start_scan(bpy.types.Operator):
             return {'CANCELLED'}
         obj = scan_target(context)
         try:
-            params, note = jobs.params_from_settings(context.scene.auto3r)
+            s = context.scene.auto3r
+            config, out, note = config_from_settings(s)
             if note:
                 self.report({'WARNING'}, note)
-            job = jobs.start_scan(context.scene, obj, params, mode=self.mode.lower())
-        except (jobs.ScanError, ValueError) as e:
+            job = jobs.start_scan(context.scene, obj, config, out, mode=self.mode.lower(), live_every=s.live_every)
+        except jobs.USER_ERRORS as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
         if job.running:
-            self.report({'INFO'}, f"Scanning {obj.name!r}: {params.views} views with {params.policy}, "
-                                  f"{params.iterations} iterations; outputs in {params.out}")
+            self.report({'INFO'}, f"Scanning {obj.name!r}: {job.config.views} views with {job.config.policy}, "
+                                  f"{job.config.iterations} iterations; outputs in {out}")
             return {'FINISHED'}
         if job.state == "ERROR":
             self.report({'ERROR'}, job.message)
@@ -149,7 +152,7 @@ class AUTO3R_OT_clear(bpy.types.Operator):
         if self.gaussians and s.gaussians_object:
             obj = bpy.data.objects.get(s.gaussians_object)
             if obj is not None:
-                C._remove([obj])
+                C.remove_objects([obj])
                 removed.append(s.gaussians_object)
             s.gaussians_object = ""
         s.status = ""

@@ -2,6 +2,7 @@
 import bpy
 
 from ..auto3r_addon import jobs
+from ..core.scan.config import QUALITY_PRESETS, Quality
 
 
 def _fmt_seconds(s):
@@ -44,8 +45,8 @@ def _draw_scan_settings(layout, s):
         col.prop(s, "iterations")
         col.prop(s, "samples")
     else:
-        res, it, spp = jobs.PRESETS[s.quality]
-        col.label(text=f"{res} px, {it} iterations, {spp} samples")
+        p = QUALITY_PRESETS[Quality[s.quality]]
+        col.label(text=f"{p.resolution} px, {p.iterations} iterations, {p.samples} samples")
     col = layout.column(align=True)
     col.prop(s, "method")
     if s.method == 'AUTO3R' and s.bl_rna.properties["method"].default != 'AUTO3R':
@@ -61,8 +62,8 @@ def _draw_progress(layout, job):
     p = job.progress
     col = layout.column(align=True)
     col.progress(factor=job.fraction(), type='BAR',
-                 text=f"Iteration {p.get('iteration', 0)} / {job.params.iterations}")
-    col.label(text=f"Step {p.get('step', 0)}   Views {len(job.captured)} / {job.params.views}")
+                 text=f"Iteration {p.get('iteration', 0)} / {job.config.iterations}")
+    col.label(text=f"Step {p.get('step', 0)}   Views {len(job.captured)} / {job.config.views}")
     col.label(text=f"Elapsed {_fmt_seconds(job.elapsed())}   Remaining {_fmt_seconds(job.remaining())}")
     if p.get("psnr") is not None:
         col.label(text=f"Held-out PSNR {p['psnr']:.2f} dB")

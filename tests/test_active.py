@@ -11,14 +11,15 @@ import numpy as np
 import pytest
 import torch
 
-from auto3r.core import viewpoints as VP
-from auto3r.core.active import PAPER_SCHEDULE, ActiveConfig, ActiveScan, view_schedule
+from auto3r.core.scan import layouts as VP
+from auto3r.core.scan import ConfigError, Pool, ScanConfig, ScanSetup, run_scan
+from auto3r.core.scan.schedule import PAPER_SCHEDULE, view_schedule
 from auto3r.core.cameras import Camera, look_at
-from auto3r.core.fisher import fisher_diag
-from auto3r.core.policies import SelectionCancelled, SelectionContext, available_policies, get_policy, select
+from auto3r.core.render.fisher import fisher_diag
+from auto3r.core.scan.policies import SelectionCancelled, SelectionContext, available_policies, get_policy, select
 from auto3r.core.render import Backend, render
-from auto3r.core.train import Trainer, TrainConfig
-from auto3r.core.views import load_views
+from auto3r.core.training.trainer import Trainer, TrainConfig
+from auto3r.core.assets.captures import load_views
 
 from conftest import DATA
 
@@ -42,19 +43,29 @@ def one_thread():
     torch.set_num_threads(n)
 
 
-def _scan(replay, policy, seed=0, iterations=240, final=8, calls=None, **kw):
+def _setup(replay) -> ScanSetup:
+    cands, tests, meta = replay
+    return ScanSetup.from_summary(meta, [v.camera for v in cands], [v.camera for v in tests])
+
+
+def _scan(replay, policy, seed=0, iterations=240, final=8, calls=None, should_stop=None, **kw):
+    """An active scan of the replayed pools with run_scan; the ScanResult."""
     cands, tests, meta = replay
 
-    def capture(i):
-        if calls is not None:
+    def capture(pool, i):
+        if pool is Pool.CANDIDATE and calls is not None:
             calls.append(i)
-        return cands[i]
+        return (cands if pool is Pool.CANDIDATE else tests)[i]
 
-    cfg = ActiveConfig(candidates=len(cands), test_views=len(tests), initial_views=3, final_views=final, **kw)
-    tc = TrainConfig(iterations=iterations, seed=seed, init_points=800)
-    return ActiveScan(cfg, tc, [v.camera for v in cands], capture, get_policy(policy),
-                      np.array(meta["box_min"]), np.array(meta["box_max"]), 1.1 * meta["distance"],
-                      np.array(meta["center"]), tests)
+    name = policy if isinstance(policy, str) else policy.name
+    config = ScanConfig(candidates=len(cands), eval_views=len(tests), initial_views=3, views=final,
+                        iterations=iterations, seed=seed, init_points=800, policy=name, resolution=len(cands[0].rgb))
+    return run_scan(config, _setup(replay), capture, should_stop=should_stop,
+                    policy=None if isinstance(policy, str) else policy, **kw)
+
+
+def _initial(replay, k=3):
+    return VP.farthest_point_order(np.stack([v.camera.center for v in replay[0]]), first=0, k=k)
 
 
 # --- schedule -------------------------------------------------------------------------------
@@ -99,14 +110,13 @@ def test_pools_are_disjoint_and_shaped():
 @pytest.mark.parametrize("policy", ["random", "coverage", "fisherrf", "auto3r"])
 def test_loop_with_replayed_renders(replay, policy):
     calls = []
-    scan = _scan(replay, policy, calls=calls)
-    res = scan.run()
+    res = _scan(replay, policy, calls=calls)
     cands, tests, _ = replay
-    m = res.reconstruction.metrics
+    m = res.metrics
     assert m["views"] == 8 and m["iterations"] == 240 and m["completed"]
     assert len(res.captured) == 8 == len(set(res.captured)) and calls == res.captured
-    assert res.captured[:3] == scan.initial_indices() and res.captured[0] == 0
-    assert [s["iteration"] for s in res.steps] == scan.schedule
+    assert res.captured[:3] == _initial(replay) and res.captured[0] == 0
+    assert [s["iteration"] for s in res.steps] == m["schedule"] == view_schedule(240, 3, 8, warmup=300)
     for s in res.steps:
         # scores were given for exactly the not-yet-captured candidates, and the pick is the argmax
         done_before = set(res.captured[: s["views"]])
@@ -123,15 +133,15 @@ def test_loop_with_replayed_renders(replay, policy):
 
 @pytest.mark.parametrize("policy", ["random", "fisherrf", "auto3r"])
 def test_loop_is_deterministic(replay, policy):
-    a = _scan(replay, policy, seed=3, iterations=120, final=5).run()
-    b = _scan(replay, policy, seed=3, iterations=120, final=5).run()
+    a = _scan(replay, policy, seed=3, iterations=120, final=5)
+    b = _scan(replay, policy, seed=3, iterations=120, final=5)
     assert a.captured == b.captured
-    for k, v in a.reconstruction.trainer.gaussians.params.items():
-        assert torch.equal(v, b.reconstruction.trainer.gaussians.params[k])
+    for k, v in a.trainer.gaussians.params.items():
+        assert torch.equal(v, b.trainer.gaussians.params[k])
 
 
 def test_random_policy_depends_on_seed(replay):
-    picks = {tuple(_scan(replay, "random", seed=s, iterations=60, final=6).run().captured) for s in range(4)}
+    picks = {tuple(_scan(replay, "random", seed=s, iterations=60, final=6).captured) for s in range(4)}
     assert len(picks) > 1
 
 
@@ -142,11 +152,9 @@ def test_cancel_stops_the_loop(replay):
         n["i"] += 1
         return n["i"] > 50
 
-    scan = _scan(replay, "coverage")
-    scan.should_stop = stop
-    res = scan.run()
-    assert res.cancelled and res.reconstruction.trainer.step < 240
-    assert not res.reconstruction.metrics["completed"]
+    res = _scan(replay, "coverage", should_stop=stop)
+    assert res.cancelled and res.trainer.step < 240
+    assert not res.metrics["completed"]
 
 
 @pytest.mark.parametrize("policy", ["fisherrf", "auto3r"])
@@ -164,12 +172,9 @@ def test_cancel_during_selection(replay, policy):
             flag["scored"] += 1
             return inner.score(ctx)
 
-    scan = _scan(replay, policy)
-    scan.policy = Flipping()
-    scan.should_stop = lambda: flag["stop"]
-    res = scan.run()
+    res = _scan(replay, Flipping(), should_stop=lambda: flag["stop"])
     assert res.cancelled and flag["scored"] == 1 and not res.steps
-    assert len(res.captured) == scan.config.initial_views
+    assert len(res.captured) == 3
     # directly: a context whose flag is set makes the policy raise at once
     ctx = _context(replay, [0, 5, 11])
     ctx.should_stop = lambda: True
@@ -178,9 +183,9 @@ def test_cancel_during_selection(replay, policy):
 
 
 def test_config_errors(replay):
-    with pytest.raises(ValueError, match="layout"):
-        ActiveConfig(layout="cube").validate()
-    with pytest.raises(ValueError, match="candidates"):
+    with pytest.raises(ConfigError, match="layout"):
+        ScanConfig(layout="cube")
+    with pytest.raises(ConfigError, match="candidates"):
         _scan(replay, "random", final=30)
     with pytest.raises(ValueError, match="unknown policy"):
         get_policy("oracle")

@@ -6,10 +6,8 @@ import struct
 import numpy as np
 import pytest
 
-from auto3r.core import asset_io
-from auto3r.core.asset_io import (SH_C0, SH_REST_COUNT, GaussianAsset, ply_property_names,
-                                  read_gaussians, read_ply, read_splat, sh_dc_from_rgb,
-                                  write_gaussians, write_ply, write_splat)
+from auto3r.core.assets import formats as asset_io
+from auto3r.core.assets.formats import SH_C0, SH_REST_COUNT, GaussianAsset, ply_property_names, read_gaussians, read_ply, read_splat, sh_dc_from_rgb, write_gaussians, write_ply, write_splat
 
 FIELDS = ("means", "scales_log", "quats", "opacity_logit", "sh_dc", "sh_rest")
 

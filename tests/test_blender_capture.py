@@ -4,6 +4,8 @@ from __future__ import annotations
 import os
 
 import numpy as np
+
+from auto3r.core.scan.setup import check_outside
 import pytest
 
 pytestmark = pytest.mark.blender
@@ -63,7 +65,7 @@ def test_sphere_depth_mask_and_view_format(blender, tmp_path):
         cam = capturer.camera(c2w)
         assert (cam.width, cam.height) == (RES, RES)
         assert cam.fx == pytest.approx(50.0 / 36.0 * RES)
-        cap.check_camera_outside(cam, center, radius)
+        check_outside(cam.center, center, radius)
         view = capturer.capture(cam, name=f"s{i}")
         if n_images is None:  # the first render adds the 'Render Result' image
             n_images = len(bpy.data.images)
@@ -125,7 +127,7 @@ def test_default_object_has_colour(blender, tmp_path):
         views = []
         for eye in ([0.0, -4.5, 0.5], [3.5, 2.5, 1.5]):
             cam = c.camera(look_at(center + np.array(eye), center))
-            cap.check_camera_outside(cam, center, radius)
+            check_outside(cam.center, center, radius)
             views.append(c.capture(cam))
         again = c.capture(cam)
         workdir = c.workdir
@@ -185,11 +187,10 @@ def test_render_settings_and_camera_errors(blender):
     # camera inside / outside the bounding sphere
     center = np.array([1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="inside the object's bounding sphere"):
-        cap.check_camera_outside(Camera.from_fov(look_at(center + [0.5, 0, 0], center), 8, 8, 50),
-                                 center, 1.0)
+        check_outside(Camera.from_fov(look_at(center + [0.5, 0, 0], center), 8, 8, 50).center, center, 1.0)
     with pytest.raises(ValueError, match="further away"):
-        cap.check_camera_outside(center + [0, 0, 0.99], center, 1.0)
-    cap.check_camera_outside(center + [0, 0, 1.5], center, 1.0)
+        check_outside(center + [0, 0, 0.99], center, 1.0)
+    check_outside(center + [0, 0, 1.5], center, 1.0)
 
 
 # --- import ---------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Blender's own PLY importer reads the 3DGS PLY that core.asset_io writes.
+"""Blender's own PLY importer reads the 3DGS PLY that core.assets.formats writes.
 
 What Blender 5.0's ``wm.ply_import`` keeps (checked with bpy 5.0.1): one vertex per Gaussian, no
 edges or faces, positions unchanged (default axes), every non-standard float property as a FLOAT
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from auto3r.core.asset_io import GaussianAsset, SH_REST_COUNT, ply_property_names, write_ply
+from auto3r.core.assets.formats import GaussianAsset, SH_REST_COUNT, ply_property_names, write_ply
 
 pytestmark = pytest.mark.blender
 

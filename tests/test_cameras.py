@@ -7,9 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from auto3r.core.cameras import (Camera, distance_to_fit, focal_from_lens, look_at,
-                                 opencv_from_opengl, opengl_from_opencv, ray_distance_from_z,
-                                 z_from_ray_distance)
+from auto3r.core.cameras import Camera, distance_to_fit, focal_from_lens, look_at, opencv_from_opengl, opengl_from_opencv, ray_distance_from_z, z_from_ray_distance
 
 
 def _random_pose(rng) -> np.ndarray:

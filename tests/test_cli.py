@@ -16,7 +16,7 @@ pytestmark = [pytest.mark.blender,
 
 TINY = ["--views", "4", "--eval-views", "2", "--resolution", "32", "--iterations", "60", "--samples", "4"]
 OUTPUTS = ("asset.ply", "asset.splat", "captures/train/cameras.json", "captures/eval/cameras.json",
-           "metrics.json", "compare.png")
+           "captures/transforms.json", "metrics.json", "compare.png")
 
 
 def _command() -> list[str]:
@@ -47,7 +47,7 @@ def _check_scan(out: Path, views: int, eval_views: int, iterations: int) -> dict
     assert m["completed"] is True and m["nan_recoveries"] == 0
     assert isinstance(m["gaussians"], int) and m["gaussians"] > 0
     assert 0 < m["ssim_mean"] <= 1 and m["psnr_worst5"] <= m["psnr_mean"]
-    from auto3r.core.asset_io import read_ply, read_splat
+    from auto3r.core.assets.formats import read_ply, read_splat
     assert read_ply(out / "asset.ply").means.shape == (m["gaussians"], 3)
     assert read_splat(out / "asset.splat").means.shape == (m["gaussians"], 3)
     from PIL import Image
@@ -80,9 +80,9 @@ def test_scan_of_a_mesh_file(tmp_path):
     assert r.returncode == 0, r.stderr
     m = _check_scan(out, views=4, eval_views=1, iterations=20)
     assert m["object"] == str(path)
-    assert m["object_radius"] == pytest.approx(0.5, rel=0.02)
-    assert m["camera_distance"] > m["object_radius"] and m["gaussians"] > 0
-    assert m["options"]["init_points"] == 500
+    assert m["setup"]["radius"] == pytest.approx(0.5, rel=0.02)
+    assert m["setup"]["distance"] > m["setup"]["radius"] and m["gaussians"] > 0
+    assert m["config"]["init_points"] == 500 and m["format_version"] == 1
 
 
 # --- bad input: exit status 2, one "auto3r: error:" line, nothing written -----------------------
@@ -130,13 +130,14 @@ def test_bad_input_fails_cleanly(tmp_path, case):
 @pytest.mark.parametrize("policy", ["auto3r", "fisherrf", "fixed"])
 def test_active_and_fixed_scans(tmp_path, policy):
     out = tmp_path / "scan"
-    r = auto3r("scan", "--out", out, "--policy", policy, "--views", "6", "--candidates", "10",
+    mode = ["--mode", "fixed"] if policy == "fixed" else ["--policy", policy]
+    r = auto3r("scan", "--out", out, *mode, "--views", "6", "--candidates", "10",
                "--eval-views", "2", "--resolution", "32", "--iterations", "200", "--samples", "4",
                "--init-points", "800", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     m = _check_scan(out, views=6, eval_views=2, iterations=200)
     if policy == "fixed":
-        assert "steps" not in m
+        assert m["steps"] == [] and m["captured"] == list(range(6)) and m["config"]["mode"] == "fixed"
         return
     assert len(m["steps"]) == 2 and len(m["captured"]) == 6 == len(set(m["captured"]))
     for s in m["steps"]:

@@ -8,7 +8,8 @@ import sys
 from pathlib import Path
 
 CORE = Path(__file__).resolve().parents[1] / "core"
-CORE_MODULES = sorted(p.stem for p in CORE.glob("*.py") if p.stem != "__init__")
+CORE_MODULES = sorted(".".join(p.relative_to(CORE).with_suffix("").parts).removesuffix(".__init__")
+                      for p in CORE.rglob("*.py") if p != CORE / "__init__.py")
 
 
 def test_importing_core_does_not_import_bpy():

@@ -77,10 +77,10 @@ def built_zip(tmp_path_factory) -> Path:
 def test_zip_contents(built_zip):
     assert built_zip.name == "auto3r-0.1.0.zip"
     names = set(zipfile.ZipFile(built_zip).namelist())
-    for required in ("blender_manifest.toml", "__init__.py", "core/asset_io.py", "core/fileio.py",
-                     "auto3r_addon/registration.py", "auto3r_addon/gaussians_bpy.py",
+    for required in ("blender_manifest.toml", "__init__.py", "core/assets/formats.py", "core/fileio.py",
+                     "auto3r_addon/settings.py", "auto3r_addon/gaussians_bpy.py",
                      "operators/io.py", "operators/scan.py", "panels/main.py", "auto3r_addon/jobs.py",
-                     "auto3r_addon/candidates.py", "auto3r_addon/exports.py"):
+                     "auto3r_addon/candidates.py", "auto3r_addon/target.py"):
         assert required in names, required
     unwanted = [n for n in names if n.startswith(("tests/", "bench/", ".venv/", ".git", "wheels/", ".ci/",
                                                   "out/", "dist/", "docs/", "tools/"))
@@ -102,7 +102,7 @@ def test_committed_manifest():
 
 
 def test_install_into_fresh_blender_profile(built_zip, tmp_path):
-    from auto3r.core.asset_io import GaussianAsset, write_ply
+    from auto3r.core.assets.formats import GaussianAsset, write_ply
     import numpy as np
     ply = write_ply(tmp_path / "tiny.ply", GaussianAsset(np.zeros((3, 3)), np.zeros((3, 3)),
                                                          np.tile([1.0, 0, 0, 0], (3, 1)), np.zeros(3),

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from auto3r.core.asset_io import GaussianAsset, SH_REST_COUNT, sh_dc_from_rgb, write_ply, write_splat
+from auto3r.core.assets.formats import GaussianAsset, SH_REST_COUNT, sh_dc_from_rgb, write_ply, write_splat
 
 pytestmark = pytest.mark.blender
 
@@ -48,7 +48,7 @@ def test_register_unregister_twice(blender):
         assert bpy.types.AUTO3R_PT_main.bl_category == "Auto3R"
         s = bpy.context.scene.auto3r
         assert (s.output_dir, s.views, s.resolution, s.iterations, s.samples, s.seed, s.eval_views) \
-            == ("//auto3r_scan", 20, 128, 3000, 16, 0, 16)
+            == ("//auto3r_scan", 20, 128, 3000, 32, 0, 16)  # ScanConfig's Standard preset
         assert (s.layout, s.candidates, s.auto_radius, s.quality) == ("SPHERE", 64, True, "STANDARD")
         assert s.method in ("AUTO3R", "COVERAGE")  # Auto3R once its policy exists
         assert bpy.types.Scene.bl_rna.properties["auto3r"].fixed_type.identifier == "AUTO3R_PG_settings"
@@ -121,7 +121,7 @@ def test_import_operator_reads_splat(addon, tmp_path):
 
 def test_operator_matches_python_api(addon, tmp_path):
     from auto3r.auto3r_addon.gaussians_bpy import create_gaussian_object
-    from auto3r.core.asset_io import read_ply
+    from auto3r.core.assets.formats import read_ply
     bpy = addon
     path = write_ply(tmp_path / "same.ply", make_asset(12, degree=2))
     bpy.ops.auto3r.import_gaussians(filepath=str(path))
@@ -159,8 +159,7 @@ def test_import_operator_reports_malformed_file(addon, tmp_path, content):
 def test_gaussian_object_draws_in_colour(blender, tmp_path):
     """Loose vertices are invisible in Object mode: the display modifier turns each visible
     Gaussian into a small icosphere whose palette material shows its colour in Solid mode."""
-    from auto3r.auto3r_addon.gaussians_bpy import (MIN_DRAW_OPACITY, POINTS_MODIFIER, create_gaussian_object,
-                                                   palette_index)
+    from auto3r.auto3r_addon.gaussians_bpy import MIN_DRAW_OPACITY, POINTS_MODIFIER, create_gaussian_object, palette_index
     bpy = blender
     a = make_asset(9, degree=0)
     obj = create_gaussian_object(a, "pts")

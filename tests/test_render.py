@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 import torch
 
-from auto3r.core import project_cpu
+from auto3r.core.render import project_cpu
 from auto3r.core.cameras import Camera, look_at
-from auto3r.core.raster_cpu import ALPHA_MAX
+from auto3r.core.render.raster_cpu import ALPHA_MAX
 from auto3r.core.render import Backend, eval_sh, project_torch, render
 
 EYE = (0.0, -4.0, 0.6)
@@ -348,7 +348,7 @@ def _bin_reference(rect, depths, width, height, tile):
 def test_bin_matches_stable_sort(kind, tile):
     """Tile binning (radix sort of the depth bits) = a stable argsort: ties by index, -0 == +0,
     NaN last, negative depths ordered too."""
-    from auto3r.core.raster_cpu import _bin
+    from auto3r.core.render.raster_cpu import _bin
     g = np.random.default_rng(100 * len(kind) + tile)
     n, w, h = 3000, 70, 50
     d = {"uniform": lambda: g.uniform(0.01, 10, n), "ties": lambda: np.round(g.uniform(0, 3, n), 1),

@@ -12,16 +12,17 @@ import pytest
 import torch
 
 from auto3r.core import fileio
-from auto3r.core import gaussians as G
-from auto3r.core.asset_io import read_ply
+from auto3r.core.training import gaussians as G
+from auto3r.core.assets.formats import read_ply
 from auto3r.core.cameras import Camera, look_at
-from auto3r.core.densify import DefaultStrategy
-from auto3r.core.losses import photometric_loss
-from auto3r.core.pipeline import evaluate, reconstruct, write_outputs
+from auto3r.core.training.densify import DefaultStrategy
+from auto3r.core.training.losses import photometric_loss
+from auto3r.core.scan import Pool, ScanConfig, ScanMode, ScanSetup, run_scan, write_outputs
+from auto3r.core.scan.evaluation import evaluate
 from auto3r.core.render import render
-from auto3r.core.train import Trainer, TrainConfig, TrainingDiverged
-from auto3r.core.viewpoints import fibonacci_directions
-from auto3r.core.views import View
+from auto3r.core.training.trainer import Trainer, TrainConfig, TrainingDiverged
+from auto3r.core.scan.layouts import fibonacci_directions
+from auto3r.core.assets.captures import View
 
 RES = 32
 DIST = 3.0
@@ -144,12 +145,17 @@ def _pipeline_config() -> TrainConfig:
 @pytest.fixture(scope="module")
 def reconstruction(data):
     train, evals = data
-    cfg = _pipeline_config()
     untrained = Trainer(_pipeline_config(), BOX_MIN, BOX_MAX, EXTENT, train)
     before, _ = evaluate(untrained, evals)
     progress = []
-    result = reconstruct(train, evals, cfg, BOX_MIN, BOX_MAX, EXTENT, progress=progress.append,
-                         eval_every=100)
+    setup = ScanSetup([v.camera for v in train], [v.camera for v in evals], np.zeros(3), 0.92,
+                      np.array(BOX_MIN), np.array(BOX_MAX), DIST)
+    config = ScanConfig(mode=ScanMode.FIXED, views=N_TRAIN, eval_views=N_EVAL, iterations=ITERS,
+                        init_points=300, seed=0, max_gaussians=1000, eval_every=100)
+    result = run_scan(config, setup, lambda pool, i: (train if pool is Pool.CANDIDATE else evals)[i],
+                      progress=lambda info: progress.append(info) if info["stage"] == "train" else None)
+    # the scan's trainer is the pipeline configuration's: same schedule, same cap
+    assert result.trainer.config.to_dict() == _pipeline_config().to_dict()
     return dict(result=result, before=before, loss_before=_mean_train_loss(untrained), progress=progress)
 
 
@@ -453,9 +459,9 @@ def test_reconstruct_and_write_outputs(data, reconstruction, tmp_path):
     train, evals = data
     res = reconstruction["result"]
     out = tmp_path / "scan"
-    metrics = write_outputs(out, res, train, evals, extra={"note": "synthetic"})
+    metrics = write_outputs(res, out, extra={"note": "synthetic"})
     for rel in ("asset.ply", "asset.splat", "captures/train/cameras.json", "captures/eval/cameras.json",
-                "metrics.json", "compare.png"):
+                "captures/transforms.json", "metrics.json", "compare.png", "checkpoint.pt"):
         assert (out / rel).is_file() and (out / rel).stat().st_size > 0, rel
     assert len(list((out / "captures" / "train").glob("train_*.png"))) == N_TRAIN
     assert len(list((out / "captures" / "eval").glob("eval_*.png"))) == N_EVAL
@@ -468,6 +474,10 @@ def test_reconstruct_and_write_outputs(data, reconstruction, tmp_path):
     assert m["views"] == N_TRAIN and m["iterations"] == ITERS and m["seconds"] > 0
     n = len(res.trainer.gaussians)
     assert m["gaussians"] == n and metrics["gaussians"] == n and m["note"] == "synthetic"
+    assert m["format_version"] == 1 and m["config"]["mode"] == "fixed" and m["captured"] == list(range(N_TRAIN))
+    frames = json.loads((out / "captures" / "transforms.json").read_text())["frames"]
+    assert [f["file_path"] for f in frames] == [f"train/{v.name}.png" for v in train]
+    assert all((out / "captures" / f["depth_file_path"]).is_file() for f in frames)
     asset = read_ply(out / "asset.ply")
     assert asset.means.shape == (n, 3) and asset.sh_rest.shape == (n, 15, 3)
     np.testing.assert_array_equal(asset.means, res.trainer.gaussians.means.detach().numpy())
@@ -479,5 +489,9 @@ def test_reconstruct_and_write_outputs(data, reconstruction, tmp_path):
 
 def test_reconstruct_refuses_overlapping_eval_views(data):
     train, evals = data
+    setup = ScanSetup([v.camera for v in train[:3]], [evals[0].camera, train[1].camera], np.zeros(3), 0.92,
+                      np.array(BOX_MIN), np.array(BOX_MAX), DIST)
+    views = {Pool.CANDIDATE: train[:3], Pool.TEST: [evals[0], train[1]]}
     with pytest.raises(ValueError, match="overlap"):
-        reconstruct(train[:3], [evals[0], train[1]], _small_config(), BOX_MIN, BOX_MAX, EXTENT)
+        run_scan(ScanConfig(mode=ScanMode.FIXED, views=3, eval_views=2, iterations=10, init_points=50), setup,
+                 lambda pool, i: views[pool][i])

@@ -172,7 +172,7 @@ def test_blocking_scan_colours_marks_exports(addon, tmp_path):
     assert len(g.data.vertices) == metrics["gaussians"] and g.modifiers[POINTS_MODIFIER]
     assert job.live_updates >= 1
     # Export Gaussians (.ply and .splat) and Export Captures
-    from auto3r.core.asset_io import read_gaussians
+    from auto3r.core.assets.formats import read_gaussians
     for name in ("export.ply", "export.splat"):
         assert bpy.ops.auto3r.export_gaussians(filepath=str(tmp_path / name)) == {'FINISHED'}
         a = read_gaussians(tmp_path / name)
@@ -195,8 +195,9 @@ def test_inline_mode_runs_the_same_worker_on_the_main_thread(addon, tmp_path):
     bpy = addon
     obj = suzanne(bpy)
     from auto3r.auto3r_addon import jobs
-    params, _ = jobs.params_from_settings(small(bpy, tmp_path / "scan", views=5, eval_views=0, iterations=20))
-    job = jobs.start_scan(bpy.context.scene, obj, params, mode="inline")
+    from auto3r.auto3r_addon.settings import config_from_settings
+    config, out, _ = config_from_settings(small(bpy, tmp_path / "scan", views=5, eval_views=0, iterations=20))
+    job = jobs.start_scan(bpy.context.scene, obj, config, out, mode="inline")
     assert job.state == "DONE" and job.thread is None and len(job.captured) == 5
     assert (tmp_path / "scan" / "asset.splat").is_file()
 
@@ -431,9 +432,10 @@ def _guard(bpy, monkeypatch):
 def _run_guarded_scan(bpy, tmp_path, monkeypatch, tamper=None):
     from auto3r.auto3r_addon import jobs
     suzanne(bpy)
-    params, _ = jobs.params_from_settings(small(bpy, tmp_path / "scan", iterations=40, views=5,
-                                                candidates=6, eval_views=1))
-    job = jobs.ScanJob(bpy.context.scene, bpy.data.objects["Suzanne"], params)
+    from auto3r.auto3r_addon.settings import config_from_settings
+    s = small(bpy, tmp_path / "scan", iterations=40, views=5, candidates=6, eval_views=1)
+    config, out, _ = config_from_settings(s)
+    job = jobs.ScanJob(bpy.context.scene, bpy.data.objects["Suzanne"], config, out, s.live_every)
     if tamper is not None:
         tamper(job)
     guard = _guard(bpy, monkeypatch)
@@ -575,8 +577,9 @@ def test_second_start_while_running(addon, tmp_path):
     with pytest.raises(RuntimeError, match="already running"):
         bpy.ops.auto3r.start_scan(mode='BLOCKING')
     with pytest.raises(jobs.ScanError, match="already running"):
+        from auto3r.auto3r_addon.settings import config_from_settings
         jobs.start_scan(bpy.context.scene, bpy.data.objects["Suzanne"],
-                        jobs.params_from_settings(bpy.context.scene.auto3r)[0])
+                        *config_from_settings(bpy.context.scene.auto3r)[:2])
     with pytest.raises(RuntimeError, match="running"):
         bpy.ops.auto3r.place_candidates()
     with pytest.raises(RuntimeError, match="running"):
@@ -641,7 +644,7 @@ def test_import_foreign_ply_reports(addon, tmp_path):
                          b"property float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
                          b"element face 1\nproperty list uchar int vertex_indices\nend_header\n"
                          b"0 0 0 255 0 0\n1 0 0 0 255 0\n0 1 0 0 0 255\n3 0 1 2\n")
-    from auto3r.core.asset_io import write_ply
+    from auto3r.core.assets.formats import write_ply
     from test_registration import make_asset
     good = write_ply(tmp_path / "good.ply", make_asset(20, degree=1))
     truncated = tmp_path / "truncated.ply"
@@ -664,7 +667,7 @@ def test_export_without_gaussians_reports(addon, tmp_path):
 
 def test_export_imported_gaussians_to_unwritable_path(addon, tmp_path):
     bpy = addon
-    from auto3r.core.asset_io import read_ply, write_ply
+    from auto3r.core.assets.formats import read_ply, write_ply
     from test_registration import make_asset
     a = make_asset(15, degree=2)
     bpy.ops.auto3r.import_gaussians(filepath=str(write_ply(tmp_path / "in.ply", a)))
@@ -679,12 +682,12 @@ def test_export_imported_gaussians_to_unwritable_path(addon, tmp_path):
 
 def test_policy_fallback_when_missing(addon, tmp_path):
     bpy = addon
-    from auto3r.auto3r_addon import jobs
-    from auto3r.core.policies import available_policies
-    name, note = jobs.resolve_policy("AUTO3R")
+    from auto3r.auto3r_addon.settings import resolve_policy
+    from auto3r.core.scan.policies import available_policies
+    name, note = resolve_policy("AUTO3R")
     if "auto3r" in available_policies():
         assert name == "auto3r" and note is None
     else:
         assert name == "coverage" and "not available" in note
-    assert jobs.resolve_policy("FISHERRF") == ("fisherrf", None)
+    assert resolve_policy("FISHERRF") == ("fisherrf", None)
     assert bpy.context.scene.auto3r.method in ("AUTO3R", "COVERAGE")

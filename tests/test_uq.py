@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from auto3r.core import uqnet, uqscore
-from auto3r.core.uqdata import depth_error_target, render_error_target
-from auto3r.core.uqnet import WeightsError, load_model, normalize_depth, save_model
+from auto3r.core.uncertainty import network as uqnet, score as uqscore
+from auto3r.core.uncertainty.data import depth_error_target, render_error_target
+from auto3r.core.uncertainty.network import WeightsError, load_model, normalize_depth, save_model
 
 
 # --- score ------------------------------------------------------------------------------------
@@ -182,7 +182,7 @@ def test_shipped_weights_load_and_fit_budget():
 # --- ranking term ------------------------------------------------------------------------------
 
 def test_ranking_loss_orders_views_within_snapshots_only():
-    from auto3r.core.uqtrain import ranking_loss
+    from auto3r.core.uncertainty.training import ranking_loss
     err = torch.tensor([0.1, 0.2, 0.3, 0.1, 0.3])
     g = torch.tensor([4, 4, 4, 9, 9])
     right = ranking_loss(torch.tensor([0.1, 0.2, 0.3, 0.0, 1.0]), err, g)
@@ -201,7 +201,7 @@ def test_ranking_loss_orders_views_within_snapshots_only():
 
 
 def test_group_batches_keep_snapshots_whole_and_cover_everything():
-    from auto3r.core.uqtrain import group_batches, within_snapshot_spearman
+    from auto3r.core.uncertainty.training import group_batches, within_snapshot_spearman
     g = torch.tensor([0] * 8 + [1] * 8 + [2] * 12 + [3] * 8)
     bs = group_batches(g, 16, np.random.default_rng(0))
     assert sorted(torch.cat(bs).tolist()) == list(range(len(g)))
@@ -217,8 +217,8 @@ def test_group_batches_keep_snapshots_whole_and_cover_everything():
 
 
 def test_view_spacing_damps_views_next_to_captured_ones():
-    from auto3r.core.policies.auto3r import spacing
-    from auto3r.core.viewpoints import fibonacci_directions
+    from auto3r.core.scan.policies.auto3r import spacing
+    from auto3r.core.scan.layouts import fibonacci_directions
     dirs = fibonacci_directions(64)
     c = np.array([1.0, 2.0, 3.0])
     pos = c + 2.5 * dirs                      # angles are measured from the object centre
@@ -233,5 +233,5 @@ def test_view_spacing_damps_views_next_to_captured_ones():
     f2 = spacing(pos, pos[[3, int(np.argmin(dirs @ dirs[3]))]], c, 20)
     assert np.allclose(f2[ang < 60], f[ang < 60])
     # the plain paper argmax is a registered variant
-    from auto3r.core.policies import available_policies
+    from auto3r.core.scan.policies import available_policies
     assert "auto3r-no-spacing" in available_policies()

@@ -12,7 +12,7 @@ pytestmark = pytest.mark.blender
 
 
 def _tiny_cfg():
-    from auto3r.core.uqdata import UQDataConfig
+    from auto3r.core.uncertainty.data import UQDataConfig
     return UQDataConfig(resolution=24, samples=2, views=8, subsets=1, min_train=2, max_train=3,
                         iterations=30, snapshots=[10, 30], eval_per_snapshot=2, init_points=300)
 
@@ -45,9 +45,9 @@ def test_blob_is_organic_and_no_benchmark_shape_is_a_primitive(blender):
 
 def test_generator_tiny_end_to_end_resume_and_train(blender, tmp_path):
     from auto3r.auto3r_addon import uqdata
-    from auto3r.core import uqdata as U
-    from auto3r.core import uqtrain
-    from auto3r.core.uqnet import load_model
+    from auto3r.core.uncertainty import data as U
+    from auto3r.core.uncertainty import training as uqtrain
+    from auto3r.core.uncertainty.network import load_model
     cfg = _tiny_cfg()
     root = tmp_path / "uq"
     # objects 6 and 7: index 7 is the validation object (every 8th)
@@ -86,9 +86,9 @@ def test_generator_tiny_end_to_end_resume_and_train(blender, tmp_path):
     assert st2["epoch"] == 2 and st2["history"] == st["history"]
     m = load_model(w)
     assert m.info["train_samples"] == n
-    from auto3r.core.policies import SelectionContext, get_policy
-    from auto3r.core.train import Trainer, TrainConfig
-    from auto3r.core.views import View
+    from auto3r.core.scan.policies import SelectionContext, get_policy
+    from auto3r.core.training.trainer import Trainer, TrainConfig
+    from auto3r.core.assets.captures import View
     from auto3r.core.cameras import Camera, look_at
     # a small reconstruction of the stored ground truth, scored by every variant
     cams = [Camera.from_fov(look_at(np.array([3.0 * np.cos(a), 3.0 * np.sin(a), 0.5]), np.zeros(3)), 24, 24, 40)
@@ -110,9 +110,9 @@ def test_generator_tiny_end_to_end_resume_and_train(blender, tmp_path):
 
 def test_generator_active_mode_replays_the_scan_schedule(blender, tmp_path):
     from auto3r.auto3r_addon import uqdata
-    from auto3r.core import uqdata as U
-    from auto3r.core.active import view_schedule
-    from auto3r.core import uqtrain
+    from auto3r.core.uncertainty import data as U
+    from auto3r.core.scan.schedule import view_schedule
+    from auto3r.core.uncertainty import training as uqtrain
     cfg = U.UQDataConfig(resolution=24, samples=2, views=10, subsets=1, iterations=60, eval_per_snapshot=3,
                          init_points=300, mode="active", initial_views=2, final_views=6, warmup=10)
     root = tmp_path / "uqa"

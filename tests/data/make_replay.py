@@ -12,14 +12,13 @@ HERE = Path(__file__).resolve().parent / "replay_suzanne"
 
 def main():
     from auto3r.auto3r_addon import api
-    from auto3r.core.views import save_views
-    opts = api.ScanOptions(out="", views=8, eval_views=4, resolution=32, samples=8, candidates=24,
-                           policy="random")
-    with api.open_target(opts) as t:
-        cands = [t.capture(i) for i in range(len(t.candidates))]
-        tests = t.capture_eval()
-        meta = {"box_min": t.box_min.tolist(), "box_max": t.box_max.tolist(), "center": t.center.tolist(),
-                "radius": t.radius, "distance": t.distance}
+    from auto3r.core.assets.captures import save_views
+    from auto3r.core.scan import Pool, ScanConfig
+    config = ScanConfig(views=8, eval_views=4, resolution=32, samples=8, candidates=24, policy="random")
+    with api.open_target(config) as (setup, capture):
+        cands = [capture(Pool.CANDIDATE, i) for i in range(len(setup.candidates))]
+        tests = [capture(Pool.TEST, i) for i in range(len(setup.test_cameras))]
+        meta = setup.summary()
     save_views(cands, HERE / "candidates")
     save_views(tests, HERE / "test")
     (HERE / "meta.json").write_text(json.dumps(meta, indent=1))

@@ -1,10 +1,10 @@
 """FisherRF (Jiang et al. 2024): expected information gain from the diagonal Fisher information,
-score(c) = sum_k H_c[k] / (H_train[k] + lambda), H from core/fisher.py."""
+score(c) = sum_k H_c[k] / (H_train[k] + lambda), H from core/render/fisher.py."""
 from __future__ import annotations
 
 import numpy as np
 
-from ..fisher import fisher_diag
+from ...render.fisher import fisher_diag
 from . import register
 
 

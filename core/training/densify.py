@@ -10,7 +10,7 @@ from dataclasses import dataclass, replace
 import torch
 
 from . import gaussians as G
-from .render import RenderResult, quat_to_rotmat
+from ..render import RenderResult, quat_to_rotmat
 
 
 @dataclass

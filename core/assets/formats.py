@@ -22,10 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .fileio import atomic_path
+from ..fileio import atomic_path
+from ..mathutil import SH_C0, logit, sigmoid
 
-SH_C0 = 0.28209479177387814
-"""Degree-0 spherical-harmonic constant: colour = 0.5 + SH_C0 * sh_dc."""
 
 SH_REST_COUNT = {0: 0, 1: 3, 2: 8, 3: 15}
 """SH degree -> number K of non-DC coefficients per colour channel."""
@@ -40,15 +39,6 @@ assert SPLAT_RECORD.itemsize == 32
 def sh_dc_from_rgb(rgb) -> np.ndarray:
     """Colour in [0, 1] -> degree-0 SH coefficient (inverse of :attr:`GaussianAsset.rgb`)."""
     return ((np.asarray(rgb, dtype=np.float32) - 0.5) / SH_C0).astype(np.float32)
-
-
-def _sigmoid(x: np.ndarray) -> np.ndarray:
-    return (1.0 / (1.0 + np.exp(-x.astype(np.float64)))).astype(np.float32)
-
-
-def _logit(p: np.ndarray) -> np.ndarray:
-    p = p.astype(np.float64)
-    return np.log(p / (1.0 - p)).astype(np.float32)
 
 
 @dataclass
@@ -101,7 +91,7 @@ class GaussianAsset:
     @property
     def opacity(self) -> np.ndarray:
         """(N,) opacity in (0, 1): sigmoid(opacity_logit)."""
-        return _sigmoid(self.opacity_logit)
+        return sigmoid(self.opacity_logit)
 
     @property
     def scales(self) -> np.ndarray:
@@ -409,7 +399,7 @@ def read_splat(path: str | os.PathLike) -> GaussianAsset:
         means=records["position"],
         scales_log=np.log(scale),
         quats=(records["rot"].astype(np.float32) - 128.0) / 128.0,
-        opacity_logit=_logit(alpha),
+        opacity_logit=logit(alpha),
         sh_dc=sh_dc_from_rgb(rgba[:, :3]),
     )
 

@@ -11,7 +11,7 @@ with its targets:
   object, 1 where exactly one of them does (missing or spurious geometry), 0 where neither does.
   z_render is the alpha-normalised expected depth (typically ~0.1 r behind the surface).
 
-``mode="active"`` replays the active loop instead (core/active.py's schedule on the same budget):
+``mode="active"`` replays the active loop instead (core/scan/schedule.py's schedule on the same budget):
 start from 4 farthest-point views, add random unseen views at the scan's add-iterations, and
 snapshot just before every 4th addition and at the end, the states in which a policy really
 scores candidates (the newest views barely trained, views of every age mixed).
@@ -24,18 +24,17 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 import io
 import json
-import os
 from pathlib import Path
 import time
 
 import numpy as np
 import torch
 
-from .fileio import atomic_write_bytes, atomic_write_text
-from .metrics import ssim_map
-from .train import Trainer, TrainConfig
-from .viewpoints import farthest_point_order
-from .views import View
+from ..fileio import atomic_write_bytes, atomic_write_text
+from ..metrics import ssim_map
+from ..training.trainer import Trainer, TrainConfig
+from ..scan.layouts import farthest_point_order
+from ..assets.captures import View
 
 FORMAT_VERSION = 1
 DEPTH_TAU = 0.4     # depth error normaliser, in object radii (3DGS expected depth is biased ~0.1 r)
@@ -59,7 +58,7 @@ class UQDataConfig:
     mode: str = "subsets"           # "subsets" or "active" (replay the active loop's schedule)
     initial_views: int = 4          # active mode: the scan's initial and final view counts
     final_views: int = 20
-    warmup: int = 300               # active mode: as ActiveConfig.warmup
+    warmup: int = 300               # active mode: as ScanConfig.warmup
 
     def validate(self):
         if self.mode not in MODES:
@@ -136,7 +135,7 @@ def _snapshot(tr: Trainer, views: list[View], eval_idx, radius: float, rows: dic
 
 def _active_run(views, box_min, box_max, extent, radius, cfg, rng, rows, meta, sub, should_stop) -> bool:
     """One replay of the active loop with random additions; False if stopped."""
-    from .active import view_schedule
+    from ..scan.schedule import view_schedule
     pos = np.stack([v.camera.center for v in views])
     first = int(rng.integers(len(views)))
     taken = farthest_point_order(pos, first=first, k=cfg.initial_views)

@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 
-from .cameras import Camera, distance_to_fit, look_at
+from ..cameras import Camera, distance_to_fit, look_at
 
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 

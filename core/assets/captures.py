@@ -8,14 +8,15 @@ Training and evaluation composite over one constant background colour with
 from __future__ import annotations
 
 from dataclasses import dataclass
+import io
 import json
 import os
 from pathlib import Path
 
 import numpy as np
 
-from .cameras import Camera
-from .fileio import atomic_write_bytes, atomic_write_text
+from ..cameras import Camera
+from ..fileio import atomic_write_bytes, atomic_write_text, ensure_writable_dir
 
 
 @dataclass
@@ -44,7 +45,6 @@ class View:
 
 
 def _png_bytes(rgba_u8: np.ndarray) -> bytes:
-    import io
     from PIL import Image
     buf = io.BytesIO()
     Image.fromarray(rgba_u8, "RGBA").save(buf, format="PNG")
@@ -60,13 +60,51 @@ def save_views(views: list[View], folder: str | os.PathLike) -> Path:
         stem = v.name or f"view_{i:03d}"
         rgba = np.concatenate([v.rgb, v.alpha[..., None]], -1)
         atomic_write_bytes(folder / f"{stem}.png", _png_bytes(np.round(np.clip(rgba, 0, 1) * 255).astype(np.uint8)))
-        import io
         buf = io.BytesIO()
         np.save(buf, v.depth.astype(np.float32))
         atomic_write_bytes(folder / f"{stem}_depth.npy", buf.getvalue())
         meta.append({"name": stem, "image": f"{stem}.png", "depth": f"{stem}_depth.npy",
                      "camera": v.camera.to_dict()})
     atomic_write_text(folder / "cameras.json", json.dumps({"depth": "planar_z", "views": meta}, indent=1))
+    return folder
+
+
+def write_transforms(views: list[View], folder: str | os.PathLike, image_dir: str = "train",
+                     indices: list[int] | None = None) -> Path:
+    """A nerfstudio ``transforms.json`` in ``folder`` over views saved by :func:`save_views` in
+    ``folder/image_dir`` (OpenGL camera-to-world ``transform_matrix``, pinhole intrinsics per
+    frame, planar depth). ``indices``: each view's candidate index, recorded per frame."""
+    if not views:
+        raise ValueError("no captured views to export")
+    c0 = views[0].camera
+    frames = []
+    for k, v in enumerate(views):
+        stem = v.name or f"view_{k:03d}"
+        c = v.camera
+        frame = {"file_path": f"{image_dir}/{stem}.png", "depth_file_path": f"{image_dir}/{stem}_depth.npy",
+                 "transform_matrix": c.blender_matrix_world().tolist(),
+                 "fl_x": c.fx, "fl_y": c.fy, "cx": c.cx, "cy": c.cy, "w": c.width, "h": c.height,
+                 "auto3r_name": v.name}
+        if indices is not None:
+            frame["auto3r_candidate"] = int(indices[k])
+        frames.append(frame)
+    meta = {"camera_model": "OPENCV", "fl_x": c0.fx, "fl_y": c0.fy, "cx": c0.cx, "cy": c0.cy,
+            "w": c0.width, "h": c0.height, "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+            "depth_unit_scale_factor": 1.0, "auto3r_depth": "planar camera-space z, 0 = background",
+            "frames": frames}
+    return atomic_write_text(Path(folder) / "transforms.json", json.dumps(meta, indent=1))
+
+
+def write_captures(train: list[View], test: list[View], folder: str | os.PathLike,
+                   indices: list[int] | None = None) -> Path:
+    """The captures layout: ``train/`` and ``eval/`` (see :func:`save_views`) and a nerfstudio
+    ``transforms.json`` over the training views. Returns ``folder``."""
+    folder = ensure_writable_dir(folder)
+    save_views(train, folder / "train")
+    if test:
+        save_views(test, folder / "eval")
+    if train:
+        write_transforms(train, folder, "train", indices)
     return folder
 
 

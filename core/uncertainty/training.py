@@ -4,7 +4,7 @@
 
 L1 loss on both maps (as the paper); optionally (``--rank-weight``) a ranking term: batches are
 then whole snapshots (every held-out view rendered from one reconstruction state), and a pairwise
-logistic loss asks the full Auto3R view score (core/uqscore.py, from both predicted maps) to order
+logistic loss asks the full Auto3R view score (core/uncertainty/score.py, from both predicted maps) to order
 those views as their true error (1 - SSIM) does, since the policy only uses that order. AdamW with
 a cosine learning-rate decay, random flips and 90-degree rotations. Several data folders (e.g.
 ``--mode subsets`` and ``--mode active`` data) can be combined; ``--init`` fine-tunes.
@@ -16,6 +16,8 @@ it was made in ``info``.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+
 import io
 import json
 import math
@@ -26,10 +28,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from . import uqdata as UD
-from .fileio import atomic_write_bytes, atomic_write_text
-from .uqnet import UQModel, color_input, depth_input, load_model, n_params, normalize_depth, save_model
-from .uqscore import LAM2_DIVISOR, view_scores
+from . import data as UD
+from ..fileio import atomic_write_bytes, atomic_write_text
+from .network import UQModel, color_input, depth_input, load_model, n_params, normalize_depth, save_model
+from .score import LAM2_DIVISOR, view_scores
 
 
 def _roots(data) -> list[Path]:
@@ -180,99 +182,136 @@ def evaluate(model: UQModel, ds: dict, batch: int = 128) -> dict:
             "spearman_within": rho_in, "top2_hit": top2}
 
 
-def train(data, out, backbone: str = "light", epochs: int = 30, batch: int = 32, lr: float = 1e-3,
-          minutes: float = 0.0, seed: int = 0, widths=None, rank_weight: float = 0.0, init=None,
-          say=print) -> dict:
-    """``rank_weight``: weight of the within-snapshot ranking term (0, the default: the paper's L1
-    only, random batches; > 0: batches of whole snapshots); ``init``: start from these weights
-    (fine-tuning) instead of from scratch."""
+@dataclass
+class UQTrainConfig:
+    backbone: str = "light"          # "light" (U-Net) or "resnet50" (the paper's)
+    epochs: int = 30
+    batch: int = 32
+    lr: float = 1e-3                 # AdamW, cosine schedule over all epochs
+    minutes: float = 0.0             # stop (resumably) after this many minutes; 0: no limit
+    seed: int = 0
+    widths: tuple | None = None      # U-Net channel widths (None: the network's default)
+    rank_weight: float = 0.0         # within-snapshot ranking term (0: the paper's L1 only)
+    init: str | None = None          # start from these weights (fine-tune) instead of from scratch
+
+
+def _new_model(cfg: UQTrainConfig) -> UQModel:
+    if not cfg.init:
+        return UQModel(cfg.backbone, cfg.widths)
+    src = load_model(cfg.init)
+    if src.backbone != cfg.backbone or (src.widths and tuple(src.widths) != tuple(cfg.widths or src.widths)):
+        raise ValueError(f"{cfg.init} is a {src.backbone} model of other widths; it cannot start this run")
+    model = UQModel(cfg.backbone, src.widths)
+    model.color.load_state_dict(src.color.state_dict())
+    model.depth.load_state_dict(src.depth.state_dict())
+    return model
+
+
+def _batches(tr: dict, cfg: UQTrainConfig, rng) -> list:
+    if cfg.rank_weight:
+        return group_batches(tr["group"], cfg.batch, rng)
+    perm = torch.from_numpy(rng.permutation(len(tr["rgb"])))
+    return [perm[s * cfg.batch:(s + 1) * cfg.batch] for s in range(max(1, len(tr["rgb"]) // cfg.batch))]
+
+
+def _train_epoch(model, opt, sched, tr: dict, cfg: UQTrainConfig, rng) -> float:
+    """One epoch over ``tr``; returns the summed training loss."""
+    model.train()
+    run = 0.0
+    for idx in _batches(tr, cfg, rng):
+        xc, xd, r, d = _batch_inputs(tr, idx)
+        dn = tr["dn"][idx]
+        k, flip = int(rng.integers(4)), bool(rng.integers(2))
+        xc, xd, r, d, dn = (_augment(t, k, flip) for t in (xc, xd, r, d, dn))
+        u, dd = model.color(xc), model.depth(xd)
+        loss = F.l1_loss(u, r) + F.l1_loss(dd, d)
+        if cfg.rank_weight:
+            s_view = full_scores(u, dd, dn, tr["lam2"][idx])
+            loss = loss + cfg.rank_weight * ranking_loss(s_view, 1 - tr["ssim"][idx], tr["group"][idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        run += loss.item()
+    return run
+
+
+def _resume(ckpt_path: Path, cfg: UQTrainConfig, model, opt, sched, say) -> dict | None:
+    """The run state of a checkpoint of this run (restoring model and optimiser), or None."""
+    if not ckpt_path.exists():
+        return None
+    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    if ck.get("backbone") != cfg.backbone or ck.get("epochs") != cfg.epochs:
+        raise ValueError(f"{ckpt_path} belongs to another run (backbone/epochs differ); delete it to start over")
+    model.color.load_state_dict(ck["color"])
+    model.depth.load_state_dict(ck["depth"])
+    opt.load_state_dict(ck["opt"])
+    sched.load_state_dict(ck["sched"])
+    torch.set_rng_state(ck["rng"])
+    say(f"[auto3r] uq-train: resuming after epoch {ck['state']['epoch']}")
+    return ck["state"]
+
+
+def _save_checkpoint(ckpt_path: Path, cfg: UQTrainConfig, model, opt, sched, state: dict) -> None:
+    buf = io.BytesIO()
+    torch.save({"backbone": cfg.backbone, "epochs": cfg.epochs, "color": model.color.state_dict(),
+                "depth": model.depth.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                "state": state, "rng": torch.get_rng_state()}, buf)
+    atomic_write_bytes(ckpt_path, buf.getvalue())
+
+
+def _run_info(model, cfg: UQTrainConfig, data, tr: dict, va: dict, state: dict) -> dict:
+    """What the model card's numbers come from (stored beside the weights)."""
+    return {"backbone": cfg.backbone, "params_color": n_params(model.color), "params_depth": n_params(model.depth),
+            "train_samples": len(tr["rgb"]), "train_objects": tr["objects"], "val_samples": len(va["rgb"]),
+            "val_objects": va["objects"], "epochs": state["epoch"], "batch": cfg.batch, "lr": cfg.lr,
+            "rank_weight": cfg.rank_weight, "init": str(cfg.init) if cfg.init else None,
+            "train_seconds": state["seconds"], "history": state["history"],
+            "data": [str(r) for r in _roots(data)],
+            "data_config": [json.loads((r / "manifest.json").read_text()).get("config") for r in _roots(data)]}
+
+
+def train(data, out, config: UQTrainConfig | None = None, say=print, **options) -> dict:
+    """Train both networks on the data folder(s) ``data`` and write the best weights to ``out``
+    (and ``out``.json); an atomic checkpoint every epoch makes a rerun resume. ``options``
+    override fields of ``config``."""
+    cfg = replace(config or UQTrainConfig(), **options)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     ckpt_path = out.with_suffix(".ckpt")
     t_start = time.perf_counter()
-    torch.manual_seed(seed)
+    torch.manual_seed(cfg.seed)
     tr, va = load_dataset(data, "train"), load_dataset(data, "val")
     say(f"[auto3r] uq-train: {len(tr['rgb'])} training samples from {tr['objects']} objects, "
         f"{len(va['rgb'])} validation samples from {va['objects']} objects")
-    model = UQModel(backbone, widths)
-    if init:
-        src = load_model(init)
-        if src.backbone != backbone or (src.widths and tuple(src.widths) != tuple(widths or src.widths)):
-            raise ValueError(f"{init} is a {src.backbone} model of other widths; it cannot start this run")
-        widths = src.widths
-        model = UQModel(backbone, widths)
-        model.color.load_state_dict(src.color.state_dict())
-        model.depth.load_state_dict(src.depth.state_dict())
-    params = list(model.color.parameters()) + list(model.depth.parameters())
-    opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
-    def batches(rng):
-        if rank_weight:
-            return group_batches(tr["group"], batch, rng)
-        perm = torch.from_numpy(rng.permutation(len(tr["rgb"])))
-        return [perm[s * batch:(s + 1) * batch] for s in range(max(1, len(tr["rgb"]) // batch))]
-
-    steps_per_epoch = len(batches(np.random.default_rng(0)))
-    total = epochs * steps_per_epoch
+    model = _new_model(cfg)
+    opt = torch.optim.AdamW(list(model.color.parameters()) + list(model.depth.parameters()), lr=cfg.lr,
+                            weight_decay=1e-4)
+    steps_per_epoch = len(_batches(tr, cfg, np.random.default_rng(0)))
+    total = cfg.epochs * steps_per_epoch
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, total) / total)))
-    state = {"epoch": 0, "best": float("inf"), "history": [], "seconds": 0.0, "best_epoch": -1}
-    if ckpt_path.exists():
-        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if ck.get("backbone") != backbone or ck.get("epochs") != epochs:
-            raise ValueError(f"{ckpt_path} belongs to another run (backbone/epochs differ); delete it to start over")
-        model.color.load_state_dict(ck["color"])
-        model.depth.load_state_dict(ck["depth"])
-        opt.load_state_dict(ck["opt"])
-        sched.load_state_dict(ck["sched"])
-        state = ck["state"]
-        torch.set_rng_state(ck["rng"])
-        say(f"[auto3r] uq-train: resuming after epoch {state['epoch']}")
-    rng = np.random.default_rng(seed + state["epoch"])
+    state = _resume(ckpt_path, cfg, model, opt, sched, say) or {
+        "epoch": 0, "best": float("inf"), "history": [], "seconds": 0.0, "best_epoch": -1}
+    rng = np.random.default_rng(cfg.seed + state["epoch"])
     info = {}
-    while state["epoch"] < epochs:
+    while state["epoch"] < cfg.epochs:
         t0 = time.perf_counter()
-        model.train()
-        run = 0.0
-        for idx in batches(rng):
-            xc, xd, r, d = _batch_inputs(tr, idx)
-            dn = tr["dn"][idx]
-            k, flip = int(rng.integers(4)), bool(rng.integers(2))
-            xc, xd, r, d, dn = (_augment(t, k, flip) for t in (xc, xd, r, d, dn))
-            u, dd = model.color(xc), model.depth(xd)
-            loss = F.l1_loss(u, r) + F.l1_loss(dd, d)
-            if rank_weight:
-                s_view = full_scores(u, dd, dn, tr["lam2"][idx])
-                loss = loss + rank_weight * ranking_loss(s_view, 1 - tr["ssim"][idx], tr["group"][idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            run += loss.item()
+        run = _train_epoch(model, opt, sched, tr, cfg, rng)
         val = evaluate(model, va)
         state["epoch"] += 1
         state["seconds"] += time.perf_counter() - t0
-        val_loss = val["l1_color"] + val["l1_depth"]
         state["history"].append({"epoch": state["epoch"], "train_loss": run / steps_per_epoch, **val})
-        say(f"[auto3r] uq-train epoch {state['epoch']}/{epochs}: train {run / steps_per_epoch:.4f}  val L1 colour "
-            f"{val['l1_color']:.4f} depth {val['l1_depth']:.4f}  view Spearman {val['spearman_view_u']:.3f}  "
+        say(f"[auto3r] uq-train epoch {state['epoch']}/{cfg.epochs}: train {run / steps_per_epoch:.4f}  val L1 "
+            f"colour {val['l1_color']:.4f} depth {val['l1_depth']:.4f}  view Spearman {val['spearman_view_u']:.3f}  "
             f"within-snapshot {_num(val['spearman_within'])} (top-2 hit {_num(val['top2_hit'], 2)})  "
             f"({time.perf_counter() - t0:.0f}s)")
-        info = {"backbone": backbone, "params_color": n_params(model.color), "params_depth": n_params(model.depth),
-                "train_samples": len(tr["rgb"]), "train_objects": tr["objects"], "val_samples": len(va["rgb"]),
-                "val_objects": va["objects"], "epochs": state["epoch"], "batch": batch, "lr": lr,
-                "rank_weight": rank_weight, "init": str(init) if init else None,
-                "train_seconds": state["seconds"], "history": state["history"],
-                "data": [str(r) for r in _roots(data)],
-                "data_config": [json.loads((r / "manifest.json").read_text()).get("config") for r in _roots(data)]}
-        if val_loss < state["best"]:
-            state["best"], state["best_epoch"] = val_loss, state["epoch"]
+        info = _run_info(model, cfg, data, tr, va, state)
+        if val["l1_color"] + val["l1_depth"] < state["best"]:
+            state["best"], state["best_epoch"] = val["l1_color"] + val["l1_depth"], state["epoch"]
             model.info = {**info, "best_epoch": state["epoch"], "val": val}
             save_model(model, out)
-        buf = io.BytesIO()
-        torch.save({"backbone": backbone, "epochs": epochs, "color": model.color.state_dict(),
-                    "depth": model.depth.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                    "state": state, "rng": torch.get_rng_state()}, buf)
-        atomic_write_bytes(ckpt_path, buf.getvalue())
-        if minutes and (time.perf_counter() - t_start) > 60 * minutes and state["epoch"] < epochs:
+        _save_checkpoint(ckpt_path, cfg, model, opt, sched, state)
+        if cfg.minutes and (time.perf_counter() - t_start) > 60 * cfg.minutes and state["epoch"] < cfg.epochs:
             say(f"[auto3r] uq-train: time limit reached after epoch {state['epoch']}; rerun to resume")
             break
     atomic_write_text(out.with_suffix(".json"), json.dumps({**info, "best_epoch": state["best_epoch"],

@@ -1,6 +1,6 @@
 """Auto3R (the paper's policy): render every available candidate from the current Gaussians,
-predict colour and depth uncertainty with the two networks (core/uqnet.py), score each view
-(core/uqscore.py) and take the argmax. Variants are the paper's ablations.
+predict colour and depth uncertainty with the two networks (core/uncertainty/network.py), score each view
+(core/uncertainty/score.py) and take the argmax. Variants are the paper's ablations.
 
 One addition to the paper: the score is multiplied by a view-spacing term (``spacing``), which
 damps candidates close to a captured view (like GauSS-MI's (1 - overlap) factor; the paper asks
@@ -15,8 +15,8 @@ import os
 import numpy as np
 import torch
 
-from ..uqnet import DEFAULT_WEIGHTS, load_model
-from ..uqscore import view_scores
+from ...uncertainty.network import DEFAULT_WEIGHTS, load_model
+from ...uncertainty.score import view_scores
 from . import register
 
 SPACING_DEG = 20.0
@@ -106,28 +106,14 @@ def spacing(centers, captured, center, sigma_deg: float) -> np.ndarray:
     return 1.0 - np.exp((cos - 1.0) / np.radians(sigma_deg) ** 2)
 
 
-@register("auto3r")
-class Auto3RPolicy(_Auto3RBase):
-    variant = "full"
+def _variant(name: str, variant: str, doc: str, **attrs) -> type:
+    cls = type(f"Auto3R[{name}]", (_Auto3RBase,), {"variant": variant, "__doc__": doc, **attrs})
+    return register(name)(cls)
 
 
-@register("auto3r-no-depth-uq")
-class Auto3RNoDepthUQ(_Auto3RBase):
-    variant = "no-depth-uq"
-
-
-@register("auto3r-no-depth-blend")
-class Auto3RNoDepthBlend(_Auto3RBase):
-    variant = "no-depth-blend"
-
-
-@register("auto3r-depth2")
-class Auto3RDepth2(_Auto3RBase):
-    variant = "depth2"
-
-
-@register("auto3r-no-spacing")
-class Auto3RNoSpacing(_Auto3RBase):
-    """The paper's plain argmax of the full score (no view-spacing term)."""
-    variant = "full"
-    default_spacing_deg = 0.0
+Auto3RPolicy = _variant("auto3r", "full", "The paper's full score times the view-spacing factor (default).")
+Auto3RNoDepthUQ = _variant("auto3r-no-depth-uq", "no-depth-uq", "Ablation: M = U*D + lam1*U (no depth-uncertainty terms).")
+Auto3RNoDepthBlend = _variant("auto3r-no-depth-blend", "no-depth-blend", "Ablation: M = lam1*U (colour uncertainty only).")
+Auto3RDepth2 = _variant("auto3r-depth2", "depth2", "Ablation: the blend weighted by D^2 instead of D.")
+Auto3RNoSpacing = _variant("auto3r-no-spacing", "full", "The paper's plain argmax of the full score (no "
+                           "view-spacing term).", default_spacing_deg=0.0)

@@ -8,12 +8,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import enum
-import math
 
 import numpy as np
 import torch
 
-from .cameras import Camera
+from ..cameras import Camera
 from . import project_cpu
 from .project_cpu import COV2D_BLUR, SH_C0, SH_C1, SH_C2, SH_C3
 from .raster_cpu import ALPHA_MIN, CpuRasterizer

@@ -11,7 +11,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from ..cameras import Camera
+from ...cameras import Camera
 
 
 @dataclass

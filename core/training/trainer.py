@@ -18,12 +18,12 @@ import numpy as np
 import torch
 
 from . import gaussians as G
-from .cameras import Camera
+from ..cameras import Camera
 from .densify import DefaultStrategy
-from .fileio import atomic_write_bytes
+from ..fileio import atomic_write_bytes
 from .losses import photometric_loss
-from .render import Backend, RenderResult, render
-from .views import View
+from ..render import RenderResult, render
+from ..assets.captures import View
 
 log = logging.getLogger("auto3r.train")
 

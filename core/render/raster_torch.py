@@ -1,6 +1,6 @@
 """Plain-PyTorch reference for the 2D rasterization stage (differentiable by autograd).
 
-Computes exactly what core/raster_cpu.py computes (same skip and stop rules), densely over
+Computes exactly what core/render/raster_cpu.py computes (same skip and stop rules), densely over
 (pixel, Gaussian) pairs. Used to test the fast kernel, as a float64 brute force, and as the
 path on CUDA until a dedicated kernel exists. Pixels are processed in row blocks, each block
 only against the Gaussians whose bounding boxes reach it, so memory stays bounded.

@@ -2,23 +2,18 @@
 (append / prune / reset) that keeps the Adam state in step. No bpy."""
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import torch
 
-from .asset_io import GaussianAsset
+from ..assets.formats import GaussianAsset
+from ..mathutil import SH_C0, logit
 
 PARAM_NAMES = ("means", "quats", "log_scales", "logit_opacity", "sh_dc", "sh_rest")
-SH_C0 = 0.28209479177387814
 
 
 def rgb_to_sh(rgb):
     return (rgb - 0.5) / SH_C0
-
-
-def inverse_sigmoid(x):
-    return math.log(x / (1 - x))
 
 
 class Gaussians:
@@ -76,7 +71,7 @@ class Gaussians:
             "means": means,
             "quats": torch.cat([torch.ones(n, 1), torch.zeros(n, 3)], 1),
             "log_scales": torch.log(d.clamp_min(1e-7))[:, None].repeat(1, 3),
-            "logit_opacity": torch.full((n,), inverse_sigmoid(opacity)),
+            "logit_opacity": torch.full((n,), logit(opacity)),
             "sh_dc": rgb_to_sh(rgb)[:, None, :],
             "sh_rest": torch.zeros(n, 15, 3),
         }
@@ -156,7 +151,7 @@ def append(gaussians: Gaussians, optimizer, extra: dict[str, torch.Tensor]):
 
 
 def reset_opacity(gaussians: Gaussians, optimizer, value: float = 0.01):
-    cap = inverse_sigmoid(value)
+    cap = logit(value)
 
     def p_fn(n, p):
         return p.clamp(max=cap) if n == "logit_opacity" else p

@@ -7,7 +7,7 @@ Backbones: ``light`` (default, a small U-Net, about 0.5M parameters per network,
 and ``resnet50`` (the paper's design: a ResNet-50 encoder without pool/fc, 1x1 conv 2048 -> 512,
 five stride-2 transposed convolutions 512 -> 256 -> 128 -> 64 -> 32 -> 1 with BatchNorm + ReLU,
 resized to the input). Outputs pass through a sigmoid, so they lie in [0, 1]. No pretrained
-weights: everything is trained from scratch by core/uqtrain.py.
+weights: everything is trained from scratch by core/uncertainty/training.py.
 
 Weight files hold both networks, their architecture and how they were trained; ``load_model``
 gives a clear error for a missing, truncated or foreign file.
@@ -18,13 +18,12 @@ import io
 import os
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import nn
 import torch.nn.functional as F
 
 WEIGHTS_FORMAT = "auto3r-uq/1"
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "auto3r_uq.pt"
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "auto3r_uq.pt"
 BACKBONES = ("light", "resnet50")
 LIGHT_WIDTHS = (8, 16, 32, 64, 128)
 HEAD_BIAS = -2.0  # sigmoid(-2) = 0.12: start near the mean target (most pixels are well rendered)
@@ -189,7 +188,7 @@ class UQModel(nn.Module):
 # --- weight files -------------------------------------------------------------------------------
 
 def save_model(model: UQModel, path: str | os.PathLike) -> Path:
-    from .fileio import atomic_write_bytes
+    from ..fileio import atomic_write_bytes
     buf = io.BytesIO()
     torch.save({"format": WEIGHTS_FORMAT, "backbone": model.backbone, "widths": model.widths,
                 "color": {k: v.cpu() for k, v in model.color.state_dict().items()},

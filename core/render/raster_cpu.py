@@ -1,6 +1,6 @@
 """Tile-based Gaussian rasterization kernels for the CPU, compiled on the fly with numba.
 
-Inputs are the projected 2D Gaussians (see core/render.py). The kernels compute, per pixel,
+Inputs are the projected 2D Gaussians (see core/render/__init__.py). The kernels compute, per pixel,
 front-to-back alpha compositing:
 
     C = sum_i c_i a_i T_i,   D = sum_i z_i a_i T_i,   A = 1 - prod_i (1 - a_i)
@@ -8,7 +8,7 @@ front-to-back alpha compositing:
 with a_i = min(0.99, o_i exp(power_i)), a Gaussian skipped when its Mahalanobis power is
 below -4.5 (outside 3 sigma) or a_i < 1/255, and compositing stopped before T would drop
 below 1e-4. These rules do not depend on the tiling, so the plain-torch reference
-(core/raster_torch.py) computes exactly the same function.
+(core/render/raster_torch.py) computes exactly the same function.
 
 Work is split by 16x16 tiles across threads (numba prange). Gradients are accumulated per
 (tile, Gaussian) instance, each owned by one tile, then reduced serially: no atomics, and the
@@ -224,6 +224,8 @@ def _row_range(mx, my, ca, cb, cc, pt, py, x0, x1):
 _SC0, _SC1, _SC2, _SD, _ST = range(5)
 
 
+# numba kernel, kept specialised: its record unpacking repeats in _backward and fisher._fisher,
+# where a shared helper returning 11 values would cost registers in the hot per-pixel loop
 @nb.njit(parallel=True, fastmath=FAST, **_jit)
 def _forward(offsets, rec, irect, width, height, tile):
     """Per tile, Gaussians front to back, each over the pixels of its ellipse within the tile."""
@@ -293,6 +295,7 @@ def _forward(offsets, rec, irect, width, height, tile):
     return color, depth, trans, last
 
 
+# numba kernel, kept specialised and whole (83 lines): the reverse pass of _forward, one loop
 @nb.njit(parallel=True, fastmath=FAST, **_jit)
 def _backward(offsets, rec, irect, last, trans, g_color, g_depth, g_alpha, width, height, tile):
     """Per-instance gradients: columns mx, my, ca, cb, cc, op, r, g, b, z.
@@ -413,110 +416,3 @@ class CpuRasterizer:
     @staticmethod
     def n_instances(offsets) -> int:
         return int(offsets[-1])
-
-
-# --- Fisher information (FisherRF) ---------------------------------------------------------
-# Per instance: 0-14 the 5x5 upper triangle of sum_p S2 * dG5 dG5^T over the 2D shape
-# parameters (mx, my, ca, cb, cc); 15 sum S2 * (da/dop)^2; 16 sum (a T)^2 (colour weight^2).
-# S2 = sum_c (dI_c/da)^2, with I the colour composited over the background.
-NFISH = 17
-
-
-@nb.njit(parallel=True, fastmath=FAST, **_jit)
-def _fisher(offsets, rec, irect, last, trans, bg, width, height, tile):
-    ntx = (width + tile - 1) // tile
-    nty = (height + tile - 1) // tile
-    out = np.zeros((rec.shape[0], NFISH), np.float32)
-    for t in nb.prange(ntx * nty):
-        ty = t // ntx
-        tx = t - ty * ntx
-        ox = tx * tile; oy = ty * tile
-        ex = min(width, ox + tile) - 1; ey = min(height, oy + tile) - 1
-        start = offsets[t]
-        nn = tile * tile
-        lst = np.full(nn, start, np.int64)
-        st = np.zeros((nn, 10), np.float32)  # 0 T, 1 T_final, 2-4 colour behind, 5-8 previous a, rgb
-        kmax = start
-        for py in range(oy, ey + 1):
-            for px in range(ox, ex + 1):
-                i = (py - oy) * tile + px - ox
-                st[i, 0] = trans[py, px]; st[i, 1] = trans[py, px]
-                lst[i] = last[py, px]
-                kmax = max(kmax, lst[i])
-        d5 = np.zeros(5, np.float32)
-        for k in range(kmax - 1, start - 1, -1):
-            x0 = max(irect[k, 0], ox); x1 = min(irect[k, 1], ex)
-            y0 = max(irect[k, 2], oy); y1 = min(irect[k, 3], ey)
-            mx = rec[k, _MX]; my = rec[k, _MY]
-            ca = rec[k, _CA]; cb = rec[k, _CB]; cc = rec[k, _CC]
-            op = rec[k, _OP]; pt = rec[k, _PT]
-            cr = rec[k, _R]; cg = rec[k, _G]; cbl = rec[k, _B]
-            acc = np.zeros(NFISH, np.float32)
-            for py in range(y0, y1 + 1):
-                dy, xa, xb = _row_span(mx, my, ca, cb, cc, pt, py, x0, x1)
-                row = (py - oy) * tile - ox
-                for px in range(xa, xb + 1):
-                    i = row + px
-                    if k >= lst[i]:
-                        continue
-                    dx = mx - (px + np.float32(0.5))
-                    power = np.float32(-0.5) * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
-                    if power < pt or power > 0:
-                        continue
-                    G = fast_exp(power)
-                    raw = op * G
-                    a = min(ALPHA_MAX, raw)
-                    if a < ALPHA_MIN:
-                        continue
-                    Ti = st[i, 0] / (1 - a)
-                    st[i, 0] = Ti
-                    w = a * Ti
-                    acc[16] += w * w
-                    la = st[i, 5]
-                    a0 = la * st[i, 6] + (1 - la) * st[i, 2]
-                    a1 = la * st[i, 7] + (1 - la) * st[i, 3]
-                    a2 = la * st[i, 8] + (1 - la) * st[i, 4]
-                    st[i, 2] = a0; st[i, 3] = a1; st[i, 4] = a2
-                    st[i, 5] = a; st[i, 6] = cr; st[i, 7] = cg; st[i, 8] = cbl
-                    if raw > ALPHA_MAX:
-                        continue
-                    tb = st[i, 1] / (1 - a)
-                    s0 = Ti * (cr - a0) - bg[0] * tb
-                    s1 = Ti * (cg - a1) - bg[1] * tb
-                    s2 = Ti * (cbl - a2) - bg[2] * tb
-                    S2 = s0 * s0 + s1 * s1 + s2 * s2
-                    gdx = G * dx
-                    gdy = G * dy
-                    d5[0] = op * (-gdx * ca - gdy * cb)
-                    d5[1] = op * (-gdy * cc - gdx * cb)
-                    d5[2] = op * np.float32(-0.5) * gdx * dx
-                    d5[3] = op * (-gdx * dy)
-                    d5[4] = op * np.float32(-0.5) * gdy * dy
-                    m = 0
-                    for r in range(5):
-                        for c in range(r, 5):
-                            acc[m] += S2 * d5[r] * d5[c]
-                            m += 1
-                    acc[15] += S2 * G * G
-            for j in range(NFISH):
-                out[k, j] = acc[j]
-    return out
-
-
-@nb.njit(**_jit)
-def _reduce_n(inst, vals, n):
-    out = np.zeros((n, vals.shape[1]), np.float32)
-    for k in range(inst.shape[0]):
-        g = inst[k]
-        for j in range(vals.shape[1]):
-            out[g, j] += vals[k, j]
-    return out
-
-
-def fisher_2d(means2d, conics, opacities, colors, depths, radii, width, height, background, tile=16):
-    """Per-Gaussian Fisher accumulators (N, NFISH) of the colour image w.r.t. the 2D parameters."""
-    r = CpuRasterizer(tile)
-    r.forward(means2d, conics, opacities, colors, depths, radii, width, height)
-    offsets, inst, rec, irect, last, trans, w, h, n = r.saved
-    vals = _fisher(offsets, rec, irect, last, trans, np.asarray(background, np.float32), w, h, tile)
-    return _reduce_n(inst, vals, n)

@@ -1,6 +1,6 @@
 """numba kernels for the per-Gaussian stages: EWA projection and spherical harmonics.
 
-Forward and hand-written backward; each mirrors a torch reference in core/render.py
+Forward and hand-written backward; each mirrors a torch reference in core/render/__init__.py
 (``project_torch``, ``eval_sh``) that the tests differentiate with autograd.
 """
 from __future__ import annotations
@@ -10,10 +10,10 @@ import math
 import numba as nb
 import numpy as np
 
+from ..mathutil import SH_C0
 from .raster_cpu import ALPHA_MIN
 
 COV2D_BLUR = 0.3
-SH_C0 = 0.28209479177387814
 SH_C1 = 0.4886025119029199
 SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
          0.5462742152960396)
@@ -65,6 +65,8 @@ def _setup(means, quats, scales, V, t, g, fx, fy, limx, limy, near):
             p00, p01, p02, p10, p11, p12)
 
 
+# numba kernel, kept specialised: its prologue repeats in project_bwd (the math is shared in
+# _setup; numba cannot share the 41-value unpacking of its result)
 @nb.njit(parallel=True, **_jit)
 def project_fwd(means, quats, scales, opacities, w2c, fx, fy, cx, cy, width, height, near):
     n = means.shape[0]
@@ -104,6 +106,7 @@ def project_fwd(means, quats, scales, opacities, w2c, fx, fy, cx, cy, width, hei
     return means2d, conics, depths, radii
 
 
+# numba kernel, kept specialised and whole (83 lines): the chain rule of project_fwd inlined
 @nb.njit(parallel=True, **_jit)
 def project_bwd(means, quats, scales, w2c, fx, fy, cx, cy, width, height, near,
                 g_means2d, g_conics, g_depths):

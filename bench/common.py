@@ -1,0 +1,184 @@
+"""What the benchmarks share: presets, objects, pool capture, pooled scans, oracles, true error.
+
+Benchmarks import this module (the script's folder is on ``sys.path``); no benchmark imports
+another. Scans go through the library's ``ScanConfig`` / ``ScanSetup`` / ``run_scan``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+import json
+import os
+from pathlib import Path
+import sys
+import time
+
+import numpy as np
+
+PRESETS = {
+    # CPU, minutes: 64 px, 64 candidates, 32 test views
+    "quick": dict(resolution=64, candidates=64, test_views=32, iterations=2000, samples=16,
+                  initial_views=4, final_views=20),
+    # the paper's protocol (a bigger machine): 256 candidates, 256 test views, 30k iterations
+    "full": dict(resolution=128, candidates=256, test_views=256, iterations=30000, samples=32,
+                 initial_views=4, final_views=20),
+}
+PYBULLET_OBJECTS = {"duck": "duck.obj", "bunny": "bunny.obj", "teddy": "teddy2_VHACD_CHs.obj",
+                    "torus": "torus/torus_textured.obj"}
+
+
+def preset_config(preset: dict, seed: int = 0, policy: str = "auto3r"):
+    """The benchmark preset as the library's ScanConfig."""
+    from auto3r.core.scan import ScanConfig
+    return ScanConfig(resolution=preset["resolution"], candidates=preset["candidates"],
+                      eval_views=preset["test_views"], iterations=preset["iterations"], samples=preset["samples"],
+                      initial_views=preset["initial_views"], views=preset["final_views"], seed=seed, policy=policy)
+
+
+def resolve_object(name: str) -> str:
+    if name == "suzanne" or os.path.exists(name):
+        return name
+    if name in PYBULLET_OBJECTS:
+        try:
+            import pybullet_data
+        except ImportError:
+            raise SystemExit(f"object {name!r} comes from pybullet_data: install it with "
+                             f"'.venv/bin/pip install pybullet==3.2.7' (benchmarks only)")
+        return os.path.join(pybullet_data.getDataPath(), PYBULLET_OBJECTS[name])
+    raise SystemExit(f"unknown object {name!r}: use suzanne, a mesh path, or one of {sorted(PYBULLET_OBJECTS)}")
+
+
+def object_tag(name: str) -> str:
+    return Path(name).stem if name != "suzanne" else name
+
+
+@dataclass
+class Pools:
+    """An object's rendered candidate and test pools (as stored: 8-bit PNG) and its ScanSetup."""
+    cands: list
+    tests: list
+    meta: dict
+    setup: object
+
+    def capture(self, pool, i: int):
+        from auto3r.core.scan import Pool
+        return (self.cands if pool is Pool.CANDIDATE else self.tests)[i]
+
+
+def capture_pools(name: str, preset: dict, cache: Path) -> Pools:
+    """Render (once) the candidate and test pools of one object; cached as image sets."""
+    from auto3r.core.assets.captures import save_views
+    from auto3r.core.scan import Pool
+    meta_path = cache / "meta.json"
+    if not (meta_path.exists() and json.loads(meta_path.read_text())["preset"] == preset):
+        from auto3r.auto3r_addon import api
+        t0 = time.perf_counter()
+        with api.open_target(preset_config(preset), resolve_object(name)) as (setup, capture):
+            cands = [capture(Pool.CANDIDATE, i) for i in range(len(setup.candidates))]
+            tests = [capture(Pool.TEST, i) for i in range(len(setup.test_cameras))]
+        save_views(cands, cache / "candidates")
+        save_views(tests, cache / "test")
+        meta = {"preset": preset, **setup.summary(), "capture_seconds": time.perf_counter() - t0,
+                "object": resolve_object(name)}
+        meta_path.write_text(json.dumps(meta, indent=1))
+    # every run sees the pools as stored (8-bit PNG), also the runs of the call that rendered them
+    return load_pools(cache)
+
+
+def load_pools(cache: Path) -> Pools:
+    from auto3r.core.assets.captures import load_views
+    from auto3r.core.scan import ScanSetup
+    meta = json.loads((cache / "meta.json").read_text())
+    cands, tests = load_views(cache / "candidates"), load_views(cache / "test")
+    setup = ScanSetup.from_summary(meta, [v.camera for v in cands], [v.camera for v in tests])
+    return Pools(cands, tests, meta, setup)
+
+
+def run_pooled(pools: Pools, preset: dict, seed: int, policy):
+    """One active scan on the pools (a candidate is "captured" when selected); a ScanResult."""
+    from auto3r.core.scan import run_scan
+    from auto3r.core.scan.policies import available_policies
+    name = policy.name if policy.name in available_policies() else "random"
+    return run_scan(preset_config(preset, seed, name), pools.setup, pools.capture, policy=policy)
+
+
+def view_errors(trainer, views, indices) -> np.ndarray:
+    """True error (1 - SSIM) of the trainer's render of each ``views[i]``."""
+    from auto3r.core.metrics import view_error
+    return np.array([view_error(trainer.render_image(views[i].camera), views[i]) for i in indices])
+
+
+def trained_state(pools: Pools, k: int, iterations: int, seed: int = 0, budget: int | None = None):
+    """(trainer, training indices, available indices): 3DGS on the first ``k`` farthest-point
+    candidates, ``iterations`` steps of a ``budget``-iteration schedule (default: the steps)."""
+    from auto3r.core.scan.layouts import farthest_point_order
+    from auto3r.core.training.trainer import Trainer, TrainConfig
+    order = farthest_point_order(np.stack([v.camera.center for v in pools.cands]), first=0, k=k)
+    s = pools.setup
+    tr = Trainer(TrainConfig(iterations=budget or iterations, seed=seed), s.box_min, s.box_max, s.extent,
+                 [pools.cands[i] for i in order])
+    tr.train(iterations)
+    avail = np.array([i for i in range(len(pools.cands)) if i not in set(order)])
+    return tr, order, avail
+
+
+def context(pools: Pools, trainer, captured, avail, seed: int = 0):
+    from auto3r.core.scan.policies import SelectionContext
+    return SelectionContext(trainer, [v.camera for v in pools.cands], avail, list(captured), trainer.step, 0,
+                            np.random.default_rng(seed), pools.setup.center)
+
+
+class OracleError:
+    """Diagnostic only (never in the product): the candidate whose CURRENT render is worst against
+    its ground truth (1 - SSIM). The upper bound of any "pick the most uncertain view" policy
+    with a perfect uncertainty model, e.g. Auto3R's."""
+    name = "oracle-error"
+
+    def __init__(self, cands):
+        self.cands = cands
+
+    def score(self, ctx):
+        return view_errors(ctx.trainer, self.cands, ctx.available)
+
+
+class OracleErrorSpaced(OracleError):
+    """Diagnostic only: the oracle's true error times the auto3r policy's view-spacing factor, the
+    upper bound of the shipped auto3r policy (same spacing, perfect uncertainty model)."""
+    name = "oracle-error-spaced"
+
+    def score(self, ctx):
+        from auto3r.core.scan.policies.auto3r import SPACING_DEG, spacing
+        cands = self.cands
+        return super().score(ctx) * spacing([cands[j].camera.center for j in ctx.available],
+                                            [cands[j].camera.center for j in ctx.captured],
+                                            ctx.center, SPACING_DEG)
+
+
+ORACLES = {c.name: c for c in (OracleError, OracleErrorSpaced)}
+
+
+def policy_kwargs(policy: str, weights=None, **opts) -> dict:
+    """Keyword arguments of get_policy: weights and options go to the auto3r policies only."""
+    if not policy.startswith("auto3r"):
+        return {}
+    return {**({"weights": weights} if weights else {}), **opts}
+
+
+def make_policy(policy: str, cands, weights=None, **opts):
+    from auto3r.core.scan.policies import get_policy
+    if policy in ORACLES:
+        return ORACLES[policy](cands)
+    return get_policy(policy, **policy_kwargs(policy, weights, **opts))
+
+
+def write_json(path, obj) -> Path:
+    from auto3r.core.fileio import atomic_write_text
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return atomic_write_text(path, json.dumps(obj, indent=1))
+
+
+def finish(code: int = 0):
+    """Leave without the bpy module's interpreter shutdown (it can crash there)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -1,0 +1,201 @@
+"""The scan's settings: one commented dataclass, every setting and its default once (no bpy).
+
+Front ends only translate: the CLI builds its flags from these fields (their ``help`` metadata
+included), the Blender property group converts to a :class:`ScanConfig` in one function, and
+:meth:`ScanConfig.validate` names settings by their field names, which each front end renders
+in its own words (``--eval-views``, "Held-out Views") through :meth:`ConfigError.render`.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from enum import Enum
+import math
+
+
+class ScanMode(str, Enum):
+    ACTIVE = "active"    # start from a few views, add the policy's choices on a schedule
+    FIXED = "fixed"      # train on ``views`` well-spread views, no selection
+
+
+class Layout(str, Enum):
+    SPHERE = "sphere"            # a Fibonacci sphere around the object
+    HEMISPHERE = "hemisphere"    # its upper half (objects on a table)
+
+
+class Quality(str, Enum):
+    PREVIEW = "preview"
+    STANDARD = "standard"
+    HIGH = "high"
+
+
+@dataclass(frozen=True)
+class Preset:
+    resolution: int     # square images, px
+    iterations: int     # 3DGS training iterations
+    samples: int        # Cycles samples per pixel
+
+
+QUALITY_PRESETS = {
+    Quality.PREVIEW: Preset(64, 1000, 8),       # a quick look (~20 s on 2 cores)
+    Quality.STANDARD: Preset(128, 3000, 32),    # the default (~1.5 min on 2 cores)
+    Quality.HIGH: Preset(256, 10000, 64),       # a GPU or patience
+}
+
+
+DEFAULT_OBJECT = "suzanne"   # the built-in target (a textured, subdivided Suzanne)
+
+# Blender's bundled world HDRIs (datafiles/studiolights/world/NAME.exr)
+HDRI_NAMES = ("city", "courtyard", "forest", "interior", "night", "studio", "sunrise", "sunset")
+
+
+class ConfigError(ValueError):
+    """A setting is invalid. ``template`` names settings as ``{field}``; :meth:`render` puts a
+    front end's names in (``str(e)`` uses the field names themselves)."""
+
+    def __init__(self, template: str, settings: tuple[str, ...]):
+        self.template, self.settings = template, settings
+        super().__init__(self.render())
+
+    def render(self, names: dict[str, str] | None = None) -> str:
+        if not self.settings:
+            return self.template
+        names = names or {}
+        return self.template.format(**{s: names.get(s, s) for s in self.settings})
+
+
+def _opt(default, help: str, **kw):
+    return field(default=default, metadata={"help": help, **kw})
+
+
+@dataclass
+class ScanConfig:
+    """Every setting of a scan. ``resolution``, ``iterations`` and ``samples`` left at None take
+    the ``quality`` preset's values (:meth:`resolved` fills them in)."""
+
+    # what the scan does
+    mode: ScanMode = _opt(ScanMode.ACTIVE, "active: the policy chooses each next view; fixed: train on "
+                          "the views of the layout with no selection")
+    policy: str = _opt("auto3r", "next-best-view policy: auto3r (the data-driven uncertainty model), "
+                       "auto3r-no-spacing (the paper's plain argmax), the ablations auto3r-no-depth-uq / "
+                       "auto3r-no-depth-blend / auto3r-depth2, fisherrf, coverage, random")
+    uq_weights: str = _opt("", "Auto3R uncertainty-model weights (empty: the shipped ones)")
+    views: int = _opt(20, "views to capture and train on")
+    initial_views: int = _opt(4, "views before the first selection: candidate 0, then farthest points")
+    # where the cameras are
+    candidates: int = _opt(64, "candidate viewpoints the policy chooses from (the paper uses 256)")
+    layout: Layout = _opt(Layout.SPHERE, "candidate layout: a sphere, or the upper hemisphere for "
+                          "objects on a table")
+    distance: float = _opt(0.0, "camera distance from the object's centre (0: fit the object in the view)")
+    eval_views: int = _opt(16, "held-out views, never trained on or offered for selection (0: none)")
+    # how well
+    quality: Quality = _opt(Quality.STANDARD, "preset of resolution, iterations and samples: preview "
+                            "(64 px, 1000, 8), standard (128 px, 3000, 32), high (256 px, 10000, 64)")
+    resolution: int | None = _opt(None, "image size in px (default: the quality preset's)")
+    iterations: int | None = _opt(None, "training iterations (default: the quality preset's)")
+    samples: int | None = _opt(None, "Cycles samples per pixel (default: the quality preset's)")
+    hdri: str = _opt("courtyard", "Blender world HDRI: city courtyard forest interior night studio "
+                     "sunrise sunset")
+    init_points: int = _opt(5000, "random initial Gaussians inside the object's bounds")
+    max_gaussians: int = _opt(200_000, "densification stops at this many Gaussians")
+    warmup: int = _opt(300, "no view is added before this iteration (capped at a quarter of the budget)")
+    seed: int = _opt(0, "random seed (initialisation, the random policy)")
+    # bookkeeping
+    eval_each_step: bool = _opt(True, "evaluate the held-out views at every selection step (the curve)")
+    eval_every: int = _opt(0, "also evaluate every this many iterations (0: never)")
+    checkpoint_every: int = _opt(1000, "write the training checkpoint every this many iterations (0: "
+                                 "only at the end)")
+
+    def __post_init__(self):
+        for f in fields(self):  # enums accept their values ("fixed", "HEMISPHERE")
+            v = getattr(self, f.name)
+            if isinstance(f.default, Enum) and isinstance(v, str) and not isinstance(v, Enum):
+                try:
+                    setattr(self, f.name, type(f.default)(v.lower()))
+                except ValueError:
+                    choices = ", ".join(m.value for m in type(f.default))
+                    raise ConfigError(f"{{{f.name}}} must be one of {choices}, not {v!r}", (f.name,)) from None
+
+    @property
+    def preset(self) -> Preset:
+        return QUALITY_PRESETS[self.quality]
+
+    def resolved(self) -> "ScanConfig":
+        """A copy with resolution, iterations and samples taken from the preset where unset."""
+        p = self.preset
+        return replace(self, **{k: getattr(p, k) if getattr(self, k) is None else getattr(self, k)
+                                for k in ("resolution", "iterations", "samples")})
+
+    @property
+    def pool_size(self) -> int:
+        """Cameras of the layout: the candidates, or in fixed mode the training views themselves."""
+        return self.views if self.mode is ScanMode.FIXED else self.candidates
+
+    def validate(self) -> "ScanConfig":
+        """Raise :class:`ConfigError` naming the first invalid setting; returns self."""
+        self._check_types()
+        c = self.resolved()
+        active = c.mode is ScanMode.ACTIVE
+        checks = [(c.views >= 1, "{views} must be at least 1", ("views",)),
+                  (c.eval_views >= 0, "{eval_views} must be at least 0", ("eval_views",)),
+                  (c.resolution >= 16, "{resolution} must be at least 16 px", ("resolution",)),
+                  (c.resolution <= 8192, "{resolution} must be at most 8192 px", ("resolution",)),
+                  (c.iterations >= 1, "{iterations} must be at least 1", ("iterations",)),
+                  (c.samples >= 1, "{samples} must be at least 1", ("samples",)),
+                  (c.distance >= 0 and math.isfinite(c.distance), "{distance} must be 0 (fit) or positive",
+                   ("distance",)),
+                  (c.init_points >= 1, "{init_points} must be at least 1", ("init_points",)),
+                  (c.max_gaussians >= c.init_points, "{max_gaussians} must be at least {init_points}",
+                   ("max_gaussians", "init_points")),
+                  (c.warmup >= 0 and c.eval_every >= 0 and c.checkpoint_every >= 0,
+                   "{warmup}, {eval_every} and {checkpoint_every} must be at least 0",
+                   ("warmup", "eval_every", "checkpoint_every")),
+                  (not active or 1 <= c.initial_views <= c.views,
+                   "{initial_views} must be between 1 and {views}", ("initial_views", "views")),
+                  (not active or c.candidates >= c.views,
+                   f"{c.candidates} {{candidates}} cannot provide {c.views} {{views}}: raise {{candidates}} "
+                   f"or lower {{views}}", ("candidates", "views"))]
+        for ok, template, names in checks:
+            if not ok:
+                raise ConfigError(template, names)
+        if c.hdri not in HDRI_NAMES:
+            raise ConfigError(f"{{hdri}} must be one of {', '.join(HDRI_NAMES)}, not {c.hdri!r}", ("hdri",))
+        if active:
+            from .policies import available_policies
+            if c.policy not in available_policies():
+                raise ConfigError(f"{{policy}} must be one of {', '.join(available_policies())}, "
+                                  f"not {c.policy!r}", ("policy",))
+            from .schedule import view_schedule
+            try:
+                view_schedule(c.iterations, c.initial_views, c.views, warmup=c.warmup)
+            except ValueError:
+                raise ConfigError(f"{c.iterations} {{iterations}} are too few to add "
+                                  f"{c.views - c.initial_views} views; raise {{iterations}}",
+                                  ("iterations",)) from None
+        return self
+
+    def _check_types(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            want = type(f.default) if f.default is not None else int
+            if v is None and f.default is None:
+                continue
+            if want is float and isinstance(v, int) and not isinstance(v, bool):
+                continue
+            if isinstance(f.default, Enum) or (isinstance(v, want) and not (want is int and isinstance(v, bool))):
+                continue
+            kind = {int: "a whole number", float: "a number", str: "text", bool: "true or false"}[want]
+            raise ConfigError(f"{{{f.name}}} must be {kind}, not {v!r}", (f.name,))
+
+    def to_dict(self) -> dict:
+        return {k: (v.value if isinstance(v, Enum) else v) for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ScanConfig":
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+def cli_flag(name: str) -> str:
+    """The command line's name for a setting: ``eval_views`` -> ``--eval-views``."""
+    return "--" + name.replace("_", "-")
+

@@ -1,0 +1,42 @@
+"""Held-out evaluation of a reconstruction and the comparison grid (no bpy)."""
+from __future__ import annotations
+
+import numpy as np
+
+from .. import metrics as M
+from ..assets.captures import View
+from ..training.trainer import Trainer
+
+
+def evaluate(trainer: Trainer, eval_views: list[View]) -> tuple[dict, list[np.ndarray]]:
+    """PSNR / SSIM of renders against the held-out ground truth (never trained on)."""
+    ps, ss, imgs = [], [], []
+    bg = trainer.config.background
+    for v in eval_views:
+        img = trainer.render_image(v.camera)
+        gt = v.composite(bg)
+        ps.append(M.psnr(img, gt))
+        ss.append(M.ssim(img, gt))
+        imgs.append(img)
+    out = M.summarize(ps, ss)
+    out["lpips_mean"] = out["lpips_worst5"] = None
+    out["lpips"] = M.LPIPS_UNAVAILABLE
+    out["psnr_per_view"] = ps
+    out["ssim_per_view"] = ss
+    return out, imgs
+
+
+def compare_image(eval_views: list[View], renders: list[np.ndarray], background=(1, 1, 1),
+                  max_rows: int = 8) -> np.ndarray:
+    """Grid: one row per held-out view, columns GT | reconstruction | |error| x4 (uint8 RGB)."""
+    rows = []
+    idx = np.linspace(0, len(eval_views) - 1, min(max_rows, len(eval_views))).round().astype(int)
+    for i in dict.fromkeys(idx.tolist()):
+        gt = eval_views[i].composite(background)
+        img = np.clip(renders[i], 0, 1)
+        err = np.clip(np.abs(img - gt).mean(-1, keepdims=True) * 4, 0, 1).repeat(3, -1)
+        sep = np.ones((gt.shape[0], 2, 3), np.float32)
+        rows.append(np.concatenate([gt, sep, img, sep, err], 1))
+        rows.append(np.ones((2, rows[-1].shape[1], 3), np.float32))
+    grid = np.concatenate(rows[:-1], 0)
+    return (grid * 255 + 0.5).astype(np.uint8)

@@ -1,0 +1,222 @@
+"""The one scan loop (no bpy): :func:`run_scan` serves the CLI, the panel and the benchmarks.
+
+Train; at scheduled iterations ask the policy for the next view among the candidates, capture
+it through the ``capture`` callback, add it, keep training. Fixed mode is the same loop with
+every view captured up front and no schedule. The callback is Blender's renderer in the add-on
+(queued to the main thread by the panel) and a replayed image set in tests and benchmarks.
+Test views are only ever used for evaluation: they are not part of the candidate pool.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+import time
+from typing import Callable
+
+import numpy as np
+
+from ..assets.captures import View
+from ..training.densify import DefaultStrategy
+from ..training.trainer import Trainer, TrainConfig
+from .config import ScanConfig, ScanMode
+from .evaluation import evaluate
+from .layouts import farthest_point_order
+from .protocol import FG_MIN, CaptureCancelled, CaptureFailed, Pool, ScanFailed, view_name  # noqa: F401
+from .policies import Policy, SelectionCancelled, SelectionContext, get_policy, select
+from .schedule import view_schedule
+from .setup import ScanSetup
+
+Capture = Callable[[Pool, int], View]   # (pool, index) -> the rendered view
+Progress = Callable[[dict], None]
+
+
+@dataclass
+class ScanResult:
+    config: ScanConfig                   # resolved: resolution, iterations, samples filled in
+    setup: ScanSetup
+    trainer: Trainer | None              # None when stopped before any training view arrived
+    test_views: list[View]
+    metrics: dict                        # held-out quality and the scan's figures
+    test_renders: list[np.ndarray] = field(default_factory=list)
+    curve: list[dict] = field(default_factory=list)    # held-out PSNR against iteration
+    captured: list[int] = field(default_factory=list)  # candidate indices in capture order
+    steps: list[dict] = field(default_factory=list)    # one record per selection
+    cancelled: bool = False
+    error: str | None = None             # why the scan stopped early (a capture failed)
+
+    @property
+    def train_views(self) -> list[View]:
+        return list(self.trainer.views) if self.trainer is not None else []
+
+    @cached_property
+    def asset(self):
+        """The final Gaussians as a GaussianAsset (full SH), or None before any training."""
+        tr = self.trainer
+        return tr.gaussians.to_asset(sh_degree=tr.config.sh_degree) if tr is not None and tr.step > 0 else None
+
+
+def make_policy(config: ScanConfig) -> Policy | None:
+    """The configured policy (None in fixed mode); bad uncertainty weights fail here."""
+    if config.mode is ScanMode.FIXED:
+        return None
+    kw = {"weights": config.uq_weights} if config.policy.startswith("auto3r") and config.uq_weights else {}
+    return get_policy(config.policy, **kw)
+
+
+def train_config(config: ScanConfig) -> TrainConfig:
+    return TrainConfig(iterations=config.iterations, seed=config.seed, init_points=config.init_points,
+                       strategy=DefaultStrategy(max_gaussians=config.max_gaussians))
+
+
+def run_scan(config: ScanConfig, setup: ScanSetup, capture: Capture, progress: Progress | None = None,
+             should_stop: Callable[[], bool] | None = None, *, policy: Policy | None = None,
+             checkpoint: str | Path | None = None) -> ScanResult:
+    """Scan with ``config`` from ``setup``'s cameras; ``capture(pool, i)`` renders a view.
+
+    ``progress(info)`` gets dicts with ``stage`` "train" (every 5 % of the budget; ``trainer``
+    is the live model), "select" (each selection: the step record with every score) and "info".
+    ``should_stop()`` ends the scan early (``cancelled``), as does :class:`CaptureCancelled`; a
+    :class:`CaptureFailed` ends it with ``error``. Either way the result keeps the work so far.
+    ``policy`` overrides the configured one (benchmark oracles); ``checkpoint`` is written
+    every ``config.checkpoint_every`` iterations.
+    """
+    config = config.validate().resolved()
+    setup.check()
+    loop = _ScanLoop(config, setup, capture, policy if policy is not None else make_policy(config),
+                     progress, should_stop, checkpoint)
+    return loop.run()
+
+
+class _ScanLoop:
+    def __init__(self, config, setup, capture, policy, progress, should_stop, checkpoint):
+        self.config, self.setup, self.capture, self.policy = config, setup, capture, policy
+        self.progress = progress or (lambda info: None)
+        self.should_stop = should_stop or (lambda: False)
+        self.checkpoint = checkpoint
+        self.active = config.mode is ScanMode.ACTIVE
+        if len(setup.candidates) < (config.views if self.active else 1):
+            raise ValueError(f"{len(setup.candidates)} candidates cannot provide {config.views} views")
+        self.schedule = (view_schedule(config.iterations, config.initial_views, config.views, warmup=config.warmup)
+                         if self.active else [])
+        self.rng = np.random.default_rng(config.seed + 7919)
+        self.trainer: Trainer | None = None
+        self.test_views: list[View] = []
+        self.captured: list[int] = []
+        self.steps: list[dict] = []
+        self.curve: list[dict] = []
+        self.select_seconds = 0.0
+        self.eval_seconds = 0.0
+
+    def initial_indices(self) -> list[int]:
+        if not self.active:
+            return list(range(len(self.setup.candidates)))
+        pos = np.stack([c.center for c in self.setup.candidates])
+        return farthest_point_order(pos, first=0, k=self.config.initial_views)
+
+    def _capture(self, idx: int) -> View:
+        if idx in self.captured:
+            raise RuntimeError(f"candidate {idx} was already captured")
+        view = self.capture(Pool.CANDIDATE, idx)
+        if view.alpha.max() < FG_MIN:
+            raise CaptureFailed(f"candidate {idx} ({view_name(Pool.CANDIDATE, idx)}) does not see the "
+                                f"object; check the object and the camera distance")
+        self.captured.append(idx)
+        return view
+
+    def _evaluate(self, rec: dict) -> None:
+        t0 = time.perf_counter()
+        m, _ = evaluate(self.trainer, self.test_views)
+        self.eval_seconds += time.perf_counter() - t0
+        rec.update(psnr_mean=m["psnr_mean"], psnr_worst5=m["psnr_worst5"], ssim_mean=m["ssim_mean"])
+
+    def _select_and_add(self, step: int) -> None:
+        tr = self.trainer
+        rec = {"step": step, "iteration": tr.step, "views": len(tr.views)}
+        if self.config.eval_each_step and self.test_views:
+            self._evaluate(rec)
+        taken = set(self.captured)
+        available = np.array([i for i in range(len(self.setup.candidates)) if i not in taken])
+        ctx = SelectionContext(tr, self.setup.candidates, available, list(self.captured), tr.step, step,
+                               self.rng, self.setup.center, self.should_stop)
+        idx, scores, dt = select(self.policy, ctx)
+        t0 = time.perf_counter()
+        tr.add_view(self._capture(idx))
+        rec.update(selected=idx, selection_ms=dt * 1e3, ms_per_candidate=dt * 1e3 / len(available),
+                   capture_ms=(time.perf_counter() - t0) * 1e3,
+                   scores={int(i): float(s) for i, s in zip(available, scores)})
+        self.steps.append(rec)
+        self.progress({"stage": "select", **rec})
+
+    def _after_step(self, info: dict, t0: float) -> None:
+        tr, c = self.trainer, self.config
+        iters = c.iterations
+        if tr.step % max(1, iters // 20) == 0 or tr.step == iters:
+            self.progress({"stage": "train", "step": tr.step, "iterations": iters, "loss": info.get("loss"),
+                           "gaussians": len(tr.gaussians), "views": len(tr.views),
+                           "seconds": time.perf_counter() - t0, "trainer": tr})
+        if c.eval_every and tr.step % c.eval_every == 0 and tr.step < iters and self.test_views:
+            rec = {"iteration": tr.step, "views": len(tr.views)}
+            self._evaluate(rec)
+            rec.update(train_seconds=tr.seconds, gaussians=len(tr.gaussians))
+            self.curve.append(rec)
+        if self.checkpoint and c.checkpoint_every and tr.step % c.checkpoint_every == 0:
+            tr.save_checkpoint(self.checkpoint)
+
+    def _train(self, t0: float) -> bool:
+        """Train to the budget, adding views on the schedule; False when cancelled."""
+        tr, next_add = self.trainer, 0
+        while tr.step < self.config.iterations:
+            if self.should_stop():
+                return False
+            if next_add < len(self.schedule) and tr.step >= self.schedule[next_add]:
+                ts = time.perf_counter()
+                try:
+                    self._select_and_add(next_add)
+                except SelectionCancelled:  # cancelled while the policy was scoring
+                    return False
+                finally:
+                    self.select_seconds += time.perf_counter() - ts
+                next_add += 1
+                continue
+            self._after_step(tr.train_step(), t0)
+        return True
+
+    def run(self) -> ScanResult:
+        t0 = time.perf_counter()
+        cancelled, error = False, None
+        try:
+            for i in range(len(self.setup.test_cameras)):
+                if self.should_stop():
+                    raise CaptureCancelled()
+                self.test_views.append(self.capture(Pool.TEST, i))
+            views = [self._capture(i) for i in self.initial_indices()]
+            if self.should_stop():
+                raise CaptureCancelled()
+            self.trainer = Trainer(train_config(self.config), self.setup.box_min, self.setup.box_max,
+                                   self.setup.extent, views)
+            cancelled = not self._train(t0)
+        except CaptureCancelled:
+            cancelled = True
+        except CaptureFailed as e:
+            error = str(e)
+        return self._result(time.perf_counter() - t0, cancelled, error)
+
+    def _result(self, wall: float, cancelled: bool, error: str | None) -> ScanResult:
+        tr, c = self.trainer, self.config
+        metrics, renders = (evaluate(tr, self.test_views) if tr is not None and self.test_views else ({}, []))
+        metrics.update(views=len(self.captured), iterations=tr.step if tr else 0, seconds=wall,
+                       train_seconds=tr.seconds if tr else 0.0, selection_seconds=self.select_seconds,
+                       gaussians=len(tr.gaussians) if tr else 0,
+                       completed=tr is not None and tr.step >= c.iterations and not cancelled and not error,
+                       nan_recoveries=tr.recoveries if tr else 0, device=str(tr.device) if tr else None,
+                       policy=self.policy.name if self.policy is not None else None,
+                       mode=c.mode.value, schedule=self.schedule)
+        curve = sorted([{k: s.get(k) for k in ("iteration", "views", "psnr_mean", "psnr_worst5")}
+                        for s in self.steps] + self.curve, key=lambda r: r["iteration"])
+        if metrics.get("psnr_mean") is not None:
+            curve.append({"iteration": tr.step, "views": len(tr.views), "psnr_mean": metrics["psnr_mean"],
+                          "psnr_worst5": metrics["psnr_worst5"], "train_seconds": tr.seconds,
+                          "gaussians": len(tr.gaussians)})
+        return ScanResult(c, self.setup, tr, self.test_views, metrics, renders, curve, list(self.captured),
+                          self.steps, cancelled, error)

@@ -1,0 +1,67 @@
+"""The scan's output folder, the same for every front end (no bpy); every file written atomically.
+
+::
+
+    OUT/asset.ply                INRIA 3DGS PLY (SH degree 3)
+    OUT/asset.splat              antimatter15 .splat
+    OUT/captures/train/          NAME.png (RGBA), NAME_depth.npy (planar z), cameras.json
+    OUT/captures/eval/           the held-out views, same files
+    OUT/captures/transforms.json nerfstudio, over captures/train
+    OUT/metrics.json             held-out quality, steps, config ... (``format_version``)
+    OUT/compare.png              held-out views: ground truth | reconstruction | 4x error
+    OUT/checkpoint.pt            the training state
+"""
+from __future__ import annotations
+
+import json
+import platform
+
+import torch
+
+from ..assets.captures import write_captures
+from ..assets.formats import write_ply, write_splat
+from ..fileio import atomic_path, atomic_write_text, ensure_writable_dir, to_jsonable
+from .evaluation import compare_image
+from .loop import ScanResult
+
+FORMAT_VERSION = 1
+
+
+def write_outputs(result: ScanResult, out, extra: dict | None = None) -> dict:
+    """Write ``result`` to ``out`` (layout above); returns the metrics.json content. A scan
+    stopped before training writes only what it has (captures, metrics.json)."""
+    out = ensure_writable_dir(out)
+    tr, files = result.trainer, []
+    if result.asset is not None:
+        asset = result.asset
+        write_ply(out / "asset.ply", asset)
+        write_splat(out / "asset.splat", asset)
+        tr.save_checkpoint(out / "checkpoint.pt")
+        files += ["asset.ply", "asset.splat", "checkpoint.pt"]
+    if result.train_views or result.test_views:
+        write_captures(result.train_views, result.test_views, out / "captures", result.captured)
+        files += ["captures/train"] + (["captures/eval"] if result.test_views else []) + \
+            (["captures/transforms.json"] if result.train_views else [])
+    if result.test_renders:
+        from PIL import Image
+        with atomic_path(out / "compare.png") as tmp:
+            Image.fromarray(compare_image(result.test_views, result.test_renders, tr.config.background)).save(
+                tmp, format="PNG")
+        files.append("compare.png")
+    metrics = report(result, extra)
+    metrics["files"] = files + ["metrics.json"]
+    atomic_write_text(out / "metrics.json", json.dumps(to_jsonable(metrics), indent=1))
+    return metrics
+
+
+def report(result: ScanResult, extra: dict | None = None) -> dict:
+    """The content of metrics.json."""
+    m = {"format_version": FORMAT_VERSION, **result.metrics, "cancelled": result.cancelled,
+         "error": result.error, "captured": result.captured, "steps": result.steps, "curve": result.curve,
+         "config": result.config.to_dict(), "setup": result.setup.summary(),
+         "train_config": result.trainer.config.to_dict() if result.trainer is not None else None,
+         "environment": {"python": platform.python_version(), "torch": torch.__version__,
+                         "threads": torch.get_num_threads(), "machine": platform.machine()},
+         "depth_convention": "planar camera-space z"}
+    m.update(extra or {})
+    return m
