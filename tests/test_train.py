@@ -19,6 +19,7 @@ from auto3r.core.training.densify import DefaultStrategy
 from auto3r.core.training.losses import photometric_loss
 from auto3r.core.scan import Pool, ScanConfig, ScanMode, ScanSetup, run_scan, write_outputs
 from auto3r.core.scan.evaluation import evaluate
+from auto3r.core.mathutil import logit
 from auto3r.core.render import render
 from auto3r.core.training.trainer import Trainer, TrainConfig, TrainingDiverged
 from auto3r.core.scan.layouts import fibonacci_directions
@@ -409,7 +410,7 @@ def test_prune_append_reset_keep_adam_rows_aligned():
     before = {n: (gs.params[n].detach().clone(), opt.state[gs.params[n]]["exp_avg"].clone()) for n in G.PARAM_NAMES}
     G.reset_opacity(gs, opt, 0.01)
     _check_bound(gs, opt)
-    cap = G.inverse_sigmoid(0.01)
+    cap = logit(0.01)
     lo = gs.params["logit_opacity"].detach()
     assert torch.allclose(lo[:4], torch.full((4,), cap)) and torch.equal(lo[4:], torch.full((4,), -6.0))
     assert torch.equal(opt.state[gs.params["logit_opacity"]]["exp_avg"], torch.zeros(8))
@@ -495,3 +496,19 @@ def test_reconstruct_refuses_overlapping_eval_views(data):
     with pytest.raises(ValueError, match="overlap"):
         run_scan(ScanConfig(mode=ScanMode.FIXED, views=3, eval_views=2, iterations=10, init_points=50), setup,
                  lambda pool, i: views[pool][i])
+
+
+def test_initialisation_is_the_same_in_every_process():
+    """The random initialisation (nearest-neighbour scales) is bit-identical across processes
+    with 2 torch threads: torch.cdist's MKL path used to differ in the last bits in about one
+    process in three, so a seeded scan gave another result now and then."""
+    import subprocess
+    import sys
+    code = ("import hashlib, os, torch\ntorch.set_num_threads(2)\n"
+            "from auto3r.core.training.gaussians import knn_mean_distance\n"
+            "x = torch.rand(5000, 3, generator=torch.Generator().manual_seed(0))\n"
+            "print('H', hashlib.md5(knn_mean_distance(x).numpy().tobytes()).hexdigest(), torch.get_num_threads())\n"
+            "os._exit(0)\n")
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True) for _ in range(8)]
+    outs = {p.communicate(timeout=120)[0].strip().splitlines()[-1] for p in procs}
+    assert len(outs) == 1 and outs.pop().endswith(" 2")

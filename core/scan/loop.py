@@ -22,7 +22,7 @@ from ..training.trainer import Trainer, TrainConfig
 from .config import ScanConfig, ScanMode
 from .evaluation import evaluate
 from .layouts import farthest_point_order
-from .protocol import FG_MIN, CaptureCancelled, CaptureFailed, Pool, ScanFailed, view_name  # noqa: F401
+from .protocol import FG_MIN, CaptureCancelled, CaptureFailed, Pool, view_name
 from .policies import Policy, SelectionCancelled, SelectionContext, get_policy, select
 from .schedule import view_schedule
 from .setup import ScanSetup
@@ -75,7 +75,7 @@ def run_scan(config: ScanConfig, setup: ScanSetup, capture: Capture, progress: P
     """Scan with ``config`` from ``setup``'s cameras; ``capture(pool, i)`` renders a view.
 
     ``progress(info)`` gets dicts with ``stage`` "train" (every 5 % of the budget; ``trainer``
-    is the live model), "select" (each selection: the step record with every score) and "info".
+    is the live model) and "select" (each selection: the step record with every score).
     ``should_stop()`` ends the scan early (``cancelled``), as does :class:`CaptureCancelled`; a
     :class:`CaptureFailed` ends it with ``error``. Either way the result keeps the work so far.
     ``policy`` overrides the configured one (benchmark oracles); ``checkpoint`` is written

@@ -118,10 +118,17 @@ def knn_mean_distance(points: torch.Tensor, k: int = 3, chunk: int = 2048) -> to
         return torch.full((n,), 0.01)
     k = min(k, n - 1)
     out = torch.empty(n)
-    for i in range(0, n, chunk):
-        d = torch.cdist(points[i:i + chunk], points)
-        vals = torch.topk(d, k + 1, largest=False).values[:, 1:]
-        out[i:i + chunk] = vals.mean(1)
+    # one intra-op thread: cdist's matrix-product path (MKL) gives run-to-run different last bits
+    # with 2 threads (seen in about 1 of 3 processes), which made a seeded scan irreproducible
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for i in range(0, n, chunk):
+            d = torch.cdist(points[i:i + chunk], points)
+            vals = torch.topk(d, k + 1, largest=False).values[:, 1:]
+            out[i:i + chunk] = vals.mean(1)
+    finally:
+        torch.set_num_threads(threads)
     return out
 
 
