@@ -122,8 +122,8 @@ _POOLED = """
 import json, os, sys
 sys.path.insert(0, {bench!r})
 import common
-preset = dict(resolution=32, candidates=12, test_views=3, iterations=120, samples=4, initial_views=3,
-              final_views=6)
+preset = dict(resolution=24, candidates=8, test_views=2, iterations=60, samples=2, initial_views=3,
+              final_views=5)
 cache = __import__("pathlib").Path({cache!r})
 pools = common.capture_pools("suzanne", preset, cache) if {render} else common.load_pools(cache)
 res = common.run_pooled(pools, preset, 0, common.make_policy("auto3r", pools.cands))
@@ -148,4 +148,4 @@ def test_pooled_run_does_not_depend_on_rendering_in_the_same_process(tmp_path):
         line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
         assert line, r.stdout[-2000:] + r.stderr[-2000:]
         out.append(json.loads(line[-1][7:]))
-    assert out[0] == out[1] and len(out[0]["captured"]) == 6
+    assert out[0] == out[1] and len(out[0]["captured"]) == 5

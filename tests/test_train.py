@@ -498,17 +498,25 @@ def test_reconstruct_refuses_overlapping_eval_views(data):
                  lambda pool, i: views[pool][i])
 
 
-def test_initialisation_is_the_same_in_every_process():
-    """The random initialisation (nearest-neighbour scales) is bit-identical across processes
-    with 2 torch threads: torch.cdist's MKL path used to differ in the last bits in about one
-    process in three, so a seeded scan gave another result now and then."""
-    import subprocess
-    import sys
-    code = ("import hashlib, os, torch\ntorch.set_num_threads(2)\n"
-            "from auto3r.core.training.gaussians import knn_mean_distance\n"
-            "x = torch.rand(5000, 3, generator=torch.Generator().manual_seed(0))\n"
-            "print('H', hashlib.md5(knn_mean_distance(x).numpy().tobytes()).hexdigest(), torch.get_num_threads())\n"
-            "os._exit(0)\n")
-    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True) for _ in range(8)]
-    outs = {p.communicate(timeout=120)[0].strip().splitlines()[-1] for p in procs}
-    assert len(outs) == 1 and outs.pop().endswith(" 2")
+def test_initialisation_uses_one_thread_for_cdist(monkeypatch):
+    """The random initialisation's nearest-neighbour search runs torch.cdist with one intra-op
+    thread: its MKL path gave other last bits in about 1 process in 3 with 2 threads (measured:
+    docs/results.md), so a seeded scan was not reproducible across processes."""
+    seen = []
+    real = torch.cdist
+
+    def cdist(*a, **kw):
+        seen.append(torch.get_num_threads())
+        return real(*a, **kw)
+
+    monkeypatch.setattr(torch, "cdist", cdist)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        x = torch.rand(3000, 3, generator=torch.Generator().manual_seed(0))
+        d = G.knn_mean_distance(x, 3, chunk=1024)
+        assert seen == [1, 1, 1] and torch.get_num_threads() == 2  # restored afterwards
+    finally:
+        torch.set_num_threads(before)
+    ref = torch.topk(real(x, x), 4, largest=False).values[:, 1:].mean(1)
+    torch.testing.assert_close(d, ref)
