@@ -122,7 +122,6 @@ class ScanJob:
         except TargetError:
             self._teardown_capture()
             raise
-        self.candidate_names = [o.name for o in objs]
         obj[TARGET_TAG] = self.tag
         C.reset_marks()
 
