@@ -10,23 +10,47 @@ benchmarks. Runs synchronously on the calling (main) thread.
 from __future__ import annotations
 
 import contextlib
+import math
+import os
 import time
 from typing import Callable
 
-from ..core.fileio import ensure_writable_dir
+import bpy
+import numpy as np
+
 from ..core.scan import Pool, ScanConfig, ScanFailed, ScanSetup, make_policy, run_scan, view_name, write_outputs
-from ..core.scan.config import DEFAULT_OBJECT
+from ..core.scan.checkpoint import ResumeError, ScanStore, check_resumable
+from ..core.scan.config import DEFAULT_OBJECT, ConfigError
+from ..core.scan.folder import prepare_output
 from . import scene as S
 from .capture import CaptureStage, render_settings
 
 
-def load_target(spec: str):
-    """The scan target in the current scene: the built-in default or an imported mesh file."""
-    if spec is None or not isinstance(spec, str) or not spec:
-        raise ValueError(f"object must be 'suzanne' or a mesh file path, not {spec!r}")
+def load_target(spec):
+    """The scan target: the built-in default or an imported mesh file (in a reset scene), or a
+    mesh object of the open file (the scene is left as it is)."""
+    if isinstance(spec, bpy.types.Object):
+        from .target import TargetError, check_target
+        try:
+            check_target(spec)
+        except TargetError as e:
+            raise ValueError(str(e)) from None
+        return spec
+    load_target_check(spec)
+    S.reset_scene()
+    spec = os.fspath(spec)
     if spec.lower() == DEFAULT_OBJECT:
         return S.build_default_object()
     return S.import_mesh(spec)
+
+
+def object_spec(spec) -> str:
+    """How a checkpoint remembers the target: the default's name, a file's absolute path or
+    the object's name."""
+    if isinstance(spec, bpy.types.Object):
+        return f"blend:{spec.name}"
+    spec = os.fspath(spec)
+    return spec if spec.lower() == DEFAULT_OBJECT else os.path.abspath(os.path.expanduser(spec))
 
 
 def log_progress(info: dict) -> None:
@@ -44,47 +68,116 @@ def log_progress(info: dict) -> None:
 
 
 @contextlib.contextmanager
-def open_target(config: ScanConfig, object: str = DEFAULT_OBJECT, say: Callable[[str], None] = lambda m: None):
-    """Reset the scene, load the target; yields (ScanSetup, capture) with ``capture(pool, i)``
-    rendering in a private capture scene (as the panel does)."""
+def open_target(config: ScanConfig, object=DEFAULT_OBJECT, say: Callable[[str], None] = lambda m: None,
+                saved: ScanSetup | None = None):
+    """Load the target; yields (ScanSetup, capture) with ``capture(pool, i)`` rendering in a
+    private capture scene (as the panel does). ``saved``: a resumed scan's setup, which the
+    object must still match."""
     config = config.validate().resolved()
-    S.reset_scene()
     obj = load_target(object)
     with CaptureStage(obj, render_settings(config)) as stage:
         setup = ScanSetup.around(config, S.object_geometry(obj), stage.camera)
+        if saved is not None:
+            _check_same_target(saved, setup, obj)
+            setup = saved
 
         def capture(pool: Pool, i: int):
-            cams = setup.candidates if pool is Pool.CANDIDATE else setup.test_cameras
-            return stage.capture(cams[i], view_name(pool, i))
+            return stage.capture(setup.world_camera(pool, i), view_name(pool, i))
 
-        say(f"object {obj.name!r}: radius {setup.radius:.3f}, camera distance {setup.distance:.3f}; "
+        say(f"object {obj.name!r}: radius {setup.world_radius:.4g}, camera distance {setup.world_distance:.4g}; "
             f"{len(setup.candidates)} {'candidates' if config.mode.value == 'active' else 'views'}, "
             f"{config.eval_views} held-out views, {config.resolution}px")
         yield setup, capture
 
 
-def scan(config: ScanConfig, out: str, object: str = DEFAULT_OBJECT,
-         progress: Callable[[dict], None] | None = log_progress,
-         should_stop: Callable[[], bool] | None = None) -> dict:
-    """Scan ``object`` ("suzanne" or a mesh file) with ``config`` into ``out``; returns the
-    metrics (metrics.json). Raises ConfigError / ValueError / OutputError with a one-line
-    message for bad input, before any rendering; ScanFailed after writing partial outputs."""
-    if not isinstance(out, (str, bytes)) and not hasattr(out, "__fspath__"):
+def _check_same_target(saved: ScanSetup, now: ScanSetup, obj) -> None:
+    a, b = saved.frame, now.frame
+    same = (math.isclose(a.scale, b.scale, rel_tol=1e-5)
+            and np.allclose(a.center, b.center, rtol=0, atol=1e-5 * a.scale)
+            and len(saved.candidates) == len(now.candidates) and len(saved.test_cameras) == len(now.test_cameras))
+    if not same:
+        raise ResumeError(f"{obj.name!r} is not the object this scan started with (its size or place "
+                          f"changed); rerun the scan with --overwrite")
+
+
+def _check_call(config, out) -> None:
+    if not isinstance(config, ScanConfig):
+        raise ValueError(f"config must be a ScanConfig, not {type(config).__name__}")
+    if not isinstance(out, (str, os.PathLike)) or not os.fspath(out):
         raise ValueError(f"out must be a folder path, not {out!r}")
+
+
+def scan(config: ScanConfig, out, object=DEFAULT_OBJECT,
+         progress: Callable[[dict], None] | None = log_progress,
+         should_stop: Callable[[], bool] | None = None, *, overwrite: bool = False,
+         store: ScanStore | None = None) -> dict:
+    """Scan ``object`` ("suzanne", a mesh file, or a mesh object of the open file) with
+    ``config`` into ``out``; returns the metrics (metrics.json). Raises ConfigError / ValueError
+    / OutputError with a one-line message for bad input, before any rendering; ScanFailed after
+    writing partial outputs. A folder that holds a scan is refused unless ``overwrite``.
+    ``store``: the folder's ScanStore, when the caller needs it (the CLI's signal handling)."""
+    _check_call(config, out)
     config = config.validate().resolved()
-    out = ensure_writable_dir(out)           # fail before any expensive work
+    if not isinstance(object, bpy.types.Object):
+        load_target_check(object)
+    out = prepare_output(out, overwrite)     # fail before any expensive work
     policy = make_policy(config)             # bad weights fail here too
+    store = store or ScanStore(out)
+    return _run(config, out, object, progress, should_stop, policy, store, None,
+                {"object": object_spec(object)})
+
+
+def resume(out, progress: Callable[[dict], None] | None = log_progress,
+           should_stop: Callable[[], bool] | None = None, *, object=None, store: ScanStore | None = None) -> dict:
+    """Continue the stopped or killed scan in ``out`` from its checkpoint (the target is loaded
+    again from what the checkpoint names, or ``object``); returns the metrics."""
+    if not isinstance(out, (str, os.PathLike)) or not os.fspath(out):
+        raise ValueError(f"out must be a folder path, not {out!r}")
+    store = store or ScanStore(os.fspath(out))
+    st = check_resumable(store.out)
+    try:
+        config = ScanConfig.from_dict(st["config"]).validate().resolved()
+    except ConfigError as e:
+        raise ResumeError(f"the checkpoint's settings are not valid here ({e})") from None
+    spec = st["extra"].get("object") if object is None else object
+    if isinstance(spec, str) and spec.startswith("blend:"):
+        obj = bpy.data.objects.get(spec[len("blend:"):])
+        if obj is None:
+            raise ResumeError(f"this scan was of the object {spec[6:]!r} of a Blender file; open that file "
+                              f"and call api.resume(out, object=...)")
+        spec = obj
+    saved = ScanSetup.from_state(st["setup"])
+    return _run(config, store.out, spec, progress, should_stop, make_policy(config), store, st,
+                {**st["extra"], "resumed": st["extra"].get("resumed", 0) + 1}, saved)
+
+
+def _run(config, out, object, progress, should_stop, policy, store, resume_state, extra, saved=None) -> dict:
     say = (lambda m: progress({"stage": "info", "message": m})) if progress else (lambda m: None)
     t0 = time.perf_counter()
-    with open_target(config, object, say) as (setup, capture):
-        result = run_scan(config, setup, capture, progress, should_stop, policy=policy,
-                          checkpoint=out / "checkpoint.pt")
+    with open_target(config, object, say, saved) as (setup, capture):
+        if resume_state is not None:
+            tr = resume_state.get("trainer")
+            say(f"resuming at iteration {tr['step'] if tr else 0} with {len(resume_state['captured'])} views")
+        result = run_scan(config, setup, capture, progress, should_stop, policy=policy, store=store,
+                          resume=resume_state, extra=extra)
     if result.error and result.trainer is None:
         raise ScanFailed(result.error)
-    metrics = write_outputs(result, out, {"object": object, "total_seconds": time.perf_counter() - t0})
+    metrics = write_outputs(result, out, {**extra, "total_seconds": time.perf_counter() - t0})
     if result.error:
         raise ScanFailed(f"{result.error} (partial outputs in {out})")
+    if result.cancelled:
+        say(f"stopped at iteration {metrics['iterations']} with {metrics['views']} views; wrote {out}")
+        return metrics
     say(f"PSNR {metrics['psnr_mean']:.2f} dB (worst 5% {metrics['psnr_worst5']:.2f}), SSIM "
         f"{metrics['ssim_mean']:.4f}; {metrics['gaussians']} Gaussians; wrote {out}"
         if "psnr_mean" in metrics else f"{metrics['gaussians']} Gaussians; wrote {out}")
     return metrics
+
+
+def load_target_check(spec) -> None:
+    """The checks load_target makes before touching the scene (a bad path fails before any work)."""
+    if not isinstance(spec, (str, os.PathLike)) or not os.fspath(spec):
+        raise ValueError(f"object must be 'suzanne', a mesh file path or a mesh object, not {spec!r}")
+    spec = os.fspath(spec)
+    if spec.lower() != DEFAULT_OBJECT:
+        S.check_mesh_path(spec)

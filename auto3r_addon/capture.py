@@ -33,7 +33,8 @@ CAPTURE_SCENE = "Auto3R Capture"
 CAMERA_NAME = "Auto3R_CaptureCam"
 COMPOSITOR_NAME = "Auto3R_Capture_Compositor"
 WORLD_NAME = "Auto3R_World"
-BACKGROUND_DEPTH = 1e9  # Cycles' Depth pass reads 1e10 where nothing was hit
+BACKGROUND_DEPTH = 1e9  # Cycles' Depth pass reads 1e10 where nothing was hit (clip ranges follow the scan
+                        # frame: an object of radius 1e4 sees 1e7 at most)
 
 _IS_BLENDER_5 = bpy.app.version >= (5, 0, 0)
 
@@ -175,9 +176,66 @@ def _read_exr_channel0(path: str, width: int, height: int) -> np.ndarray:
     return buf.reshape(h, w, ch)[::-1, :, 0].copy()
 
 
+_LIVE_WORKDIRS: set[str] = set()   # capturers' temporary folders, for remove_temp_files
+
+
+WORKDIR_PREFIX = "auto3r_capture_"
+
+
 def _default_workdir() -> str:
-    base = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
-    return tempfile.mkdtemp(prefix="auto3r_capture_", dir=base)
+    base = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else tempfile.gettempdir()
+    _sweep_stale_workdirs(base)
+    path = tempfile.mkdtemp(prefix=f"{WORKDIR_PREFIX}{os.getpid()}_", dir=base)
+    _LIVE_WORKDIRS.add(path)
+    try:  # so that a later process can clean up after this one if it is killed (SIGKILL)
+        Path(path, "blender_tempdir").write_text(bpy.app.tempdir)
+    except (OSError, AttributeError):
+        pass
+    return path
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _sweep_stale_workdirs(base: str) -> None:
+    """Remove the capture folders (and Blender session folders) of killed Auto3R processes."""
+    for d in glob.glob(os.path.join(base, WORKDIR_PREFIX + "*_*")):
+        pid = os.path.basename(d)[len(WORKDIR_PREFIX):].split("_", 1)[0]
+        if not pid.isdigit() or _pid_alive(int(pid)):
+            continue
+        try:
+            tmp = Path(d, "blender_tempdir").read_text().strip()
+        except OSError:
+            tmp = ""
+        if tmp and os.path.basename(os.path.normpath(tmp)).startswith("blender_"):
+            shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _remove_workdir(path: str) -> None:
+    shutil.rmtree(path, ignore_errors=True)
+    _LIVE_WORKDIRS.discard(path)
+
+
+def remove_temp_files() -> None:
+    """Delete every capturer's temporary folder and Blender's session folder (``blender_*``:
+    Cycles' tile files, packed images). For a process that ends with ``os._exit`` or on a
+    signal, which skip Blender's own clean-up; the session folder is not used again."""
+    for path in list(_LIVE_WORKDIRS):
+        _remove_workdir(path)
+    try:
+        tmp = bpy.app.tempdir
+    except AttributeError:
+        return
+    if tmp and os.path.basename(os.path.normpath(tmp)).startswith("blender_"):
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 # --- the capturer --------------------------------------------------------------------------
@@ -209,7 +267,7 @@ class BlenderCapturer:
         os.makedirs(self._outdir, exist_ok=True)
         self._log = os.path.join(self.workdir, "blender.log") if self.settings.quiet else None
         if self._own_workdir:
-            self._finalizer = weakref.finalize(self, shutil.rmtree, self.workdir, True)
+            self._finalizer = weakref.finalize(self, _remove_workdir, self.workdir)
         else:
             self._finalizer = None
         self.n_captures = 0
@@ -469,7 +527,8 @@ class BlenderCapturer:
         if rgba.shape[:2] != (camera.height, camera.width):
             raise RuntimeError(f"render is {rgba.shape[1]}x{rgba.shape[0]}, expected "
                                f"{camera.width}x{camera.height}")
-        depth = np.where(np.isfinite(depth) & (depth < BACKGROUND_DEPTH) & (depth > 0), depth, 0.0)
+        far = min(BACKGROUND_DEPTH, 2.0 * camera.far)  # nothing is hit beyond the clip range
+        depth = np.where(np.isfinite(depth) & (depth < far) & (depth > 0), depth, 0.0)
         self.n_captures += 1
         return (np.ascontiguousarray(rgba[..., :3]), np.ascontiguousarray(rgba[..., 3]),
                 depth.astype(np.float32))

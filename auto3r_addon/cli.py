@@ -1,12 +1,14 @@
 """The ``auto3r`` command line (installed into the venv as a console script).
 
-    auto3r scan --out DIR [--object suzanne|MESH] [one flag per ScanConfig field: --views N,
-                --mode active|fixed, --policy NAME, --quality preview|standard|high, ...]
+    auto3r scan --out DIR [--object suzanne|MESH] [--overwrite] [one flag per ScanConfig field:
+                --views N, --mode active|fixed, --policy NAME, --quality preview|standard|high, ...]
+    auto3r scan --resume DIR      continue a stopped (Ctrl-C, SIGTERM) or killed scan
     auto3r uq-data --out DIR --objects N [--start I] [--mode subsets|active] [--resolution PX] ...
     auto3r uq-train --data DIR[,DIR2] --out WEIGHTS.pt [--epochs E] [--minutes M]
                     [--backbone light|resnet50] [--rank-weight W] [--init WEIGHTS.pt]
 
-Errors print one readable line and exit with status 2 (bad input) or 1 (unexpected).
+Errors print one readable line and exit with status 2 (bad input) or 1 (unexpected); a scan
+stopped by SIGINT / SIGTERM saves its work and exits with 130 / 143.
 """
 from __future__ import annotations
 
@@ -26,9 +28,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--debug", action="store_true", help="print full tracebacks")
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("scan", help="scan an object headlessly and write a Gaussian asset and a report")
-    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--out", help="output folder (refused if it holds a scan, unless --overwrite)")
     s.add_argument("--object", default=DEFAULT_OBJECT,
                    help="'suzanne' (built-in, textured) or a mesh file (.obj .glb .gltf .ply .stl)")
+    s.add_argument("--overwrite", action="store_true",
+                   help="replace the scan already in --out (only its files; nothing else there is touched)")
+    s.add_argument("--resume", metavar="DIR",
+                   help="continue the stopped or killed scan in DIR with its own settings (no other flags)")
     add_config_arguments(s)
     d = sub.add_parser("uq-data", help="generate training data for the uncertainty networks (resumable)")
     d.add_argument("--out", required=True, help="data folder (outside git); rerun to resume")
@@ -101,10 +107,56 @@ def _uq_train(args) -> int:
 
 
 def _scan(args) -> int:
-    config = config_from_args(args).validate()   # a bad flag fails before bpy is even imported
+    if args.resume is not None:
+        given = [cli_flag(f.name) for f in fields(ScanConfig) if getattr(args, f.name) != _default(f)]
+        given += [flag for flag, on in (("--out", args.out is not None and args.out != args.resume),
+                                        ("--object", args.object != DEFAULT_OBJECT), ("--overwrite", args.overwrite)) if on]
+        if given:
+            raise ValueError(f"--resume continues a scan with its own settings; drop {', '.join(given)}")
+        out = args.resume
+        from ..core.scan.checkpoint import check_resumable
+        check_resumable(out)              # before bpy is imported
+    else:
+        if not args.out:
+            raise ValueError("--out is required (or --resume DIR)")
+        config_from_args(args).validate()   # a bad flag or folder fails before bpy is even imported
+        from ..core.scan.folder import prepare_output
+        out = str(prepare_output(args.out, args.overwrite))
     from . import api
-    api.scan(config, args.out, args.object)
+    from .capture import remove_temp_files
+    from ..core.scan.checkpoint import ScanStore
+    from ..core.stopsignals import StopSignals
+    store = ScanStore(os.path.expanduser(out))
+
+    def on_stuck(signum):  # a render holds the main thread: keep the Gaussians, clean up, go
+        from ..core.assets.formats import write_ply, write_splat
+        asset = store.emergency_asset()
+        if asset is not None:
+            write_ply(store.out / "asset.ply", asset)
+            write_splat(store.out / "asset.splat", asset)
+        remove_temp_files()
+        print(_stopped_line(signum, out), file=sys.stderr, flush=True)
+
+    with StopSignals(on_stuck=on_stuck) as stop:
+        if args.resume is not None:
+            api.resume(out, should_stop=stop.should_stop, store=store)
+        else:
+            api.scan(config_from_args(args), out, args.object, should_stop=stop.should_stop,
+                     overwrite=args.overwrite, store=store)
+    if stop.signum is not None:
+        print(_stopped_line(stop.signum, out), file=sys.stderr, flush=True)
+        return stop.exit_code
     return 0
+
+
+def _default(f):
+    return f.default.value if isinstance(f.default, Enum) else f.default
+
+
+def _stopped_line(signum: int, out: str) -> str:
+    import signal
+    return (f"auto3r: stopped by {signal.Signals(signum).name}; the partial scan is in {out}; "
+            f"continue it with: auto3r scan --resume {out}")
 
 
 def _dispatch(args) -> int:
@@ -141,6 +193,9 @@ def main(argv=None):
     code = run(argv)
     sys.stdout.flush()
     sys.stderr.flush()
+    if "bpy" in sys.modules:  # os._exit skips Blender's clean-up: remove its session folder ourselves
+        from .capture import remove_temp_files
+        remove_temp_files()
     # the bpy module can crash during interpreter shutdown: leave with our own status
     os._exit(code)
 

@@ -31,7 +31,8 @@ from pathlib import Path
 import bpy
 from bpy.app.handlers import persistent
 
-from ..core.fileio import OutputError, ensure_writable_dir
+from ..core.fileio import OutputError
+from ..core.scan.folder import prepare_output
 from ..core.scan.config import ConfigError, ScanConfig
 from ..core.scan.protocol import FG_MIN, CaptureCancelled, CaptureFailed, Pool, view_name
 from . import candidates as C
@@ -46,6 +47,12 @@ POLL_S = 0.05                      # worker's wait granularity on a capture repl
 
 class ScanError(RuntimeError):
     """A problem the user must fix; the message says what to do."""
+
+
+def _panel_words(message: str) -> str:
+    """An output-folder message in the panel's words instead of the command line's."""
+    return (message.replace("choose another --out", "choose another Output Folder")
+            .replace("pass --overwrite to replace it, --resume to continue it", "tick Overwrite to replace it"))
 
 
 # what operators report as a one-line error (anything else is a bug and shows a traceback)
@@ -77,13 +84,13 @@ def last_job(scene_name: str) -> "ScanJob | None":
 class ScanJob:
     """One scan of one object. Create with :func:`start_scan`."""
 
-    def __init__(self, scene, obj, config: ScanConfig, out: str, live_every: int = 300):
+    def __init__(self, scene, obj, config: ScanConfig, out: str, live_every: int = 300, overwrite: bool = False):
         self.config = config.validate().resolved()
         check_target(obj)
         try:
-            ensure_writable_dir(out)
+            prepare_output(out, overwrite)
         except OutputError as e:
-            raise ScanError(str(e).replace("choose another --out", "choose another Output Folder")) from None
+            raise ScanError(_panel_words(str(e))) from None
         self.out, self.live_every = out, max(1, int(live_every))
         self.scene_name, self.target_name = scene.name, obj.name
         self.gaussians_name = obj.name + GAUSSIANS_SUFFIX
@@ -165,9 +172,8 @@ class ScanJob:
         stage = self._capture_stage
         if stage is None or not stage.alive:
             raise ScanError("the capture scene was removed during the scan (undo?); stopped")
-        cams = self.setup.candidates if pool is Pool.CANDIDATE else self.setup.test_cameras
         try:
-            view = stage.capture(cams[index], view_name(pool, index))
+            view = stage.capture(self.setup.world_camera(pool, index), view_name(pool, index))
         except (RuntimeError, ReferenceError) as e:
             raise ScanError(f"capture failed: {e}") from None
         if pool is Pool.TEST:
@@ -433,14 +439,16 @@ class ScanJob:
                                     "gaussians": int(info["gaussians"]), "loss": info.get("loss")})
             if info["step"] - self._last_live >= self.live_every:
                 self._last_live = info["step"]
-                self._post("gaussians", info["trainer"].gaussians.to_asset(sh_degree=0))
+                self._post("gaussians", self.setup.frame.asset_to_world(info["trainer"].gaussians.to_asset(sh_degree=0)))
 
     def _worker_main(self):
         from ..core.scan.loop import run_scan  # torch loads when a scan starts, not with the add-on
+        from ..core.scan.checkpoint import ScanStore
         from ..core.scan.outputs import write_outputs
         result, err = None, None
         try:
-            result = run_scan(self.config, self.setup, self._capture, self._on_progress, self._stop.is_set)
+            result = run_scan(self.config, self.setup, self._capture, self._on_progress, self._stop.is_set,
+                              store=ScanStore(self.out), extra={"object": f"blend:{self.target_name}"})
         except Exception as e:  # noqa: BLE001 - reported in the panel; partial work is kept
             traceback.print_exc()
             err = f"{type(e).__name__}: {e}"
@@ -479,13 +487,14 @@ def _redraw():
                 area.tag_redraw()
 
 
-def start_scan(scene, obj, config: ScanConfig, out: str, mode: str = "auto", live_every: int = 300) -> ScanJob:
+def start_scan(scene, obj, config: ScanConfig, out: str, mode: str = "auto", live_every: int = 300,
+               overwrite: bool = False) -> ScanJob:
     """Scan ``obj``; see :meth:`ScanJob.start` for ``mode``. Blocking runs return when finished;
     background ones at once (Blender's timer serves them; in the ``bpy`` module, which runs no
     timers, call ``job.pump()`` or ``job.wait()``)."""
     if current() is not None:
         raise ScanError(f"a scan of {current().target_name!r} is already running; cancel it first")
-    return ScanJob(scene, obj, config, out, live_every).start(mode)
+    return ScanJob(scene, obj, config, out, live_every, overwrite).start(mode)
 
 
 def forget() -> None:

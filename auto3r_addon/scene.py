@@ -158,6 +158,18 @@ def _remove_objects(objs, with_data: bool = False) -> None:
             pass
 
 
+def check_mesh_path(path: str | os.PathLike) -> Path:
+    """ValueError unless ``path`` is an existing file of a type :func:`import_mesh` reads."""
+    path = Path(os.fspath(path)).expanduser()
+    ext = path.suffix.lower()
+    if ext not in SUPPORTED_MESH_EXTENSIONS:
+        raise ValueError(f"cannot import {path.name!r}: unsupported file type {ext or '(none)'!r}; "
+                         f"convert it to one of {', '.join(SUPPORTED_MESH_EXTENSIONS)}")
+    if not path.is_file():
+        raise ValueError(f"mesh file {str(path)!r} not found; check the path")
+    return path
+
+
 def import_mesh(path: str | os.PathLike) -> "bpy.types.Object":
     """Import a mesh file into the current scene and return it as ONE mesh object.
 
@@ -165,14 +177,8 @@ def import_mesh(path: str | os.PathLike) -> "bpy.types.Object":
     deleted (mesh world transforms are kept). Raises ``ValueError`` (message says what to do)
     for a missing file, an unsupported extension, or an import with no usable surface.
     """
-    path = Path(os.fspath(path)).expanduser()
+    path = check_mesh_path(path)
     supported = ", ".join(SUPPORTED_MESH_EXTENSIONS)
-    ext = path.suffix.lower()
-    if ext not in SUPPORTED_MESH_EXTENSIONS:
-        raise ValueError(f"cannot import {path.name!r}: unsupported file type {ext or '(none)'!r}; "
-                         f"convert it to one of {supported}")
-    if not path.is_file():
-        raise ValueError(f"mesh file {str(path)!r} not found; check the path")
     scene = _scene()
     before = set(bpy.data.objects)
     try:

@@ -76,6 +76,9 @@ class AUTO3R_PG_settings(bpy.types.PropertyGroup):
                           description="Distance of the candidate cameras from the object's centre")
     output_dir: StringProperty(name="Output Folder", subtype='DIR_PATH', default="//auto3r_scan",
                                description="Folder for captured views, Gaussian assets and reports")
+    overwrite: BoolProperty(name="Overwrite", default=False,
+                            description="Replace a previous scan in the Output Folder (only its files; nothing "
+                                        "else there is touched)")
     views: IntProperty(name="View Budget", default=DEFAULTS.views, min=1, soft_max=200,
                        description="Number of views to capture")
     quality: EnumProperty(name="Quality", items=QUALITY, default=DEFAULTS.quality.name,

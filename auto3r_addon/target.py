@@ -75,7 +75,8 @@ def candidate_poses(objs) -> tuple[list[np.ndarray], float | None]:
         i = int(o[C.TAG])
         if layout is not None and i < len(layout[2]):
             exact = look_at(layout[0] + layout[1] * layout[2][i], layout[0])
-            if np.allclose(placed, exact, rtol=0, atol=1e-5 * max(1.0, layout[1])):
+            if (np.allclose(placed[:3, :3], exact[:3, :3], rtol=0, atol=1e-5)      # any object scale
+                    and np.allclose(placed[:3, 3], exact[:3, 3], rtol=0, atol=1e-5 * layout[1])):
                 poses.append(exact)
                 continue
         moved = True

@@ -53,15 +53,17 @@ def object_tag(name: str) -> str:
 
 @dataclass
 class Pools:
-    """An object's rendered candidate and test pools (as stored: 8-bit PNG) and its ScanSetup."""
+    """An object's rendered candidate and test pools (as stored: 8-bit PNG) and its ScanSetup.
+    ``cands`` / ``tests`` are in the scan frame (as a trainer sees them); ``capture`` replays
+    the stored (world) views, as a renderer would deliver them to run_scan."""
     cands: list
     tests: list
     meta: dict
     setup: object
+    world: dict
 
     def capture(self, pool, i: int):
-        from auto3r.core.scan import Pool
-        return (self.cands if pool is Pool.CANDIDATE else self.tests)[i]
+        return self.world[pool.value][i]
 
 
 def capture_pools(name: str, preset: dict, cache: Path) -> Pools:
@@ -90,7 +92,9 @@ def load_pools(cache: Path) -> Pools:
     meta = json.loads((cache / "meta.json").read_text())
     cands, tests = load_views(cache / "candidates"), load_views(cache / "test")
     setup = ScanSetup.from_summary(meta, [v.camera for v in cands], [v.camera for v in tests])
-    return Pools(cands, tests, meta, setup)
+    local = setup.frame.view_to_local
+    return Pools([local(v) for v in cands], [local(v) for v in tests], meta, setup,
+                 {"cand": cands, "eval": tests})
 
 
 def run_pooled(pools: Pools, preset: dict, seed: int, policy):

@@ -35,7 +35,7 @@ def main():
 
     config = ScanConfig(mode=ScanMode.FIXED, views=8, eval_views=1, resolution=args.resolution, samples=8)
     with api.open_target(config) as (setup, capture):
-        train = [capture(Pool.CANDIDATE, i) for i in range(len(setup.candidates))]
+        train = [setup.frame.view_to_local(capture(Pool.CANDIDATE, i)) for i in range(len(setup.candidates))]
     tr = Trainer(TrainConfig(iterations=3000), setup.box_min, setup.box_max, setup.extent, train)
     tr.train(1000)  # a mid-scan state: 1000 of a 3000-iteration budget
     fov = math.degrees(train[0].camera.fov_x)

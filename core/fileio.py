@@ -76,6 +76,8 @@ class atomic_path:
 def ensure_writable_dir(path: str | os.PathLike) -> Path:
     """Create ``path`` if needed and check a file can be written there; raise OutputError if not."""
     path = Path(path).expanduser()
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"output path {path} exists and is not a folder; choose another --out")
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as e:

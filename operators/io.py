@@ -8,7 +8,7 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 from ..auto3r_addon import jobs
 from ..auto3r_addon.gaussians_bpy import create_gaussian_object, gaussian_asset_from_object, is_gaussian_object
 from ..core.assets.captures import write_captures
-from ..core.assets.formats import read_gaussians, write_gaussians
+from ..core.assets.formats import finite_part, read_gaussians, write_gaussians
 from ..core.fileio import OutputError
 
 
@@ -23,12 +23,26 @@ class AUTO3R_OT_import_gaussians(bpy.types.Operator, ImportHelper):
     filter_glob: StringProperty(default="*.ply;*.splat", options={'HIDDEN'})
 
     def execute(self, context):
+        if not self.filepath:
+            self.report({'ERROR'}, "no file chosen: choose a .ply or .splat file to import")
+            return {'CANCELLED'}
         path = Path(bpy.path.abspath(self.filepath))
+        if path.is_dir():
+            self.report({'ERROR'}, f"{path} is a folder: choose a .ply or .splat file in it")
+            return {'CANCELLED'}
         try:
             asset = read_gaussians(path)  # reads and checks everything before touching bpy.data
         except ValueError as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
+        asset, dropped = finite_part(asset)
+        if len(asset) == 0:
+            self.report({'ERROR'}, f"{path.name} holds no usable Gaussians"
+                                   + (f" (all {dropped} have NaN/inf values)" if dropped else " (it is empty)"))
+            return {'CANCELLED'}
+        if dropped:
+            self.report({'WARNING'}, f"dropped {dropped} of {len(asset) + dropped} Gaussians in {path.name} "
+                                     f"with NaN/inf values")
         obj = create_gaussian_object(asset, path.stem, context.collection)
         for other in context.selected_objects:
             other.select_set(False)
@@ -47,6 +61,18 @@ def export_source(context):
     s = getattr(context.scene, "auto3r", None)
     obj = bpy.data.objects.get(s.gaussians_object) if s is not None and s.gaussians_object else None
     return obj if is_gaussian_object(obj) else None
+
+
+def export_path(filepath: str, name: str) -> Path:
+    """The file an export writes: a folder (or a path ending in a separator) gets ``NAME.ply``
+    inside it; a name without .ply / .splat gets .ply."""
+    raw = bpy.path.abspath(filepath)
+    path = Path(raw)
+    if path.is_dir() or raw.endswith(("/", "\\")):
+        return path / (bpy.path.clean_name(name) + ".ply")
+    if path.suffix.lower() not in (".ply", ".splat"):
+        path = path.with_name(path.name + ".ply")
+    return path
 
 
 class AUTO3R_OT_export_gaussians(bpy.types.Operator, ExportHelper):
@@ -69,9 +95,14 @@ class AUTO3R_OT_export_gaussians(bpy.types.Operator, ExportHelper):
 
     def execute(self, context):
         obj = export_source(context)
-        path = Path(bpy.path.abspath(self.filepath))
-        if path.suffix.lower() not in (".ply", ".splat"):
-            path = path.with_name(path.name + ".ply")
+        if not self.filepath:
+            self.report({'ERROR'}, "no file chosen: choose a .ply or .splat file name to export to")
+            return {'CANCELLED'}
+        path = export_path(self.filepath, obj.name)
+        if not path.parent.is_dir():
+            self.report({'ERROR'}, f"could not export {obj.name!r} to {path}: folder {path.parent} does not "
+                                   f"exist; choose an existing folder")
+            return {'CANCELLED'}
         try:
             asset = gaussian_asset_from_object(obj)
             write_gaussians(path, asset)

@@ -90,7 +90,8 @@ class AUTO3R_OT_start_scan(bpy.types.Operator):
             config, out, note = config_from_settings(s)
             if note:
                 self.report({'WARNING'}, note)
-            job = jobs.start_scan(context.scene, obj, config, out, mode=self.mode.lower(), live_every=s.live_every)
+            job = jobs.start_scan(context.scene, obj, config, out, mode=self.mode.lower(), live_every=s.live_every,
+                                  overwrite=s.overwrite)
         except jobs.USER_ERRORS as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}

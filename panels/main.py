@@ -52,6 +52,7 @@ def _draw_scan_settings(layout, s):
     if s.method == 'AUTO3R' and s.bl_rna.properties["method"].default != 'AUTO3R':
         col.label(text="Auto3R policy not installed: Coverage is used", icon='INFO')
     col.prop(s, "output_dir")
+    col.prop(s, "overwrite")
     col = layout.column(align=True)
     col.prop(s, "eval_views")
     col.prop(s, "live_every")

@@ -462,8 +462,9 @@ def test_reconstruct_and_write_outputs(data, reconstruction, tmp_path):
     out = tmp_path / "scan"
     metrics = write_outputs(res, out, extra={"note": "synthetic"})
     for rel in ("asset.ply", "asset.splat", "captures/train/cameras.json", "captures/eval/cameras.json",
-                "captures/transforms.json", "metrics.json", "compare.png", "checkpoint.pt"):
+                "captures/transforms.json", "metrics.json", "compare.png"):
         assert (out / rel).is_file() and (out / rel).stat().st_size > 0, rel
+    assert not (out / "checkpoint.pt").exists()   # written by a scan with a ScanStore, not here
     assert len(list((out / "captures" / "train").glob("train_*.png"))) == N_TRAIN
     assert len(list((out / "captures" / "eval").glob("eval_*.png"))) == N_EVAL
     leftovers = [p for p in out.rglob("*") if p.name.startswith(".") or p.name.endswith(".tmp")]

@@ -109,6 +109,18 @@ class GaussianAsset:
 # ---------------------------------------------------------------------------------------------
 # PLY
 
+def finite_part(asset: GaussianAsset) -> tuple[GaussianAsset, int]:
+    """(the Gaussians whose every value is finite, how many were dropped)."""
+    ok = (np.isfinite(asset.means).all(1) & np.isfinite(asset.scales_log).all(1) & np.isfinite(asset.quats).all(1)
+          & np.isfinite(asset.opacity_logit) & np.isfinite(asset.sh_dc).all(1)
+          & np.isfinite(asset.sh_rest).all(axis=(1, 2)))
+    dropped = int(len(asset) - ok.sum())
+    if not dropped:
+        return asset, 0
+    return GaussianAsset(asset.means[ok], asset.scales_log[ok], asset.quats[ok], asset.opacity_logit[ok],
+                         asset.sh_dc[ok], asset.sh_rest[ok]), dropped
+
+
 def ply_property_names(sh_degree: int) -> list[str]:
     """The property names :func:`write_ply` writes, in order, for an SH degree 0..3."""
     k = SH_REST_COUNT[sh_degree]

@@ -11,6 +11,7 @@ import importlib
 
 _EXPORTS = {
     "config": ("ConfigError", "Layout", "QUALITY_PRESETS", "Quality", "ScanConfig", "ScanMode"),
+    "frame": ("Frame",),
     "protocol": ("CaptureCancelled", "CaptureFailed", "Pool", "ScanFailed", "view_name"),
     "loop": ("ScanResult", "make_policy", "run_scan"),
     "outputs": ("write_outputs",),

@@ -42,6 +42,14 @@ QUALITY_PRESETS = {
 }
 
 
+# upper bounds, each with its reason in validate()'s message
+MAX_RESOLUTION = 4096
+MAX_ITERATIONS = 1_000_000
+MAX_SAMPLES = 4096
+MAX_CANDIDATES = 4096
+MAX_VIEWS = 1024
+MAX_GAUSSIANS = 10_000_000
+
 DEFAULT_OBJECT = "suzanne"   # the built-in target (a textured, subdivided Suzanne)
 
 # Blender's bundled world HDRIs (datafiles/studiolights/world/NAME.exr)
@@ -138,9 +146,23 @@ class ScanConfig:
         checks = [(c.views >= 1, "{views} must be at least 1", ("views",)),
                   (c.eval_views >= 0, "{eval_views} must be at least 0", ("eval_views",)),
                   (c.resolution >= 16, "{resolution} must be at least 16 px", ("resolution",)),
-                  (c.resolution <= 8192, "{resolution} must be at most 8192 px", ("resolution",)),
+                  (c.resolution <= MAX_RESOLUTION, f"{{resolution}} must be at most {MAX_RESOLUTION} px (every "
+                   f"view is held in memory: {MAX_RESOLUTION} px takes 320 MB a view, and Cycles on the CPU takes "
+                   f"minutes for each)", ("resolution",)),
                   (c.iterations >= 1, "{iterations} must be at least 1", ("iterations",)),
+                  (c.iterations <= MAX_ITERATIONS, f"{{iterations}} must be at most {MAX_ITERATIONS:,} (the "
+                   f"reference 3DGS recipe converges in 30,000)", ("iterations",)),
                   (c.samples >= 1, "{samples} must be at least 1", ("samples",)),
+                  (c.samples <= MAX_SAMPLES, f"{{samples}} must be at most {MAX_SAMPLES} (more adds render time, "
+                   f"not quality)", ("samples",)),
+                  (c.candidates >= 1, "{candidates} must be at least 1", ("candidates",)),
+                  (c.candidates <= MAX_CANDIDATES, f"{{candidates}} must be at most {MAX_CANDIDATES} (every selection "
+                   f"renders and scores each candidate)", ("candidates",)),
+                  (c.views <= MAX_VIEWS, f"{{views}} must be at most {MAX_VIEWS} (each is captured and held in "
+                   f"memory)", ("views",)),
+                  (c.eval_views <= MAX_VIEWS, f"{{eval_views}} must be at most {MAX_VIEWS}", ("eval_views",)),
+                  (c.max_gaussians <= MAX_GAUSSIANS, f"{{max_gaussians}} must be at most {MAX_GAUSSIANS:,} (about "
+                   f"{MAX_GAUSSIANS * 1000 // 2**30} GB for the Gaussians and their optimiser state)", ("max_gaussians",)),
                   (c.distance >= 0 and math.isfinite(c.distance), "{distance} must be 0 (fit) or positive",
                    ("distance",)),
                   (c.init_points >= 1, "{init_points} must be at least 1", ("init_points",)),
@@ -181,7 +203,14 @@ class ScanConfig:
                 continue
             if want is float and isinstance(v, int) and not isinstance(v, bool):
                 continue
-            if isinstance(f.default, Enum) or (isinstance(v, want) and not (want is int and isinstance(v, bool))):
+            if isinstance(f.default, Enum):
+                if isinstance(v, type(f.default)):
+                    continue
+                choices = ", ".join(m.value for m in type(f.default))
+                raise ConfigError(f"{{{f.name}}} must be one of {choices}, not {v!r}", (f.name,))
+            if isinstance(v, want) and not (want is int and isinstance(v, bool)):
+                if want is float and not math.isfinite(v):
+                    raise ConfigError(f"{{{f.name}}} must be a finite number, not {v!r}", (f.name,))
                 continue
             kind = {int: "a whole number", float: "a number", str: "text", bool: "true or false"}[want]
             raise ConfigError(f"{{{f.name}}} must be {kind}, not {v!r}", (f.name,))
@@ -193,6 +222,22 @@ class ScanConfig:
     def from_dict(cls, d: dict) -> "ScanConfig":
         known = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in known})
+
+
+_FIELDS = tuple(f.name for f in fields(ScanConfig))
+_dataclass_init = ScanConfig.__init__
+
+
+def _init(self, *args, **kw):
+    unknown = [k for k in kw if k not in _FIELDS]
+    if unknown or len(args) > len(_FIELDS):
+        what = f"unknown setting {unknown[0]!r}" if unknown else f"{len(args)} positional settings"
+        raise ConfigError(f"{what}; the settings are {', '.join(_FIELDS)}", ())
+    _dataclass_init(self, *args, **kw)
+
+
+_init.__doc__, _init.__wrapped__ = _dataclass_init.__doc__, _dataclass_init
+ScanConfig.__init__ = _init
 
 
 def cli_flag(name: str) -> str:

@@ -19,6 +19,7 @@ import numpy as np
 from ..assets.captures import View
 from ..training.densify import DefaultStrategy
 from ..training.trainer import Trainer, TrainConfig
+from .checkpoint import ScanStore
 from .config import ScanConfig, ScanMode
 from .evaluation import evaluate
 from .layouts import farthest_point_order
@@ -51,9 +52,11 @@ class ScanResult:
 
     @cached_property
     def asset(self):
-        """The final Gaussians as a GaussianAsset (full SH), or None before any training."""
+        """The final Gaussians as a GaussianAsset (full SH, world units), or None before any training."""
         tr = self.trainer
-        return tr.gaussians.to_asset(sh_degree=tr.config.sh_degree) if tr is not None and tr.step > 0 else None
+        if tr is None or tr.step == 0:
+            return None
+        return self.setup.frame.asset_to_world(tr.gaussians.to_asset(sh_degree=tr.config.sh_degree))
 
 
 def make_policy(config: ScanConfig) -> Policy | None:
@@ -71,29 +74,32 @@ def train_config(config: ScanConfig) -> TrainConfig:
 
 def run_scan(config: ScanConfig, setup: ScanSetup, capture: Capture, progress: Progress | None = None,
              should_stop: Callable[[], bool] | None = None, *, policy: Policy | None = None,
-             checkpoint: str | Path | None = None) -> ScanResult:
-    """Scan with ``config`` from ``setup``'s cameras; ``capture(pool, i)`` renders a view.
+             store: ScanStore | None = None, resume: dict | None = None, extra: dict | None = None) -> ScanResult:
+    """Scan with ``config`` from ``setup``'s cameras; ``capture(pool, i)`` renders a view of
+    ``setup.world_camera(pool, i)`` (world units; the loop maps it into the scan frame).
 
     ``progress(info)`` gets dicts with ``stage`` "train" (every 5 % of the budget; ``trainer``
     is the live model) and "select" (each selection: the step record with every score).
     ``should_stop()`` ends the scan early (``cancelled``), as does :class:`CaptureCancelled`; a
     :class:`CaptureFailed` ends it with ``error``. Either way the result keeps the work so far.
-    ``policy`` overrides the configured one (benchmark oracles); ``checkpoint`` is written
-    every ``config.checkpoint_every`` iterations.
+    ``policy`` overrides the configured one (benchmark oracles). ``store``: each captured view
+    is saved at once and the scan state every ``config.checkpoint_every`` iterations, on a stop
+    and at the end (with ``extra``, the front end's notes); ``resume``: a state
+    ``store.load()`` read, to continue from.
     """
     config = config.validate().resolved()
     setup.check()
     loop = _ScanLoop(config, setup, capture, policy if policy is not None else make_policy(config),
-                     progress, should_stop, checkpoint)
-    return loop.run()
+                     progress, should_stop, store, extra)
+    return loop.run(resume)
 
 
 class _ScanLoop:
-    def __init__(self, config, setup, capture, policy, progress, should_stop, checkpoint):
+    def __init__(self, config, setup, capture, policy, progress, should_stop, store, extra):
         self.config, self.setup, self.capture, self.policy = config, setup, capture, policy
         self.progress = progress or (lambda info: None)
         self.should_stop = should_stop or (lambda: False)
-        self.checkpoint = checkpoint
+        self.store, self.extra = store, dict(extra or {})
         self.active = config.mode is ScanMode.ACTIVE
         if len(setup.candidates) < (config.views if self.active else 1):
             raise ValueError(f"{len(setup.candidates)} candidates cannot provide {config.views} views")
@@ -105,8 +111,11 @@ class _ScanLoop:
         self.captured: list[int] = []
         self.steps: list[dict] = []
         self.curve: list[dict] = []
+        self.next_add = 0
         self.select_seconds = 0.0
         self.eval_seconds = 0.0
+        self.seconds_before = 0.0   # wall time of the runs this one resumes
+        self.t0 = time.perf_counter()
 
     def initial_indices(self) -> list[int]:
         if not self.active:
@@ -114,15 +123,67 @@ class _ScanLoop:
         pos = np.stack([c.center for c in self.setup.candidates])
         return farthest_point_order(pos, first=0, k=self.config.initial_views)
 
+    # --- views: from the store when a resumed scan has them, else captured (and stored) -------
+    def _view(self, pool: Pool, idx: int) -> View:
+        name = view_name(pool, idx)
+        if self.store is not None and self.store.has_view(name):
+            return self.store.load_view(name)
+        view = self.setup.frame.view_to_local(self.capture(pool, idx))
+        view.name = view.name or name
+        if self.store is not None:
+            self.store.save_view(view, name)
+        return view
+
     def _capture(self, idx: int) -> View:
         if idx in self.captured:
             raise RuntimeError(f"candidate {idx} was already captured")
-        view = self.capture(Pool.CANDIDATE, idx)
+        view = self._view(Pool.CANDIDATE, idx)
         if view.alpha.max() < FG_MIN:
             raise CaptureFailed(f"candidate {idx} ({view_name(Pool.CANDIDATE, idx)}) does not see the "
                                 f"object; check the object and the camera distance")
         self.captured.append(idx)
         return view
+
+    # --- the state (checkpoint.pt) -------------------------------------------------------------
+    def _loop_state(self) -> dict:
+        return {"config": self.config.to_dict(), "setup": self.setup.state(), "extra": self.extra,
+                "test_views": [v.name for v in self.test_views], "captured": list(self.captured),
+                "steps": list(self.steps), "curve": list(self.curve), "next_add": self.next_add,
+                "rng": self.rng.bit_generator.state, "select_seconds": self.select_seconds,
+                "eval_seconds": self.eval_seconds, "seconds": self.seconds(), "completed": False}
+
+    def _state(self) -> dict:
+        return {**self._loop_state(), "trainer": self.trainer.state() if self.trainer is not None else None}
+
+    def _save(self, **changes) -> None:
+        if self.store is not None:
+            self.store.save({**self._state(), **changes})
+
+    def _waiting(self, waiting: bool) -> None:
+        """Tell the store the trainer is idle (a capture is running), so a stop signal that a
+        long render holds up can still save the Gaussians (ScanStore.emergency_asset)."""
+        if self.store is not None:
+            self.store.waiting = self if waiting else None
+
+    def _restore(self, st: dict) -> bool:
+        """Continue from a saved state; False when it saved no training (start over, views reused)."""
+        self.test_views = [self._view(Pool.TEST, i) for i in range(len(self.setup.test_cameras))]
+        ts = st.get("trainer")
+        if ts is None:
+            return False
+        self.captured = [int(i) for i in st["captured"]]
+        views = [self.store.load_view(view_name(Pool.CANDIDATE, i)) for i in self.captured]  # the trainer's order
+        self.trainer = Trainer(train_config(self.config), self.setup.box_min, self.setup.box_max,
+                               self.setup.extent, views)
+        self.trainer.load_state(ts)
+        self.steps, self.curve, self.next_add = list(st["steps"]), list(st["curve"]), int(st["next_add"])
+        self.rng.bit_generator.state = st["rng"]
+        self.select_seconds, self.eval_seconds = st["select_seconds"], st["eval_seconds"]
+        self.seconds_before = st["seconds"]
+        return True
+
+    def seconds(self) -> float:
+        return self.seconds_before + time.perf_counter() - self.t0
 
     def _evaluate(self, rec: dict) -> None:
         t0 = time.perf_counter()
@@ -132,80 +193,104 @@ class _ScanLoop:
 
     def _select_and_add(self, step: int) -> None:
         tr = self.trainer
+        before = self._loop_state()     # what a stop during this selection goes back to
         rec = {"step": step, "iteration": tr.step, "views": len(tr.views)}
-        if self.config.eval_each_step and self.test_views:
-            self._evaluate(rec)
-        taken = set(self.captured)
-        available = np.array([i for i in range(len(self.setup.candidates)) if i not in taken])
-        ctx = SelectionContext(tr, self.setup.candidates, available, list(self.captured), tr.step, step,
-                               self.rng, self.setup.center, self.should_stop)
-        idx, scores, dt = select(self.policy, ctx)
-        t0 = time.perf_counter()
-        tr.add_view(self._capture(idx))
+        try:
+            if self.config.eval_each_step and self.test_views:
+                self._evaluate(rec)
+            taken = set(self.captured)
+            available = np.array([i for i in range(len(self.setup.candidates)) if i not in taken])
+            ctx = SelectionContext(tr, self.setup.candidates, available, list(self.captured), tr.step, step,
+                                   self.rng, self.setup.center, self.should_stop)
+            idx, scores, dt = select(self.policy, ctx)
+            t0 = time.perf_counter()
+            if self.store is not None:  # a render may take long: nothing trained is lost meanwhile
+                self.store.save({**before, "trainer": tr.state()})
+            self._waiting(True)
+            try:
+                view = self._capture(idx)
+            finally:
+                self._waiting(False)
+        except BaseException:
+            self.rng.bit_generator.state = before["rng"]   # a resumed scan selects again, identically
+            raise
+        tr.add_view(view)
         rec.update(selected=idx, selection_ms=dt * 1e3, ms_per_candidate=dt * 1e3 / len(available),
                    capture_ms=(time.perf_counter() - t0) * 1e3,
                    scores={int(i): float(s) for i, s in zip(available, scores)})
         self.steps.append(rec)
         self.progress({"stage": "select", **rec})
 
-    def _after_step(self, info: dict, t0: float) -> None:
+    def _after_step(self, info: dict) -> None:
         tr, c = self.trainer, self.config
         iters = c.iterations
         if tr.step % max(1, iters // 20) == 0 or tr.step == iters:
             self.progress({"stage": "train", "step": tr.step, "iterations": iters, "loss": info.get("loss"),
                            "gaussians": len(tr.gaussians), "views": len(tr.views),
-                           "seconds": time.perf_counter() - t0, "trainer": tr})
+                           "seconds": self.seconds(), "trainer": tr})
         if c.eval_every and tr.step % c.eval_every == 0 and tr.step < iters and self.test_views:
             rec = {"iteration": tr.step, "views": len(tr.views)}
             self._evaluate(rec)
             rec.update(train_seconds=tr.seconds, gaussians=len(tr.gaussians))
             self.curve.append(rec)
-        if self.checkpoint and c.checkpoint_every and tr.step % c.checkpoint_every == 0:
-            tr.save_checkpoint(self.checkpoint)
+        if c.checkpoint_every and tr.step % c.checkpoint_every == 0 and tr.step < iters:
+            self._save()
 
-    def _train(self, t0: float) -> bool:
+    def _train(self) -> bool:
         """Train to the budget, adding views on the schedule; False when cancelled."""
-        tr, next_add = self.trainer, 0
+        tr = self.trainer
         while tr.step < self.config.iterations:
             if self.should_stop():
                 return False
-            if next_add < len(self.schedule) and tr.step >= self.schedule[next_add]:
+            if self.next_add < len(self.schedule) and tr.step >= self.schedule[self.next_add]:
                 ts = time.perf_counter()
                 try:
-                    self._select_and_add(next_add)
+                    self._select_and_add(self.next_add)
                 except SelectionCancelled:  # cancelled while the policy was scoring
                     return False
                 finally:
                     self.select_seconds += time.perf_counter() - ts
-                next_add += 1
+                self.next_add += 1
                 continue
-            self._after_step(tr.train_step(), t0)
+            self._after_step(tr.train_step())
         return True
 
-    def run(self) -> ScanResult:
-        t0 = time.perf_counter()
-        cancelled, error = False, None
-        try:
-            for i in range(len(self.setup.test_cameras)):
-                if self.should_stop():
-                    raise CaptureCancelled()
-                self.test_views.append(self.capture(Pool.TEST, i))
-            views = [self._capture(i) for i in self.initial_indices()]
+    def _start(self) -> None:
+        """A fresh scan: the held-out views, the first views, a new trainer."""
+        self.test_views, self.captured = [], []
+        self._save()                    # a scan killed from here on can be resumed
+        for i in range(len(self.setup.test_cameras)):
             if self.should_stop():
                 raise CaptureCancelled()
-            self.trainer = Trainer(train_config(self.config), self.setup.box_min, self.setup.box_max,
-                                   self.setup.extent, views)
-            cancelled = not self._train(t0)
+            self.test_views.append(self._view(Pool.TEST, i))
+        views = []
+        for i in self.initial_indices():
+            if self.should_stop():
+                raise CaptureCancelled()
+            views.append(self._capture(i))
+        if self.should_stop():
+            raise CaptureCancelled()
+        self.trainer = Trainer(train_config(self.config), self.setup.box_min, self.setup.box_max,
+                               self.setup.extent, views)
+
+    def run(self, resume: dict | None = None) -> ScanResult:
+        cancelled, error = False, None
+        try:
+            if resume is None or not self._restore(resume):
+                self._start()
+            cancelled = not self._train()
         except CaptureCancelled:
             cancelled = True
         except CaptureFailed as e:
             error = str(e)
-        return self._result(time.perf_counter() - t0, cancelled, error)
+        done = not cancelled and error is None
+        self._save(completed=done, stopped=None if done else ("cancelled" if cancelled else error))
+        return self._result(cancelled, error)
 
-    def _result(self, wall: float, cancelled: bool, error: str | None) -> ScanResult:
+    def _result(self, cancelled: bool, error: str | None) -> ScanResult:
         tr, c = self.trainer, self.config
         metrics, renders = (evaluate(tr, self.test_views) if tr is not None and self.test_views else ({}, []))
-        metrics.update(views=len(self.captured), iterations=tr.step if tr else 0, seconds=wall,
+        metrics.update(views=len(self.captured), iterations=tr.step if tr else 0, seconds=self.seconds(),
                        train_seconds=tr.seconds if tr else 0.0, selection_seconds=self.select_seconds,
                        gaussians=len(tr.gaussians) if tr else 0,
                        completed=tr is not None and tr.step >= c.iterations and not cancelled and not error,

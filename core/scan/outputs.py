@@ -9,7 +9,11 @@
     OUT/captures/transforms.json nerfstudio, over captures/train
     OUT/metrics.json             held-out quality, steps, config ... (``format_version``)
     OUT/compare.png              held-out views: ground truth | reconstruction | 4x error
-    OUT/checkpoint.pt            the training state
+    OUT/checkpoint.pt            the scan state ``--resume`` continues from (see checkpoint.py)
+    OUT/checkpoint_views/        the captured views, lossless, in the scan frame
+
+Everything is in the object's own units and place (world); the scan's normalised frame
+(``metrics.json`` setup.frame) never shows in the outputs.
 """
 from __future__ import annotations
 
@@ -21,25 +25,24 @@ import torch
 from ..assets.captures import write_captures
 from ..assets.formats import write_ply, write_splat
 from ..fileio import atomic_path, atomic_write_text, ensure_writable_dir, to_jsonable
+from .folder import CHECKPOINT, VIEWS_DIR
 from .evaluation import compare_image
 from .loop import ScanResult
 
 FORMAT_VERSION = 1
-
-
 def write_outputs(result: ScanResult, out, extra: dict | None = None) -> dict:
     """Write ``result`` to ``out`` (layout above); returns the metrics.json content. A scan
     stopped before training writes only what it has (captures, metrics.json)."""
     out = ensure_writable_dir(out)
-    tr, files = result.trainer, []
+    tr, files, frame = result.trainer, [], result.setup.frame
     if result.asset is not None:
         asset = result.asset
         write_ply(out / "asset.ply", asset)
         write_splat(out / "asset.splat", asset)
-        tr.save_checkpoint(out / "checkpoint.pt")
-        files += ["asset.ply", "asset.splat", "checkpoint.pt"]
+        files += ["asset.ply", "asset.splat"]
     if result.train_views or result.test_views:
-        write_captures(result.train_views, result.test_views, out / "captures", result.captured)
+        write_captures([frame.view_to_world(v) for v in result.train_views],
+                       [frame.view_to_world(v) for v in result.test_views], out / "captures", result.captured)
         files += ["captures/train"] + (["captures/eval"] if result.test_views else []) + \
             (["captures/transforms.json"] if result.train_views else [])
     if result.test_renders:
@@ -49,6 +52,7 @@ def write_outputs(result: ScanResult, out, extra: dict | None = None) -> dict:
                 tmp, format="PNG")
         files.append("compare.png")
     metrics = report(result, extra)
+    files += [f for f in (CHECKPOINT, VIEWS_DIR) if (out / f).exists()]
     metrics["files"] = files + ["metrics.json"]
     atomic_write_text(out / "metrics.json", json.dumps(to_jsonable(metrics), indent=1))
     return metrics

@@ -6,7 +6,7 @@ scene extent) exist once, for the CLI, the panel and the benchmarks alike.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 import math
 from typing import Callable
 
@@ -14,10 +14,12 @@ import numpy as np
 
 from ..cameras import Camera, look_at
 from .config import ScanConfig
+from .frame import Frame
 from .layouts import candidate_directions, fit_distance, test_directions
 
 BOX_PAD = 0.02          # the initialisation box is the vertices' box grown by this x radius
 EXTENT_FACTOR = 1.1     # 3DGS scene extent (learning rate and densification scale) x distance
+NEAR, FAR = 0.01, 1000.0  # every camera's clip range, in object radii (the scan frame's units)
 
 
 class SetupError(ValueError):
@@ -35,6 +37,8 @@ class ObjectGeometry:
 
 @dataclass
 class ScanSetup:
+    """Cameras and bounds in the scan's normalised :class:`~.frame.Frame` (the object at the
+    origin, radius 1, for objects set up by :meth:`around`); ``frame`` maps them to world."""
     candidates: list[Camera]      # the pool the policy chooses from (fixed mode: the views)
     test_cameras: list[Camera]    # held-out views: never trained on, never offered
     center: np.ndarray
@@ -42,6 +46,7 @@ class ScanSetup:
     box_min: np.ndarray           # Gaussians are initialised in this box
     box_max: np.ndarray
     distance: float               # camera distance from the centre
+    frame: Frame = field(default_factory=Frame)
 
     @property
     def extent(self) -> float:
@@ -50,11 +55,14 @@ class ScanSetup:
     @classmethod
     def around(cls, config: ScanConfig, geometry: ObjectGeometry, make_camera: Callable[[np.ndarray], Camera],
                candidates: list[Camera] | None = None, distance: float | None = None) -> "ScanSetup":
-        """Cameras around ``geometry``. ``make_camera(c2w_opencv)`` gives the capture's intrinsics.
+        """Cameras around ``geometry`` (world units). ``make_camera(c2w_opencv)`` gives the
+        capture's intrinsics.
 
-        ``candidates``: cameras placed elsewhere (the panel's camera objects) instead of the
-        layout's; the test cameras then sit at ``distance`` (default: their median distance).
+        ``candidates``: cameras placed elsewhere (the panel's camera objects, world units) instead
+        of the layout's; the test cameras then sit at ``distance`` (default: their median distance).
         """
+        # the cameras are placed in world units (as the panel's camera objects are), then the
+        # whole setup moves into the scan's normalised frame once
         center = np.asarray(geometry.center, np.float64)
         radius = float(geometry.radius)
         if distance is None and candidates is None:
@@ -67,9 +75,30 @@ class ScanSetup:
             distance = float(np.median([np.linalg.norm(c.center - center) for c in candidates]))
         tests = [make_camera(look_at(center + distance * d, center))
                  for d in test_directions(config.eval_views, config.layout)] if config.eval_views else []
-        for c in candidates + tests:
+        for c in list(candidates) + tests:
             check_outside(c.center, center, radius)
-        return cls(list(candidates), tests, center, radius, *padded_box(geometry), float(distance))
+        frame = Frame.around(center, radius)
+        box_min, box_max = padded_box(geometry)
+
+        def local(c: Camera) -> Camera:  # the clip range is set in object radii (any object size)
+            return replace(frame.camera_to_local(c), near=NEAR, far=FAR)
+
+        return cls([local(c) for c in candidates], [local(c) for c in tests],
+                   np.zeros(3), 1.0, frame.point_to_local(box_min), frame.point_to_local(box_max),
+                   float(distance) / frame.scale, frame)
+
+    def world_camera(self, pool, index: int) -> Camera:
+        """The camera a renderer uses for view ``index`` of ``pool`` (a protocol.Pool)."""
+        cams = self.test_cameras if pool.value == "eval" else self.candidates
+        return self.frame.camera_to_world(cams[index])
+
+    @property
+    def world_radius(self) -> float:
+        return self.radius * self.frame.scale
+
+    @property
+    def world_distance(self) -> float:
+        return self.distance * self.frame.scale
 
     def check(self) -> None:
         """ValueError if a held-out camera coincides with a candidate (it would be trained on)."""
@@ -82,15 +111,35 @@ class ScanSetup:
                                  "a candidate")
 
     def summary(self) -> dict:
-        """The setup without its cameras (those are in the captures' cameras.json)."""
-        return {"center": self.center.tolist(), "radius": self.radius, "distance": self.distance,
-                "extent": self.extent, "box_min": self.box_min.tolist(), "box_max": self.box_max.tolist(),
-                "candidates": len(self.candidates), "test_views": len(self.test_cameras)}
+        """The setup without its cameras (those are in the captures' cameras.json), in world
+        units; ``frame`` is the scan's normalised frame (``extent`` is in its units)."""
+        f = self.frame
+        return {"center": f.point_to_world(self.center).tolist(), "radius": self.world_radius,
+                "distance": self.world_distance, "extent": self.extent,
+                "box_min": f.point_to_world(self.box_min).tolist(), "box_max": f.point_to_world(self.box_max).tolist(),
+                "candidates": len(self.candidates), "test_views": len(self.test_cameras), "frame": f.to_dict()}
+
+    def state(self) -> dict:
+        """Everything, exactly (scan frame), for a checkpoint; :meth:`from_state` inverts it."""
+        return {"candidates": [c.to_dict() for c in self.candidates],
+                "test_cameras": [c.to_dict() for c in self.test_cameras], "center": self.center.tolist(),
+                "radius": self.radius, "box_min": self.box_min.tolist(), "box_max": self.box_max.tolist(),
+                "distance": self.distance, "frame": self.frame.to_dict()}
+
+    @classmethod
+    def from_state(cls, d: dict) -> "ScanSetup":
+        return cls([Camera.from_dict(c) for c in d["candidates"]], [Camera.from_dict(c) for c in d["test_cameras"]],
+                   np.array(d["center"], np.float64), float(d["radius"]), np.array(d["box_min"], np.float64),
+                   np.array(d["box_max"], np.float64), float(d["distance"]), Frame.from_dict(d["frame"]))
 
     @classmethod
     def from_summary(cls, d: dict, candidates: list[Camera], test_cameras: list[Camera]) -> "ScanSetup":
-        return cls(list(candidates), list(test_cameras), np.array(d["center"], np.float64), float(d["radius"]),
-                   np.array(d["box_min"], np.float64), np.array(d["box_max"], np.float64), float(d["distance"]))
+        """Inverse of :meth:`summary`, with the cameras in world units (as cameras.json stores them)."""
+        f = Frame.from_dict(d.get("frame"))
+        loc = f.point_to_local
+        return cls([f.camera_to_local(c) for c in candidates], [f.camera_to_local(c) for c in test_cameras],
+                   loc(d["center"]), float(d["radius"]) / f.scale, loc(d["box_min"]), loc(d["box_max"]),
+                   float(d["distance"]) / f.scale, f)
 
 
 def padded_box(geometry: ObjectGeometry) -> tuple[np.ndarray, np.ndarray]:
@@ -104,5 +153,6 @@ def check_outside(position, center, radius: float) -> None:
     pos = np.asarray(position, np.float64).reshape(3)
     d = float(np.linalg.norm(pos - np.asarray(center, np.float64).reshape(3)))
     if d <= float(radius):
-        raise SetupError(f"a camera at {np.round(pos, 3).tolist()} is inside the object's bounding sphere "
+        where = [float(f"{v:.4g}") for v in pos]
+        raise SetupError(f"a camera at {where} is inside the object's bounding sphere "
                          f"(distance {d:.3g} <= radius {float(radius):.3g}); move the cameras further away")

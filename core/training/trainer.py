@@ -256,14 +256,19 @@ class Trainer:
             st = torch.load(path, map_location="cpu", weights_only=False)
         except Exception as e:  # corrupt / truncated / not a checkpoint
             raise ValueError(f"cannot read checkpoint {path}: {e}") from None
+        self.load_state(st, str(path))
+
+    def load_state(self, st: dict, where: str = "the checkpoint"):
+        """Restore :meth:`state` (the views must be re-added by the caller, same order)."""
         if not isinstance(st, dict) or st.get("version") != 1:
-            raise ValueError(f"{path} is not an Auto3R training checkpoint")
+            raise ValueError(f"{where} is not an Auto3R training checkpoint")
         missing = sorted({"step", "extent", "gaussians", "optimizer", "strategy", "rng", "gen", "order",
                           "torch_rng", "recoveries"} - set(st))
         if missing:  # check before changing anything, so a bad file leaves the trainer as it was
-            raise ValueError(f"{path} is not a complete Auto3R training checkpoint (missing {', '.join(missing)})")
+            raise ValueError(f"{where} is not a complete Auto3R training checkpoint (missing {', '.join(missing)})")
         self.step = st["step"]
         self.extent = st["extent"]
+        self.config.lr_boost = st.get("config", {}).get("lr_boost", self.config.lr_boost)  # halved by recoveries
         self._restore(st["gaussians"], st["optimizer"], st["strategy"])
         self.rng.bit_generator.state = st["rng"]
         self.gen.set_state(st["gen"])
