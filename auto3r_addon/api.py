@@ -100,9 +100,7 @@ def _check_same_target(saved: ScanSetup, now: ScanSetup, obj) -> None:
                           f"changed); rerun the scan with --overwrite")
 
 
-def _check_call(config, out) -> None:
-    if not isinstance(config, ScanConfig):
-        raise ValueError(f"config must be a ScanConfig, not {type(config).__name__}")
+def _check_out(out) -> None:
     if not isinstance(out, (str, os.PathLike)) or not os.fspath(out):
         raise ValueError(f"out must be a folder path, not {out!r}")
 
@@ -116,7 +114,9 @@ def scan(config: ScanConfig, out, object=DEFAULT_OBJECT,
     / OutputError with a one-line message for bad input, before any rendering; ScanFailed after
     writing partial outputs. A folder that holds a scan is refused unless ``overwrite``.
     ``store``: the folder's ScanStore, when the caller needs it (the CLI's signal handling)."""
-    _check_call(config, out)
+    if not isinstance(config, ScanConfig):
+        raise ValueError(f"config must be a ScanConfig, not {type(config).__name__}")
+    _check_out(out)
     config = config.validate().resolved()
     if not isinstance(object, bpy.types.Object):
         load_target_check(object)
@@ -131,8 +131,7 @@ def resume(out, progress: Callable[[dict], None] | None = log_progress,
            should_stop: Callable[[], bool] | None = None, *, object=None, store: ScanStore | None = None) -> dict:
     """Continue the stopped or killed scan in ``out`` from its checkpoint (the target is loaded
     again from what the checkpoint names, or ``object``); returns the metrics."""
-    if not isinstance(out, (str, os.PathLike)) or not os.fspath(out):
-        raise ValueError(f"out must be a folder path, not {out!r}")
+    _check_out(out)
     store = store or ScanStore(os.fspath(out))
     st = check_resumable(store.out)
     try:

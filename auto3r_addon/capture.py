@@ -199,8 +199,8 @@ def _pid_alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:
-        return True
+    except PermissionError:  # alive, another user's
+        pass
     return True
 
 
@@ -214,8 +214,7 @@ def _sweep_stale_workdirs(base: str) -> None:
             tmp = Path(d, "blender_tempdir").read_text().strip()
         except OSError:
             tmp = ""
-        if tmp and os.path.basename(os.path.normpath(tmp)).startswith("blender_"):
-            shutil.rmtree(tmp, ignore_errors=True)
+        _remove_blender_session(tmp)
         shutil.rmtree(d, ignore_errors=True)
 
 
@@ -231,11 +230,15 @@ def remove_temp_files() -> None:
     for path in list(_LIVE_WORKDIRS):
         _remove_workdir(path)
     try:
-        tmp = bpy.app.tempdir
+        _remove_blender_session(bpy.app.tempdir)
     except AttributeError:
-        return
-    if tmp and os.path.basename(os.path.normpath(tmp)).startswith("blender_"):
-        shutil.rmtree(tmp, ignore_errors=True)
+        pass
+
+
+def _remove_blender_session(path: str) -> None:
+    """Remove a Blender session folder (``blender_*``; never anything else)."""
+    if path and os.path.basename(os.path.normpath(path)).startswith("blender_"):
+        shutil.rmtree(path, ignore_errors=True)
 
 
 # --- the capturer --------------------------------------------------------------------------

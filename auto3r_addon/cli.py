@@ -108,7 +108,8 @@ def _uq_train(args) -> int:
 
 def _scan(args) -> int:
     if args.resume is not None:
-        given = [cli_flag(f.name) for f in fields(ScanConfig) if getattr(args, f.name) != _default(f)]
+        defaults = ScanConfig().to_dict()   # what each flag holds when not given
+        given = [cli_flag(name) for name, v in defaults.items() if getattr(args, name) != v]
         given += [flag for flag, on in (("--out", args.out is not None and args.out != args.resume),
                                         ("--object", args.object != DEFAULT_OBJECT), ("--overwrite", args.overwrite)) if on]
         if given:
@@ -147,10 +148,6 @@ def _scan(args) -> int:
         print(_stopped_line(stop.signum, out), file=sys.stderr, flush=True)
         return stop.exit_code
     return 0
-
-
-def _default(f):
-    return f.default.value if isinstance(f.default, Enum) else f.default
 
 
 def _stopped_line(signum: int, out: str) -> str:

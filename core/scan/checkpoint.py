@@ -64,7 +64,7 @@ class ScanStore:
                 meta = json.loads(z["meta"].tobytes().decode())
                 return View(Camera.from_dict(meta["camera"]), z["rgb"], z["alpha"], z["depth"], meta["name"])
         except (OSError, ValueError, KeyError) as e:
-            raise ResumeError(f"{self._view_path(name)} is damaged ({e}); rerun the scan with --overwrite") from None
+            raise ResumeError(f"{self._view_path(key)} is damaged ({e}); rerun the scan with --overwrite") from None
 
     # --- the state --------------------------------------------------------------------------
     def save(self, state: dict) -> Path:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
-from pathlib import Path
 import time
 from typing import Callable
 
@@ -116,6 +115,7 @@ class _ScanLoop:
         self.eval_seconds = 0.0
         self.seconds_before = 0.0   # wall time of the runs this one resumes
         self.t0 = time.perf_counter()
+        self._setup_state = setup.state() if store is not None else None  # fixed for the whole scan
 
     def initial_indices(self) -> list[int]:
         if not self.active:
@@ -146,8 +146,8 @@ class _ScanLoop:
 
     # --- the state (checkpoint.pt) -------------------------------------------------------------
     def _loop_state(self) -> dict:
-        return {"config": self.config.to_dict(), "setup": self.setup.state(), "extra": self.extra,
-                "test_views": [v.name for v in self.test_views], "captured": list(self.captured),
+        return {"config": self.config.to_dict(), "setup": self._setup_state, "extra": self.extra,
+                "captured": list(self.captured),
                 "steps": list(self.steps), "curve": list(self.curve), "next_add": self.next_add,
                 "rng": self.rng.bit_generator.state, "select_seconds": self.select_seconds,
                 "eval_seconds": self.eval_seconds, "seconds": self.seconds(), "completed": False}

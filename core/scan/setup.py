@@ -15,6 +15,7 @@ import numpy as np
 from ..cameras import Camera, look_at
 from .config import ScanConfig
 from .frame import Frame
+from .protocol import Pool
 from .layouts import candidate_directions, fit_distance, test_directions
 
 BOX_PAD = 0.02          # the initialisation box is the vertices' box grown by this x radius
@@ -87,9 +88,9 @@ class ScanSetup:
                    np.zeros(3), 1.0, frame.point_to_local(box_min), frame.point_to_local(box_max),
                    float(distance) / frame.scale, frame)
 
-    def world_camera(self, pool, index: int) -> Camera:
-        """The camera a renderer uses for view ``index`` of ``pool`` (a protocol.Pool)."""
-        cams = self.test_cameras if pool.value == "eval" else self.candidates
+    def world_camera(self, pool: Pool, index: int) -> Camera:
+        """The camera a renderer uses for view ``index`` of ``pool``."""
+        cams = self.test_cameras if pool is Pool.TEST else self.candidates
         return self.frame.camera_to_world(cams[index])
 
     @property
