@@ -1,4 +1,5 @@
-"""File operators: import / export a Gaussian asset (.ply / .splat), export the scan's captures."""
+"""File operators: import / export a Gaussian asset (.ply, .compressed.ply, .splat, .spz, .sog), export the
+scan's captures."""
 from pathlib import Path
 
 import bpy
@@ -8,27 +9,30 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 from ..auto3r_addon import jobs
 from ..auto3r_addon.gaussians_bpy import create_gaussian_object, gaussian_asset_from_object, is_gaussian_object
 from ..core.assets.captures import write_captures
-from ..core.assets.formats import finite_part, read_gaussians, write_gaussians
+from ..core.assets.formats import GAUSSIAN_SUFFIXES, finite_part, gaussian_suffix, read_gaussians, write_gaussians
 from ..core.fileio import OutputError
+
+GAUSSIAN_GLOB = ";".join(f"*{suffix}" for suffix in GAUSSIAN_SUFFIXES)
+SUFFIX_LIST = ", ".join(GAUSSIAN_SUFFIXES)
 
 
 class AUTO3R_OT_import_gaussians(bpy.types.Operator, ImportHelper):
-    """Import 3D Gaussians from a 3DGS .ply or an antimatter15 .splat as a point mesh"""
+    """Import 3D Gaussians (INRIA or compressed .ply, a point-cloud .ply, .splat, .spz, .sog) as a point mesh"""
 
     bl_idname = "auto3r.import_gaussians"
     bl_label = "Import Gaussians"
     bl_options = {'REGISTER', 'UNDO'}
 
     filename_ext = ".ply"
-    filter_glob: StringProperty(default="*.ply;*.splat", options={'HIDDEN'})
+    filter_glob: StringProperty(default=GAUSSIAN_GLOB, options={'HIDDEN'})
 
     def execute(self, context):
         if not self.filepath:
-            self.report({'ERROR'}, "no file chosen: choose a .ply or .splat file to import")
+            self.report({'ERROR'}, f"no file chosen: choose a Gaussian file ({SUFFIX_LIST}) to import")
             return {'CANCELLED'}
         path = Path(bpy.path.abspath(self.filepath))
         if path.is_dir():
-            self.report({'ERROR'}, f"{path} is a folder: choose a .ply or .splat file in it")
+            self.report({'ERROR'}, f"{path} is a folder: choose a Gaussian file ({SUFFIX_LIST}) in it")
             return {'CANCELLED'}
         try:
             asset = read_gaussians(path)  # reads and checks everything before touching bpy.data
@@ -43,7 +47,8 @@ class AUTO3R_OT_import_gaussians(bpy.types.Operator, ImportHelper):
         if dropped:
             self.report({'WARNING'}, f"dropped {dropped} of {len(asset) + dropped} Gaussians in {path.name} "
                                      f"with NaN/inf values")
-        obj = create_gaussian_object(asset, path.stem, context.collection)
+        suffix = gaussian_suffix(path)
+        obj = create_gaussian_object(asset, path.name[:-len(suffix)] if suffix else path.stem, context.collection)
         for other in context.selected_objects:
             other.select_set(False)
         obj.select_set(True)
@@ -65,26 +70,26 @@ def export_source(context):
 
 def export_path(filepath: str, name: str) -> Path:
     """The file an export writes: a folder (or a path ending in a separator) gets ``NAME.ply``
-    inside it; a name without .ply / .splat gets .ply."""
+    inside it; a name without one of GAUSSIAN_SUFFIXES gets .ply."""
     raw = bpy.path.abspath(filepath)
     path = Path(raw)
     if path.is_dir() or raw.endswith(("/", "\\")):
         return path / (bpy.path.clean_name(name) + ".ply")
-    if path.suffix.lower() not in (".ply", ".splat"):
+    if gaussian_suffix(path) is None:
         path = path.with_name(path.name + ".ply")
     return path
 
 
 class AUTO3R_OT_export_gaussians(bpy.types.Operator, ExportHelper):
-    """Export a Gaussian object (the active one, else the last scan's) as INRIA .ply or .splat"""
+    """Export a Gaussian object (the active one, else the last scan's) as .ply, .compressed.ply, .splat, .spz or .sog"""
 
     bl_idname = "auto3r.export_gaussians"
     bl_label = "Export Gaussians"
     bl_options = {'REGISTER'}
 
     filename_ext = ".ply"
-    check_extension = None  # .ply or .splat, chosen by the name
-    filter_glob: StringProperty(default="*.ply;*.splat", options={'HIDDEN'})
+    check_extension = None  # any of GAUSSIAN_SUFFIXES, chosen by the name
+    filter_glob: StringProperty(default=GAUSSIAN_GLOB, options={'HIDDEN'})
 
     @classmethod
     def poll(cls, context):
@@ -96,7 +101,7 @@ class AUTO3R_OT_export_gaussians(bpy.types.Operator, ExportHelper):
     def execute(self, context):
         obj = export_source(context)
         if not self.filepath:
-            self.report({'ERROR'}, "no file chosen: choose a .ply or .splat file name to export to")
+            self.report({'ERROR'}, f"no file chosen: choose a file name ending {SUFFIX_LIST} to export to")
             return {'CANCELLED'}
         path = export_path(self.filepath, obj.name)
         if not path.parent.is_dir():

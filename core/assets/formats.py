@@ -1,4 +1,8 @@
-"""Gaussian assets and their files: INRIA 3DGS ``.ply`` and antimatter15 ``.splat`` (no bpy).
+"""Gaussian assets and their files (no bpy): INRIA 3DGS ``.ply`` and antimatter15 ``.splat`` here;
+Niantic ``.spz`` (:mod:`.spz`), PlayCanvas ``.compressed.ply`` (:mod:`.playcanvas`) and SOG
+(:mod:`.sog`) in their modules. :func:`read_gaussians` / :func:`write_gaussians` pick the format
+from the name (:data:`GAUSSIAN_SUFFIXES`); a ``.ply`` is read as whatever its header says (INRIA,
+compressed, or a plain point cloud).
 
 A :class:`GaussianAsset` holds the raw (activation-free) parameters exactly as the INRIA 3DGS
 PLY stores them: log scales, opacity logits, unnormalised (w, x, y, z) quaternions and
@@ -417,24 +421,133 @@ def read_splat(path: str | os.PathLike) -> GaussianAsset:
 
 
 # ---------------------------------------------------------------------------------------------
+# plain point-cloud PLYs
+
+POINT_CLOUD_OPACITY = 0.9
+"""Opacity given to the Gaussians made from a point cloud's points."""
+_GAUSSIAN_PROPS = ("f_dc_0", "opacity", "scale_0", "rot_0")
+_COLOUR_NAMES = (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue"))
+
+
+def point_cloud_scales(means: np.ndarray, k: int = 3) -> np.ndarray:
+    """(N,) isotropic standard deviations: half the mean distance to the k nearest other points."""
+    ok = np.isfinite(means).all(axis=1)  # NaN/inf points keep a placeholder (the importer drops them)
+    out = np.full(len(means), 0.01, np.float32)
+    pts = means[ok].astype(np.float64)
+    if len(pts) < 2:
+        return out
+    from scipy.spatial import cKDTree
+    k = min(k, len(pts) - 1)
+    dist, _ = cKDTree(pts).query(pts, k=k + 1)
+    d = dist[:, 1:].mean(axis=1)
+    positive = d[d > 0]
+    floor = positive.min() if positive.size else 0.01
+    out[ok] = 0.5 * np.maximum(d, floor)
+    return out
+
+
+def _point_cloud(columns: dict, n: int, types: dict) -> GaussianAsset:
+    means = np.stack([np.asarray(columns[c], np.float64) for c in "xyz"], axis=1)
+    names = next((c for c in _COLOUR_NAMES if all(x in columns for x in c)), None)
+    rgb = np.full((n, 3), 0.5, np.float32)
+    if names is not None:
+        t = types[names[0]]
+        raw = np.stack([np.asarray(columns[x], np.float64) for x in names], axis=1)
+        if t.startswith("f"):
+            rgb = raw if raw.size == 0 or not np.nanmax(raw) > 1.0 else raw / 255.0  # [0, 1] or [0, 255]
+        else:
+            rgb = raw / float(np.iinfo(np.dtype(t)).max)
+    scale = point_cloud_scales(means)
+    quats = np.zeros((n, 4), np.float32)
+    quats[:, 0] = 1
+    return GaussianAsset(means=means, scales_log=np.repeat(np.log(scale)[:, None], 3, axis=1), quats=quats,
+                         opacity_logit=np.full(n, logit(np.float32(POINT_CLOUD_OPACITY)), np.float32),
+                         sh_dc=sh_dc_from_rgb(np.clip(rgb, 0, 1)))
+
+
+def read_any_ply(path: str | os.PathLike) -> GaussianAsset:
+    """Read a PLY as its header says: INRIA 3DGS (:func:`read_ply`), PlayCanvas compressed, or a
+    plain point cloud (x, y, z, optional colours; isotropic Gaussians sized by point spacing)."""
+    from .playcanvas import decode_compressed_ply, is_compressed_layout
+    path = Path(path)
+    data = _read_bytes(path)
+    if not data.startswith(b"ply"):
+        raise ValueError(f"{path}: not a PLY file (it does not start with 'ply')")
+    fmt, elements, body = _parse_ply_header(path, data)
+    if is_compressed_layout(elements):
+        return decode_compressed_ply(path, data, fmt, elements, body)
+    vertex = next((e for e in elements if e.name == "vertex"), None)
+    names = {n for n, _ in vertex.properties} if vertex is not None else set()
+    if vertex is None or not {"x", "y", "z"} <= names:
+        raise ValueError(f"{path}: a PLY vertex element without x, y, z: not a point cloud or Gaussian file")
+    if any(p in names for p in _GAUSSIAN_PROPS):
+        return read_ply(path)  # a Gaussian file: read_ply says what it lacks, if anything
+    faces = next((e.count for e in elements if e.name == "face"), 0)
+    if faces:
+        raise ValueError(f"{path}: a mesh PLY ({faces} faces) without Gaussian properties; import it as a "
+                         "mesh, or export its vertices as a point cloud")
+    for name, t in vertex.properties:
+        if isinstance(t, tuple) and name in ("x", "y", "z"):
+            raise ValueError(f"{path}: property {name!r} is a list, expected a number")
+    wanted = {"x", "y", "z"} | {c for group in _COLOUR_NAMES for c in group}
+    if fmt == "ascii":
+        table = _ascii_vertex_columns(path, data, elements, vertex, body)
+        columns = {n: table[:, i] for i, (n, _) in enumerate(vertex.properties) if n in wanted}
+    else:
+        records = _binary_vertex_records(path, data, fmt, elements, vertex, body)
+        columns = {n: records[n] for n, _ in vertex.properties if n in wanted}
+    types = {n: (t if isinstance(t, str) else "f4") for n, t in vertex.properties}
+    return _point_cloud(columns, vertex.count, types)
+
+
+# ---------------------------------------------------------------------------------------------
+
+GAUSSIAN_SUFFIXES = (".ply", ".compressed.ply", ".splat", ".spz", ".sog")
+"""Every Gaussian file name ending :func:`read_gaussians` and :func:`write_gaussians` accept."""
+
+
+def gaussian_suffix(path: str | os.PathLike) -> str | None:
+    """The entry of :data:`GAUSSIAN_SUFFIXES` that ``path`` ends with (case-insensitive), or None."""
+    name = Path(path).name.lower()
+    return next((s for s in sorted(GAUSSIAN_SUFFIXES, key=len, reverse=True) if name.endswith(s)), None)
+
+
+def _unknown(path) -> ValueError:
+    suffix = Path(path).suffix.lower()
+    return ValueError(f"{path}: unknown Gaussian file type {suffix or '(no extension)'!r}; expected .ply or "
+                      ".splat, or the compressed .spz, .sog or .compressed.ply")
+
 
 def read_gaussians(path: str | os.PathLike) -> GaussianAsset:
-    """Read a ``.ply`` or ``.splat`` file, chosen by its extension."""
-    suffix = Path(path).suffix.lower()
+    """Read any of :data:`GAUSSIAN_SUFFIXES`, chosen by the name (a ``.ply`` by its header)."""
+    suffix = gaussian_suffix(path)
+    if suffix in (".ply", ".compressed.ply"):
+        return read_any_ply(path)
     if suffix == ".splat":
         return read_splat(path)
-    if suffix == ".ply":
-        return read_ply(path)
-    raise ValueError(f"{path}: unknown Gaussian file type {suffix or '(no extension)'!r}; "
-                     "expected .ply or .splat")
+    if suffix == ".spz":
+        from .spz import read_spz
+        return read_spz(path)
+    if suffix == ".sog":
+        from .sog import read_sog
+        return read_sog(path)
+    raise _unknown(path)
 
 
 def write_gaussians(path: str | os.PathLike, asset: GaussianAsset) -> Path:
-    """Write a ``.ply`` or ``.splat`` file, chosen by its extension."""
-    suffix = Path(path).suffix.lower()
-    if suffix == ".splat":
-        return write_splat(path, asset)
+    """Write any of :data:`GAUSSIAN_SUFFIXES` (``.ply`` = INRIA), chosen by the name; atomic."""
+    suffix = gaussian_suffix(path)
     if suffix == ".ply":
         return write_ply(path, asset)
-    raise ValueError(f"{path}: unknown Gaussian file type {suffix or '(no extension)'!r}; "
-                     "expected .ply or .splat")
+    if suffix == ".compressed.ply":
+        from .playcanvas import write_compressed_ply
+        return write_compressed_ply(path, asset)
+    if suffix == ".splat":
+        return write_splat(path, asset)
+    if suffix == ".spz":
+        from .spz import write_spz
+        return write_spz(path, asset)
+    if suffix == ".sog":
+        from .sog import write_sog
+        return write_sog(path, asset)
+    raise _unknown(path)
