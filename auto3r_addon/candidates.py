@@ -22,6 +22,7 @@ import math
 import bpy
 import numpy as np
 
+from . import compat
 from ..core.scan import layouts as VP
 from ..core.cameras import Camera, look_at
 from ..core.mathutil import srgb_to_linear
@@ -66,9 +67,7 @@ def level_of(t: float) -> int:
 def _material(name: str, srgb) -> "bpy.types.Material":
     mat = bpy.data.materials.get(name)
     if mat is None:
-        mat = bpy.data.materials.new(name)
-        if bpy.app.version < (5, 0, 0):
-            mat.use_nodes = True
+        mat = compat.new_node_material(name)
         lin = (*_linear(srgb), 1.0)
         mat.diffuse_color = lin                      # Solid shading (Material colour)
         bsdf = next((n for n in mat.node_tree.nodes if n.type == 'BSDF_PRINCIPLED'), None)

@@ -26,6 +26,7 @@ import weakref
 import bpy
 import numpy as np
 
+from . import compat
 from ..core.cameras import Camera, focal_from_lens
 from ..core.scan.config import HDRI_NAMES, ScanConfig
 
@@ -36,7 +37,6 @@ WORLD_NAME = "Auto3R_World"
 BACKGROUND_DEPTH = 1e9  # Cycles' Depth pass reads 1e10 where nothing was hit (clip ranges follow the scan
                         # frame: an object of radius 1e4 sees 1e7 at most)
 
-_IS_BLENDER_5 = bpy.app.version >= (5, 0, 0)
 
 
 @dataclass
@@ -338,8 +338,7 @@ class BlenderCapturer:
     def _setup_world(self) -> None:
         st = self.settings
         world = bpy.data.worlds.get(WORLD_NAME) or bpy.data.worlds.new(WORLD_NAME)
-        if not _IS_BLENDER_5 and not world.use_nodes:
-            world.use_nodes = True
+        compat.enable_world_nodes(world)
         nt = world.node_tree
         nt.nodes.clear()
         out = nt.nodes.new("ShaderNodeOutputWorld")
@@ -382,7 +381,7 @@ class BlenderCapturer:
 
     def _setup_compositor(self) -> None:
         s = self.scene
-        if _IS_BLENDER_5:
+        if compat.COMPOSITOR_NODE_GROUP:
             ng = bpy.data.node_groups.get(COMPOSITOR_NAME)
             if ng is None or ng.bl_idname != "CompositorNodeTree":
                 ng = bpy.data.node_groups.new(COMPOSITOR_NAME, "CompositorNodeTree")
@@ -509,7 +508,7 @@ class BlenderCapturer:
 
     def render_arrays(self, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Render ``camera`` once: (rgb (H,W,3), alpha (H,W), depth (H,W)) float32 arrays."""
-        if _IS_BLENDER_5 and self.scene.compositing_node_group != self.compositor:
+        if compat.COMPOSITOR_NODE_GROUP and self.scene.compositing_node_group != self.compositor:
             self.scene.compositing_node_group = self.compositor  # someone swapped it out
         self._apply_camera(camera)
         self._clear_outdir()
@@ -554,7 +553,7 @@ class BlenderCapturer:
         except (ReferenceError, AttributeError):
             pass
         try:
-            if _IS_BLENDER_5 and isinstance(self.compositor, bpy.types.NodeTree):
+            if compat.COMPOSITOR_NODE_GROUP and isinstance(self.compositor, bpy.types.NodeTree):
                 if self.scene.compositing_node_group == self.compositor:
                     self.scene.compositing_node_group = None
                 bpy.data.node_groups.remove(self.compositor)

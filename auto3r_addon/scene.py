@@ -11,6 +11,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
+from . import compat
 from ..core.scan.setup import ObjectGeometry
 
 #: File types :func:`import_mesh` reads, extension -> human-readable name.
@@ -56,9 +57,7 @@ def _make_active(obj) -> None:
 def principled_material(name: str):
     """A new node material holding only Principled BSDF -> Material Output:
     (material, nodes, links, bsdf)."""
-    mat = bpy.data.materials.new(name)
-    if bpy.app.version < (5, 0, 0):  # always node-based (and deprecated) in Blender 5.0
-        mat.use_nodes = True
+    mat = compat.new_node_material(name)
     nt = mat.node_tree
     nodes, links = nt.nodes, nt.links
     nodes.clear()

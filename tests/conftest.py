@@ -36,3 +36,10 @@ def pytest_unconfigure(config):
 
 def pytest_sessionfinish(session, exitstatus):
     session.config._auto3r_exitstatus = exitstatus
+
+
+def pytest_collection_modifyitems(config, items):
+    """A test that asks for the ``blender`` fixture is a Blender test (``-m blender`` selects it)."""
+    for item in items:
+        if "blender" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.blender)

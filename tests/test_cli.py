@@ -9,13 +9,14 @@ from pathlib import Path
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 pytestmark = [pytest.mark.blender,
               pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs the bpy module")]
 
 TINY = ["--views", "4", "--eval-views", "2", "--resolution", "32", "--iterations", "60", "--samples", "4"]
-OUTPUTS = ("asset.ply", "asset.splat", "captures/train/cameras.json", "captures/eval/cameras.json",
+OUTPUTS = ("asset.ply", "asset.splat", "asset.spz", "captures/train/cameras.json", "captures/eval/cameras.json",
            "captures/transforms.json", "metrics.json", "compare.png")
 
 
@@ -50,6 +51,8 @@ def _check_scan(out: Path, views: int, eval_views: int, iterations: int) -> dict
     from auto3r.core.assets.formats import read_ply, read_splat
     assert read_ply(out / "asset.ply").means.shape == (m["gaussians"], 3)
     assert read_splat(out / "asset.splat").means.shape == (m["gaussians"], 3)
+    from auto3r.core.assets.spz import read_spz
+    np.testing.assert_allclose(read_spz(out / "asset.spz").means, read_ply(out / "asset.ply").means, atol=1e-3)
     from PIL import Image
     with Image.open(out / "compare.png") as im:
         assert im.mode == "RGB" and im.size[0] > 0

@@ -210,6 +210,16 @@ def test_spz_large_positions(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mm.spz"]
 
 
+def test_spz_small_object_keeps_its_detail(tmp_path):
+    """An object 1e-4 units across gets more fractional bits (12 would round it to one point)."""
+    a = make_asset(50, 0)
+    a.means[:] = a.means / np.abs(a.means).max() * 1e-4
+    b = read_spz(write_spz(tmp_path / "tiny.spz", a))
+    frac = struct.unpack_from("<B", __import__("gzip").decompress((tmp_path / "tiny.spz").read_bytes()), 13)[0]
+    assert frac == 12 + 14
+    assert maxerr(b.means, a.means) <= 0.5 / (1 << frac) + 1e-12
+
+
 def test_point_cloud_with_nan_points(tmp_path):
     pts = [tuple(r) for r in _grid(n=3)] + [(float("nan"), 0.0, 0.0)]
     a = read_gaussians(_ply(tmp_path / "n.ply", [("x", "float"), ("y", "float"), ("z", "float")], pts))

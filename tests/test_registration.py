@@ -139,7 +139,7 @@ def test_operator_matches_python_api(addon, tmp_path):
 
 @pytest.mark.parametrize("content", [
     b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
-    b"property float z\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n" + bytes(36),
+    b"element face 0\nproperty list uchar int vertex_indices\nend_header\n" + bytes(24),  # no z
     b"this is not a ply at all",
     None,  # missing file
 ])

@@ -177,7 +177,7 @@ def test_rerun_is_refused_and_overwrite_clears_only_the_old_scan(tmp_path, refer
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*")}
     r = _run("scan", "--out", out, *SMALL, tmp=tmp)
     assert r.p.returncode == 2
-    assert r.output.strip() == (f"auto3r: error: {out} already holds a scan (asset.ply, asset.splat, metrics.json); "
+    assert r.output.strip() == (f"auto3r: error: {out} already holds a scan (asset.ply, asset.splat, asset.spz, metrics.json); "
                                 f"pass --overwrite to replace it, --resume to continue it, or choose another --out")
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before     # nothing touched
     r = _run("scan", "--out", out, *SMALL, "--overwrite", tmp=tmp)

@@ -461,7 +461,7 @@ def test_reconstruct_and_write_outputs(data, reconstruction, tmp_path):
     res = reconstruction["result"]
     out = tmp_path / "scan"
     metrics = write_outputs(res, out, extra={"note": "synthetic"})
-    for rel in ("asset.ply", "asset.splat", "captures/train/cameras.json", "captures/eval/cameras.json",
+    for rel in ("asset.ply", "asset.splat", "asset.spz", "captures/train/cameras.json", "captures/eval/cameras.json",
                 "captures/transforms.json", "metrics.json", "compare.png"):
         assert (out / rel).is_file() and (out / rel).stat().st_size > 0, rel
     assert not (out / "checkpoint.pt").exists()   # written by a scan with a ScanStore, not here

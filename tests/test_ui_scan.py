@@ -527,6 +527,7 @@ def test_empty_mesh_and_point_cloud_mesh(addon, tmp_path):
         bpy.ops.auto3r.place_candidates()
     mesh.vertices.add(3)
     mesh.vertices.foreach_set("co", [0, 0, 0, 1, 0, 0, 0, 1, 0])
+    mesh.update()  # Blender 4.2 evaluates the old (empty) mesh until told
     with pytest.raises(RuntimeError, match="no faces"):
         bpy.ops.auto3r.start_scan(mode='BLOCKING')
     assert "Auto3R Candidates" not in bpy.data.collections and "Auto3R Capture" not in bpy.data.scenes

@@ -26,6 +26,7 @@ from ..fileio import atomic_path
 MAGIC = 0x5053474E  # "NGSP"
 COLOR_SCALE = 0.15
 FRACTIONAL_BITS = 12
+MAX_FRACTIONAL_BITS = 30  # readers compute 1 << bits in 32-bit integers
 _SH_COEFFS = {0: 0, 1: 3, 2: 8, 3: 15, 4: 24}
 _HEADER3 = struct.Struct("<IIIBBBB")           # magic, version, n, degree, fractional bits, flags, reserved
 _HEADER4 = struct.Struct("<IIIBBBBI12x")       # ... flags, stream count, TOC offset, reserved
@@ -80,12 +81,15 @@ def _unpack_quats(packed: np.ndarray) -> np.ndarray:
 
 
 def fractional_bits(means: np.ndarray) -> int:
-    """The spec's 12 fractional bits, fewer where positions reach 2048 or more (the header says how
-    many, so every reader follows); ValueError past the 24-bit range."""
+    """The spec's 12 fractional bits, fewer where positions reach 2048 or more and more where they
+    stay below 1 (a millimetre-sized object in metres keeps its detail); the header says how many,
+    so every reader follows. ValueError past the 24-bit range."""
     top = float(np.abs(means.astype(np.float64)).max(initial=0.0))
     if not np.isfinite(top) or top * 2 >= (1 << 23):
         raise ValueError(f"positions reach {top:.6g}; .spz holds |x| < {(1 << 22):g} (24-bit fixed point)")
     frac = FRACTIONAL_BITS
+    if 0 < top < 1:
+        frac = min(MAX_FRACTIONAL_BITS, FRACTIONAL_BITS + int(np.ceil(-np.log2(top))))
     while frac > 0 and round(top * (1 << frac)) >= (1 << 23):
         frac -= 1
     return frac

@@ -4,6 +4,7 @@
 
     OUT/asset.ply                INRIA 3DGS PLY (SH degree 3)
     OUT/asset.splat              antimatter15 .splat
+    OUT/asset.spz                Niantic .spz (SH kept, about 8x smaller than the PLY)
     OUT/captures/train/          NAME.png (RGBA), NAME_depth.npy (planar z), cameras.json
     OUT/captures/eval/           the held-out views, same files
     OUT/captures/transforms.json nerfstudio, over captures/train
@@ -24,6 +25,7 @@ import torch
 
 from ..assets.captures import write_captures
 from ..assets.formats import write_ply, write_splat
+from ..assets.spz import write_spz
 from ..fileio import atomic_path, atomic_write_text, ensure_writable_dir, to_jsonable
 from .folder import CHECKPOINT, VIEWS_DIR
 from .evaluation import compare_image
@@ -39,7 +41,8 @@ def write_outputs(result: ScanResult, out, extra: dict | None = None) -> dict:
         asset = result.asset
         write_ply(out / "asset.ply", asset)
         write_splat(out / "asset.splat", asset)
-        files += ["asset.ply", "asset.splat"]
+        write_spz(out / "asset.spz", asset)
+        files += ["asset.ply", "asset.splat", "asset.spz"]
     if result.train_views or result.test_views:
         write_captures([frame.view_to_world(v) for v in result.train_views],
                        [frame.view_to_world(v) for v in result.test_views], out / "captures", result.captured)

@@ -1,0 +1,36 @@
+"""Every difference between the Blender versions Auto3R supports (4.2 LTS .. 5.3), in one place.
+
+Other modules ask these flags and helpers instead of comparing ``bpy.app.version`` themselves.
+
+- Python: 3.11 in Blender 4.2-5.0, 3.13 from 5.1 (so numpy 1.26 vs numpy 2).
+- Materials and worlds are always node-based from 5.0 (``use_nodes`` is deprecated there).
+- The compositor: 4.2-4.5 use ``scene.node_tree`` (``scene.use_nodes``) with a File Output node
+  of ``file_slots``; 5.0+ use a compositing node group (``scene.compositing_node_group``).
+- Native Gaussian splats (POINTCLOUD objects with ``radiance:*`` attributes that Cycles renders as
+  splats, read and written by ``wm.ply_import`` / ``wm.ply_export``): 5.3+. 4.2 has POINTCLOUD
+  objects too, but no ``PointCloud.type`` or ``resize()`` and Cycles draws their points as
+  spheres, so before 5.3 Gaussians are a point mesh with a splat display (``splat_display``).
+"""
+from __future__ import annotations
+
+import bpy
+
+VERSION: tuple[int, int, int] = tuple(bpy.app.version)
+
+SUPPORTED_MIN = (4, 2, 0)
+NODES_ALWAYS_ON = VERSION >= (5, 0, 0)
+COMPOSITOR_NODE_GROUP = VERSION >= (5, 0, 0)
+NATIVE_SPLATS = VERSION >= (5, 3, 0)
+
+
+def new_node_material(name: str):
+    """A new material with a node tree on every version."""
+    mat = bpy.data.materials.new(name)
+    if not NODES_ALWAYS_ON:
+        mat.use_nodes = True
+    return mat
+
+
+def enable_world_nodes(world) -> None:
+    if not NODES_ALWAYS_ON and not world.use_nodes:
+        world.use_nodes = True
