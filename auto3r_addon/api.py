@@ -21,6 +21,7 @@ import numpy as np
 from ..core.scan import Pool, ScanConfig, ScanFailed, ScanSetup, make_policy, run_scan, view_name, write_outputs
 from ..core.scan.checkpoint import ResumeError, ScanStore, check_resumable
 from ..core.scan.config import DEFAULT_OBJECT, ConfigError
+from ..core.deps import require_scan_dependencies
 from ..core.scan.folder import prepare_output
 from . import scene as S
 from .capture import CaptureStage, render_settings
@@ -116,6 +117,7 @@ def scan(config: ScanConfig, out, object=DEFAULT_OBJECT,
     ``store``: the folder's ScanStore, when the caller needs it (the CLI's signal handling)."""
     if not isinstance(config, ScanConfig):
         raise ValueError(f"config must be a ScanConfig, not {type(config).__name__}")
+    require_scan_dependencies()
     _check_out(out)
     config = config.validate().resolved()
     if not isinstance(object, bpy.types.Object):
@@ -131,6 +133,7 @@ def resume(out, progress: Callable[[dict], None] | None = log_progress,
            should_stop: Callable[[], bool] | None = None, *, object=None, store: ScanStore | None = None) -> dict:
     """Continue the stopped or killed scan in ``out`` from its checkpoint (the target is loaded
     again from what the checkpoint names, or ``object``); returns the metrics."""
+    require_scan_dependencies()
     _check_out(out)
     store = store or ScanStore(os.fspath(out))
     st = check_resumable(store.out)

@@ -386,7 +386,7 @@ class BlenderCapturer:
             if ng is None or ng.bl_idname != "CompositorNodeTree":
                 ng = bpy.data.node_groups.new(COMPOSITOR_NAME, "CompositorNodeTree")
             ng.nodes.clear()
-            s.compositing_node_group = ng
+            compat.set_scene_compositor(s, ng)
             rl = ng.nodes.new("CompositorNodeRLayers")
             rl.scene = s
             rl.layer = self.view_layer.name
@@ -508,8 +508,8 @@ class BlenderCapturer:
 
     def render_arrays(self, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Render ``camera`` once: (rgb (H,W,3), alpha (H,W), depth (H,W)) float32 arrays."""
-        if compat.COMPOSITOR_NODE_GROUP and self.scene.compositing_node_group != self.compositor:
-            self.scene.compositing_node_group = self.compositor  # someone swapped it out
+        if compat.COMPOSITOR_NODE_GROUP and compat.scene_compositor(self.scene) != self.compositor:
+            compat.set_scene_compositor(self.scene, self.compositor)  # someone swapped it out
         self._apply_camera(camera)
         self._clear_outdir()
         try:
@@ -554,8 +554,8 @@ class BlenderCapturer:
             pass
         try:
             if compat.COMPOSITOR_NODE_GROUP and isinstance(self.compositor, bpy.types.NodeTree):
-                if self.scene.compositing_node_group == self.compositor:
-                    self.scene.compositing_node_group = None
+                if compat.scene_compositor(self.scene) == self.compositor:
+                    compat.set_scene_compositor(self.scene, None)
                 bpy.data.node_groups.remove(self.compositor)
         except (ReferenceError, AttributeError):
             pass

@@ -162,6 +162,12 @@ def _dispatch(args) -> int:
 
 def run(argv=None) -> int:
     args = _parser().parse_args(argv)
+    from ..core.deps import MissingDependency, require_scan_dependencies
+    try:
+        require_scan_dependencies()
+    except MissingDependency as e:
+        print(f"auto3r: error: {e}", file=sys.stderr)
+        return 2
     from ..core.fileio import OutputError
     from ..core.training.trainer import TrainingDiverged
     warnings.simplefilter("default", RuntimeWarning)

@@ -5,7 +5,9 @@ Other modules ask these flags and helpers instead of comparing ``bpy.app.version
 - Python: 3.11 in Blender 4.2-5.0, 3.13 from 5.1 (so numpy 1.26 vs numpy 2).
 - Materials and worlds are always node-based from 5.0 (``use_nodes`` is deprecated there).
 - The compositor: 4.2-4.5 use ``scene.node_tree`` (``scene.use_nodes``) with a File Output node
-  of ``file_slots``; 5.0+ use a compositing node group (``scene.compositing_node_group``).
+  of ``file_slots``; 5.0+ use a compositing node group with ``file_output_items``: the scene's
+  ``compositing_node_group`` in 5.0-5.2, the node group of a compositor effect
+  (``scene.compositor_effects``) from 5.3, where ``compositing_node_group`` is deprecated.
 - Native Gaussian splats (POINTCLOUD objects with ``radiance:*`` attributes that Cycles renders as
   splats, read and written by ``wm.ply_import`` / ``wm.ply_export``): 5.3+. 4.2 has POINTCLOUD
   objects too, but no ``PointCloud.type`` or ``resize()`` and Cycles draws their points as
@@ -20,6 +22,7 @@ VERSION: tuple[int, int, int] = tuple(bpy.app.version)
 SUPPORTED_MIN = (4, 2, 0)
 NODES_ALWAYS_ON = VERSION >= (5, 0, 0)
 COMPOSITOR_NODE_GROUP = VERSION >= (5, 0, 0)
+COMPOSITOR_EFFECTS = "compositor_effects" in bpy.types.Scene.bl_rna.properties
 NATIVE_SPLATS = VERSION >= (5, 3, 0)
 
 
@@ -34,3 +37,25 @@ def new_node_material(name: str):
 def enable_world_nodes(world) -> None:
     if not NODES_ALWAYS_ON and not world.use_nodes:
         world.use_nodes = True
+
+
+def scene_compositor(scene):
+    """The compositing node group that renders of ``scene`` run (5.0+), or None."""
+    if COMPOSITOR_EFFECTS:
+        effect = scene.compositor_effects.active
+        return effect.node_group if effect is not None else None
+    return scene.compositing_node_group
+
+
+def set_scene_compositor(scene, group) -> None:
+    """Make ``group`` (or None) the compositing node group of ``scene``'s renders (5.0+)."""
+    if not COMPOSITOR_EFFECTS:
+        scene.compositing_node_group = group
+        return
+    effects = scene.compositor_effects
+    if group is None:
+        effects.clear()
+        return
+    effect = effects.active or effects.new(name="Auto3R")
+    effect.node_group = group
+    effect.enable_for_render = True

@@ -1,160 +1,105 @@
-"""Gaussian assets <-> Blender mesh objects (the only module that builds them in ``bpy.data``).
+"""Gaussian assets <-> Blender objects (the only module that builds them in ``bpy.data``).
 
-A Gaussian object is a mesh with one vertex per Gaussian and no edges or faces. Its POINT
-attributes:
+Two kinds of Gaussian object, both read back by :func:`gaussian_asset_from_object`:
 
-- ``Col``      FLOAT_COLOR: view-independent colour (sRGB as shown by 3DGS viewers) with
-               alpha = opacity; the active colour, so Solid mode with *Attribute* colour shows it.
-- ``opacity``  FLOAT: sigmoid(opacity_logit), in (0, 1).
-- ``scale``    FLOAT_VECTOR: standard deviations exp(scales_log), in object units.
-- ``rotation`` QUATERNION: unit (w, x, y, z), usable as Instance on Points' rotation.
-- ``sh_dc``    FLOAT_VECTOR and ``f_rest_0`` .. ``f_rest_{3K-1}`` FLOAT: the raw SH coefficients
-               (f_rest channel-major as in the 3DGS PLY), so colour survives a round trip unclipped.
+**Native** (Blender 5.3+, ``compat.NATIVE_SPLATS``): a POINTCLOUD of type ``GAUSSIAN_SPLAT``
+with exactly the POINT attributes 5.3's own ``wm.ply_import`` makes from an INRIA PLY, so an
+asset imported either way is the same object and Cycles renders it as splats:
 
-The object's custom property ``auto3r_sh_degree`` marks it as a Gaussian object.
+- ``position``          FLOAT_VECTOR: the means.
+- ``radiance:base``     FLOAT4: (f_dc_0, f_dc_1, f_dc_2, sigmoid(opacity)).
+- ``scale``             FLOAT_VECTOR: exp(scale_0..2), the standard deviations.
+- ``rotation``          QUATERNION: the normalised (w, x, y, z) (sign kept).
+- ``radiance:sh_0..``   FLOAT_VECTOR: the SH rest as RGB triples (3, 8 or 15 for degree 1, 2, 3;
+                        none for degree 0); sh_j = (f_rest_j, f_rest_{K+j}, f_rest_{2K+j}).
 
-Loose vertices are not drawn in Object mode, so by default the object also gets a Geometry Nodes
-modifier (``Auto3R Points``) that draws each Gaussian with opacity > 0.05 as a small icosphere of
-radius mean(scale). Its faces take one of a shared palette of materials (``Auto3R Palette NNN``,
-5 levels per channel) picked by the INT point attribute ``palette`` (the quantised colour), so the
-colours show in the default Solid shading (Material colour); the palette materials read ``Col``
-for Material Preview, Rendered and Cycles, and the realised mesh keeps ``Col`` for Solid's
-Attribute colour. The mesh data itself is untouched by the modifier.
+No material (the importer adds none). Written with ``foreach_set`` (faster than a PLY round trip).
+
+**Fallback** (4.2-5.2): a mesh with one vertex per Gaussian and no edges or faces. POINT
+attributes: ``Col`` (FLOAT_COLOR, the SH band-0 colour as shown by 3DGS viewers, alpha =
+opacity; the active colour), ``opacity`` (FLOAT, sigmoid), ``scale`` (FLOAT_VECTOR, exp),
+``rotation`` (QUATERNION, unit), ``sh_dc`` (FLOAT_VECTOR) and ``f_rest_0..`` (FLOAT, channel-major
+as in the PLY), ``palette`` (INT). The modifier ``Auto3R Points`` draws each Gaussian as an
+oriented splat with its opacity and Gaussian falloff (:mod:`.splat_display`).
+
+Objects made here carry the custom property ``auto3r_sh_degree``; a native point cloud of type
+``GAUSSIAN_SPLAT`` with ``radiance:base`` counts as a Gaussian object without it.
 """
 from __future__ import annotations
 
 import bpy
 import numpy as np
 
+from . import compat
 from ..core.assets.formats import GaussianAsset, SH_REST_COUNT
-from ..core.mathutil import logit, srgb_to_linear
+from ..core.mathutil import logit
+from .splat_display import (MIN_DRAW_OPACITY, PALETTE_ATTRIBUTE, PALETTE_LEVELS, POINTS_GROUP,  # noqa: F401
+                            POINTS_MATERIAL, POINTS_MODIFIER, SPLAT_TRANSPARENT_BOUNCES, add_points_display,
+                            configure_cycles, palette_index, palette_materials)
 
 SH_DEGREE_PROP = "auto3r_sh_degree"
+SPLAT_TYPE = 'GAUSSIAN_SPLAT'
+BASE = "radiance:base"
+SH_NAME = "radiance:sh_{}"
+_DEGREE_OF_K = {k: d for d, k in SH_REST_COUNT.items()}
 
 
-def _add_attribute(mesh, name: str, data_type: str, values: np.ndarray, key: str):
-    attr = mesh.attributes.new(name, data_type, 'POINT')
-    attr.data.foreach_set(key, np.ascontiguousarray(values, dtype=np.float32).ravel())
+def _f32(values) -> np.ndarray:
+    return np.ascontiguousarray(values, dtype=np.float32).ravel()
+
+
+def _add_attribute(data, name: str, data_type: str, values: np.ndarray, key: str):
+    attr = data.attributes.get(name) or data.attributes.new(name, data_type, 'POINT')
+    attr.data.foreach_set(key, _f32(values))
     return attr
 
 
-POINTS_GROUP = "Auto3R Gaussian Points"
-POINTS_MATERIAL = "Auto3R Gaussian"      # prefix of the palette materials
-POINTS_MODIFIER = "Auto3R Points"
-PALETTE_LEVELS = 5                       # per channel: 125 palette materials
-PALETTE_ATTRIBUTE = "palette"
-MIN_DRAW_OPACITY = 0.05
+# --- native (5.3+) ----------------------------------------------------------------------------
+
+def build_gaussian_pointcloud(asset: GaussianAsset, name: str):
+    """A new GAUSSIAN_SPLAT point cloud holding ``asset`` as 5.3's PLY importer would."""
+    pc = bpy.data.pointclouds.new(name)
+    try:
+        pc.resize(len(asset))
+        pc.type = SPLAT_TYPE
+        _add_attribute(pc, "position", 'FLOAT_VECTOR', asset.means, "vector")  # absent while empty
+        _add_attribute(pc, BASE, 'FLOAT4', np.concatenate([asset.sh_dc, asset.opacity[:, None]], 1), "vector")
+        _add_attribute(pc, "scale", 'FLOAT_VECTOR', asset.scales, "vector")
+        _add_attribute(pc, "rotation", 'QUATERNION', asset.quats_normalized, "value")
+        for j in range(asset.sh_rest.shape[1]):
+            _add_attribute(pc, SH_NAME.format(j), 'FLOAT_VECTOR', asset.sh_rest[:, j], "vector")
+    except BaseException:
+        bpy.data.pointclouds.remove(pc)
+        raise
+    return pc
 
 
-def palette_index(rgb: np.ndarray) -> np.ndarray:
-    """(N,) int32 palette slot of sRGB colours in [0, 1] (PALETTE_LEVELS per channel)."""
-    q = np.clip(np.floor(np.asarray(rgb, np.float64) * PALETTE_LEVELS), 0, PALETTE_LEVELS - 1).astype(np.int32)
-    return (q[:, 0] * PALETTE_LEVELS + q[:, 1]) * PALETTE_LEVELS + q[:, 2]
+def _is_native_data(data) -> bool:
+    return (isinstance(data, getattr(bpy.types, "PointCloud", ())) and BASE in data.attributes
+            and getattr(data, "type", SPLAT_TYPE) == SPLAT_TYPE)
 
 
-def palette_materials() -> list:
-    """The shared palette: material k has the viewport colour of palette slot k and reads ``Col``."""
-    mats = []
-    n = PALETTE_LEVELS
-    for k in range(n ** 3):
-        name = f"{POINTS_MATERIAL} Palette {k:03d}"
-        mat = bpy.data.materials.get(name)
-        if mat is None:
-            mat = bpy.data.materials.new(name)
-            if bpy.app.version < (5, 0, 0):  # always node-based from 5.0 (use_nodes is deprecated)
-                mat.use_nodes = True
-            r, g, b = (k // (n * n)) % n, (k // n) % n, k % n
-            mat.diffuse_color = (*[srgb_to_linear((v + 0.5) / n) for v in (r, g, b)], 1.0)
-            nodes, links = mat.node_tree.nodes, mat.node_tree.links
-            bsdf = next(nd for nd in nodes if nd.type == 'BSDF_PRINCIPLED')
-            attr = nodes.new("ShaderNodeAttribute")
-            attr.attribute_name = "Col"
-            attr.location = (bsdf.location.x - 300, bsdf.location.y)
-            links.new(attr.outputs["Color"], bsdf.inputs["Base Color"])
-        mats.append(mat)
-    return mats
+def _sh_count(data) -> int:
+    k = 0
+    while SH_NAME.format(k) in data.attributes:
+        k += 1
+    return k
 
 
-def _points_node_group():
-    """Icosphere per Gaussian (radius = mean ``scale``), material index = ``palette``."""
-    group = bpy.data.node_groups.get(POINTS_GROUP)
-    if group is not None:
-        return group
-    group = bpy.data.node_groups.new(POINTS_GROUP, "GeometryNodeTree")
-    group.interface.new_socket("Geometry", in_out='INPUT', socket_type='NodeSocketGeometry')
-    group.interface.new_socket("Geometry", in_out='OUTPUT', socket_type='NodeSocketGeometry')
-    nodes, links = group.nodes, group.links
-    g_in, g_out = nodes.new("NodeGroupInput"), nodes.new("NodeGroupOutput")
-    scale = nodes.new("GeometryNodeInputNamedAttribute")
-    scale.data_type = 'FLOAT_VECTOR'
-    scale.inputs["Name"].default_value = "scale"
-    mean = nodes.new("ShaderNodeVectorMath")
-    mean.operation = 'DOT_PRODUCT'
-    mean.inputs[1].default_value = (1 / 3, 1 / 3, 1 / 3)
-    opacity = nodes.new("GeometryNodeInputNamedAttribute")
-    opacity.data_type = 'FLOAT'
-    opacity.inputs["Name"].default_value = "opacity"
-    visible = nodes.new("FunctionNodeCompare")
-    visible.data_type = 'FLOAT'
-    visible.operation = 'GREATER_THAN'
-    visible.inputs["B"].default_value = MIN_DRAW_OPACITY
-    to_points = nodes.new("GeometryNodeMeshToPoints")
-    ico = nodes.new("GeometryNodeMeshIcoSphere")
-    ico.inputs["Radius"].default_value = 1.0
-    ico.inputs["Subdivisions"].default_value = 1
-    instance = nodes.new("GeometryNodeInstanceOnPoints")
-    realize = nodes.new("GeometryNodeRealizeInstances")
-    palette = nodes.new("GeometryNodeInputNamedAttribute")
-    palette.data_type = 'INT'
-    palette.inputs["Name"].default_value = PALETTE_ATTRIBUTE
-    set_index = nodes.new("GeometryNodeSetMaterialIndex")
-    # Joining the (face-less) input mesh first, then setting the index, gives the output its material list (the palette)
-    # and its active colour attribute; realised instances alone would carry neither.
-    join = nodes.new("GeometryNodeJoinGeometry")
-    links.new(g_in.outputs[0], to_points.inputs["Mesh"])
-    links.new(opacity.outputs["Attribute"], visible.inputs["A"])
-    links.new(visible.outputs["Result"], to_points.inputs["Selection"])
-    links.new(scale.outputs["Attribute"], mean.inputs[0])
-    links.new(to_points.outputs["Points"], instance.inputs["Points"])
-    links.new(ico.outputs["Mesh"], instance.inputs["Instance"])
-    links.new(mean.outputs["Value"], instance.inputs["Scale"])
-    links.new(instance.outputs["Instances"], realize.inputs["Geometry"])
-    links.new(realize.outputs["Geometry"], join.inputs["Geometry"])
-    links.new(g_in.outputs[0], join.inputs["Geometry"])  # the last link is the first input
-    links.new(join.outputs["Geometry"], set_index.inputs["Geometry"])
-    links.new(palette.outputs["Attribute"], set_index.inputs["Material Index"])
-    links.new(set_index.outputs["Geometry"], g_out.inputs[0])
-    for i, node in enumerate((g_in, opacity, visible, to_points, scale, mean, ico, instance, realize,
-                              join, palette, set_index, g_out)):
-        node.location = (200 * i, 0)
-    return group
-
-
-def add_points_display(obj):
-    """Add (once) the modifier that draws each Gaussian as a coloured icosphere; returns it."""
-    mesh = obj.data
-    if len(mesh.materials) == 0:
-        for mat in palette_materials():
-            mesh.materials.append(mat)
-    mod = obj.modifiers.get(POINTS_MODIFIER)
-    if mod is None:
-        mod = obj.modifiers.new(POINTS_MODIFIER, 'NODES')
-        mod.node_group = _points_node_group()
-    return mod
-
+# --- fallback (4.2-5.2): a point mesh ---------------------------------------------------------
 
 def build_gaussian_mesh(asset: GaussianAsset, name: str):
-    """A new mesh datablock holding ``asset`` as points with the attributes of the module doc."""
+    """A new mesh datablock holding ``asset`` as points with the fallback attributes (module doc)."""
     n = len(asset)
     mesh = bpy.data.meshes.new(name)
     try:
         mesh.vertices.add(n)
-        mesh.vertices.foreach_set("co", asset.means.ravel())
+        mesh.vertices.foreach_set("co", _f32(asset.means))
 
         col = mesh.color_attributes.new("Col", 'FLOAT_COLOR', 'POINT')
         rgb = asset.rgb
         rgba = np.concatenate([rgb, asset.opacity[:, None]], axis=1)
-        col.data.foreach_set("color_srgb", rgba.ravel())  # Blender stores linear; converts for us
+        col.data.foreach_set("color_srgb", _f32(rgba))  # Blender stores linear; converts for us
         mesh.color_attributes.active_color = col
         mesh.color_attributes.render_color_index = mesh.color_attributes.active_color_index
 
@@ -175,74 +120,127 @@ def build_gaussian_mesh(asset: GaussianAsset, name: str):
     return mesh
 
 
-def create_gaussian_object(asset: GaussianAsset, name: str, collection=None, display_points: bool = True):
-    """Create a mesh object holding ``asset`` (see the module doc) and link it to ``collection``.
+# --- objects ----------------------------------------------------------------------------------
 
-    ``collection`` defaults to the scene's master collection; ``display_points`` adds the
-    points modifier. Returns the new object.
+def _build(asset: GaussianAsset, name: str, native: bool):
+    return build_gaussian_pointcloud(asset, name) if native else build_gaussian_mesh(asset, name)
+
+
+def _remove_data(data) -> None:
+    (bpy.data.pointclouds if isinstance(data, bpy.types.ID) and data.id_type == 'POINTCLOUD'
+     else bpy.data.meshes).remove(data)
+
+
+def create_gaussian_object(asset: GaussianAsset, name: str, collection=None, display_points: bool = True,
+                           native: bool | None = None):
+    """Create a Gaussian object holding ``asset`` (module doc) and link it to ``collection``.
+
+    ``collection`` defaults to the scene's master collection; ``native`` defaults to
+    ``compat.NATIVE_SPLATS``; ``display_points`` adds the fallback's splat modifier (a native
+    object needs none). Returns the new object.
     """
-    mesh = build_gaussian_mesh(asset, name)
+    native = compat.NATIVE_SPLATS if native is None else native
+    data = _build(asset, name, native)
     try:
-        obj = bpy.data.objects.new(name, mesh)
+        obj = bpy.data.objects.new(name, data)
     except BaseException:
-        bpy.data.meshes.remove(mesh)
+        _remove_data(data)
         raise
     obj[SH_DEGREE_PROP] = asset.sh_degree
     (collection if collection is not None else bpy.context.scene.collection).objects.link(obj)
-    if display_points:
+    if display_points and not native:
         add_points_display(obj)
     return obj
 
 
 def update_gaussian_object(obj, asset: GaussianAsset) -> None:
-    """Replace the Gaussians of ``obj`` (live updates during a scan); keeps modifiers and materials."""
+    """Replace the Gaussians of ``obj`` (live updates during a scan), keeping its kind, modifiers
+    and materials."""
     old = obj.data
     name = old.name
-    mesh = build_gaussian_mesh(asset, name)
+    data = _build(asset, name, obj.type == 'POINTCLOUD')
     for mat in old.materials:
-        mesh.materials.append(mat)
-    obj.data = mesh
+        data.materials.append(mat)
+    obj.data = data
     obj[SH_DEGREE_PROP] = asset.sh_degree
     if old.users == 0:
-        bpy.data.meshes.remove(old)
-        mesh.name = name  # no growing .001, .002 ... suffixes
+        _remove_data(old)
+        data.name = name  # no growing .001, .002 ... suffixes
 
 
 def is_gaussian_object(obj) -> bool:
-    return obj is not None and obj.type == 'MESH' and SH_DEGREE_PROP in obj
+    """A Gaussian object of either kind, including a point cloud made by 5.3's PLY importer."""
+    if obj is None:
+        return False
+    if obj.type == 'MESH':
+        return SH_DEGREE_PROP in obj
+    return obj.type == 'POINTCLOUD' and _is_native_data(obj.data)
 
 
-def _get(mesh, name: str, width: int, key: str) -> np.ndarray:
-    if name not in mesh.attributes:
-        raise ValueError(f"mesh {mesh.name!r} has no {name!r} attribute: not an Auto3R Gaussian object")
-    out = np.empty(len(mesh.vertices) * width, np.float32)
-    mesh.attributes[name].data.foreach_get(key, out)
+def is_native_gaussian_object(obj) -> bool:
+    return is_gaussian_object(obj) and obj.type == 'POINTCLOUD'
+
+
+def gaussian_count(obj) -> int:
+    return len(obj.data.points) if obj.type == 'POINTCLOUD' else len(obj.data.vertices)
+
+
+def _get(data, name: str, n: int, width: int, key: str) -> np.ndarray:
+    if name not in data.attributes and n == 0:
+        return np.empty((0, width) if width > 1 else 0, np.float32)
+    if name not in data.attributes:
+        raise ValueError(f"{data.name!r} has no {name!r} attribute: not a Gaussian object")
+    out = np.empty(n * width, np.float32)
+    data.attributes[name].data.foreach_get(key, out)
     return out.reshape(-1, width) if width > 1 else out
 
 
-def gaussian_asset_from_object(obj) -> GaussianAsset:
-    """Gather a Gaussian object made by :func:`create_gaussian_object` back into an asset.
+def _asset_from_native(data) -> GaussianAsset:
+    n = len(data.points)
+    base = _get(data, BASE, n, 4, "vector")
+    k = _sh_count(data)
+    if k not in _DEGREE_OF_K:
+        raise ValueError(f"{data.name!r} has {k} SH rest attributes ({SH_NAME.format('*')}); "
+                         f"expected one of {sorted(_DEGREE_OF_K)}")
+    rest = np.empty((n, k, 3), np.float32)
+    for j in range(k):
+        rest[:, j] = _get(data, SH_NAME.format(j), n, 3, "vector")
+    return GaussianAsset(
+        means=_get(data, "position", n, 3, "vector"),
+        scales_log=np.log(np.maximum(_get(data, "scale", n, 3, "vector"), 1e-30)),
+        quats=_get(data, "rotation", n, 4, "value"),
+        opacity_logit=logit(np.clip(base[:, 3].astype(np.float64), 1e-7, 1 - 1e-7)),
+        sh_dc=base[:, :3],
+        sh_rest=rest,
+    )
 
-    Positions are read in object space; edits to the vertices and attributes are kept.
-    """
-    if not is_gaussian_object(obj):
-        raise ValueError(f"{getattr(obj, 'name', obj)!r} is not an Auto3R Gaussian object")
+
+def _asset_from_mesh(obj) -> GaussianAsset:
     mesh = obj.data
     n = len(mesh.vertices)
     degree = int(obj[SH_DEGREE_PROP])
     k = SH_REST_COUNT[degree]
     means = np.empty(n * 3, np.float32)
     mesh.vertices.foreach_get("co", means)
-    opacity = np.clip(_get(mesh, "opacity", 1, "value").astype(np.float64), 1e-7, 1 - 1e-7)
+    opacity = np.clip(_get(mesh, "opacity", n, 1, "value").astype(np.float64), 1e-7, 1 - 1e-7)
     rest = np.empty((n, k, 3), np.float32)
     for c in range(3):
         for j in range(k):
-            rest[:, j, c] = _get(mesh, f"f_rest_{c * k + j}", 1, "value")
+            rest[:, j, c] = _get(mesh, f"f_rest_{c * k + j}", n, 1, "value")
     return GaussianAsset(
         means=means.reshape(n, 3),
-        scales_log=np.log(np.maximum(_get(mesh, "scale", 3, "vector"), 1e-30)),
-        quats=_get(mesh, "rotation", 4, "value"),
+        scales_log=np.log(np.maximum(_get(mesh, "scale", n, 3, "vector"), 1e-30)),
+        quats=_get(mesh, "rotation", n, 4, "value"),
         opacity_logit=logit(opacity),
-        sh_dc=_get(mesh, "sh_dc", 3, "vector"),
+        sh_dc=_get(mesh, "sh_dc", n, 3, "vector"),
         sh_rest=rest,
     )
+
+
+def gaussian_asset_from_object(obj) -> GaussianAsset:
+    """Gather a Gaussian object of either kind (a native one may come from 5.3's own PLY importer)
+    back into an asset. Positions are read in object space; edits to the points and attributes
+    are kept."""
+    if not is_gaussian_object(obj):
+        raise ValueError(f"{getattr(obj, 'name', obj)!r} is not a Gaussian object")
+    return _asset_from_native(obj.data) if obj.type == 'POINTCLOUD' else _asset_from_mesh(obj)

@@ -31,6 +31,7 @@ from pathlib import Path
 import bpy
 from bpy.app.handlers import persistent
 
+from ..core.deps import require_scan_dependencies
 from ..core.fileio import OutputError
 from ..core.scan.folder import prepare_output
 from ..core.scan.config import ConfigError, ScanConfig
@@ -494,6 +495,7 @@ def start_scan(scene, obj, config: ScanConfig, out: str, mode: str = "auto", liv
     timers, call ``job.pump()`` or ``job.wait()``)."""
     if current() is not None:
         raise ScanError(f"a scan of {current().target_name!r} is already running; cancel it first")
+    require_scan_dependencies()
     return ScanJob(scene, obj, config, out, live_every, overwrite).start(mode)
 
 

@@ -6,6 +6,7 @@ from ..auto3r_addon import candidates as C
 from ..auto3r_addon import jobs
 from ..auto3r_addon.settings import config_from_settings
 from ..auto3r_addon.target import place_candidates
+from ..core.deps import require_scan_dependencies
 
 
 def scan_target(context):
@@ -87,6 +88,7 @@ class AUTO3R_OT_start_scan(bpy.types.Operator):
         obj = scan_target(context)
         try:
             s = context.scene.auto3r
+            require_scan_dependencies()  # a clear line, not an ImportError, where torch is missing
             config, out, note = config_from_settings(s)
             if note:
                 self.report({'WARNING'}, note)

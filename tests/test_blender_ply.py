@@ -3,7 +3,8 @@
 What Blender 5.0's ``wm.ply_import`` keeps (checked with bpy 5.0.1): one vertex per Gaussian, no
 edges or faces, positions unchanged (default axes), every non-standard float property as a FLOAT
 attribute on the POINT domain under its own name (f_dc_0.., f_rest_0.., opacity, scale_0..,
-rot_0..), and nx ny nz as a FLOAT_VECTOR POINT attribute named ``normal``.
+rot_0..), and nx ny nz as a FLOAT_VECTOR POINT attribute named ``normal``. The same holds in 4.2
+and 4.5. From 5.3 the importer makes native Gaussian splats instead (tests/test_gaussian_display.py).
 """
 from __future__ import annotations
 
@@ -13,6 +14,13 @@ import pytest
 from auto3r.core.assets.formats import GaussianAsset, SH_REST_COUNT, ply_property_names, write_ply
 
 pytestmark = pytest.mark.blender
+
+
+@pytest.fixture(autouse=True)
+def _before_native_splats(blender):
+    from auto3r.auto3r_addon import compat
+    if compat.NATIVE_SPLATS:
+        pytest.skip("Blender 5.3+ imports 3DGS PLYs as native splats: see test_gaussian_display.py")
 
 
 def make_asset(n, degree, seed=3):

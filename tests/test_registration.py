@@ -70,9 +70,10 @@ def test_register_twice_fails_loudly(blender):
         auto3r.unregister()
 
 
-def read_attr(mesh, name, width, key):
-    out = np.empty(len(mesh.vertices) * width, np.float32)
-    mesh.attributes[name].data.foreach_get(key, out)
+def read_attr(data, name, width, key):
+    n = len(data.points) if hasattr(data, "points") else len(data.vertices)
+    out = np.empty(n * width, np.float32)
+    data.attributes[name].data.foreach_get(key, out)
     return out.reshape(-1, width) if width > 1 else out
 
 
@@ -83,7 +84,24 @@ def test_import_operator_creates_gaussian_object(addon, tmp_path):
     assert bpy.ops.auto3r.import_gaussians(filepath=str(path)) == {"FINISHED"}
     obj = bpy.data.objects["thing"]
     assert bpy.context.view_layer.objects.active == obj
-    mesh = obj.data
+    from auto3r.auto3r_addon import compat
+    from auto3r.auto3r_addon.gaussians_bpy import gaussian_asset_from_object
+    if compat.NATIVE_SPLATS:  # Blender 5.3's own splats (tests/test_gaussian_display.py checks them)
+        assert obj.type == 'POINTCLOUD' and len(obj.data.points) == 25
+        np.testing.assert_allclose(read_attr(obj.data, "radiance:base", 4, "vector"),
+                                   np.concatenate([a.sh_dc, a.opacity[:, None]], 1), rtol=1e-6)
+    else:
+        _check_point_mesh(obj.data, a)
+    b = gaussian_asset_from_object(obj)
+    assert b.sh_degree == 1
+    np.testing.assert_array_equal(b.means, a.means)
+    np.testing.assert_array_equal(b.sh_dc, a.sh_dc)
+    np.testing.assert_array_equal(b.sh_rest, a.sh_rest)
+    np.testing.assert_allclose(b.opacity, a.opacity, rtol=1e-5)
+    np.testing.assert_allclose(b.scales_log, a.scales_log, atol=1e-5)
+
+
+def _check_point_mesh(mesh, a):
     assert (len(mesh.vertices), len(mesh.edges), len(mesh.polygons)) == (25, 0, 0)
     co = np.empty(75, np.float32)
     mesh.vertices.foreach_get("co", co)
@@ -102,21 +120,13 @@ def test_import_operator_creates_gaussian_object(addon, tmp_path):
     np.testing.assert_allclose(read_attr(mesh, "scale", 3, "vector"), a.scales, rtol=1e-6)
     np.testing.assert_allclose(read_attr(mesh, "rotation", 4, "value"), a.quats_normalized, atol=1e-6)
 
-    from auto3r.auto3r_addon.gaussians_bpy import gaussian_asset_from_object
-    b = gaussian_asset_from_object(obj)
-    assert b.sh_degree == 1
-    np.testing.assert_array_equal(b.means, a.means)
-    np.testing.assert_array_equal(b.sh_dc, a.sh_dc)
-    np.testing.assert_array_equal(b.sh_rest, a.sh_rest)
-    np.testing.assert_allclose(b.opacity, a.opacity, rtol=1e-5)
-    np.testing.assert_allclose(b.scales_log, a.scales_log, atol=1e-5)
-
 
 def test_import_operator_reads_splat(addon, tmp_path):
     bpy = addon
     path = write_splat(tmp_path / "s.splat", make_asset(10, degree=0))
     assert bpy.ops.auto3r.import_gaussians(filepath=str(path)) == {"FINISHED"}
-    assert len(bpy.data.objects["s"].data.vertices) == 10
+    from auto3r.auto3r_addon.gaussians_bpy import gaussian_count
+    assert gaussian_count(bpy.data.objects["s"]) == 10
 
 
 def test_operator_matches_python_api(addon, tmp_path):
@@ -132,7 +142,7 @@ def test_operator_matches_python_api(addon, tmp_path):
         if at.name.startswith("."):
             continue
         w, key = {"FLOAT": (1, "value"), "FLOAT_VECTOR": (3, "vector"), "QUATERNION": (4, "value"),
-                  "FLOAT_COLOR": (4, "color"), "INT": (1, "value")}[at.data_type]
+                  "FLOAT_COLOR": (4, "color"), "INT": (1, "value"), "FLOAT4": (4, "vector")}[at.data_type]
         np.testing.assert_array_equal(read_attr(op.data, at.name, w, key),
                                       read_attr(api.data, at.name, w, key), err_msg=at.name)
 
@@ -148,12 +158,12 @@ def test_import_operator_reports_malformed_file(addon, tmp_path, content):
     path = tmp_path / "bad.ply"
     if content is not None:
         path.write_bytes(content)
-    n_objects, n_meshes = len(bpy.data.objects), len(bpy.data.meshes)
+    n_objects, n_meshes = len(bpy.data.objects), len(bpy.data.meshes) + len(bpy.data.pointclouds)
     # an operator that reports ERROR raises RuntimeError when called from Python
     with pytest.raises(RuntimeError) as e:
         bpy.ops.auto3r.import_gaussians(filepath=str(path))
     assert str(path) in str(e.value)
-    assert (len(bpy.data.objects), len(bpy.data.meshes)) == (n_objects, n_meshes)
+    assert (len(bpy.data.objects), len(bpy.data.meshes) + len(bpy.data.pointclouds)) == (n_objects, n_meshes)
 
 
 def test_gaussian_object_draws_in_colour(blender, tmp_path):
@@ -162,7 +172,7 @@ def test_gaussian_object_draws_in_colour(blender, tmp_path):
     from auto3r.auto3r_addon.gaussians_bpy import MIN_DRAW_OPACITY, POINTS_MODIFIER, create_gaussian_object, palette_index
     bpy = blender
     a = make_asset(9, degree=0)
-    obj = create_gaussian_object(a, "pts")
+    obj = create_gaussian_object(a, "pts", native=False)  # the 4.2-5.2 display (5.3+ draws its own splats)
     assert obj.name in bpy.context.scene.collection.objects
     assert obj.modifiers[POINTS_MODIFIER].type == 'NODES'
     visible = a.opacity > MIN_DRAW_OPACITY
@@ -177,7 +187,7 @@ def test_gaussian_object_draws_in_colour(blender, tmp_path):
         assert mesh.color_attributes.active_color_name == "Col"
     finally:
         evaluated.to_mesh_clear()
-    bare = create_gaussian_object(a, "bare", display_points=False)
+    bare = create_gaussian_object(a, "bare", display_points=False, native=False)
     assert len(bare.modifiers) == 0
 
 

@@ -128,7 +128,9 @@ def test_blocking_scan_colours_marks_exports(addon, tmp_path):
     before = user_scene_state(bpy)
     assert bpy.ops.auto3r.start_scan(mode='BLOCKING') == {'FINISHED'}
     from auto3r.auto3r_addon import candidates as C, jobs
-    from auto3r.auto3r_addon.gaussians_bpy import POINTS_MODIFIER, is_gaussian_object
+    from auto3r.auto3r_addon import compat
+    from auto3r.auto3r_addon.gaussians_bpy import (POINTS_MODIFIER, gaussian_count, is_gaussian_object,
+                                                   is_native_gaussian_object)
     job = jobs.last_job(bpy.context.scene.name)
     assert job.state == "DONE" and not job.running and jobs.current() is None
     assert job.mode == "blocking" and not job.thread.is_alive()  # auto = blocking headless
@@ -169,14 +171,16 @@ def test_blocking_scan_colours_marks_exports(addon, tmp_path):
     # the Gaussians stay in the scene with their attributes and the colour display
     g = bpy.data.objects[s.gaussians_object]
     assert is_gaussian_object(g) and g.name in bpy.context.scene.objects
-    assert len(g.data.vertices) == metrics["gaussians"] and g.modifiers[POINTS_MODIFIER]
+    assert gaussian_count(g) == metrics["gaussians"]
+    assert is_native_gaussian_object(g) == compat.NATIVE_SPLATS  # Blender 5.3's own splats
+    assert compat.NATIVE_SPLATS or g.modifiers[POINTS_MODIFIER]
     assert job.live_updates >= 1
     # Export Gaussians (.ply and .splat) and Export Captures
     from auto3r.core.assets.formats import read_gaussians
     for name in ("export.ply", "export.splat"):
         assert bpy.ops.auto3r.export_gaussians(filepath=str(tmp_path / name)) == {'FINISHED'}
         a = read_gaussians(tmp_path / name)
-        assert len(a) == len(g.data.vertices)
+        assert len(a) == gaussian_count(g)
     assert bpy.ops.auto3r.export_captures(directory=str(tmp_path / "caps")) == {'FINISHED'}
     tf = json.loads((tmp_path / "caps" / "transforms.json").read_text())
     assert len(tf["frames"]) == 6 and tf["w"] == tf["h"] == 32
@@ -204,17 +208,19 @@ def test_inline_mode_runs_the_same_worker_on_the_main_thread(addon, tmp_path):
 
 def test_gaussians_stay_in_the_blend(addon, tmp_path):
     bpy = addon
+    from auto3r.auto3r_addon import compat
+    from auto3r.auto3r_addon.gaussians_bpy import gaussian_count
     suzanne(bpy)
     small(bpy, tmp_path / "scan", views=4, candidates=4, eval_views=0)
     bpy.ops.auto3r.start_scan(mode='BLOCKING')
     name = bpy.context.scene.auto3r.gaussians_object
-    n = len(bpy.data.objects[name].data.vertices)
+    n = gaussian_count(bpy.data.objects[name])
     path = tmp_path / "scene.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bpy.ops.wm.open_mainfile(filepath=str(path))
     obj = bpy.data.objects[name]
-    assert len(obj.data.vertices) == n and "opacity" in obj.data.attributes
+    assert gaussian_count(obj) == n and ("radiance:base" if compat.NATIVE_SPLATS else "opacity") in obj.data.attributes
     assert bpy.context.scene.auto3r.gaussians_object == name
     assert len([o for o in bpy.data.objects if o.name.startswith("Auto3R Cand")]) == 4
 
@@ -233,7 +239,7 @@ def test_threaded_scan_by_hand(addon, tmp_path):
     bpy = addon
     suzanne(bpy)
     small(bpy, tmp_path / "scan", iterations=120)
-    from auto3r.auto3r_addon import jobs
+    from auto3r.auto3r_addon import compat, jobs
     assert bpy.ops.auto3r.start_scan(mode='BACKGROUND') == {'FINISHED'}
     job = jobs.current()
     assert job is not None and job.threaded and job.thread.is_alive()
@@ -256,7 +262,8 @@ def test_threaded_scan_by_hand(addon, tmp_path):
     assert (tmp_path / "scan" / "asset.ply").is_file()
     g = bpy.context.scene.auto3r.gaussians_object
     assert bpy.data.objects[g].data.name == g  # live updates replace the mesh, keeping its name
-    assert len([m for m in bpy.data.meshes if m.name.startswith(g)]) == 1
+    datas = bpy.data.pointclouds if compat.NATIVE_SPLATS else bpy.data.meshes
+    assert len([m for m in datas if m.name.startswith(g)]) == 1
 
 
 class LayoutRecorder:
