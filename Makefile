@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 OUT     ?= out/demo
 
-.PHONY: demo test venv bench bench-active bench-ablation bench-uq uq-model extension clean
+.PHONY: demo test test-blender venv bench bench-active bench-ablation bench-uq uq-model extension clean
 
 $(STAMP): requirements.txt requirements-dev.txt pyproject.toml
 	@command -v $(PY) >/dev/null || { echo "error: $(PY) not found: install Python 3.11"; exit 1; }
@@ -25,12 +25,26 @@ demo: $(STAMP)
 test: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pytest -q tests
 
+## Every Blender-facing test on one PyPI bpy (4.2.23, 4.5.17, 5.0.1 on Python 3.11; 5.3.1 on 3.13),
+## in a venv of its own (.venv-bpy-VERSION, built once by tools/blender_venv.sh)
+BPY ?= 5.0.1
+test-blender:
+	@venv=$$(tools/blender_venv.sh $(BPY) | tail -1) && cd $(CURDIR) && \
+	  PYTHONNOUSERSITE=1 $$venv/bin/python -m pytest -q -m blender tests
+
 bench: $(STAMP)
 	$(BIN)/python bench/rasterizer.py --json out/bench/rasterizer.json
 	$(BIN)/python bench/train.py --json out/bench/train.json
 
+## The extension zips, one per Python line: dist/auto3r-0.1.0-py311-linux-x64.zip (Blender 4.2-5.0)
+## and dist/auto3r-0.1.0-py313-linux-x64.zip (5.1+: versions from .venv-bpy-5.3.1). LINE=3.11 builds
+## one; EXTENSION_FLAGS go to wheels/build_extension.py (e.g. --torch-wheel FILE, see wheels/README.md)
+LINE ?= 3.11 3.13
 extension: $(STAMP)
-	$(BIN)/python wheels/build_extension.py --out dist
+	@for line in $(LINE); do \
+	  if [ "$$line" = 3.13 ]; then tools/blender_venv.sh 5.3.1 >/dev/null || exit 1; fi; \
+	  $(BIN)/python wheels/build_extension.py --out dist --python $$line $(EXTENSION_FLAGS) || exit 1; \
+	done
 
 clean:
 	rm -rf $(VENV) dist build out

@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """Manual check of the full extension zip (bundled wheels) in a clean Blender user folder.
 
-    make extension                                   # dist/auto3r-0.1.0.zip with linux-x64 wheels
+    make extension LINE=3.11                         # dist/auto3r-0.1.0-py311-linux-x64.zip
     python3.11 -m venv /tmp/bare && /tmp/bare/bin/pip install bpy==5.0.1   # bpy only: no torch
-    /tmp/bare/bin/python tools/check_extension.py dist/auto3r-0.1.0.zip
+    /tmp/bare/bin/python tools/check_extension.py dist/auto3r-0.1.0-py311-linux-x64.zip
 
 Installs the zip into a fresh user folder (a temporary BLENDER_USER_* tree), checks that torch
 is NOT importable before and IS imported from the extension's own wheels after, then runs the
