@@ -381,6 +381,7 @@ class BlenderCapturer:
 
     def _setup_compositor(self) -> None:
         s = self.scene
+        compat.use_cpu_compositor(s)
         if compat.COMPOSITOR_NODE_GROUP:
             ng = bpy.data.node_groups.get(COMPOSITOR_NAME)
             if ng is None or ng.bl_idname != "CompositorNodeTree":

@@ -7,7 +7,8 @@ Other modules ask these flags and helpers instead of comparing ``bpy.app.version
 - The compositor: 4.2-4.5 use ``scene.node_tree`` (``scene.use_nodes``) with a File Output node
   of ``file_slots``; 5.0+ use a compositing node group with ``file_output_items``: the scene's
   ``compositing_node_group`` in 5.0-5.2, the node group of a compositor effect
-  (``scene.compositor_effects``) from 5.3, where ``compositing_node_group`` is deprecated.
+  (``scene.compositor_effects``) from 5.3, where ``compositing_node_group`` is deprecated. 5.3's
+  compositor runs on the GPU by default (headless: EGL errors on stderr); captures use the CPU.
 - Native Gaussian splats (POINTCLOUD objects with ``radiance:*`` attributes that Cycles renders as
   splats, read and written by ``wm.ply_import`` / ``wm.ply_export``): 5.3+. 4.2 has POINTCLOUD
   objects too, but no ``PointCloud.type`` or ``resize()`` and Cycles draws their points as
@@ -59,3 +60,10 @@ def set_scene_compositor(scene, group) -> None:
     effect = effects.active or effects.new(name="Auto3R")
     effect.node_group = group
     effect.enable_for_render = True
+
+
+def use_cpu_compositor(scene) -> None:
+    """Composite ``scene``'s renders on the CPU (5.3 defaults to the GPU, which a headless
+    machine lacks: each render then prints EGL errors)."""
+    if "compositor_device" in scene.render.bl_rna.properties:
+        scene.render.compositor_device = 'CPU'

@@ -166,6 +166,8 @@ def check_mesh_path(path: str | os.PathLike) -> Path:
                          f"convert it to one of {', '.join(SUPPORTED_MESH_EXTENSIONS)}")
     if not path.is_file():
         raise ValueError(f"mesh file {str(path)!r} not found; check the path")
+    if path.stat().st_size == 0:  # importers differ on an empty file (5.3's OBJ reader cannot mmap it)
+        raise ValueError(f"{path.name!r} is empty (0 bytes): it contains no mesh; export the model again")
     return path
 
 

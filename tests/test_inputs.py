@@ -158,7 +158,8 @@ def test_import_drops_nan_gaussians_and_refuses_empty_files(addon, tmp_path):
     n = len(bpy.data.objects)
     bpy.ops.auto3r.import_gaussians(filepath=str(path))      # a WARNING report does not raise
     obj = bpy.context.active_object
-    assert len(bpy.data.objects) == n + 1 and len(obj.data.vertices) == 17
+    from auto3r.auto3r_addon.gaussians_bpy import gaussian_count
+    assert len(bpy.data.objects) == n + 1 and gaussian_count(obj) == 17
     empty = write_ply(tmp_path / "empty.ply", GaussianAsset(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)),
                                                              np.zeros(0), np.zeros((0, 3))))
     with pytest.raises(RuntimeError, match="holds no usable Gaussians"):

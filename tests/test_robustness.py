@@ -78,12 +78,24 @@ def _metrics(out: Path) -> dict:
     return json.loads((out / "metrics.json").read_text())
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass
+    return True
+
+
 def _leftovers(tmp: Path) -> list[str]:
     """What the runs left in their TMPDIR and in /dev/shm (torch's per-user cache folder,
-    created once and reused by every later run, is not a leftover)."""
+    created once and reused by every later run, is not a leftover). The runs have ended, so a
+    capture folder whose owner (auto3r_capture_PID_...) still lives is another process's."""
     shm = Path("/dev/shm")
     mine = [p.name for p in tmp.iterdir() if not p.name.startswith("torchinductor_")] if tmp.is_dir() else []
-    return mine + ([p.name for p in shm.glob("auto3r_capture_*")] if shm.is_dir() else [])
+    ours = [p.name for p in shm.glob("auto3r_capture_*") if not _alive(int(p.name.split("_")[2]))] if shm.is_dir() else []
+    return mine + ours
 
 
 @pytest.fixture(scope="module")
@@ -177,7 +189,7 @@ def test_rerun_is_refused_and_overwrite_clears_only_the_old_scan(tmp_path, refer
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*")}
     r = _run("scan", "--out", out, *SMALL, tmp=tmp)
     assert r.p.returncode == 2
-    assert r.output.strip() == (f"auto3r: error: {out} already holds a scan (asset.ply, asset.splat, asset.spz, metrics.json); "
+    assert r.output.strip() == (f"auto3r: error: {out} already holds a scan (asset.ply, asset.splat, asset.spz); "
                                 f"pass --overwrite to replace it, --resume to continue it, or choose another --out")
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before     # nothing touched
     r = _run("scan", "--out", out, *SMALL, "--overwrite", tmp=tmp)
