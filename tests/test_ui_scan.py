@@ -49,9 +49,11 @@ def marker_material(bpy, i):
 
 
 def user_scene_state(bpy):
+    from auto3r.auto3r_addon import compat
     s = bpy.context.scene
     return (s.render.engine, s.render.resolution_x, s.render.film_transparent, s.world, s.camera,
-            getattr(s, "compositing_node_group", None), len(bpy.data.scenes))
+            compat.scene_compositor(s) if compat.COMPOSITOR_NODE_GROUP else s.node_tree, len(bpy.data.scenes),
+            s.render.compositor_device if hasattr(s.render, "compositor_device") else None)
 
 
 # --- Place Candidates, undo, Clear --------------------------------------------------------------
