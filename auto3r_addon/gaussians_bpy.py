@@ -23,7 +23,10 @@ as in the PLY), ``palette`` (INT). The modifier ``Auto3R Points`` draws each Gau
 oriented splat with its opacity and Gaussian falloff (:mod:`.splat_display`).
 
 Objects made here carry the custom property ``auto3r_sh_degree``; a native point cloud of type
-``GAUSSIAN_SPLAT`` with ``radiance:base`` counts as a Gaussian object without it.
+``GAUSSIAN_SPLAT`` with ``radiance:base`` counts as a Gaussian object without it, and so does the
+point mesh that 4.2-5.2's own ``wm.ply_import`` makes of an INRIA PLY (one FLOAT attribute per PLY
+property: ``f_dc_0..``, ``f_rest_*``, ``opacity``, ``scale_0..``, ``rot_0..``, raw values), which
+Export reads as it is.
 """
 from __future__ import annotations
 
@@ -168,12 +171,22 @@ def update_gaussian_object(obj, asset: GaussianAsset) -> None:
         data.name = name  # no growing .001, .002 ... suffixes
 
 
+_RAW_PLY = ("f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
+            "rot_0", "rot_1", "rot_2", "rot_3")
+
+
+def _is_raw_ply_mesh(mesh) -> bool:
+    """The point mesh Blender's own PLY importer (before 5.3) makes of an INRIA 3DGS PLY."""
+    return all(name in mesh.attributes and mesh.attributes[name].data_type == 'FLOAT' for name in _RAW_PLY)
+
+
 def is_gaussian_object(obj) -> bool:
-    """A Gaussian object of either kind, including a point cloud made by 5.3's PLY importer."""
+    """A Gaussian object of either kind, including what Blender's own PLY importer makes of a
+    3DGS PLY (5.3+: a native point cloud; before: a point mesh of the raw PLY properties)."""
     if obj is None:
         return False
     if obj.type == 'MESH':
-        return SH_DEGREE_PROP in obj
+        return SH_DEGREE_PROP in obj or _is_raw_ply_mesh(obj.data)
     return obj.type == 'POINTCLOUD' and _is_native_data(obj.data)
 
 
@@ -215,8 +228,31 @@ def _asset_from_native(data) -> GaussianAsset:
     )
 
 
+def _asset_from_raw_ply_mesh(mesh) -> GaussianAsset:
+    n = len(mesh.vertices)
+    k3 = 0
+    while f"f_rest_{k3}" in mesh.attributes:
+        k3 += 1
+    if k3 % 3 or k3 // 3 not in _DEGREE_OF_K:
+        raise ValueError(f"{mesh.name!r} has {k3} f_rest attributes; a 3DGS PLY has 0, 9, 24 or 45")
+    k = k3 // 3
+    means = np.empty(n * 3, np.float32)
+    mesh.vertices.foreach_get("co", means)
+    cols = lambda names: np.stack([_get(mesh, name, n, 1, "value") for name in names], 1)
+    rest = np.empty((n, k, 3), np.float32)
+    for c in range(3):
+        for j in range(k):
+            rest[:, j, c] = _get(mesh, f"f_rest_{c * k + j}", n, 1, "value")
+    return GaussianAsset(means=means.reshape(n, 3), scales_log=cols(["scale_0", "scale_1", "scale_2"]),
+                         quats=cols(["rot_0", "rot_1", "rot_2", "rot_3"]),
+                         opacity_logit=_get(mesh, "opacity", n, 1, "value"),
+                         sh_dc=cols(["f_dc_0", "f_dc_1", "f_dc_2"]), sh_rest=rest)
+
+
 def _asset_from_mesh(obj) -> GaussianAsset:
     mesh = obj.data
+    if SH_DEGREE_PROP not in obj:
+        return _asset_from_raw_ply_mesh(mesh)
     n = len(mesh.vertices)
     degree = int(obj[SH_DEGREE_PROP])
     k = SH_REST_COUNT[degree]

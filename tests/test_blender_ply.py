@@ -76,3 +76,29 @@ def test_blender_ply_importer_keeps_gaussian_attributes(blender, tmp_path, degre
     # the zero normals come through as a vector attribute "normal" in Blender 5.0
     if "normal" in mesh.attributes:
         np.testing.assert_array_equal(attribute_values(mesh, "normal", n), 0)
+
+
+@pytest.mark.parametrize("degree", [1, 3])
+def test_add_on_reads_and_exports_what_blenders_importer_made(blender, tmp_path, degree):
+    """The raw point mesh of Blender's own PLY importer is a Gaussian object for the add-on:
+    Export writes the same Gaussians back (bit for bit: the importer keeps the raw values)."""
+    import auto3r
+    from auto3r.auto3r_addon.gaussians_bpy import gaussian_asset_from_object, is_gaussian_object
+    from auto3r.core.assets.formats import read_ply
+    bpy = blender
+    a = make_asset(23, degree)
+    assert bpy.ops.wm.ply_import(filepath=str(write_ply(tmp_path / "in.ply", a))) == {"FINISHED"}
+    obj = bpy.context.selected_objects[0]
+    assert is_gaussian_object(obj)
+    b = gaussian_asset_from_object(obj)
+    for field in ("means", "scales_log", "quats", "opacity_logit", "sh_dc", "sh_rest"):
+        np.testing.assert_array_equal(getattr(b, field), getattr(a, field), err_msg=field)
+    auto3r.register()
+    try:
+        bpy.context.view_layer.objects.active = obj
+        assert bpy.ops.auto3r.export_gaussians(filepath=str(tmp_path / "out.ply")) == {"FINISHED"}
+    finally:
+        auto3r.unregister()
+    c = read_ply(tmp_path / "out.ply")
+    np.testing.assert_array_equal(c.sh_rest, a.sh_rest)
+    np.testing.assert_array_equal(c.means, a.means)
