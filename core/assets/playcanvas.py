@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..fileio import atomic_path
+from ..fileio import atomic_write_bytes
 from ..mathutil import SH_C0
 
 CHUNK = 256
@@ -139,14 +139,7 @@ def write_compressed_ply(path: str | os.PathLike, asset) -> Path:
     from .formats import GaussianAsset
     if not isinstance(asset, GaussianAsset):
         raise TypeError(f"write_compressed_ply expects a GaussianAsset, got {type(asset).__name__}")
-    path = Path(path)
-    data = encode_compressed_ply(asset)
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-    return path
+    return atomic_write_bytes(path, encode_compressed_ply(asset))
 
 
 def is_compressed_layout(elements) -> bool:

@@ -26,7 +26,7 @@ import zlib
 
 import numpy as np
 
-from ..fileio import atomic_path
+from ..fileio import atomic_write_bytes
 from .playcanvas import morton_order
 
 MAX_PALETTE = 4096
@@ -175,14 +175,7 @@ def write_sog(path: str | os.PathLike, asset) -> Path:
     from .formats import GaussianAsset
     if not isinstance(asset, GaussianAsset):
         raise TypeError(f"write_sog expects a GaussianAsset, got {type(asset).__name__}")
-    path = Path(path)
-    data = encode_sog(asset)
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-    return path
+    return atomic_write_bytes(path, encode_sog(asset))
 
 
 def _image(path, z: zipfile.ZipFile, name, count: int, what: str) -> np.ndarray:

@@ -21,7 +21,7 @@ import zlib
 
 import numpy as np
 
-from ..fileio import atomic_path
+from ..fileio import atomic_write_bytes
 
 MAGIC = 0x5053474E  # "NGSP"
 COLOR_SCALE = 0.15
@@ -144,14 +144,7 @@ def write_spz(path: str | os.PathLike, asset, version: int = 3) -> Path:
     from .formats import GaussianAsset
     if not isinstance(asset, GaussianAsset):
         raise TypeError(f"write_spz expects a GaussianAsset, got {type(asset).__name__}")
-    path = Path(path)
-    data = encode_spz(asset, version)
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-    return path
+    return atomic_write_bytes(path, encode_spz(asset, version))
 
 
 def _bad(path, what: str) -> ValueError:
