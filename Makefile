@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 OUT     ?= out/demo
 
-.PHONY: demo test test-blender venv bench bench-active bench-ablation bench-uq uq-model extension clean
+.PHONY: demo test test-blender venv bench bench-active bench-robot bench-ablation bench-uq uq-model extension clean
 
 $(STAMP): requirements.txt requirements-dev.txt pyproject.toml
 	@command -v $(PY) >/dev/null || { echo "error: $(PY) not found: install Python 3.11"; exit 1; }
@@ -54,6 +54,11 @@ clean:
 bench-active: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
 	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies random,coverage,fisherrf,auto3r --seeds 0-29 --preset quick --out out/bench/active
+
+## The policies on the Piper arm's reachable poses, with the travel-aware, path-mode and equal-robot-time rows
+bench-robot: $(STAMP)
+	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
+	$(BIN)/python bench/active.py --layout robot --objects suzanne,duck,bunny --policies random,coverage,fisherrf,auto3r,auto3r+travel,auto3r+path,auto3r+time --seeds 0-2 --preset quick --out out/bench/robot
 
 ## The Auto3R score's ablations on the same pools and runs (seeds 0-29); the paper's plain argmax
 ## and the two oracles (seeds 0-9); the ablations of the plain argmax (seeds 0-29); every score

@@ -21,6 +21,7 @@ import numpy as np
 from ..core.scan import Pool, ScanConfig, ScanFailed, ScanSetup, make_policy, run_scan, view_name, write_outputs
 from ..core.scan.checkpoint import ResumeError, ScanStore, check_resumable
 from ..core.scan.config import DEFAULT_OBJECT, ConfigError
+from ..core.scan.setup import SetupError
 from ..core.deps import require_scan_dependencies
 from ..core.scan.folder import prepare_output
 from . import scene as S
@@ -75,19 +76,33 @@ def open_target(config: ScanConfig, object=DEFAULT_OBJECT, say: Callable[[str], 
     private capture scene (as the panel does). ``saved``: a resumed scan's setup, which the
     object must still match."""
     config = config.validate().resolved()
+    if config.object_size and isinstance(object, bpy.types.Object):
+        raise ValueError("object_size scales an object the scan loads (the built-in one or a mesh file); "
+                         "scale an object of the open file in Blender")
     obj = load_target(object)
+    if config.object_size:
+        S.scale_to_size(obj, config.object_size)
     with CaptureStage(obj, render_settings(config)) as stage:
-        setup = ScanSetup.around(config, S.object_geometry(obj), stage.camera)
+        try:
+            setup = ScanSetup.around(config, S.object_geometry(obj), stage.camera)
+        except SetupError as e:
+            raise ValueError(str(e)) from None
         if saved is not None:
             _check_same_target(saved, setup, obj)
             setup = saved
 
         def capture(pool: Pool, i: int):
             return stage.capture(setup.world_camera(pool, i), view_name(pool, i))
+        capture.stage = stage   # for renders of other cameras (the benchmarks' robot path frames)
 
         say(f"object {obj.name!r}: radius {setup.world_radius:.4g}, camera distance {setup.world_distance:.4g}; "
             f"{len(setup.candidates)} {'candidates' if config.mode.value == 'active' else 'views'}, "
             f"{config.eval_views} held-out views, {config.resolution}px")
+        if setup.robot is not None:
+            r = setup.robot
+            say(f"robot: {r.reachable} of {r.lattice} lattice poses reachable without collisions; "
+                f"{len(setup.candidates)} kept as candidates (the arm's base at "
+                f"{', '.join(f'{v:.3f}' for v in r.base_world[:3, 3])} m)")
         yield setup, capture
 
 
@@ -165,6 +180,13 @@ def _run(config, out, object, progress, should_stop, policy, store, resume_state
     if result.error and result.trainer is None:
         raise ScanFailed(result.error)
     metrics = write_outputs(result, out, {**extra, "total_seconds": time.perf_counter() - t0})
+    for note in result.notes:
+        say(note)
+    if result.trajectory is not None and result.trajectory.captures:
+        from .robot_scene import robot_scene
+        blend = robot_scene(result, out)
+        say(f"robot: {metrics['robot_seconds']:.1f} s of arm motion over {metrics['moves']} moves; press Play "
+            f"in {blend}")
     if result.error:
         raise ScanFailed(f"{result.error} (partial outputs in {out})")
     if result.cancelled:

@@ -41,7 +41,8 @@ BACKGROUND_DEPTH = 1e9  # Cycles' Depth pass reads 1e10 where nothing was hit (c
 
 @dataclass
 class RenderSettings:
-    resolution: int = 128          # square images, pixels
+    resolution: int = 128          # square images, pixels (the width when ``intrinsics`` is set)
+    intrinsics: tuple | None = None  # (width, height, f, cx, cy) px: a real camera's (the D435's)
     samples: int = 16              # Cycles samples per pixel
     hdri: str = "courtyard"        # one of HDRI_NAMES (Blender's bundled world studio lights)
     hdri_strength: float = 1.0
@@ -69,7 +70,12 @@ class RenderSettings:
 
 def render_settings(config: ScanConfig) -> "RenderSettings":
     """The capture settings of a (resolved) scan configuration."""
-    return RenderSettings(resolution=config.resolution, samples=config.samples, hdri=config.hdri, seed=config.seed)
+    intrinsics = None
+    if config.layout.value == "robot":
+        from ..core.robot.piper import d435_intrinsics
+        intrinsics = d435_intrinsics(config.resolution)
+    return RenderSettings(resolution=config.resolution, samples=config.samples, hdri=config.hdri, seed=config.seed,
+                          intrinsics=intrinsics)
 
 
 def hdri_path(name: str) -> str:
@@ -457,6 +463,10 @@ class BlenderCapturer:
     def camera(self, c2w_opencv: np.ndarray) -> Camera:
         """A :class:`Camera` with this capturer's resolution and lens at pose ``c2w_opencv``."""
         st = self.settings
+        if st.intrinsics is not None:
+            w, h, f, cx, cy = st.intrinsics
+            return Camera(int(w), int(h), float(f), float(f), float(cx), float(cy),
+                          np.asarray(c2w_opencv, dtype=np.float64))
         n = int(st.resolution)
         fx, fy = focal_from_lens(st.lens_mm, st.sensor_mm, st.sensor_mm, "AUTO", n, n)
         return Camera(n, n, fx, fy, n / 2, n / 2, np.asarray(c2w_opencv, dtype=np.float64))

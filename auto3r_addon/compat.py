@@ -67,3 +67,20 @@ def use_cpu_compositor(scene) -> None:
     machine lacks: each render then prints EGL errors)."""
     if "compositor_device" in scene.render.bl_rna.properties:
         scene.render.compositor_device = 'CPU'
+
+
+# --- animation: 4.4+ actions are layered and slotted; 5.0 removed ``Action.fcurves`` ----------
+
+SLOTTED_ACTIONS = "fcurve_ensure_for_datablock" in bpy.types.Action.bl_rna.functions
+
+
+def action_fcurve(action, datablock, data_path: str, index: int = 0, group: str = ""):
+    """The F-curve of ``action`` for ``datablock``'s ``data_path[index]``, created if needed.
+    ``action`` must already be ``datablock.animation_data.action``; on 4.4+ its slot, layer and
+    keyframe strip are made here too. ``group`` names the channel group (5.0+ and 4.2-4.3)."""
+    if not SLOTTED_ACTIONS:
+        fc = action.fcurves.find(data_path, index=index)
+        return fc or action.fcurves.new(data_path, index=index, action_group=group)
+    params = bpy.types.Action.bl_rna.functions["fcurve_ensure_for_datablock"].parameters
+    kw = {"group_name": group} if group and "group_name" in params else {}
+    return action.fcurve_ensure_for_datablock(datablock, data_path, index=index, **kw)

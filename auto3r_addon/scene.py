@@ -5,6 +5,7 @@ Every user-facing failure is a ``ValueError`` whose one-line message says what t
 """
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -275,3 +276,18 @@ def object_geometry(obj) -> ObjectGeometry:
         raise ValueError(f"object {obj.name!r} has zero size (all vertices at one point); "
                          f"scale it up or choose another object")
     return ObjectGeometry(center, radius, pts.min(0), pts.max(0))
+
+
+def scale_to_size(obj, size: float) -> None:
+    """Scale ``obj`` about its bounding-box centre so its bounding sphere is ``size`` wide."""
+    if not (size > 0 and math.isfinite(size)):
+        raise ValueError(f"object size must be positive, not {size!r}")
+    g = object_geometry(obj)
+    f = size / (2.0 * g.radius)
+    c = np.asarray(g.center, np.float64)
+    T = np.eye(4)
+    T[:3, :3] *= f
+    T[:3, 3] = c - f * c
+    from mathutils import Matrix
+    obj.matrix_world = Matrix(T.tolist()) @ obj.matrix_world
+    bpy.context.view_layer.update()

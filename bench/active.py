@@ -21,16 +21,51 @@ import time
 
 import numpy as np
 
-from common import ORACLES, PRESETS, capture_pools, finish, make_policy, object_tag, resolve_object, run_pooled
+from common import (ORACLES, PRESETS, ROBOT, ROBOT_VARIANTS, capture_pools, finish, make_policy, object_tag,
+                    resolve_object, run_pooled)
 
 UQ_WEIGHTS = None  # --uq-weights: other uncertainty-model weights for the auto3r policies
 AUTO3R_OPTS: dict = {}  # --auto3r-opt KEY=VALUE: options of the auto3r policies (e.g. spacing_deg=30)
 
 
-def run_one(obj, policy, seed, preset, pools) -> dict:
-    res = run_pooled(pools, preset, seed, make_policy(policy, pools.cands, UQ_WEIGHTS, **AUTO3R_OPTS))
+def variant_settings(policy: str, obj: str, seed: int, runs: Path, preset_name: str) -> tuple[str, dict]:
+    """(the base policy, its extra settings) of a robot-layout row ``NAME+VARIANT``. ``+time``
+    gets the robot seconds of the same object and seed's ``+path`` run as its budget and as many
+    views as that run captured frames (as far as the pool and the iteration schedule allow): one
+    view per move in path mode's robot time."""
+    base, _, variant = policy.partition("+")
+    if not variant:
+        return base, {}
+    if variant not in ROBOT_VARIANTS:
+        raise SystemExit(f"unknown variant {policy!r}: use NAME+{' / NAME+'.join(ROBOT_VARIANTS)}")
+    settings = dict(ROBOT_VARIANTS[variant])
+    if variant == "time":
+        f = runs / f"{obj}_{base}+path_{seed}_{preset_name}.json"
+        if not f.exists():
+            raise SystemExit(f"{policy} needs the {base}+path run of {obj} seed {seed} first (list it before)")
+        ref = json.loads(f.read_text())
+        settings.update(robot_budget=ref["robot_seconds"], views=ref["frames"])
+    return base, settings
+
+
+def run_one(obj, policy, seed, preset, pools, settings=None) -> dict:
+    base = policy.partition("+")[0]
+    settings = dict(settings or {})
+    if "views" in settings:   # as many views as the pool and the schedule allow (the budget binds)
+        from auto3r.core.scan.config import ScanConfig
+        from auto3r.core.scan.schedule import view_schedule
+        views = min(settings.pop("views"), len(pools.cands))
+        while views > preset["initial_views"]:
+            try:
+                view_schedule(preset["iterations"], preset["initial_views"], views, warmup=ScanConfig().warmup)
+                break
+            except ValueError:
+                views -= 1
+        preset = {**preset, "final_views": views}
+    res = run_pooled(pools, preset, seed, make_policy(base, pools.cands, UQ_WEIGHTS, **AUTO3R_OPTS), **settings)
     m = res.metrics
-    return {"object": obj, "policy": policy, "seed": seed,
+    robot = {k: m[k] for k in ("robot_seconds", "moves", "frames") if k in m}
+    return {"object": obj, "policy": policy, "seed": seed, **robot, "notes": m.get("notes", []),
             **{k: m[k] for k in ("psnr_mean", "psnr_worst5", "ssim_mean", "ssim_worst5", "gaussians",
                                  "seconds", "selection_seconds", "train_seconds")},
             "lpips": None, "captured": res.captured,
@@ -90,15 +125,19 @@ def paired(records, policies, reference: str) -> list[str]:
 
 
 def table(records, policies, objects) -> str:
-    lines = ["| Method | PSNR avg | PSNR worst 5% | SSIM avg | SSIM worst 5% | LPIPS | select ms/candidate |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
+    robot = any("robot_seconds" in r for r in records)
+    extra = " robot s | moves | frames |" if robot else ""
+    lines = ["| Method | PSNR avg | PSNR worst 5% | SSIM avg | SSIM worst 5% | LPIPS | select ms/candidate |" + extra,
+             "|---|---:|---:|---:|---:|---:|---:|" + ("---:|" * 3 if robot else "")]
     for p in policies:
         rs = [r for r in records if r["policy"] == p]
         if not rs:
             continue
+        cells = (f" {_fmt([r.get('robot_seconds') for r in rs], 1)} | {_fmt([r.get('moves') for r in rs], 1)} | "
+                 f"{_fmt([r.get('frames') for r in rs], 1)} |") if robot else ""
         lines.append(f"| {p} | {_fmt([r['psnr_mean'] for r in rs])} | {_fmt([r['psnr_worst5'] for r in rs])} | "
                      f"{_fmt([r['ssim_mean'] for r in rs], 4)} | {_fmt([r['ssim_worst5'] for r in rs], 4)} | "
-                     f"unavailable | {_fmt([r['ms_per_candidate'] for r in rs], 1)} |")
+                     f"unavailable | {_fmt([r['ms_per_candidate'] for r in rs], 1)} |" + cells)
     out = ["All objects (mean ± std over objects and seeds):", "", *lines, ""]
     if "auto3r" in policies:
         out += paired(records, policies, "auto3r")
@@ -168,6 +207,9 @@ def main():
     ap.add_argument("--policies", default="random,coverage,fisherrf,auto3r")
     ap.add_argument("--seeds", default="0,1,2", help="comma-separated seeds and ranges, e.g. 0-29 or 0,3,10-19")
     ap.add_argument("--preset", default="quick", choices=sorted(PRESETS))
+    ap.add_argument("--layout", default="sphere", choices=("sphere", "robot"),
+                    help="robot: the Piper arm's reachable poses (objects scaled to 12 cm, 12 views); "
+                    "policies may add +travel, +path, +time rows (use another --out)")
     ap.add_argument("--out", default="out/bench/active")
     ap.add_argument("--report", default=None, metavar="DIR",
                     help="where results.json, table.md and curves.png go (default: --out; the run "
@@ -202,11 +244,13 @@ def main():
     policies = [p for p in args.policies.split(",") if p]
     seeds = parse_seeds(args.seeds)
     for p in policies:
-        if p not in available_policies() + list(ORACLES):
+        if "+" in p and args.layout != "robot":
+            raise SystemExit(f"{p}: the +travel / +path / +time rows need --layout robot")
+        if p.partition("+")[0] not in available_policies() + list(ORACLES):
             raise SystemExit(f"unknown policy {p!r}; available: {', '.join(available_policies() + list(ORACLES))}")
     for o in objects:
         resolve_object(o)
-    preset = PRESETS[args.preset]
+    preset = PRESETS[args.preset] if args.layout == "sphere" else {**PRESETS[args.preset], **ROBOT}
     out = Path(args.out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     if args.import_runs:
@@ -226,13 +270,17 @@ def main():
                     continue
                 else:
                     pools = pools or capture_pools(o, preset, out / "cache" / tag)
+                    if args.layout == "robot" and pools.setup.robot is None:
+                        raise SystemExit(f"{out}/cache/{tag} holds sphere-layout pools: use another --out")
                     t0 = time.perf_counter()
-                    rec = run_one(tag, p, seed, preset, pools)
+                    _, settings = variant_settings(p, tag, seed, out / "runs", args.preset)
+                    rec = run_one(tag, p, seed, preset, pools, settings)
                     rec["wall_seconds"] = time.perf_counter() - t0
                     atomic_write_text(f, json.dumps(rec, indent=1))
                 records.append(rec)
+                robot = f"  robot {rec['robot_seconds']:.1f} s, {rec['moves']} moves" if "robot_seconds" in rec else ""
                 print(f"{tag:10s} {p:10s} seed {seed}: PSNR {rec['psnr_mean']:.2f} (worst5 {rec['psnr_worst5']:.2f}) "
-                      f"SSIM {rec['ssim_mean']:.4f}  select {rec['ms_per_candidate']:.1f} ms/cand", flush=True)
+                      f"SSIM {rec['ssim_mean']:.4f}  select {rec['ms_per_candidate']:.1f} ms/cand{robot}", flush=True)
     if args.cached_only:                   # a balanced table: the (object, seed) runs every policy has
         have = {}
         for r in records:

@@ -26,12 +26,21 @@ PYBULLET_OBJECTS = {"duck": "duck.obj", "bunny": "bunny.obj", "teddy": "teddy2_V
                     "torus": "torus/torus_textured.obj"}
 
 
-def preset_config(preset: dict, seed: int = 0, policy: str = "auto3r"):
-    """The benchmark preset as the library's ScanConfig."""
+# the robot layout's table: the objects scaled to 12 cm (the Piper's workspace), fewer views (its
+# reachable pool is small)
+ROBOT = {"layout": "robot", "object_size": 0.12, "final_views": 12}
+# extra rows on the robot layout: NAME+VARIANT runs policy NAME with these settings
+ROBOT_VARIANTS = {"travel": {"travel": 2.0}, "path": {"path_frames": 3}, "time": {}}
+
+
+def preset_config(preset: dict, seed: int = 0, policy: str = "auto3r", **settings):
+    """The benchmark preset as the library's ScanConfig (``settings``: more ScanConfig fields)."""
     from auto3r.core.scan import ScanConfig
+    extra = {k: preset[k] for k in ("layout", "object_size") if k in preset}
     return ScanConfig(resolution=preset["resolution"], candidates=preset["candidates"],
                       eval_views=preset["test_views"], iterations=preset["iterations"], samples=preset["samples"],
-                      initial_views=preset["initial_views"], views=preset["final_views"], seed=seed, policy=policy)
+                      initial_views=preset["initial_views"], views=preset["final_views"], seed=seed, policy=policy,
+                      **{**extra, **settings})
 
 
 def resolve_object(name: str) -> str:
@@ -80,7 +89,7 @@ def capture_pools(name: str, preset: dict, cache: Path) -> Pools:
         save_views(cands, cache / "candidates")
         save_views(tests, cache / "test")
         meta = {"preset": preset, **setup.summary(), "capture_seconds": time.perf_counter() - t0,
-                "object": resolve_object(name)}
+                "object": resolve_object(name), "object_name": name}
         meta_path.write_text(json.dumps(meta, indent=1))
     # every run sees the pools as stored (8-bit PNG), also the runs of the call that rendered them
     return load_pools(cache)
@@ -97,12 +106,25 @@ def load_pools(cache: Path) -> Pools:
                  {"cand": cands, "eval": tests})
 
 
-def run_pooled(pools: Pools, preset: dict, seed: int, policy):
-    """One active scan on the pools (a candidate is "captured" when selected); a ScanResult."""
-    from auto3r.core.scan import run_scan
+def run_pooled(pools: Pools, preset: dict, seed: int, policy, **settings):
+    """One active scan on the pools (a candidate is "captured" when selected); a ScanResult.
+    Robot path mode's frames along the moves are rendered live (they are in no pool)."""
+    import copy
+    from auto3r.core.scan import Pool, run_scan
     from auto3r.core.scan.policies import available_policies
     name = policy.name if policy.name in available_policies() else "random"
-    return run_scan(preset_config(preset, seed, name), pools.setup, pools.capture, policy=policy)
+    config = preset_config(preset, seed, name, **settings)
+    setup = copy.copy(pools.setup)
+    setup.path_cameras = []
+    if not settings.get("path_frames"):
+        return run_scan(config, setup, pools.capture, policy=policy)
+    from auto3r.auto3r_addon import api
+    with api.open_target(config, resolve_object(pools.meta["object_name"])) as (_, live):
+        def capture(pool, i):
+            if pool is Pool.PATH:
+                return live.stage.capture(setup.world_camera(pool, i), f"path_{i:03d}")
+            return pools.capture(pool, i)
+        return run_scan(config, setup, capture, policy=policy)
 
 
 def view_errors(trainer, views, indices) -> np.ndarray:

@@ -143,6 +143,11 @@ class Camera:
         return Camera(width, height, self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy,
                       self.c2w.copy(), self.near, self.far)
 
+    def scaled_long_side(self, n: int) -> "Camera":
+        """Same pose and field of view, the longer image side ``n`` px (the aspect kept)."""
+        s = n / max(self.width, self.height)
+        return self.scaled(max(1, int(round(self.width * s))), max(1, int(round(self.height * s))))
+
     # --- geometry -----------------------------------------------------------------------
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World points (N,3) -> pixel coordinates (N,2) and camera z (N,)."""

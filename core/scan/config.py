@@ -20,6 +20,7 @@ class ScanMode(str, Enum):
 class Layout(str, Enum):
     SPHERE = "sphere"            # a Fibonacci sphere around the object
     HEMISPHERE = "hemisphere"    # its upper half (objects on a table)
+    ROBOT = "robot"              # the poses an AgileX Piper arm's wrist camera reaches (core/robot)
 
 
 class Quality(str, Enum):
@@ -91,10 +92,29 @@ class ScanConfig:
     initial_views: int = _opt(4, "views before the first selection: candidate 0, then farthest points")
     # where the cameras are
     candidates: int = _opt(64, "candidate viewpoints the policy chooses from (the paper uses 256)")
-    layout: Layout = _opt(Layout.SPHERE, "candidate layout: a sphere, or the upper hemisphere for "
-                          "objects on a table")
+    layout: Layout = _opt(Layout.SPHERE, "candidate layout: a sphere, the upper hemisphere for objects "
+                          "on a table, or robot: the poses a Piper arm's wrist camera reaches")
     distance: float = _opt(0.0, "camera distance from the object's centre (0: fit the object in the view)")
     eval_views: int = _opt(16, "held-out views, never trained on or offered for selection (0: none)")
+    object_size: float = _opt(0.0, "scale the object the scan loads (the built-in one or a mesh file) so "
+                              "its bounding sphere is this wide, in scene units (0: as it is)")
+    # the robot arm (layout robot; scene units are metres)
+    robot_distance: float = _opt(0.3, "robot: horizontal distance (m) from the arm's base axis to the object's "
+                                 "centre")
+    robot_height: float = _opt(0.0, "robot: height (m) of the object's lowest point above the table")
+    robot_mount: str = _opt("0 0 10 0 0 0", "robot: the wrist camera on the flange, 'x y z roll pitch yaw' "
+                            "(mm, degrees; the optical axis along the flange's z at 0 0 0)")
+    robot_roll: float = _opt(180.0, "robot: the camera's roll about its optical axis may be up to this far "
+                             "(degrees) from upright (180: free, 0: always upright)")
+    robot_speed: float = _opt(0.5, "robot: fraction of the arm's velocity and acceleration limits a move uses")
+    travel: float = _opt(0.0, "travel-aware selection, every policy (robot): a view this many robot seconds "
+                         "away counts half its score (0: the plain argmax)")
+    robot_budget: float = _opt(0.0, "robot: the scan adds no view whose move would end past this many robot "
+                               "seconds (0: no budget, the views count)")
+    path_frames: int = _opt(0, "path mode, the paper's Auto3R-extension (robot): score whole paths to the "
+                            "nearest candidates from frames rendered along them, then capture this many "
+                            "frames along the best, the last at the view (0: one view per move)")
+    path_candidates: int = _opt(6, "path mode: candidate paths scored at each move (the nearest in move time)")
     # how well
     quality: Quality = _opt(Quality.STANDARD, "preset of resolution, iterations and samples: preview "
                             "(64 px, 1000, 8), standard (128 px, 3000, 32), high (256 px, 10000, 64)")
@@ -179,6 +199,9 @@ class ScanConfig:
         for ok, template, names in checks:
             if not ok:
                 raise ConfigError(template, names)
+        if not (math.isfinite(c.object_size) and c.object_size >= 0):
+            raise ConfigError("{object_size} must be 0 (as it is) or positive", ("object_size",))
+        self._check_robot(c, active)
         if c.hdri not in HDRI_NAMES:
             raise ConfigError(f"{{hdri}} must be one of {', '.join(HDRI_NAMES)}, not {c.hdri!r}", ("hdri",))
         if active:
@@ -194,6 +217,33 @@ class ScanConfig:
                                   f"{c.views - c.initial_views} views; raise {{iterations}}",
                                   ("iterations",)) from None
         return self
+
+    @staticmethod
+    def _check_robot(c: "ScanConfig", active: bool) -> None:
+        robot = c.layout is Layout.ROBOT
+        checks = [(0 < c.robot_speed <= 1, "{robot_speed} must be more than 0 and at most 1", ("robot_speed",)),
+                  (0 <= c.robot_roll <= 180, "{robot_roll} must be between 0 and 180 degrees", ("robot_roll",)),
+                  (c.robot_distance > 0, "{robot_distance} must be positive", ("robot_distance",)),
+                  (c.travel >= 0, "{travel} must be 0 (off) or positive", ("travel",)),
+                  (c.robot_budget >= 0, "{robot_budget} must be 0 (no budget) or positive", ("robot_budget",)),
+                  (0 <= c.path_frames <= 16, "{path_frames} must be between 0 and 16", ("path_frames",)),
+                  (c.path_candidates >= 1, "{path_candidates} must be at least 1", ("path_candidates",))]
+        for ok, template, names in checks:
+            if not ok:
+                raise ConfigError(template, names)
+        for name in ("travel", "robot_budget", "path_frames"):
+            if getattr(c, name) and not robot:
+                raise ConfigError(f"{{{name}}} needs the arm's move times: set {{layout}} to robot",
+                                  (name, "layout"))
+        if (c.travel or c.robot_budget or c.path_frames) and not active:
+            raise ConfigError("{travel}, {robot_budget} and {path_frames} choose views: they need {mode} active",
+                              ("travel", "robot_budget", "path_frames", "mode"))
+        if robot:
+            from ..robot.piper import CameraMount, MountError
+            try:
+                CameraMount.parse(c.robot_mount).check()
+            except MountError as e:
+                raise ConfigError(f"{{robot_mount}}: {e}", ("robot_mount",)) from None
 
     def _check_types(self) -> None:
         for f in fields(self):

@@ -13,7 +13,7 @@ CHECKPOINT = "checkpoint.pt"        # the scan state (checkpoint.py)
 VIEWS_DIR = "checkpoint_views"      # the captured views, lossless
 # what a scan writes into its folder; --overwrite removes these and nothing else
 SCAN_FILES = ("asset.ply", "asset.splat", "asset.spz", "metrics.json", "compare.png", CHECKPOINT)
-SCAN_FOLDERS = (VIEWS_DIR, "captures/train", "captures/eval")
+SCAN_FOLDERS = (VIEWS_DIR, "captures/train", "captures/eval", "robot")
 CAPTURE_FILES = ("captures/transforms.json",)
 
 

@@ -16,6 +16,7 @@ from typing import Callable
 import numpy as np
 
 from ..assets.captures import View
+from ..cameras import Camera
 from ..training.densify import DefaultStrategy
 from ..training.trainer import Trainer, TrainConfig
 from .checkpoint import ScanStore
@@ -44,6 +45,9 @@ class ScanResult:
     steps: list[dict] = field(default_factory=list)    # one record per selection
     cancelled: bool = False
     error: str | None = None             # why the scan stopped early (a capture failed)
+    view_names: list[str] = field(default_factory=list)  # the training views, in the trainer's order
+    trajectory: object = None            # robot layout: the planned core.robot.Trajectory
+    notes: list[str] = field(default_factory=list)       # what the scan changed or skipped, and why
 
     @property
     def train_views(self) -> list[View]:
@@ -88,9 +92,26 @@ def run_scan(config: ScanConfig, setup: ScanSetup, capture: Capture, progress: P
     """
     config = config.validate().resolved()
     setup.check()
+    config, notes = _fit_to_pool(config, setup)
     loop = _ScanLoop(config, setup, capture, policy if policy is not None else make_policy(config),
                      progress, should_stop, store, extra)
+    loop.notes = notes
     return loop.run(resume)
+
+
+def _fit_to_pool(config: ScanConfig, setup: ScanSetup) -> tuple[ScanConfig, list[str]]:
+    """A robot pool smaller than the view budget: scan every reachable view, and say so."""
+    n = len(setup.candidates)
+    if setup.robot is None or config.mode is not ScanMode.ACTIVE or n >= config.views:
+        return config, []
+    from dataclasses import replace
+    fitted = replace(config, views=n, initial_views=min(config.initial_views, n))
+    return fitted, [f"the arm reaches {n} of the {setup.robot.lattice} lattice poses: the scan takes those "
+                    f"{n} views instead of {config.views}"]
+
+
+class _NoMove(Exception):
+    """No available candidate fits the robot budget or has a collision-free move."""
 
 
 class _ScanLoop:
@@ -116,6 +137,13 @@ class _ScanLoop:
         self.seconds_before = 0.0   # wall time of the runs this one resumes
         self.t0 = time.perf_counter()
         self._setup_state = setup.state() if store is not None else None  # fixed for the whole scan
+        self.view_names: list[str] = []     # the trainer's views in order (path mode adds frames)
+        self.robot_log: list[list] = []     # the arm's moves: ["go", idx] / ["path", idx, names]
+        self.notes: list[str] = []
+        self.robot = None
+        if setup.robot is not None:
+            from .robot import RobotScan
+            self.robot = RobotScan(config, setup)
 
     def initial_indices(self) -> list[int]:
         if not self.active:
@@ -134,20 +162,26 @@ class _ScanLoop:
             self.store.save_view(view, name)
         return view
 
-    def _capture(self, idx: int) -> View:
+    def _capture(self, idx: int, robot_move: bool = True) -> View:
         if idx in self.captured:
             raise RuntimeError(f"candidate {idx} was already captured")
         view = self._view(Pool.CANDIDATE, idx)
         if view.alpha.max() < FG_MIN:
             raise CaptureFailed(f"candidate {idx} ({view_name(Pool.CANDIDATE, idx)}) does not see the "
                                 f"object; check the object and the camera distance")
+        if self.robot is not None and robot_move:   # the arm's move there (after the capture succeeded)
+            self.robot.go(idx, view_name(Pool.CANDIDATE, idx))
+            self.robot_log.append(["go", idx])
         self.captured.append(idx)
+        self.view_names.append(view_name(Pool.CANDIDATE, idx))
         return view
 
     # --- the state (checkpoint.pt) -------------------------------------------------------------
     def _loop_state(self) -> dict:
         return {"config": self.config.to_dict(), "setup": self._setup_state, "extra": self.extra,
-                "captured": list(self.captured),
+                "captured": list(self.captured), "view_names": list(self.view_names),
+                "robot_log": list(self.robot_log), "notes": list(self.notes),
+                "path_cameras": [c.to_dict() for c in self.setup.path_cameras],
                 "steps": list(self.steps), "curve": list(self.curve), "next_add": self.next_add,
                 "rng": self.rng.bit_generator.state, "select_seconds": self.select_seconds,
                 "eval_seconds": self.eval_seconds, "seconds": self.seconds(), "completed": False}
@@ -172,15 +206,30 @@ class _ScanLoop:
         if ts is None:
             return False
         self.captured = [int(i) for i in st["captured"]]
-        views = [self.store.load_view(view_name(Pool.CANDIDATE, i)) for i in self.captured]  # the trainer's order
+        self.view_names = list(st.get("view_names") or [view_name(Pool.CANDIDATE, i) for i in self.captured])
+        self.setup.path_cameras[:] = [Camera.from_dict(c) for c in st.get("path_cameras", [])]
+        if self.robot is not None:   # plans are deterministic: the trajectory so far, again
+            self._replay_robot(st.get("robot_log", []))
+        views = [self.store.load_view(n) for n in self.view_names]  # the trainer's order
         self.trainer = Trainer(train_config(self.config), self.setup.box_min, self.setup.box_max,
                                self.setup.extent, views)
         self.trainer.load_state(ts)
         self.steps, self.curve, self.next_add = list(st["steps"]), list(st["curve"]), int(st["next_add"])
         self.rng.bit_generator.state = st["rng"]
         self.select_seconds, self.eval_seconds = st["select_seconds"], st["eval_seconds"]
+        self.notes += [n for n in st.get("notes", []) if n not in self.notes]
         self.seconds_before = st["seconds"]
         return True
+
+    def _replay_robot(self, log: list) -> None:
+        for entry in log:
+            if entry[0] == "go":
+                self.robot.go(int(entry[1]), view_name(Pool.CANDIDATE, int(entry[1])))
+            else:
+                _, idx, names = entry
+                opt = next(o for o in self.robot.path_options([int(idx)], self.setup.candidates[0], self.setup.frame))
+                self.robot.take_path(opt, names)
+        self.robot_log = [list(e) for e in log]
 
     def seconds(self) -> float:
         return self.seconds_before + time.perf_counter() - self.t0
@@ -202,7 +251,15 @@ class _ScanLoop:
             available = np.array([i for i in range(len(self.setup.candidates)) if i not in taken])
             ctx = SelectionContext(tr, self.setup.candidates, available, list(self.captured), tr.step, step,
                                    self.rng, self.setup.center, self.should_stop)
+            if self.robot is not None and self.robot.path_frames:
+                self._take_path(ctx, rec, before)
+                return
             idx, scores, dt = select(self.policy, ctx)
+            if self.robot is not None:
+                adjusted = self.robot.adjust(available, scores, rec)
+                if not np.isfinite(adjusted).any():
+                    raise _NoMove()
+                idx = int(available[int(np.argmax(adjusted))])
             t0 = time.perf_counter()
             if self.store is not None:  # a render may take long: nothing trained is lost meanwhile
                 self.store.save({**before, "trainer": tr.state()})
@@ -218,6 +275,58 @@ class _ScanLoop:
         rec.update(selected=idx, selection_ms=dt * 1e3, ms_per_candidate=dt * 1e3 / len(available),
                    capture_ms=(time.perf_counter() - t0) * 1e3,
                    scores={int(i): float(s) for i, s in zip(available, scores)})
+        self.steps.append(rec)
+        self.progress({"stage": "select", **rec})
+
+    def _take_path(self, ctx: SelectionContext, rec: dict, before: dict) -> None:
+        """Path mode: score the candidate paths by their frames, move along the best capturing them."""
+        tr, setup, n_frames = self.trainer, self.setup, self.robot.path_frames
+        options = self.robot.path_options(ctx.available, setup.candidates[0], setup.frame)
+        if not options:
+            raise _NoMove()
+        frames = [c for o in options for c in o["cameras"]]
+        cams = frames + [setup.candidates[j] for j in self.captured]
+        fctx = SelectionContext(tr, cams, np.arange(len(frames)), list(range(len(frames), len(cams))), tr.step,
+                                ctx.step, self.rng, setup.center, self.should_stop)
+        _, fscores, dt = select(self.policy, fctx)
+        path_scores = np.array([np.mean(fscores[k * n_frames:(k + 1) * n_frames]) for k in range(len(options))])
+        if self.robot.travel > 0:
+            lo, hi = path_scores.min(), path_scores.max()
+            t = np.array([o["seconds"] for o in options])
+            path_scores = ((path_scores - lo) / max(hi - lo, 1e-12) + 1e-6) / (1.0 + t / self.robot.travel)
+        best = options[int(np.argmax(path_scores))]
+        idx = best["index"]
+        t0 = time.perf_counter()
+        if self.store is not None:
+            self.store.save({**before, "trainer": tr.state()})
+        names, views = [], []
+        n_names, n_paths, n_captured = len(self.view_names), len(setup.path_cameras), len(self.captured)
+        self._waiting(True)
+        try:
+            for k, cam in enumerate(best["cameras"]):
+                if k == n_frames - 1:           # the last frame is the candidate itself
+                    views.append(self._capture(idx, robot_move=False))
+                    names.append(view_name(Pool.CANDIDATE, idx))
+                    continue
+                j = len(setup.path_cameras)
+                setup.path_cameras.append(cam)
+                v = self._view(Pool.PATH, j)
+                views.append(v)
+                names.append(view_name(Pool.PATH, j))
+                self.view_names.append(names[-1])
+        except BaseException:   # the path is taken whole or not at all
+            del self.view_names[n_names:], setup.path_cameras[n_paths:], self.captured[n_captured:]
+            raise
+        finally:
+            self._waiting(False)
+        self.robot.take_path(best, names)
+        self.robot_log.append(["path", idx, names])
+        for v in views:
+            tr.add_view(v)
+        rec.update(selected=idx, path_frames=names, selection_ms=dt * 1e3,
+                   ms_per_candidate=dt * 1e3 / max(1, len(frames)), capture_ms=(time.perf_counter() - t0) * 1e3,
+                   path_scores={int(o["index"]): float(s) for o, s in zip(options, path_scores)},
+                   move_seconds={int(o["index"]): float(o["seconds"]) for o in options})
         self.steps.append(rec)
         self.progress({"stage": "select", **rec})
 
@@ -248,6 +357,12 @@ class _ScanLoop:
                     self._select_and_add(self.next_add)
                 except SelectionCancelled:  # cancelled while the policy was scoring
                     return False
+                except _NoMove:             # the robot budget is spent, or nothing is reachable
+                    self.notes.append(f"no view was added after {len(self.captured)}: "
+                                      + ("the robot-seconds budget is spent" if self.robot.budget
+                                         else "no remaining view is reachable by a collision-free move"))
+                    self.next_add = len(self.schedule)
+                    continue
                 finally:
                     self.select_seconds += time.perf_counter() - ts
                 self.next_add += 1
@@ -297,6 +412,12 @@ class _ScanLoop:
                        nan_recoveries=tr.recoveries if tr else 0, device=str(tr.device) if tr else None,
                        policy=self.policy.name if self.policy is not None else None,
                        mode=c.mode.value, schedule=self.schedule)
+        trajectory = None
+        if self.robot is not None:
+            trajectory = self.robot.trajectory()
+            metrics.update(self.robot.metrics(), frames=len(self.view_names))
+        if self.notes:
+            metrics["notes"] = list(self.notes)
         curve = sorted([{k: s.get(k) for k in ("iteration", "views", "psnr_mean", "psnr_worst5")}
                         for s in self.steps] + self.curve, key=lambda r: r["iteration"])
         if metrics.get("psnr_mean") is not None:
@@ -304,4 +425,4 @@ class _ScanLoop:
                           "psnr_worst5": metrics["psnr_worst5"], "train_seconds": tr.seconds,
                           "gaussians": len(tr.gaussians)})
         return ScanResult(c, self.setup, tr, self.test_views, metrics, renders, curve, list(self.captured),
-                          self.steps, cancelled, error)
+                          self.steps, cancelled, error, list(self.view_names), trajectory, list(self.notes))

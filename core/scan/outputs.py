@@ -8,6 +8,7 @@
     OUT/captures/train/          NAME.png (RGBA), NAME_depth.npy (planar z), cameras.json
     OUT/captures/eval/           the held-out views, same files
     OUT/captures/transforms.json nerfstudio, over captures/train
+    OUT/robot/                   robot layout: trajectory.json, trajectory.csv, replay_piper.py
     OUT/metrics.json             held-out quality, steps, config ... (``format_version``)
     OUT/compare.png              held-out views: ground truth | reconstruction | 4x error
     OUT/checkpoint.pt            the scan state ``--resume`` continues from (see checkpoint.py)
@@ -45,7 +46,8 @@ def write_outputs(result: ScanResult, out, extra: dict | None = None) -> dict:
         files += ["asset.ply", "asset.splat", "asset.spz"]
     if result.train_views or result.test_views:
         write_captures([frame.view_to_world(v) for v in result.train_views],
-                       [frame.view_to_world(v) for v in result.test_views], out / "captures", result.captured)
+                       [frame.view_to_world(v) for v in result.test_views], out / "captures",
+                       _candidate_indices(result))
         files += ["captures/train"] + (["captures/eval"] if result.test_views else []) + \
             (["captures/transforms.json"] if result.train_views else [])
     if result.test_renders:
@@ -54,11 +56,23 @@ def write_outputs(result: ScanResult, out, extra: dict | None = None) -> dict:
             Image.fromarray(compare_image(result.test_views, result.test_renders, tr.config.background)).save(
                 tmp, format="PNG")
         files.append("compare.png")
+    if result.trajectory is not None and len(result.trajectory.captures):
+        from ..robot.export import write_trajectory
+        write_trajectory(result.trajectory, out / "robot", {"scan": {"config": result.config.to_dict(),
+                                                                     "object": (extra or {}).get("object")}})
+        files.append("robot")
     metrics = report(result, extra)
     files += [f for f in (CHECKPOINT, VIEWS_DIR) if (out / f).exists()]
     metrics["files"] = files + ["metrics.json"]
     atomic_write_text(out / "metrics.json", json.dumps(to_jsonable(metrics), indent=1))
     return metrics
+
+
+def _candidate_indices(result: ScanResult) -> list[int]:
+    """Each training view's candidate index (-1: a frame taken along a robot path)."""
+    if not result.view_names:
+        return result.captured
+    return [int(n.split("_")[1]) if n.startswith("cand_") else -1 for n in result.view_names]
 
 
 def report(result: ScanResult, extra: dict | None = None) -> dict:

@@ -8,15 +8,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 import math
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from ..cameras import Camera, look_at
-from .config import ScanConfig
+from .config import Layout, ScanConfig
 from .frame import Frame
 from .protocol import Pool
 from .layouts import candidate_directions, fit_distance, test_directions
+
+if TYPE_CHECKING:
+    from ..robot.layout import RobotSetup
 
 BOX_PAD = 0.02          # the initialisation box is the vertices' box grown by this x radius
 EXTENT_FACTOR = 1.1     # 3DGS scene extent (learning rate and densification scale) x distance
@@ -48,6 +51,8 @@ class ScanSetup:
     box_max: np.ndarray
     distance: float               # camera distance from the centre
     frame: Frame = field(default_factory=Frame)
+    robot: "RobotSetup | None" = None   # the arm's side of a robot-layout scan (world units, m)
+    path_cameras: list[Camera] = field(default_factory=list)  # path mode's frames, as they are taken
 
     @property
     def extent(self) -> float:
@@ -66,16 +71,30 @@ class ScanSetup:
         # whole setup moves into the scan's normalised frame once
         center = np.asarray(geometry.center, np.float64)
         radius = float(geometry.radius)
+        robot = None
         if distance is None and candidates is None:
-            fov_deg = math.degrees(make_camera(np.eye(4)).fov_x)
-            distance = config.distance or fit_distance(radius, fov_deg)
-        if candidates is None:
-            candidates = [make_camera(look_at(center + distance * d, center))
-                          for d in candidate_directions(config.pool_size, config.layout)]
-        elif distance is None:
-            distance = float(np.median([np.linalg.norm(c.center - center) for c in candidates]))
-        tests = [make_camera(look_at(center + distance * d, center))
-                 for d in test_directions(config.eval_views, config.layout)] if config.eval_views else []
+            cam = make_camera(np.eye(4))
+            distance = config.distance or fit_distance(radius, math.degrees(min(cam.fov_x, cam.fov_y)))
+        if candidates is None and config.layout is Layout.ROBOT:
+            from ..robot.layout import robot_candidates, test_poses
+            from ..robot.piper import CameraMount
+            poses, robot = robot_candidates(center, radius, geometry.vert_min, geometry.vert_max, distance,
+                                            config.pool_size, config.robot_distance, config.robot_height,
+                                            CameraMount.parse(config.robot_mount), config.robot_roll,
+                                            config.robot_speed)
+            candidates = [make_camera(T) for T in poses]
+            tests = [make_camera(T) for T in test_poses(center, distance, config.eval_views,
+                                                        float(robot.base_world[2, 3]))]
+        else:
+            if candidates is None:
+                candidates = [make_camera(look_at(center + distance * d, center))
+                              for d in candidate_directions(config.pool_size, config.layout)]
+            elif distance is None:
+                distance = float(np.median([np.linalg.norm(c.center - center) for c in candidates]))
+            tests = [make_camera(look_at(center + distance * d, center))
+                     for d in test_directions(config.eval_views, config.layout)] if config.eval_views else []
+        if not config.eval_views:
+            tests = []
         for c in list(candidates) + tests:
             check_outside(c.center, center, radius)
         frame = Frame.around(center, radius)
@@ -86,11 +105,11 @@ class ScanSetup:
 
         return cls([local(c) for c in candidates], [local(c) for c in tests],
                    np.zeros(3), 1.0, frame.point_to_local(box_min), frame.point_to_local(box_max),
-                   float(distance) / frame.scale, frame)
+                   float(distance) / frame.scale, frame, robot)
 
     def world_camera(self, pool: Pool, index: int) -> Camera:
         """The camera a renderer uses for view ``index`` of ``pool``."""
-        cams = self.test_cameras if pool is Pool.TEST else self.candidates
+        cams = {Pool.TEST: self.test_cameras, Pool.PATH: self.path_cameras}.get(pool, self.candidates)
         return self.frame.camera_to_world(cams[index])
 
     @property
@@ -118,29 +137,34 @@ class ScanSetup:
         return {"center": f.point_to_world(self.center).tolist(), "radius": self.world_radius,
                 "distance": self.world_distance, "extent": self.extent,
                 "box_min": f.point_to_world(self.box_min).tolist(), "box_max": f.point_to_world(self.box_max).tolist(),
-                "candidates": len(self.candidates), "test_views": len(self.test_cameras), "frame": f.to_dict()}
+                "candidates": len(self.candidates), "test_views": len(self.test_cameras), "frame": f.to_dict(),
+                **({"robot": self.robot.state()} if self.robot is not None else {})}
 
     def state(self) -> dict:
         """Everything, exactly (scan frame), for a checkpoint; :meth:`from_state` inverts it."""
         return {"candidates": [c.to_dict() for c in self.candidates],
                 "test_cameras": [c.to_dict() for c in self.test_cameras], "center": self.center.tolist(),
                 "radius": self.radius, "box_min": self.box_min.tolist(), "box_max": self.box_max.tolist(),
-                "distance": self.distance, "frame": self.frame.to_dict()}
+                "distance": self.distance, "frame": self.frame.to_dict(),
+                "robot": self.robot.state() if self.robot is not None else None}
 
     @classmethod
     def from_state(cls, d: dict) -> "ScanSetup":
+        from ..robot.layout import RobotSetup
         return cls([Camera.from_dict(c) for c in d["candidates"]], [Camera.from_dict(c) for c in d["test_cameras"]],
                    np.array(d["center"], np.float64), float(d["radius"]), np.array(d["box_min"], np.float64),
-                   np.array(d["box_max"], np.float64), float(d["distance"]), Frame.from_dict(d["frame"]))
+                   np.array(d["box_max"], np.float64), float(d["distance"]), Frame.from_dict(d["frame"]),
+                   RobotSetup.from_state(d.get("robot")))
 
     @classmethod
     def from_summary(cls, d: dict, candidates: list[Camera], test_cameras: list[Camera]) -> "ScanSetup":
         """Inverse of :meth:`summary`, with the cameras in world units (as cameras.json stores them)."""
+        from ..robot.layout import RobotSetup
         f = Frame.from_dict(d.get("frame"))
         loc = f.point_to_local
         return cls([f.camera_to_local(c) for c in candidates], [f.camera_to_local(c) for c in test_cameras],
                    loc(d["center"]), float(d["radius"]) / f.scale, loc(d["box_min"]), loc(d["box_max"]),
-                   float(d["distance"]) / f.scale, f)
+                   float(d["distance"]) / f.scale, f, RobotSetup.from_state(d.get("robot")))
 
 
 def padded_box(geometry: ObjectGeometry) -> tuple[np.ndarray, np.ndarray]:

@@ -52,7 +52,7 @@ class _Auto3RBase:
         rgb, dep, alp = [], [], []
         for cam in cams:
             if self.resolution:
-                cam = cam.scaled(self.resolution, self.resolution)
+                cam = cam.scaled_long_side(self.resolution)
             r = tr.render(cam)
             rgb.append(r.color.clamp(0, 1).float().cpu())
             dep.append(r.depth.float().cpu())

@@ -22,7 +22,7 @@ class FisherRFPolicy:
 
     def _h(self, args, cam, trainer):
         if self.resolution:
-            cam = cam.scaled(self.resolution, self.resolution)
+            cam = cam.scaled_long_side(self.resolution)
         return fisher_diag(*args, cam, trainer.sh_degree, trainer.config.background).astype(np.float64)
 
     def score(self, ctx):
