@@ -25,7 +25,7 @@ export PYTHONNOUSERSITE=1
 "$VENV/bin/python" -m pip install -q --upgrade pip
 grep -v '^bpy==' "$REQ" > "$VENV/requirements.txt"
 "$VENV/bin/python" -m pip install -q -r "$VENV/requirements.txt" "bpy==$BPY" \
-  pytest==9.2.0 iniconfig==2.3.1 pluggy==1.7.0 Pygments==2.21.0
+  pytest==9.2.0 iniconfig==2.3.1 pluggy==1.7.0 Pygments==2.21.0 piper_sdk==0.6.2 python-can==4.6.1 wrapt==1.17.3
 "$VENV/bin/python" -m pip install -q --no-deps --no-build-isolation -e . 2>/dev/null \
   || "$VENV/bin/python" -m pip install -q --no-deps -e .
 touch "$STAMP"
