@@ -148,8 +148,12 @@ def clear(scene=None) -> int:
 
 
 def place(scene, center, distance: float, count: int, layout="sphere",
-          object_radius: float | None = None) -> list:
-    """Replace the candidate collection by ``count`` cameras at ``distance`` from ``center``."""
+          object_radius: float | None = None, poses=None, camera: Camera | None = None) -> list:
+    """Replace the candidate collection by ``count`` cameras at ``distance`` from ``center``, or by
+    one camera per pose of ``poses`` (OpenCV camera-to-world, e.g. the robot's reachable poses;
+    ``camera``: their intrinsics, for the lens shown)."""
+    if poses is not None:
+        count = len(poses)
     if count < 1:
         raise ValueError("need at least one candidate camera")
     if not (distance > 0 and math.isfinite(distance)):
@@ -160,16 +164,21 @@ def place(scene, center, distance: float, count: int, layout="sphere",
     scene.collection.children.link(coll)
     size = 0.12 * (object_radius if object_radius else distance / 3)
     cam_data = bpy.data.cameras.get(CAMERA_DATA) or bpy.data.cameras.new(CAMERA_DATA)
-    cam_data.lens, cam_data.sensor_width, cam_data.sensor_fit = LENS_MM, SENSOR_MM, 'AUTO'
+    if camera is not None:  # e.g. the D435's 4:3 image: its horizontal field of view
+        cam_data.lens, cam_data.sensor_width = camera.fx * SENSOR_MM / camera.width, SENSOR_MM
+        cam_data.sensor_fit = 'HORIZONTAL'
+    else:
+        cam_data.lens, cam_data.sensor_width, cam_data.sensor_fit = LENS_MM, SENSOR_MM, 'AUTO'
     cam_data.display_size = size
     marker_mesh = _marker_mesh(size)
     from mathutils import Matrix
+    if poses is None:
+        poses = [look_at(center + distance * d, center) for d in VP.candidate_directions(count, layout)]
     objs = []
-    for i, d in enumerate(VP.candidate_directions(count, layout)):
-        c2w = look_at(center + distance * d, center)
+    for i, c2w in enumerate(poses):
         cam = bpy.data.objects.new(f"{CAMERA_PREFIX}{i:03d}", cam_data)
         coll.objects.link(cam)
-        cam.matrix_world = Matrix(Camera(8, 8, 8, 8, 4, 4, c2w).blender_matrix_world().tolist())
+        cam.matrix_world = Matrix(Camera(8, 8, 8, 8, 4, 4, np.asarray(c2w, np.float64)).blender_matrix_world().tolist())
         cam[TAG] = i
         cam["auto3r_score"] = float("nan")
         cam["auto3r_score_norm"] = float("nan")
@@ -189,6 +198,32 @@ def place(scene, center, distance: float, count: int, layout="sphere",
     coll["auto3r_layout"] = str(getattr(layout, "value", layout))
     coll["auto3r_count"] = int(count)
     return objs
+
+
+def robot_rigs() -> list[str]:
+    """Names of the robot rigs in the file (Place Candidates with the Robot Arm layout, a robot scan)."""
+    from .robot_rig import TAG as RIG_TAG
+    return sorted({o[RIG_TAG] for o in bpy.data.objects if o.type == 'ARMATURE' and RIG_TAG in o})
+
+
+def rig_animated(name: str) -> bool:
+    """Whether rig ``name``'s armature has an action (a robot scan animated it)."""
+    from .robot_rig import TAG as RIG_TAG
+    arm = next((o for o in bpy.data.objects if o.type == 'ARMATURE' and o.get(RIG_TAG) == name), None)
+    return bool(arm is not None and arm.animation_data is not None and arm.animation_data.action is not None)
+
+
+def clear_robot(keep_animated: bool = False) -> int:
+    """Delete the robot rigs (their objects, actions and timeline markers); ``keep_animated``
+    keeps a rig a robot scan animated (a result, not a placement). Returns how many rigs."""
+    from . import robot_rig
+    gone = [n for n in robot_rigs() if not (keep_animated and rig_animated(n))]
+    for name in gone:
+        robot_rig.remove_rig(name)
+    coll = bpy.data.collections.get(robot_rig.COLLECTION)
+    if coll is not None and not coll.all_objects and not coll.children:
+        bpy.data.collections.remove(coll)
+    return len(gone)
 
 
 def _marker(i: int):

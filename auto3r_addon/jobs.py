@@ -12,6 +12,11 @@
       should_stop() <- threading.Event  <-- cancel()
       write_outputs (pure Python) ---- done -->   final Gaussian object, clean-up
 
+A robot scan (Layout: Robot Arm) also renders the frames path mode takes along a move
+(``Pool.PATH``) through the same queue; when it ends, even cancelled or stopped with partial
+work, the main thread adds the rig animated through the planned trajectory to the scene
+(timeline markers per capture, the camera's path), so Play shows the arm scanning.
+
 In ``bpy.app.background`` the scan blocks: the same worker thread runs and the main thread
 serves it until the end (``blocking`` mode). ``inline`` mode runs the very same worker function
 on the main thread instead: its capture callback renders directly and each update is applied
@@ -82,11 +87,28 @@ def last_job(scene_name: str) -> "ScanJob | None":
     return _last.get(scene_name)
 
 
+@dataclass
+class RobotOutcome:
+    """What the main thread needs of a robot scan's result to animate the rig (no trainer)."""
+    setup: object                  # the ScanSetup (robot, frame, candidates)
+    trajectory: object             # the planned core.robot.Trajectory
+
+    @property
+    def seconds(self) -> float:
+        return float(self.trajectory.duration)
+
+    @property
+    def moves(self) -> int:
+        return len(self.trajectory.moves)
+
+
 class ScanJob:
     """One scan of one object. Create with :func:`start_scan`."""
 
-    def __init__(self, scene, obj, config: ScanConfig, out: str, live_every: int = 300, overwrite: bool = False):
+    def __init__(self, scene, obj, config: ScanConfig, out: str, live_every: int = 300, overwrite: bool = False,
+                 links_folder: str | None = None):
         self.config = config.validate().resolved()
+        self.links_folder = links_folder
         check_target(obj)
         try:
             prepare_output(out, overwrite)
@@ -107,6 +129,13 @@ class ScanJob:
         self.captured: list[int] = []
         self.views: list = []              # captured training views (core View), capture order
         self.eval_views: list = []
+        self.path_views: list = []         # robot path mode: the frames taken along the moves
+        self.train_views: list = []        # every training view in the trainer's order (path frames too)
+        self.train_indices: list[int] = []  # ... each one's candidate index, -1 for a path frame
+        self.view_budget = self.config.views
+        self.notes: list[str] = []         # what the scan changed or skipped (core's ScanResult.notes)
+        self.robot: RobotOutcome | None = None
+        self.rig_name: str | None = None   # the animated armature after a robot scan
         self.result: dict | None = None
         self.score_range = (0.0, 0.0)
         self.t0, self.t_end = time.perf_counter(), None
@@ -120,7 +149,7 @@ class ScanJob:
     def _prepare(self, scene, obj):
         objs = C.candidate_objects(scene)
         if needs_placing(objs, obj, self.config):
-            objs = place_candidates(scene, obj, self.config)
+            objs = place_candidates(scene, obj, self.config, self.links_folder)
         try:
             self._capture_stage = CaptureStage(obj, render_settings(self.config))
         except RuntimeError as e:
@@ -130,6 +159,8 @@ class ScanJob:
         except TargetError:
             self._teardown_capture()
             raise
+        if self.setup.robot is not None and self.config.mode.value == "active":
+            self.view_budget = min(self.config.views, len(self.setup.candidates))  # the loop says so too
         obj[TARGET_TAG] = self.tag
         C.reset_marks()
 
@@ -179,9 +210,15 @@ class ScanJob:
             raise ScanError(f"capture failed: {e}") from None
         if pool is Pool.TEST:
             self.eval_views.append(view)
+        elif pool is Pool.PATH:   # a frame along a robot move: trained on, not a candidate
+            self.path_views.append(view)
+            self.train_views.append(view)
+            self.train_indices.append(-1)
         elif view.alpha.max() >= FG_MIN:  # else the scan stops: the view does not see the object
             self.captured.append(index)
             self.views.append(view)
+            self.train_views.append(view)
+            self.train_indices.append(index)
             C.mark_captured(index, len(self.captured))
         return view
 
@@ -266,6 +303,10 @@ class ScanJob:
                 traceback.print_exc()
                 res["error"] = res.get("error") or f"could not update the Gaussian object: {e}"
         self._teardown_capture()
+        self.notes = list(res.get("notes") or [])
+        self.robot = res.get("robot")
+        if self.robot is not None and self.robot.trajectory.captures:
+            self._add_robot(res)
         obj = self.find_target()
         if obj is not None and TARGET_TAG in obj:
             del obj[TARGET_TAG]
@@ -275,22 +316,47 @@ class ScanJob:
         self.t_end = time.perf_counter()
         self.message = self._final_message(res)
         print(f"[auto3r] {self.message}", flush=True)
+        for note in self.notes:
+            print(f"[auto3r] {note}", flush=True)
         self.running = False
         _last[self.scene_name] = self
         self._write_props()
         self._push_undo()
 
+    def _add_robot(self, res: dict) -> None:
+        """The rig, animated through the scan's trajectory, in the artist's scene (main thread)."""
+        from .robot_scene import add_robot
+        scene = bpy.data.scenes.get(self.scene_name)
+        if scene is None:
+            return
+        try:
+            rig = add_robot(self.robot, scene, self.links_folder)
+            scene.frame_set(scene.frame_start)
+            self.rig_name = rig.armature
+        except Exception as e:  # noqa: BLE001 - the outputs are written; say what is missing
+            traceback.print_exc()
+            res["error"] = res.get("error") or f"could not add the animated robot rig: {e}"
+
+    def robot_line(self) -> str:
+        """'robot 11.3 s over 5 moves' (empty for other layouts)."""
+        r = self.robot
+        if r is None or not r.trajectory.captures:
+            return ""
+        return f"robot {r.seconds:.1f} s over {r.moves} move{'s' if r.moves != 1 else ''}"
+
     def _final_message(self, res: dict) -> str:
         n = len(self.captured)
+        robot = self.robot_line()
+        robot = f"; {robot}" + (f" (Play: {self.rig_name})" if self.rig_name else "") if robot else ""
         if self.state == "ERROR":
             return f"Error: {self.error}"
         if self.state == "CANCELLED":
-            return (f"Cancelled after {n} views, iteration {self.progress.get('iteration', 0)}"
+            return (f"Cancelled after {n} views, iteration {self.progress.get('iteration', 0)}" + robot
                     + ("; partial asset in " + self.out if res.get("asset") is not None else ""))
         m = res.get("metrics") or {}
         psnr = m.get("psnr_mean")
         return (f"Done: {n} views, {m.get('gaussians', '?')} Gaussians"
-                + (f", held-out PSNR {psnr:.2f} dB" if psnr is not None else "") + f"; wrote {self.out}")
+                + (f", held-out PSNR {psnr:.2f} dB" if psnr is not None else "") + robot + f"; wrote {self.out}")
 
     def _push_undo(self):
         """Record the scan's results as one undo step (the timer's edits belong to no operator,
@@ -330,7 +396,7 @@ class ScanJob:
 
     def status_line(self) -> str:
         p = self.progress
-        return (f"step {p.get('step', 0)}, {len(self.captured)}/{self.config.views} views, "
+        return (f"step {p.get('step', 0)}, {len(self.captured)}/{self.view_budget} views, "
                 f"iteration {p.get('iteration', 0)}/{self.config.iterations}")
 
     # --- control --------------------------------------------------------------------------
@@ -432,7 +498,9 @@ class ScanJob:
     def _on_progress(self, info: dict):
         stage = info.get("stage")
         if stage == "select":
-            self._post("scores", (int(info["step"]), dict(info["scores"])))
+            # path mode scores whole paths: each by the candidate it ends at
+            scores = info["scores"] if "scores" in info else info.get("path_scores", {})
+            self._post("scores", (int(info["step"]), dict(scores)))
             self._post("progress", {"step": int(info["step"]) + 1, "iteration": int(info["iteration"]),
                                     "views": int(info["views"]) + 1, "psnr": info.get("psnr_mean")})
         elif stage == "train":
@@ -454,7 +522,9 @@ class ScanJob:
             traceback.print_exc()
             err = f"{type(e).__name__}: {e}"
         res = {"cancelled": bool(result and result.cancelled), "error": err or (result and result.error),
-               "asset": None, "files": [], "metrics": None}
+               "asset": None, "files": [], "metrics": None, "notes": list(result.notes) if result else [],
+               "robot": (RobotOutcome(result.setup, result.trajectory)
+                         if result is not None and result.trajectory is not None else None)}
         if result is not None and result.trainer is not None and result.trainer.step > 0:
             try:
                 res["metrics"] = write_outputs(result, self.out, {"object": self.target_name})
@@ -489,14 +559,15 @@ def _redraw():
 
 
 def start_scan(scene, obj, config: ScanConfig, out: str, mode: str = "auto", live_every: int = 300,
-               overwrite: bool = False) -> ScanJob:
+               overwrite: bool = False, links_folder: str | None = None) -> ScanJob:
     """Scan ``obj``; see :meth:`ScanJob.start` for ``mode``. Blocking runs return when finished;
     background ones at once (Blender's timer serves them; in the ``bpy`` module, which runs no
-    timers, call ``job.pump()`` or ``job.wait()``)."""
+    timers, call ``job.pump()`` or ``job.wait()``). ``links_folder``: a robot scan's rig meshes
+    (piper_description's; None: capsules)."""
     if current() is not None:
         raise ScanError(f"a scan of {current().target_name!r} is already running; cancel it first")
     require_scan_dependencies()
-    return ScanJob(scene, obj, config, out, live_every, overwrite).start(mode)
+    return ScanJob(scene, obj, config, out, live_every, overwrite, links_folder).start(mode)
 
 
 def forget() -> None:

@@ -161,7 +161,7 @@ def _material(key: str):
     return mat
 
 
-def _remove_rig(name: str) -> None:
+def remove_rig(name: str) -> None:
     """Remove every object, action and orphaned data block tagged as rig ``name``."""
     for obj in [o for o in bpy.data.objects if o.get(TAG) == name]:
         if obj.type == "ARMATURE":
@@ -438,7 +438,7 @@ def build_rig(scene=None, base_world=None, mount: CameraMount = CameraMount(),
     files = _find_link_files(links_folder) if links_folder is not None else None
     intr = camera if camera is not None else D435_COLOR
     intr = Camera(intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy)
-    _remove_rig(name)
+    remove_rig(name)
     coll = _collection(scene)
     try:
         arm = _build_armature(name, coll, scene, base_world)
@@ -455,7 +455,7 @@ def build_rig(scene=None, base_world=None, mount: CameraMount = CameraMount(),
         cam = _build_camera(name, coll, arm, mount, intr)
         table = _build_table(name, coll, arm, table_size, table_center)
     except BaseException:
-        _remove_rig(name)      # nothing half-built
+        remove_rig(name)      # nothing half-built
         raise
     rig = Rig(name=name, scene=scene.name, collection=coll.name, armature=arm.name, camera=cam.name,
               table=table.name, mount=mount, intrinsics=intr, links=links, missing_links=missing)

@@ -41,5 +41,8 @@ def robot_scene(result, out, links_folder: str | None = None) -> Path:
     path = Path(out) / "robot" / "scan.blend"
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path, suffix=".blend") as tmp:
+        Path(tmp).unlink(missing_ok=True)    # else Blender keeps the empty file as a .blend1 backup
         bpy.ops.wm.save_as_mainfile(filepath=os.fspath(tmp), copy=True, check_existing=False)
+    for backup in path.parent.glob("*.blend1"):
+        backup.unlink(missing_ok=True)
     return path

@@ -6,10 +6,12 @@ ScanConfig field as the panel shows it, for error messages.
 """
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 
 import bpy
+import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
 from ..core.scan.config import QUALITY_PRESETS, ConfigError, Layout, Quality, ScanConfig
@@ -18,8 +20,8 @@ DEFAULTS = ScanConfig()
 STANDARD = QUALITY_PRESETS[Quality.STANDARD]
 
 LAYOUTS = [("SPHERE", "Sphere", "Candidates all around the object (a Fibonacci sphere)"),
-           ("HEMISPHERE", "Upper Hemisphere", "Candidates above the object only (objects on a table)")]
-# Robot-reachable candidates arrive with the robot arm (see README).
+           ("HEMISPHERE", "Upper Hemisphere", "Candidates above the object only (objects on a table)"),
+           ("ROBOT", "Robot Arm (Piper)", "Camera poses an AgileX Piper arm's wrist camera reaches")]
 
 
 def _preset_item(q: Quality, label: str, note: str):
@@ -45,7 +47,10 @@ FALLBACK_POLICY = "coverage"
 SETTING_LABELS = {"views": "View Budget", "candidates": "Candidates", "layout": "Layout", "distance": "Radius",
                   "eval_views": "Held-out Views", "resolution": "Resolution", "iterations": "Iterations",
                   "samples": "Samples", "seed": "Seed", "policy": "Method", "initial_views": "initial views",
-                  "quality": "Quality"}
+                  "quality": "Quality", "robot_distance": "Arm Distance", "robot_height": "Height Above Table",
+                  "robot_mount": "Camera Mount", "robot_roll": "Roll Limit", "robot_speed": "Arm Speed",
+                  "travel": "Travel Weight", "robot_budget": "Robot Budget", "path_frames": "Path Frames",
+                  "path_candidates": "Path Candidates"}
 
 
 def _default_method() -> str:
@@ -94,6 +99,42 @@ class AUTO3R_PG_settings(bpy.types.PropertyGroup):
     seed: IntProperty(name="Seed", default=DEFAULTS.seed, min=0, description="Random seed")
     eval_views: IntProperty(name="Held-out Views", default=DEFAULTS.eval_views, min=0, soft_max=200,
                             description="Extra views, never trained on, to measure the result (0: none)")
+    # the robot arm (Layout: Robot Arm; scene units are metres)
+    robot_distance: FloatProperty(name="Arm Distance", default=DEFAULTS.robot_distance, min=0.0, soft_max=0.6,
+                                  unit='LENGTH', precision=3,
+                                  description="Horizontal distance from the arm's base axis to the object's centre")
+    robot_height: FloatProperty(name="Height Above Table", default=DEFAULTS.robot_height, soft_min=0.0,
+                                soft_max=0.4, unit='LENGTH', precision=3,
+                                description="Height of the object's lowest point above the table the arm stands on")
+    robot_mount: StringProperty(name="Camera Mount", default=DEFAULTS.robot_mount,
+                                description="The wrist camera on the flange: 'x y z roll pitch yaw' (mm, degrees; "
+                                            "the optical axis along the flange's z at 0 0 0)")
+    robot_roll: FloatProperty(name="Roll Limit", default=math.radians(DEFAULTS.robot_roll), min=0.0, max=math.pi,
+                              subtype='ANGLE',
+                              description="How far the camera may roll about its optical axis from upright "
+                                          "(180°: free, 0°: always upright)")
+    robot_speed: FloatProperty(name="Arm Speed", default=DEFAULTS.robot_speed, min=0.0, max=1.0, subtype='FACTOR',
+                               description="Fraction of the arm's velocity and acceleration limits a move uses")
+    travel: FloatProperty(name="Travel Weight", default=DEFAULTS.travel, min=0.0, soft_max=30.0,
+                          subtype='TIME_ABSOLUTE',
+                          description="Travel-aware selection: a view this many robot seconds away counts half "
+                                      "its score (0: the plain argmax)")
+    robot_budget: FloatProperty(name="Robot Budget", default=DEFAULTS.robot_budget, min=0.0, soft_max=600.0,
+                                subtype='TIME_ABSOLUTE',
+                                description="Add no view whose move would end past this many robot seconds "
+                                            "(0: no budget, the View Budget counts)")
+    path_frames: IntProperty(name="Path Frames", default=DEFAULTS.path_frames, min=0, max=16,
+                             description="Path mode: score whole paths to the nearest candidates from frames "
+                                         "rendered along them, then capture this many frames along the best, "
+                                         "the last at the view (0: one view per move)")
+    path_candidates: IntProperty(name="Path Candidates", default=DEFAULTS.path_candidates, min=1, soft_max=32,
+                                 description="Path mode: candidate paths scored at each move (the nearest in "
+                                             "move time)")
+    robot_links: StringProperty(name="Links Folder", subtype='DIR_PATH', default="",
+                                description="Optional: the folder of piper_description's link meshes (base_link, "
+                                            "link1..link6 .STL/.obj) to draw the arm with (empty: capsules)")
+    robot_report: StringProperty(name="Robot Pool", default="",
+                                 description="The arm's reachable pool at the last Place Candidates")
     live_every: IntProperty(name="Live Update", default=300, min=1, soft_max=5000,
                             description="Update the viewport Gaussians every this many iterations")
     # written by the scan (read-only in the UI)
@@ -124,6 +165,31 @@ def output_dir(path: str) -> str:
     return os.path.abspath(bpy.path.abspath(path))
 
 
+def links_folder(s) -> str | None:
+    """The Links Folder as an absolute path, or None when it is empty (procedural links)."""
+    path = s.robot_links.strip()
+    return os.path.abspath(bpy.path.abspath(path)) if path else None
+
+
+def _decimal(x: float) -> float:
+    """A float property's value as typed: the shortest decimal that is the same float32 (0.3 stays 0.3,
+    not 0.30000001), so the panel's scan is the API's for the same settings."""
+    return float(str(np.float32(x)))
+
+
+def robot_settings(s) -> dict:
+    """The ScanConfig fields of the Robot Arm box (the defaults unless the layout is Robot Arm, so
+    hidden robot settings never refuse a sphere scan)."""
+    if s.layout != 'ROBOT':
+        return {}
+    # the roll is stored in radians (float32): back to whole-ish degrees, 180 stays 180
+    roll = min(180.0, round(math.degrees(s.robot_roll), 4))
+    return {"robot_distance": _decimal(s.robot_distance), "robot_height": _decimal(s.robot_height),
+            "robot_mount": s.robot_mount, "robot_roll": roll, "robot_speed": _decimal(s.robot_speed),
+            "travel": _decimal(s.travel), "robot_budget": _decimal(s.robot_budget), "path_frames": s.path_frames,
+            "path_candidates": s.path_candidates}
+
+
 def config_from_settings(s) -> tuple[ScanConfig, str, str | None]:
     """(ScanConfig, output folder, note about a policy fallback or None) from ``scene.auto3r``.
     Raises ConfigError with the message in the panel's words."""
@@ -133,7 +199,7 @@ def config_from_settings(s) -> tuple[ScanConfig, str, str | None]:
                         distance=0.0 if s.auto_radius else s.radius, eval_views=s.eval_views, seed=s.seed,
                         policy=policy, quality=Quality.STANDARD if custom else Quality[s.quality],
                         resolution=s.resolution if custom else None, iterations=s.iterations if custom else None,
-                        samples=s.samples if custom else None)
+                        samples=s.samples if custom else None, **robot_settings(s))
     try:
         config.validate()
     except ConfigError as e:

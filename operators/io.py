@@ -151,9 +151,9 @@ class AUTO3R_OT_export_captures(bpy.types.Operator):
             self.report({'ERROR'}, "choose a folder to export the captures to")
             return {'CANCELLED'}
         folder = Path(bpy.path.abspath(self.directory))
-        views = list(job.views)
+        views = list(job.train_views)      # the trainer's views: a robot path's frames too
         try:
-            write_captures(views, list(job.eval_views), folder, job.captured[:len(views)])
+            write_captures(views, list(job.eval_views), folder, list(job.train_indices[:len(views)]))
         except (ValueError, OSError, OutputError) as e:
             self.report({'ERROR'}, f"could not export the captures: {e}")
             return {'CANCELLED'}

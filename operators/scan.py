@@ -4,7 +4,7 @@ from bpy.props import BoolProperty, EnumProperty
 
 from ..auto3r_addon import candidates as C
 from ..auto3r_addon import jobs
-from ..auto3r_addon.settings import config_from_settings
+from ..auto3r_addon.settings import config_from_settings, links_folder
 from ..auto3r_addon.target import place_candidates
 from ..core.deps import require_scan_dependencies
 
@@ -31,7 +31,8 @@ def _poll_target(cls, context) -> bool:
 
 
 class AUTO3R_OT_place_candidates(bpy.types.Operator):
-    """Place candidate cameras around the target (in their own collection, looking at it)"""
+    """Place candidate cameras around the target (in their own collection, looking at it); with the Robot Arm
+    layout, the poses the arm's wrist camera reaches, and the arm at its rest pose"""
 
     bl_idname = "auto3r.place_candidates"
     bl_label = "Place Candidates"
@@ -49,15 +50,22 @@ class AUTO3R_OT_place_candidates(bpy.types.Operator):
         settings = context.scene.auto3r
         try:
             config, _out, _note = config_from_settings(settings)
-            objs = place_candidates(context.scene, obj, config)
+            objs = place_candidates(context.scene, obj, config, links_folder(settings))
         except jobs.USER_ERRORS as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
         coll = bpy.data.collections[C.COLLECTION]
         if settings.auto_radius:
             settings.radius = coll["auto3r_distance"]
-        self.report({'INFO'}, f"Placed {len(objs)} candidate cameras around {obj.name!r} "
-                              f"(radius {coll['auto3r_distance']:.3g})")
+        if settings.layout == 'ROBOT':
+            self.report({'INFO'}, f"Placed {len(objs)} robot candidate cameras around {obj.name!r} "
+                                  f"({settings.robot_report}) and the arm at its rest pose")
+            if len(objs) < config.views:
+                self.report({'WARNING'}, f"the arm reaches {len(objs)} candidates, fewer than the View Budget "
+                                         f"({config.views}): the scan takes those {len(objs)} views")
+        else:
+            self.report({'INFO'}, f"Placed {len(objs)} candidate cameras around {obj.name!r} "
+                                  f"(radius {coll['auto3r_distance']:.3g})")
         return {'FINISHED'}
 
 
@@ -93,14 +101,17 @@ class AUTO3R_OT_start_scan(bpy.types.Operator):
             if note:
                 self.report({'WARNING'}, note)
             job = jobs.start_scan(context.scene, obj, config, out, mode=self.mode.lower(), live_every=s.live_every,
-                                  overwrite=s.overwrite)
+                                  overwrite=s.overwrite, links_folder=links_folder(s))
         except jobs.USER_ERRORS as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
         if job.running:
-            self.report({'INFO'}, f"Scanning {obj.name!r}: {job.config.views} views with {job.config.policy}, "
+            arm = f" with the robot arm ({s.robot_report})" if job.setup.robot is not None else ""
+            self.report({'INFO'}, f"Scanning {obj.name!r}{arm}: {job.view_budget} views with {job.config.policy}, "
                                   f"{job.config.iterations} iterations; outputs in {out}")
             return {'FINISHED'}
+        for note in job.notes:
+            self.report({'WARNING'}, note)
         if job.state == "ERROR":
             self.report({'ERROR'}, job.message)
             return {'CANCELLED'}
@@ -132,7 +143,7 @@ class AUTO3R_OT_cancel_scan(bpy.types.Operator):
 
 
 class AUTO3R_OT_clear(bpy.types.Operator):
-    """Delete the candidate cameras and their markers (and, optionally, the scan's Gaussians)"""
+    """Delete the candidate cameras, their markers and the robot arm (and, optionally, the scan's Gaussians)"""
 
     bl_idname = "auto3r.clear"
     bl_label = "Clear"
@@ -151,19 +162,21 @@ class AUTO3R_OT_clear(bpy.types.Operator):
     def execute(self, context):
         s = context.scene.auto3r
         n = C.clear(context.scene)
-        removed = []
+        rigs = C.clear_robot()
+        s.robot_report = ""
+        removed = ["the robot arm"] if rigs else []
         if self.gaussians and s.gaussians_object:
             obj = bpy.data.objects.get(s.gaussians_object)
             if obj is not None:
                 C.remove_objects([obj])
-                removed.append(s.gaussians_object)
+                removed.append(repr(s.gaussians_object))
             s.gaussians_object = ""
         s.status = ""
         s.progress = 0.0
         if n == 0 and not removed:
             self.report({'INFO'}, "Nothing to clear")
         else:
-            self.report({'INFO'}, f"Cleared {n} candidate objects" + (f" and {removed[0]!r}" if removed else ""))
+            self.report({'INFO'}, f"Cleared {n} candidate objects" + "".join(f" and {r}" for r in removed))
         return {'FINISHED'}
 
 

@@ -36,6 +36,29 @@ def _draw_candidates(layout, s):
     layout.operator("auto3r.place_candidates", icon='OUTLINER_OB_CAMERA')
 
 
+def _draw_robot(layout, s):
+    """The Robot Arm box (Layout: Robot Arm): where the arm stands, its camera, how it moves."""
+    col = layout.column(align=True)
+    col.prop(s, "robot_distance")
+    col.prop(s, "robot_height")
+    col = layout.column(align=True)
+    col.prop(s, "robot_mount")
+    col.prop(s, "robot_roll")
+    col.prop(s, "robot_speed")
+    col = layout.column(align=True)
+    col.prop(s, "travel")
+    col.prop(s, "robot_budget")
+    col.prop(s, "path_frames")
+    row = col.row(align=True)
+    row.enabled = s.path_frames > 0
+    row.prop(s, "path_candidates")
+    layout.prop(s, "robot_links")
+    if s.robot_report:
+        layout.label(text=s.robot_report, icon='INFO')
+    else:
+        layout.label(text="Place Candidates to find the poses the arm reaches", icon='INFO')
+
+
 def _draw_scan_settings(layout, s):
     col = layout.column(align=True)
     col.prop(s, "views")
@@ -64,7 +87,7 @@ def _draw_progress(layout, job):
     col = layout.column(align=True)
     col.progress(factor=job.fraction(), type='BAR',
                  text=f"Iteration {p.get('iteration', 0)} / {job.config.iterations}")
-    col.label(text=f"Step {p.get('step', 0)}   Views {len(job.captured)} / {job.config.views}")
+    col.label(text=f"Step {p.get('step', 0)}   Views {len(job.captured)} / {job.view_budget}")
     col.label(text=f"Elapsed {_fmt_seconds(job.elapsed())}   Remaining {_fmt_seconds(job.remaining())}")
     if p.get("psnr") is not None:
         col.label(text=f"Held-out PSNR {p['psnr']:.2f} dB")
@@ -103,6 +126,10 @@ class AUTO3R_PT_main(bpy.types.Panel):
         box = settings.box()
         box.label(text="Candidates", icon='CAMERA_DATA')
         _draw_candidates(box, s)
+        if s.layout == 'ROBOT':
+            box = settings.box()
+            box.label(text="Robot Arm", icon='ARMATURE_DATA')
+            _draw_robot(box, s)
         box = settings.box()
         box.label(text="Scan", icon='SETTINGS')
         _draw_scan_settings(box, s)
@@ -112,11 +139,16 @@ class AUTO3R_PT_main(bpy.types.Panel):
         else:
             row = box.row()
             row.scale_y = 1.5
-            row.operator("auto3r.start_scan", icon='PLAY')
+            row.operator("auto3r.start_scan", icon='PLAY',
+                         text="Start Robot Scan" if s.layout == 'ROBOT' else "Start Scan")
             if s.status:
                 row = box.row()
                 row.alert = s.status.startswith("Error")
                 row.label(text=s.status)
+            last = jobs.last_job(context.scene.name)
+            if last is not None:
+                for note in last.notes:
+                    box.label(text=note, icon='INFO')
         shown = job or jobs.last_job(context.scene.name)
         if shown is not None and shown.progress.get("step", 0) > 0:
             _draw_legend(layout.box(), shown)

@@ -40,6 +40,8 @@ def main(argv=None) -> int:
     scene.frame_set(marker.frame)
     path = render_rig_workbench(args.out, scene, (args.width, args.height))
     print(f"wrote {path} (frame {marker.frame}, capture {marker.name})")
+    import shutil
+    shutil.rmtree(out, ignore_errors=True)
     return 0
 
 

@@ -144,7 +144,7 @@ class CameraMount:
         return cls(*vals)
 
     def __str__(self) -> str:
-        return " ".join(f"{v:g}" for v in (self.x_mm, self.y_mm, self.z_mm, self.roll_deg, self.pitch_deg,
+        return " ".join(f"{v:.15g}" for v in (self.x_mm, self.y_mm, self.z_mm, self.roll_deg, self.pitch_deg,
                                            self.yaw_deg))
 
     @property
