@@ -127,9 +127,9 @@ class AUTO3R_PG_settings(bpy.types.PropertyGroup):
                              description="Path mode: score whole paths to the nearest candidates from frames "
                                          "rendered along them, then capture this many frames along the best, "
                                          "the last at the view (0: one view per move)")
-    path_candidates: IntProperty(name="Path Candidates", default=DEFAULTS.path_candidates, min=1, soft_max=32,
-                                 description="Path mode: candidate paths scored at each move (the nearest in "
-                                             "move time)")
+    path_candidates: IntProperty(name="Path Candidates", default=DEFAULTS.path_candidates, min=0, soft_max=64,
+                                 description="Path mode: candidate paths scored at each move, the nearest in "
+                                             "move time (0: a path to every reachable candidate)")
     robot_links: StringProperty(name="Links Folder", subtype='DIR_PATH', default="",
                                 description="Optional: the folder of piper_description's link meshes (base_link, "
                                             "link1..link6 .STL/.obj) to draw the arm with (empty: capsules)")

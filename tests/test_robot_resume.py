@@ -29,6 +29,14 @@ from conftest import DATA
 RADIUS = 0.06
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _one_torch_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def source():
     a = read_gaussians(DATA / "suzanne_demo_asset.spz")
@@ -70,7 +78,6 @@ def robot_setup(source):
 @pytest.mark.parametrize("path_frames", [0, 2])
 def test_a_stopped_robot_scan_resumes_to_the_same_trajectory(tmp_path, source, robot_setup, path_frames):
     g, geometry = source
-    torch.set_num_threads(1)
     config = ScanConfig(**CONFIG, path_frames=path_frames)
     setup = copy.deepcopy(robot_setup)
     whole = run_scan(config, setup, _capture(g, setup))

@@ -18,6 +18,17 @@ import pytest
 from auto3r.core.robot.piper import CameraMount, camera_pose, from_sdk_units
 from auto3r.core.scan.config import ConfigError, ScanConfig
 
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_torch_thread():
+    """Tiny scans train faster on one thread on a shared 2-core machine (2.7x measured under load)."""
+    import torch
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 pytestmark = [pytest.mark.blender,
               pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs the bpy module")]
 
@@ -215,7 +226,7 @@ def test_path_mode_scan(path_scan):
 def test_views_beyond_the_reachable_pool_proceed_with_a_note(tmp_path):
     out = tmp_path / "scan"
     # 0.85 m out the arm reaches only a few poses around the object: fewer than the views asked for
-    m = _scan(out, robot_distance=0.85, views=5, initial_views=2, candidates=8)
+    m = _scan(out, robot_distance=0.85, views=5, initial_views=2, candidates=8, iterations=60, warmup=10)
     pool = m["setup"]["robot"]["candidates"]
     assert 1 <= pool < 5, f"the pool has {pool} poses: the test needs fewer than 5"
     assert m["completed"] is True and m["views"] == pool == len(m["captured"])

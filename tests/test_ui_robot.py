@@ -11,6 +11,17 @@ import time
 import numpy as np
 import pytest
 
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_torch_thread():
+    """Tiny scans train faster on one thread on a shared 2-core machine (2.7x measured under load)."""
+    import torch
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 pytestmark = pytest.mark.blender
 
 SIZE = 0.12   # m: the object's bounding sphere (the Piper reaches objects up to 0.4 m wide)

@@ -114,7 +114,8 @@ class ScanConfig:
     path_frames: int = _opt(0, "path mode, the paper's Auto3R-extension (robot): score whole paths to the "
                             "nearest candidates from frames rendered along them, then capture this many "
                             "frames along the best, the last at the view (0: one view per move)")
-    path_candidates: int = _opt(6, "path mode: candidate paths scored at each move (the nearest in move time)")
+    path_candidates: int = _opt(0, "path mode: candidate paths scored at each move, the nearest in move time "
+                                "(0: a path to every reachable candidate)")
     # how well
     quality: Quality = _opt(Quality.STANDARD, "preset of resolution, iterations and samples: preview "
                             "(64 px, 1000, 8), standard (128 px, 3000, 32), high (256 px, 10000, 64)")
@@ -227,7 +228,7 @@ class ScanConfig:
                   (c.travel >= 0, "{travel} must be 0 (off) or positive", ("travel",)),
                   (c.robot_budget >= 0, "{robot_budget} must be 0 (no budget) or positive", ("robot_budget",)),
                   (0 <= c.path_frames <= 16, "{path_frames} must be between 0 and 16", ("path_frames",)),
-                  (c.path_candidates >= 1, "{path_candidates} must be at least 1", ("path_candidates",))]
+                  (c.path_candidates >= 0, "{path_candidates} must be 0 (every candidate) or more", ("path_candidates",))]
         for ok, template, names in checks:
             if not ok:
                 raise ConfigError(template, names)

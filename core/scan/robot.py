@@ -9,7 +9,8 @@ robot-seconds budget drops every candidate whose move and capture would end past
 candidate no collision-free move reaches from here is never chosen.
 
 Path mode (``path_frames`` = N): the paper's Auto3R-extension. From the current pose, the moves
-to the ``path_candidates`` nearest candidates (in move time) are each sampled at N frames
+to every reachable candidate (or the ``path_candidates`` nearest in move time; the benchmark
+found the nearest 6 clustering the views, 0.7 dB worse) are each sampled at N frames
 along the planned joint path (the last at the candidate), the frames are rendered from the
 current Gaussians and scored by the policy, a path scores the mean of its frames, and the arm
 takes the best path capturing its N frames as it moves.
@@ -76,7 +77,7 @@ class RobotScan:
         cameras (scan frame, the intrinsics of ``like``)."""
         t = self.move_times(available)
         ok = np.isfinite(t) & self.within_budget(t)
-        order = [int(available[k]) for k in np.argsort(t) if ok[k]][:self.path_candidates]
+        order = [int(available[k]) for k in np.argsort(t) if ok[k]][:self.path_candidates or None]
         out = []
         for idx in order:
             move = self.planner.plan(self.builder.q, self.robot.joints[idx])
