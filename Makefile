@@ -58,7 +58,7 @@ bench-active: $(STAMP)
 ## The policies on the Piper arm's reachable poses, with the travel-aware, path-mode and equal-robot-time rows
 bench-robot: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
-	$(BIN)/python bench/active.py --layout robot --objects suzanne,duck,bunny --policies random,coverage,fisherrf,auto3r,auto3r+travel,auto3r+path,auto3r+time --seeds 0-2 --preset quick --out out/bench/robot
+	$(BIN)/python bench/active.py --layout robot --objects suzanne,duck,bunny --policies random,coverage,fisherrf,auto3r,auto3r+travel,auto3r+path6,auto3r+time6,auto3r+path,auto3r+time --seeds 0-2 --preset quick --out out/bench/robot
 
 ## The Auto3R score's ablations on the same pools and runs (seeds 0-29); the paper's plain argmax
 ## and the two oracles (seeds 0-9); the ablations of the plain argmax (seeds 0-29); every score

@@ -39,10 +39,11 @@ def variant_settings(policy: str, obj: str, seed: int, runs: Path, preset_name: 
     if variant not in ROBOT_VARIANTS:
         raise SystemExit(f"unknown variant {policy!r}: use NAME+{' / NAME+'.join(ROBOT_VARIANTS)}")
     settings = dict(ROBOT_VARIANTS[variant])
-    if variant == "time":
-        f = runs / f"{obj}_{base}+path_{seed}_{preset_name}.json"
+    if variant.startswith("time"):   # +time: in +path's robot seconds; +time6: in +path6's
+        f = runs / f"{obj}_{base}+path{variant[4:]}_{seed}_{preset_name}.json"
         if not f.exists():
-            raise SystemExit(f"{policy} needs the {base}+path run of {obj} seed {seed} first (list it before)")
+            raise SystemExit(f"{policy} needs the {base}+path{variant[4:]} run of {obj} seed {seed} first "
+                             f"(list it before)")
         ref = json.loads(f.read_text())
         settings.update(robot_budget=ref["robot_seconds"], views=ref["frames"])
     return base, settings

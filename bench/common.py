@@ -31,7 +31,7 @@ PYBULLET_OBJECTS = {"duck": "duck.obj", "bunny": "bunny.obj", "teddy": "teddy2_V
 ROBOT = {"layout": "robot", "object_size": 0.12, "final_views": 12}
 # extra rows on the robot layout: NAME+VARIANT runs policy NAME with these settings
 ROBOT_VARIANTS = {"travel": {"travel": 2.0}, "path": {"path_frames": 3}, "time": {},
-                  "path6": {"path_frames": 3, "path_candidates": 6}}
+                  "path6": {"path_frames": 3, "path_candidates": 6}, "time6": {}}
 
 
 def preset_config(preset: dict, seed: int = 0, policy: str = "auto3r", **settings):
