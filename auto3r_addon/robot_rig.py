@@ -26,7 +26,8 @@ from . import compat
 from .scene import principled_material
 from ..core.cameras import Camera, look_at, opencv_from_opengl, opengl_from_opencv
 from ..core.robot.collision import CAMERA_HALF_WIDTH, LINKS, link_segments
-from ..core.robot.piper import JOINT_MAX, JOINT_MIN, CameraMount, camera_pose, link_frames, matrix_from_rpy
+from ..core.robot.piper import (JOINT_MAX, JOINT_MIN, CameraMount, camera_pose, d435_intrinsics, link_frames,
+                                matrix_from_rpy)
 from ..core.robot.trajectory import Trajectory
 
 COLLECTION = "Auto3R Robot"
@@ -37,7 +38,8 @@ MESH_EXTENSIONS = (".stl", ".obj")             # in order of preference when a f
 BONE_LENGTH = 0.05                             # m, display only (children attach through its tail)
 D435_SIZE = (2 * CAMERA_HALF_WIDTH, 0.025, 0.025)   # m, along the camera's x, y, z
 # the D435 colour stream at 640x480 (4:3)
-D435_COLOR = Camera(640, 480, 611.5, 611.5, 314.3, 237.8)
+_W, _H, _F, _CX, _CY = d435_intrinsics(640)
+D435_COLOR = Camera(_W, _H, _F, _F, _CX, _CY)
 SENSOR_WIDTH_MM = 36.0
 MM_HEURISTIC_EXTENT = 2.0                      # m: a link mesh larger than this was exported in mm
 
