@@ -25,6 +25,16 @@ def blender():
     bpy.ops.wm.read_factory_settings(use_empty=True)
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Tiny scans train faster on one torch thread on a shared 2-core machine (2.7x measured under load)."""
+    import torch
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.hookimpl(trylast=True)
 def pytest_unconfigure(config):
     if "bpy" in sys.modules:

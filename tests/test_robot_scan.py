@@ -20,13 +20,8 @@ from auto3r.core.scan.config import ConfigError, ScanConfig
 
 
 @pytest.fixture(scope="module", autouse=True)
-def _one_torch_thread():
-    """Tiny scans train faster on one thread on a shared 2-core machine (2.7x measured under load)."""
-    import torch
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
+def _one_torch_thread(one_torch_thread):
     yield
-    torch.set_num_threads(n)
 
 
 pytestmark = [pytest.mark.blender,
