@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 OUT     ?= out/demo
 
-.PHONY: demo test test-blender venv bench bench-active bench-robot bench-ablation bench-uq uq-model extension clean
+.PHONY: demo test test-blender venv bench bench-active bench-robot bench-batch bench-ablation bench-uq uq-model extension clean
 
 $(STAMP): requirements.txt requirements-dev.txt pyproject.toml
 	@command -v $(PY) >/dev/null || { echo "error: $(PY) not found: install Python 3.11"; exit 1; }
@@ -69,6 +69,11 @@ bench-ablation: $(STAMP)
 	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,auto3r-no-spacing,oracle-error,oracle-error-spaced --seeds 0-9 --preset quick --out out/bench/active --report out/bench/active_diagnostics
 	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,auto3r-no-depth-uq,auto3r-no-depth-blend,auto3r-depth2 --seeds 0-29 --preset quick --auto3r-opt spacing_deg=0 --out out/bench/active_nospacing
 	$(BIN)/python bench/uq_decisions.py --objects suzanne,duck,bunny --seeds 0,1,2,3,4,5,6,7,8,9 --json out/bench/uq_decisions.json
+
+## Batch throughput: objects per hour with 1 and 2 workers and on a local Ray cluster (about 30 min)
+bench-batch: $(STAMP)
+	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
+	cd bench && ../$(BIN)/python batch.py --json ../out/bench/batch.json --work ../out/bench/batch
 
 ## Uncertainty quality (Spearman vs true view error) and selection speed
 bench-uq: $(STAMP)

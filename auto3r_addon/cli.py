@@ -3,6 +3,8 @@
     auto3r scan --out DIR [--object suzanne|MESH] [--overwrite] [one flag per ScanConfig field:
                 --views N, --mode active|fixed, --policy NAME, --quality preview|standard|high, ...]
     auto3r scan --resume DIR      continue a stopped (Ctrl-C, SIGTERM) or killed scan
+    auto3r batch INPUT... --out DIR [--workers N] [--timeout S] [--retry-failed] [--ray ADDRESS|local]
+                [scan flags]      many objects, one process each, resumable, summary.csv + report.html
     auto3r uq-data --out DIR --objects N [--start I] [--mode subsets|active] [--resolution PX] ...
     auto3r uq-train --data DIR[,DIR2] --out WEIGHTS.pt [--epochs E] [--minutes M]
                     [--backbone light|resnet50] [--rank-weight W] [--init WEIGHTS.pt]
@@ -19,6 +21,7 @@ import os
 import sys
 import warnings
 
+from ..core.assets.meshfiles import SUPPORTED_MESH_EXTENSIONS
 from ..core.scan.config import DEFAULT_OBJECT, ConfigError, ScanConfig, cli_flag
 from ..core.scan.protocol import ScanFailed
 
@@ -30,12 +33,42 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("scan", help="scan an object headlessly and write a Gaussian asset and a report")
     s.add_argument("--out", help="output folder (refused if it holds a scan, unless --overwrite)")
     s.add_argument("--object", default=DEFAULT_OBJECT,
-                   help="'suzanne' (built-in, textured) or a mesh file (.obj .glb .gltf .ply .stl)")
+                   help="'suzanne' (built-in, textured) or a mesh file (" + " ".join(SUPPORTED_MESH_EXTENSIONS)
+                   + "; file.blend:Object names one object of a .blend)")
     s.add_argument("--overwrite", action="store_true",
                    help="replace the scan already in --out (only its files; nothing else there is touched)")
     s.add_argument("--resume", metavar="DIR",
                    help="continue the stopped or killed scan in DIR with its own settings (no other flags)")
     add_config_arguments(s)
+    b = sub.add_parser("batch", help="scan many objects, each in its own process, resumably, with a report",
+                       description="Scan every input into OUT/objects/NAME (the scan's layout plus thumbnails and "
+                                   "log.txt) and write OUT/summary.csv and OUT/report.html. Rerun the same command to "
+                                   "continue a stopped or killed batch: finished objects are skipped. Exit status 0: "
+                                   "every object scanned; 3: some failed (see the report); 2: bad input.")
+    b.add_argument("inputs", nargs="+", metavar="INPUT",
+                   help="mesh files (" + " ".join(SUPPORTED_MESH_EXTENSIONS) + "; file.blend:Object names one "
+                        "object), folders (searched recursively), glob patterns, or list files (@list.txt)")
+    b.add_argument("--out", required=True, help="the batch folder (rerun with the same one to resume)")
+    b.add_argument("--workers", type=int, default=0,
+                   help="objects scanned at once (default 1; with --ray, as many as the cluster's CPUs allow)")
+    b.add_argument("--threads", type=int, default=0, help="threads per object (default: the cores / --workers; 1 on Ray)")
+    b.add_argument("--timeout", type=float, default=0.0,
+                   help="seconds an object may take before it is stopped and recorded as failed (default 0: none)")
+    b.add_argument("--max-memory", type=float, default=0.0, metavar="MB",
+                   help="stop an object whose process uses more than this many MB (default 0: no limit)")
+    b.add_argument("--retry-failed", action="store_true", help="scan the objects that failed before again")
+    b.add_argument("--ray", metavar="ADDRESS", default=None,
+                   help="run the objects as tasks on the Ray cluster at ADDRESS (host:port), or 'local' (pip install "
+                        "ray==2.60.0)")
+    b.add_argument("--ray-transfer", default="auto", choices=["auto", "shared", "return"],
+                   help="Ray: tasks write into --out on shared storage, or send their folder back (auto: shared "
+                        "where a node sees --out)")
+    b.add_argument("--blender", default=None, metavar="PATH",
+                   help="scan each object in this Blender binary (default: this Python's bpy module, or the "
+                        "running Blender)")
+    add_config_arguments(b)
+    w = sub.add_parser("batch-worker", help=argparse.SUPPRESS)
+    w.add_argument("job")
     d = sub.add_parser("uq-data", help="generate training data for the uncertainty networks (resumable)")
     d.add_argument("--out", required=True, help="data folder (outside git); rerun to resume")
     d.add_argument("--objects", type=int, required=True, help="procedural objects to generate")
@@ -150,6 +183,22 @@ def _scan(args) -> int:
     return 0
 
 
+def _batch(args) -> int:
+    from ..core.batch.driver import BatchOptions, run_batch
+    blender = args.blender
+    if blender is None and "bpy" in sys.modules:   # inside a Blender binary: scan in the same Blender
+        blender = getattr(sys.modules["bpy"].app, "binary_path", "") or None
+    opts = BatchOptions(workers=args.workers, threads=args.threads, timeout=args.timeout,
+                        max_memory_mb=args.max_memory, retry_failed=args.retry_failed, ray=args.ray,
+                        ray_transfer=args.ray_transfer, blender=blender)
+    return run_batch(args.inputs, args.out, config_from_args(args), opts)
+
+
+def _batch_worker(args) -> int:
+    from .batch_worker import main as worker_main
+    return worker_main([args.job])
+
+
 def _stopped_line(signum: int, out: str) -> str:
     import signal
     return (f"auto3r: stopped by {signal.Signals(signum).name}; the partial scan is in {out}; "
@@ -157,7 +206,8 @@ def _stopped_line(signum: int, out: str) -> str:
 
 
 def _dispatch(args) -> int:
-    return {"scan": _scan, "uq-data": _uq_data, "uq-train": _uq_train}[args.command](args)
+    return {"scan": _scan, "batch": _batch, "batch-worker": _batch_worker, "uq-data": _uq_data,
+            "uq-train": _uq_train}[args.command](args)
 
 
 def run(argv=None) -> int:

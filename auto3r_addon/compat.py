@@ -84,3 +84,11 @@ def action_fcurve(action, datablock, data_path: str, index: int = 0, group: str 
     params = bpy.types.Action.bl_rna.functions["fcurve_ensure_for_datablock"].parameters
     kw = {"group_name": group} if group and "group_name" in params else {}
     return action.fcurve_ensure_for_datablock(datablock, data_path, index=index, **kw)
+
+
+def import_fbx(filepath: str) -> None:
+    """FBX import: the Python add-on (io_scene_fbx, every version here), else the C++ importer."""
+    if "fbx" in dir(bpy.ops.import_scene):
+        bpy.ops.import_scene.fbx(filepath=filepath)
+    else:
+        bpy.ops.wm.fbx_import(filepath=filepath)

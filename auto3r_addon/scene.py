@@ -13,16 +13,9 @@ import bpy
 import numpy as np
 
 from . import compat
+from ..core.assets.meshfiles import SUPPORTED_MESH_EXTENSIONS, split_blend_object
+from ..core.assets.meshfiles import check_mesh_path as _check_file
 from ..core.scan.setup import ObjectGeometry
-
-#: File types :func:`import_mesh` reads, extension -> human-readable name.
-SUPPORTED_MESH_EXTENSIONS = {
-    ".obj": "Wavefront OBJ (with its MTL textures)",
-    ".glb": "glTF binary",
-    ".gltf": "glTF",
-    ".ply": "PLY mesh",
-    ".stl": "STL",
-}
 
 #: Default object parameters (deterministic: no random seeds anywhere).
 DEFAULT_NOISE_SCALE = 2.5
@@ -131,9 +124,12 @@ def build_default_object(name: str = "Suzanne") -> "bpy.types.Object":
 
 # --- import -------------------------------------------------------------------------------
 
-def _import_file(path: Path) -> None:
+def _import_file(path: Path, blend_object: str | None = None) -> None:
     ext = path.suffix.lower()
     fp = str(path)
+    if ext == ".blend":
+        _append_blend(fp, blend_object)
+        return
     if ext == ".obj":
         bpy.ops.wm.obj_import(filepath=fp)
     elif ext in (".glb", ".gltf"):
@@ -142,8 +138,29 @@ def _import_file(path: Path) -> None:
         bpy.ops.wm.ply_import(filepath=fp)
     elif ext == ".stl":
         bpy.ops.wm.stl_import(filepath=fp)
+    elif ext == ".fbx":
+        compat.import_fbx(fp)
     else:  # pragma: no cover - checked by the caller
         raise AssertionError(ext)
+
+
+def _append_blend(fp: str, name: str | None) -> None:
+    """Append the named object of a .blend file, or every mesh object it renders, to the scene."""
+    try:
+        with bpy.data.libraries.load(fp, link=False) as (src, dst):
+            names = list(src.objects)
+            if name is not None and name not in names:
+                listed = ", ".join(repr(n) for n in names[:8]) + (" ..." if len(names) > 8 else "")
+                raise ValueError(f"{Path(fp).name!r} has no object {name!r} (it has {listed or 'no objects'}); "
+                                 f"name one of them after the file: {Path(fp).name}:NAME")
+            dst.objects = [name] if name is not None else names
+    except OSError as e:
+        raise RuntimeError(str(e)) from None
+    scene = _scene()
+    for o in dst.objects:
+        if o is not None and (name is not None or (o.type == "MESH" and not o.hide_render)):
+            scene.collection.objects.link(o)
+    bpy.context.view_layer.update()
 
 
 def _remove_objects(objs, with_data: bool = False) -> None:
@@ -159,17 +176,9 @@ def _remove_objects(objs, with_data: bool = False) -> None:
 
 
 def check_mesh_path(path: str | os.PathLike) -> Path:
-    """ValueError unless ``path`` is an existing file of a type :func:`import_mesh` reads."""
-    path = Path(os.fspath(path)).expanduser()
-    ext = path.suffix.lower()
-    if ext not in SUPPORTED_MESH_EXTENSIONS:
-        raise ValueError(f"cannot import {path.name!r}: unsupported file type {ext or '(none)'!r}; "
-                         f"convert it to one of {', '.join(SUPPORTED_MESH_EXTENSIONS)}")
-    if not path.is_file():
-        raise ValueError(f"mesh file {str(path)!r} not found; check the path")
-    if path.stat().st_size == 0:  # importers differ on an empty file (5.3's OBJ reader cannot mmap it)
-        raise ValueError(f"{path.name!r} is empty (0 bytes): it contains no mesh; export the model again")
-    return path
+    """ValueError unless ``path`` is an existing file of a type :func:`import_mesh` reads
+    (``shelf.blend:Chair`` names one object of a .blend file)."""
+    return _check_file(split_blend_object(os.fspath(path))[0])
 
 
 def import_mesh(path: str | os.PathLike) -> "bpy.types.Object":
@@ -179,12 +188,12 @@ def import_mesh(path: str | os.PathLike) -> "bpy.types.Object":
     deleted (mesh world transforms are kept). Raises ``ValueError`` (message says what to do)
     for a missing file, an unsupported extension, or an import with no usable surface.
     """
-    path = check_mesh_path(path)
+    spec, blend_object = split_blend_object(os.fspath(path))
+    path = _check_file(spec)
     supported = ", ".join(SUPPORTED_MESH_EXTENSIONS)
-    scene = _scene()
     before = set(bpy.data.objects)
     try:
-        _import_file(path.resolve())
+        _import_file(path.resolve(), blend_object)
     except RuntimeError as e:  # operator reported an error
         new = [o for o in bpy.data.objects if o not in before]
         _remove_objects(new, with_data=True)

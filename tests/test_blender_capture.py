@@ -265,9 +265,9 @@ def test_import_errors(blender, tmp_path):
     scene_mod, _ = _modules()
     with pytest.raises(ValueError, match="not found"):
         scene_mod.import_mesh(tmp_path / "missing.obj")
-    (tmp_path / "model.fbx").write_bytes(b"not really")
+    (tmp_path / "model.3ds").write_bytes(b"not really")
     with pytest.raises(ValueError, match=r"unsupported.*\.obj.*\.glb.*\.ply.*\.stl"):
-        scene_mod.import_mesh(tmp_path / "model.fbx")
+        scene_mod.import_mesh(tmp_path / "model.3ds")
     (tmp_path / "nothing.obj").write_text("# no geometry at all\n")
     with pytest.raises(ValueError, match="no mesh|empty mesh"):
         scene_mod.import_mesh(tmp_path / "nothing.obj")

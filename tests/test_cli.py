@@ -91,13 +91,13 @@ def test_scan_of_a_mesh_file(tmp_path):
 # --- bad input: exit status 2, one "auto3r: error:" line, nothing written -----------------------
 
 def _bad_cases(tmp: Path) -> dict:
-    (tmp / "model.fbx").write_bytes(b"Kaydara FBX Binary  \x00")
+    (tmp / "model.3ds").write_bytes(b"Kaydara FBX Binary  \x00")
     (tmp / "points.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")  # vertices, no faces
     (tmp / "empty.obj").write_text("")
     (tmp / "a_file").write_text("not a folder\n")
     return {
         "missing mesh": (["--object", tmp / "no_such_mesh.obj"], "not found"),
-        "unsupported extension": (["--object", tmp / "model.fbx"], "unsupported file type"),
+        "unsupported extension": (["--object", tmp / "model.3ds"], "unsupported file type"),
         "mesh without faces": (["--object", tmp / "points.obj"], "empty mesh"),
         "empty obj file": (["--object", tmp / "empty.obj"], "no mesh"),
         "out under a file": (["--out", tmp / "a_file" / "scan"], "output folder"),

@@ -99,7 +99,7 @@ def test_bad_api_arguments_give_one_clear_error(blender, tmp_path):
              (dict(config={"views": 5}, out=tmp_path / "a"), "config must be a ScanConfig"),
              (dict(config=ScanConfig(), out=tmp_path / "b", object=None), "object must be 'suzanne'"),
              (dict(config=ScanConfig(), out=tmp_path / "c", object=tmp_path / "missing.obj"), "not found"),
-             (dict(config=ScanConfig(), out=tmp_path / "d", object=tmp_path / "model.fbx"), "unsupported file type")]
+             (dict(config=ScanConfig(), out=tmp_path / "d", object=tmp_path / "model.3ds"), "unsupported file type")]
     for kw, text in cases:
         with pytest.raises(ValueError, match=text):
             api.scan(progress=None, **kw)
