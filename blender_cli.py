@@ -26,11 +26,21 @@ def _package():
     return name
 
 
+def _extend_path() -> None:
+    """A batch started in Blender runs each object in a --factory-startup Blender: give it the
+    module folders of the Blender that started it (the extension's bundled wheels)."""
+    import os
+    for p in os.environ.get("AUTO3R_SYS_PATH", "").split(os.pathsep):
+        if p and p not in sys.path:
+            sys.path.append(p)
+
+
 def _argv() -> list:
     argv = sys.argv
     return argv[argv.index("--") + 1:] if "--" in argv else argv[1:]
 
 
 if __name__ == "__main__":
+    _extend_path()
     cli = importlib.import_module(_package() + ".auto3r_addon.cli")
     cli.main(_argv())

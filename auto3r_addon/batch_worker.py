@@ -65,25 +65,33 @@ def _finished_metrics(out: Path) -> dict | None:
 
 def run(job: dict) -> dict:
     from . import api
-    from ..core.batch.report import write_thumbnails
+    from ..core.batch.report import THUMB_GT, THUMB_RECON, write_thumbnails
     from ..core.scan.checkpoint import ResumeError, check_resumable
     from ..core.scan.config import ScanConfig
+    from ..core.stopsignals import StopSignals
     out = Path(job["folder"])
-    metrics, how = _finished_metrics(out), "kept"
+    metrics, how = (None if job.get("fresh") else _finished_metrics(out)), "kept"
     if metrics is None:
-        try:
-            check_resumable(out)
-            how = "resumed"
-        except ResumeError:
-            how = "scanned"
-        config = ScanConfig.from_dict(job["config"])
-        from ..core.stopsignals import StopSignals
+        for t in (THUMB_GT, THUMB_RECON):
+            (out / t).unlink(missing_ok=True)
+        how = "scanned"
+        if not job.get("fresh"):
+            try:
+                check_resumable(out)
+                how = "resumed"
+            except ResumeError:
+                pass
         with StopSignals() as stop:
             if how == "resumed":
                 print(f"[auto3r] batch: continuing the scan in {out} from its checkpoint", flush=True)
-                metrics = api.resume(out, should_stop=stop.should_stop)
-            else:
-                metrics = api.scan(config, out, job["object"], should_stop=stop.should_stop, overwrite=True)
+                try:
+                    metrics = api.resume(out, should_stop=stop.should_stop)
+                except ResumeError as e:    # e.g. the source file changed since: start again
+                    print(f"[auto3r] batch: cannot continue ({e}); scanning afresh", flush=True)
+                    how = "scanned"
+            if how == "scanned":
+                metrics = api.scan(ScanConfig.from_dict(job["config"]), out, job["object"],
+                                   should_stop=stop.should_stop, overwrite=True)
         if stop.signum is not None:
             return {"status": "stopped", "error": f"stopped by signal {stop.signum}; the checkpoint is kept"}
     thumbs = write_thumbnails(out)

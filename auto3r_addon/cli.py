@@ -57,6 +57,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--max-memory", type=float, default=0.0, metavar="MB",
                    help="stop an object whose process uses more than this many MB (default 0: no limit)")
     b.add_argument("--retry-failed", action="store_true", help="scan the objects that failed before again")
+    b.add_argument("--dry-run", action="store_true",
+                   help="list each object's folder name and what a run would do with it; scan and write nothing")
     b.add_argument("--ray", metavar="ADDRESS", default=None,
                    help="run the objects as tasks on the Ray cluster at ADDRESS (host:port), or 'local' (pip install "
                         "ray==2.60.0)")
@@ -190,7 +192,7 @@ def _batch(args) -> int:
         blender = getattr(sys.modules["bpy"].app, "binary_path", "") or None
     opts = BatchOptions(workers=args.workers, threads=args.threads, timeout=args.timeout,
                         max_memory_mb=args.max_memory, retry_failed=args.retry_failed, ray=args.ray,
-                        ray_transfer=args.ray_transfer, blender=blender)
+                        ray_transfer=args.ray_transfer, blender=blender, dry_run=args.dry_run)
     return run_batch(args.inputs, args.out, config_from_args(args), opts)
 
 

@@ -96,8 +96,9 @@ def fixtures(tmp_path_factory):
 
 
 def _inputs(root: Path) -> list[str]:
-    return [str(root / "props"), str(root / "other" / "cone.stl"), str(root / "shelf.blend") + ":Bottle",
-            str(root / "bad")]
+    # the bad ones first: the hang's timeout then overlaps the good scans
+    return [str(root / "bad"), str(root / "props"), str(root / "other" / "cone.stl"),
+            str(root / "shelf.blend") + ":Bottle"]
 
 
 def _batch(inputs, out, *extra, faults=FAULTS, timeout=600, wait=True):
@@ -191,6 +192,9 @@ def test_batch_isolates_failures_survives_sigkill_and_resumes(local_batch, fixtu
     r = _batch(_inputs(fixtures), out, "--workers", "2", timeout=120)
     assert r.returncode == 3 and "0 to do, 11 already finished" in r.stderr
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    r = _batch(_inputs(fixtures), out, "--dry-run", timeout=120)
+    plans = dict(line.split()[:2] for line in r.stdout.splitlines())
+    assert r.returncode == 0 and plans.keys() == EXPECTED.keys() and set(plans.values()) == {"done"}
 
 
 @needs_bpy

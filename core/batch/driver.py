@@ -42,6 +42,7 @@ class BatchOptions:
     ray_transfer: str = "auto"       # shared: tasks write OUT; return: tasks send their folder back
     blender: str | None = None       # run each object in this Blender binary instead of the bpy module
     report_every: float = 20.0       # seconds between report rewrites while objects finish
+    dry_run: bool = False            # list what would be scanned, write nothing
 
     def resolved_threads(self) -> int:
         if self.threads:
@@ -196,30 +197,34 @@ def run_batch(inputs: list[str], out, config, opts: BatchOptions, say=None, prog
     config.validate()
     out = Path(os.path.abspath(os.path.expanduser(os.fspath(out))))
     items = expand_inputs(inputs)
-    manifest = open_manifest(out, config.to_dict(), items)
+    manifest = open_manifest(out, config.to_dict(), items, write=not opts.dry_run)
+    if opts.dry_run:
+        return _dry_run(items, manifest, out, opts)
     if "id" not in manifest:
         manifest["id"] = secrets.token_hex(8)
         atomic_write_text(out / "batch.json", json.dumps(manifest, indent=1))
     objects = out / OBJECTS_DIR
-    todo, skipped, unreadable = [], 0, 0
+    todo, skipped, skipped_failed, unreadable = [], 0, 0, 0
     for it in items:
         name = manifest["objects"][it.key]
         folder = objects / name
         marker = _read_marker(folder)
-        same = marker is not None and marker.get("stamp") == _stamp(it) and marker.get("source") == it.key
-        if same and (marker["status"] == OK or (marker["status"] in FAILED and not opts.retry_failed)):
+        plan = _plan(it, marker, opts.retry_failed)
+        if plan.startswith("skip"):
             skipped += 1
+            skipped_failed += plan == "skip-failed"
             continue
-        attempts = (marker or {}).get("attempts", 0) + 1 if same else 1
-        if it.problem is not None:
+        attempts = marker.get("attempts", 0) + 1 if marker is not None and plan != "rescan" else 1
+        if plan == "error":
             write_marker(folder, it, Outcome("error", f"{Path(it.source).name}: {it.problem}"), attempts)
             unreadable += 1
             continue
         job = {"object": it.spec, "folder": str(folder), "config": config.to_dict(), "batch_out": str(out),
-               "batch_id": manifest["id"], "name": name}
+               "batch_id": manifest["id"], "name": name,
+               "fresh": plan == "rescan"}    # the source changed: its old checkpoint is not of it
         todo.append((name, it, job, attempts))
     say(f"batch of {len(items)} objects in {out}: {len(todo) + unreadable} to do, {skipped} already finished"
-        + (" (--retry-failed retries the failed ones)" if skipped and not opts.retry_failed else ""))
+        + (f" ({skipped_failed} failed: --retry-failed retries them)" if skipped_failed else ""))
     rows = write_report(out, manifest)
     if not todo:
         return _exit_code(rows)
@@ -239,7 +244,7 @@ def run_batch(inputs: list[str], out, config, opts: BatchOptions, say=None, prog
                     _finish(objects / name, by_name[name], outcome)
                     progress.finished(name, outcome, pool.names())
                     if time.monotonic() - last_report > opts.report_every:
-                        write_report(out, manifest)
+                        write_report(out, manifest, set(pool.names()))
                         last_report = time.monotonic()
                 progress.show(pool.names())
         except (_Interrupted, KeyboardInterrupt) as e:
@@ -261,6 +266,29 @@ def run_batch(inputs: list[str], out, config, opts: BatchOptions, say=None, prog
     say(f"{n_ok} of {len(rows)} objects scanned ({len(rows) - n_ok} failed or not finished); "
         f"report: {out / 'report.html'}")
     return _exit_code(rows)
+
+
+def _plan(item: Item, marker: dict | None, retry_failed: bool) -> str:
+    """What a run does with an object: skip-ok, skip-failed, error, resume, rescan or scan."""
+    same = marker is not None and marker.get("stamp") == _stamp(item) and marker.get("source") == item.key
+    if same and (marker["status"] == OK or (marker["status"] in FAILED and not retry_failed)):
+        return "skip-ok" if marker["status"] == OK else "skip-failed"
+    if item.problem is not None:
+        return "error"
+    return "rescan" if marker is not None and not same else ("retry" if marker is not None else "scan")
+
+
+def _dry_run(items: list[Item], manifest: dict, out: Path, opts: BatchOptions) -> int:
+    words = {"skip-ok": "done (ok)", "skip-failed": "done (failed: --retry-failed retries it)", "error": "error",
+             "rescan": "scan again (the file changed)", "retry": "retry", "scan": "scan"}
+    for it in items:
+        name = manifest["objects"][it.key]
+        plan = _plan(it, _read_marker(out / OBJECTS_DIR / name), opts.retry_failed)
+        if plan == "scan" and (out / OBJECTS_DIR / name / "checkpoint.pt").exists():
+            plan = "continue from its checkpoint"
+        what = words.get(plan, plan) + (f": {it.problem}" if plan == "error" else "")
+        print(f"{name:<32} {what:<44} {it.key}")
+    return 0
 
 
 def _finish(folder: Path, entry: tuple[Item, int], outcome: Outcome) -> None:

@@ -180,9 +180,10 @@ def read_manifest(out: Path) -> dict | None:
     return m
 
 
-def open_manifest(out: Path, config: dict, items: list[Item]) -> dict:
+def open_manifest(out: Path, config: dict, items: list[Item], write: bool = True) -> dict:
     """The batch folder's manifest: created, or checked against the settings it was made with
-    (a batch folder holds scans made one way) and extended with new objects."""
+    (a batch folder holds scans made one way) and extended with new objects (``write=False``:
+    the same checks and names, nothing written)."""
     m = read_manifest(out)
     if m is None:
         if out.exists() and any(out.iterdir()):
@@ -195,6 +196,7 @@ def open_manifest(out: Path, config: dict, items: list[Item]) -> dict:
                               f"its settings or choose another --out")
     names = assign_names(items, m["objects"])
     m["objects"] = names
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / MANIFEST, json.dumps(m, indent=1))
+    if write:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / MANIFEST, json.dumps(m, indent=1))
     return m

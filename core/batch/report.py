@@ -74,9 +74,13 @@ def object_row(name: str, key: str, folder: Path) -> dict:
     return row
 
 
-def rows_for(out: Path, manifest: dict) -> list[dict]:
+def rows_for(out: Path, manifest: dict, running: set | frozenset = frozenset()) -> list[dict]:
     from .inputs import OBJECTS_DIR
-    return [object_row(name, key, out / OBJECTS_DIR / name) for key, name in manifest["objects"].items()]
+    rows = [object_row(name, key, out / OBJECTS_DIR / name) for key, name in manifest["objects"].items()]
+    for r in rows:
+        if r["name"] in running:
+            r["status"] = "running"
+    return rows
 
 
 def _fmt(v, digits=2) -> str:
@@ -99,8 +103,9 @@ def write_summary(out: Path, rows: list[dict]) -> Path:
 def totals(rows: list[dict]) -> dict:
     ok = [r for r in rows if r["status"] == "ok"]
     ps = [r["psnr_mean"] for r in ok if r["psnr_mean"] is not None]
-    return {"objects": len(rows), "ok": len(ok), "failed": sum(r["status"] not in ("ok", "pending") for r in rows),
-            "pending": sum(r["status"] == "pending" for r in rows),
+    return {"objects": len(rows), "ok": len(ok),
+            "failed": sum(r["status"] not in ("ok", "pending", "running") for r in rows),
+            "pending": sum(r["status"] in ("pending", "running") for r in rows),
             "psnr_mean": float(np.mean(ps)) if ps else None,
             "seconds": float(sum(r["seconds"] or 0 for r in rows)),
             "gaussians": int(sum(r["gaussians"] or 0 for r in ok)),
@@ -181,11 +186,11 @@ def write_report_html(out: Path, rows: list[dict], title: str = "Auto3R batch") 
     for r in rows:
         imgs = []
         for p, alt in zip(r["_thumbs"], ("ground truth", "reconstruction")):
-            uri = _data_uri(p) if p.exists() else None
+            uri = _data_uri(p) if p.exists() and r["status"] == "ok" else None
             if uri:
                 imgs.append(f'<img class="thumb" src="{uri}" alt="{alt}" title="{alt}">')
         st = r["status"]
-        cls = "ok" if st == "ok" else ("pending" if st == "pending" else "failed")
+        cls = "ok" if st == "ok" else ("pending" if st in ("pending", "running") else "failed")
         sizes = "<br>".join(f"{f.split('.')[1]} {_size(r[f.replace('.', '_') + '_bytes'])}" for f in ASSET_FILES
                             if r[f.replace('.', '_') + '_bytes'] is not None)
         err = f'<div class="err">{html.escape(r["error"])}</div>' if r["error"] else ""
@@ -213,8 +218,8 @@ def write_report_html(out: Path, rows: list[dict], title: str = "Auto3R batch") 
     return atomic_write_text(Path(out) / "report.html", doc)
 
 
-def write_report(out: Path, manifest: dict) -> list[dict]:
-    rows = rows_for(Path(out), manifest)
+def write_report(out: Path, manifest: dict, running: set | frozenset = frozenset()) -> list[dict]:
+    rows = rows_for(Path(out), manifest, running)
     write_summary(out, rows)
     write_report_html(out, rows)
     return rows

@@ -102,6 +102,8 @@ class ObjectRun:
         (self.folder / RESULT).unlink(missing_ok=True)
         atomic_write_text(self.folder / JOB, json.dumps(self.job, indent=1))
         env = {**os.environ, **thread_env(self.threads), **self.extra_env}
+        if self.blender:   # a factory-startup Blender: find the packages this process found (bundled wheels)
+            env["AUTO3R_SYS_PATH"] = os.pathsep.join(p for p in sys.path if p)
         log = open(self.folder / LOG, "ab")
         log.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} scan of {self.job['object']} ===\n".encode())
         log.flush()
