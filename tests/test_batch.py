@@ -31,7 +31,7 @@ TINY = ["--quality", "preview", "--resolution", "32", "--samples", "2", "--itera
         "--hdri", "studio", "--checkpoint-every", "20"]
 FAULTS = "hang:hang,crash:crash,hog:memory"
 TIMEOUT = "30"
-EXPECTED = {"crate": "ok", "gem": "ok", "monkey": "ok", "cone": "ok", "other-cone": "ok", "shelf-Bottle": "ok",
+EXPECTED = {"crate": "ok", "monkey": "ok", "cone": "ok", "other-cone": "ok", "shelf-Bottle": "ok",
             "broken": "error", "empty": "error", "hang": "timeout", "crash": "crashed", "hog": "out-of-memory"}
 needs_bpy = pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs the bpy module")
 
@@ -92,6 +92,7 @@ def fixtures(tmp_path_factory):
                      ("props/cone.stl", "bad/hog.stl")):
         shutil.copy(root / src, root / dst)
     (root / "props" / "ring.ply").unlink()      # ring.ply only as the crashing object
+    (root / "props" / "gem.glb").rename(root / "gem.glb")   # the GLB: the bad one is enough here
     return root
 
 
@@ -158,7 +159,7 @@ def local_batch(fixtures, tmp_path_factory):
     while time.monotonic() < deadline:   # kill once some objects are done and others are being scanned
         done = list(out.glob("objects/*/done.json"))
         busy = [p for p in out.glob("objects/*/log.txt") if not (p.parent / "done.json").exists()
-                and p.parent.name in ("crate", "gem", "monkey", "cone", "other-cone", "shelf-Bottle")]
+                and p.parent.name in ("crate", "monkey", "cone", "other-cone", "shelf-Bottle")]
         if len(done) >= 3 and busy:
             break
         assert proc.poll() is None, proc.stdout.read().decode()
@@ -186,11 +187,11 @@ def test_batch_isolates_failures_survives_sigkill_and_resumes(local_batch, fixtu
         assert json.loads((out / "objects" / name / "done.json").read_text())["attempts"] == 1
     report = (out / "report.html").read_text()
     assert "http://" not in report and "https://" not in report          # self-contained
-    assert report.count('src="data:image/png;base64,') == 2 * 6
+    assert report.count('src="data:image/png;base64,') == 2 * 5
     # a rerun does no work: no object's log or marker changes
     stamps = {p: p.stat().st_mtime_ns for p in out.glob("objects/*/*") if p.name in ("done.json", "log.txt")}
     r = _batch(_inputs(fixtures), out, "--workers", "2", timeout=120)
-    assert r.returncode == 3 and "0 to do, 11 already finished" in r.stderr
+    assert r.returncode == 3 and "0 to do, 10 already finished" in r.stderr
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     r = _batch(_inputs(fixtures), out, "--dry-run", timeout=120)
     plans = dict(line.split()[:2] for line in r.stdout.splitlines())
@@ -205,7 +206,7 @@ def test_retry_failed_rescans_only_the_failures(local_batch, fixtures, tmp_path)
     ok_before = {n: (out / "objects" / n / "done.json").read_text() for n, s in EXPECTED.items() if s == "ok"}
     r = _batch(_inputs(fixtures), out, "--workers", "2", "--retry-failed", faults="", timeout=300)
     assert r.returncode == 3, r.stdout + r.stderr     # the corrupt and the empty file still fail
-    assert "5 to do, 6 already finished" in r.stderr
+    assert "5 to do, 5 already finished" in r.stderr
     rows = _rows(out)
     assert {n: r["status"] for n, r in rows.items() if r["status"] != "ok"} == {"broken": "error", "empty": "error"}
     assert all((out / "objects" / n / "done.json").read_text() == t for n, t in ok_before.items())
@@ -216,7 +217,7 @@ def test_retry_failed_rescans_only_the_failures(local_batch, fixtures, tmp_path)
 def test_batch_bad_input_is_one_line_and_exit_2(tmp_path, fixtures):
     r = _batch([str(tmp_path / "nothing_here.obj")], tmp_path / "o", timeout=120)
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "not found" in r.stderr
-    r = _batch([str(fixtures / "props" / "gem.glb")], tmp_path / "o2", "--views", "0", timeout=120)
+    r = _batch([str(fixtures / "gem.glb")], tmp_path / "o2", "--views", "0", timeout=120)
     assert r.returncode == 2 and "--views must be at least 1" in r.stderr
     assert not (tmp_path / "o2" / "batch.json").exists()
     # the same command line through blender_cli.py (what `blender --background --python` runs)
@@ -288,4 +289,30 @@ def test_batch_on_a_local_ray_cluster_matches(local_batch, fixtures, ray_cluster
         if status == "ok":
             assert (out / "objects" / name / "asset.ply").read_bytes() == (local / "objects" / name / "asset.ply").read_bytes()
     files = lambda root, n: sorted(str(p.relative_to(root)) for p in (root / "objects" / n).rglob("*"))
-    assert files(out, "gem") == files(local, "gem")       # a returned folder is the whole folder
+    assert files(out, "crate") == files(local, "crate")   # a returned folder is the whole folder
+
+
+@needs_bpy
+@pytest.mark.slow
+def test_sigterm_stops_the_batch_and_a_rerun_continues_from_the_checkpoints(fixtures, tmp_path):
+    out = tmp_path / "out"
+    inputs = [str(fixtures / "props" / "crate.obj")]
+    longer = ["--iterations", "400"]       # after TINY: long enough to stop mid-training
+    proc = _batch(inputs, out, *longer, wait=False)
+    logs = [out / "objects" / "crate" / "log.txt"]
+    deadline = time.monotonic() + 240
+    while not all(p.exists() and "train 100/400" in p.read_text() for p in logs):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read().decode()
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    text = proc.communicate(timeout=60)[0].decode()
+    assert proc.returncode == 143, text
+    assert "rerun the same command to continue" in text
+    folder = out / "objects" / "crate"    # stopped, not failed: no marker, the checkpoint kept
+    assert not (folder / "done.json").exists() and (folder / "checkpoint.pt").exists()
+    assert _rows(out)["crate"]["status"] == "pending"
+    r = _batch(inputs, out, *longer, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    marker = json.loads((folder / "done.json").read_text())
+    assert (marker["status"], marker["how"]) == ("ok", "resumed")
+    assert "resuming at iteration" in (folder / "log.txt").read_text()

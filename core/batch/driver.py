@@ -249,8 +249,11 @@ def run_batch(inputs: list[str], out, config, opts: BatchOptions, say=None, prog
                 progress.show(pool.names())
         except (_Interrupted, KeyboardInterrupt) as e:
             interrupted = getattr(e, "signum", signal.SIGINT)
+            for s in old:      # a second signal quits at once (the scans die with the batch)
+                signal.signal(s, signal.SIG_DFL)
             progress.close()
-            say(f"{signal.Signals(interrupted).name}: stopping the scans in flight (their checkpoints are kept)")
+            say(f"{signal.Signals(interrupted).name}: stopping the scans in flight, keeping their checkpoints "
+                f"(send it again to quit at once)")
             for name, outcome in pool.stop_all():
                 _finish(objects / name, by_name[name], outcome)
     finally:
@@ -269,7 +272,9 @@ def run_batch(inputs: list[str], out, config, opts: BatchOptions, say=None, prog
 
 
 def _plan(item: Item, marker: dict | None, retry_failed: bool) -> str:
-    """What a run does with an object: skip-ok, skip-failed, error, resume, rescan or scan."""
+    """What a run does with an object: skip-ok, skip-failed, error (unreadable), rescan (its file
+    changed), retry (failed before) or scan (new, or in flight when a batch stopped: the worker
+    continues it from its checkpoint)."""
     same = marker is not None and marker.get("stamp") == _stamp(item) and marker.get("source") == item.key
     if same and (marker["status"] == OK or (marker["status"] in FAILED and not retry_failed)):
         return "skip-ok" if marker["status"] == OK else "skip-failed"
