@@ -220,6 +220,8 @@ def test_batch_bad_input_is_one_line_and_exit_2(tmp_path, fixtures):
     r = _batch([str(fixtures / "gem.glb")], tmp_path / "o2", "--views", "0", timeout=120)
     assert r.returncode == 2 and "--views must be at least 1" in r.stderr
     assert not (tmp_path / "o2" / "batch.json").exists()
+    r = _batch([str(fixtures / "gem.glb")], tmp_path / "o4", "--ray", f"127.0.0.1:{_free_port()}", timeout=120)
+    assert r.returncode == 2 and "cannot reach the Ray cluster" in r.stderr and not (tmp_path / "o4").exists()
     # the same command line through blender_cli.py (what `blender --background --python` runs)
     r = subprocess.run([sys.executable, str(REPO / "blender_cli.py"), "--", "batch", str(tmp_path / "none.glb"),
                         "--out", str(tmp_path / "o3")], capture_output=True, text=True, timeout=120)

@@ -195,6 +195,9 @@ def run_batch(inputs: list[str], out, config, opts: BatchOptions, say=None, prog
     if opts.ray_transfer not in ("auto", "shared", "return"):
         raise BatchInputError("--ray-transfer must be auto, shared or return")
     config.validate()
+    if opts.ray:
+        from .ray_pool import check_address
+        check_address(opts.ray)
     out = Path(os.path.abspath(os.path.expanduser(os.fspath(out))))
     items = expand_inputs(inputs)
     manifest = open_manifest(out, config.to_dict(), items, write=not opts.dry_run)
@@ -266,8 +269,8 @@ def run_batch(inputs: list[str], out, config, opts: BatchOptions, say=None, prog
         say(f"stopped; rerun the same command to continue ({out / 'report.html'})")
         return 128 + int(interrupted)
     n_ok = sum(r["status"] == OK for r in rows)
-    say(f"{n_ok} of {len(rows)} objects scanned ({len(rows) - n_ok} failed or not finished); "
-        f"report: {out / 'report.html'}")
+    say(f"{n_ok} of {len(rows)} objects scanned" + (f" ({len(rows) - n_ok} failed)" if n_ok < len(rows) else "")
+        + f"; report: {out / 'report.html'}")
     return _exit_code(rows)
 
 

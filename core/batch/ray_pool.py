@@ -23,6 +23,22 @@ PIN = "ray==2.60.0"
 NOT_RETURNED = (".job.json", ".result.json", MARKER)
 
 
+def check_address(address: str, timeout: float = 5.0) -> None:
+    """BatchInputError unless something listens at a Ray ``HOST:PORT`` (ray.init would retry for minutes)."""
+    if address == "local" or address == "auto":
+        return
+    hostport = address.split("://", 1)[-1]
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        raise BatchInputError(f"--ray {address!r}: give the cluster's HOST:PORT (as 'ray start --head' prints it) "
+                              f"or 'local'")
+    try:
+        socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout).close()
+    except OSError as e:
+        raise BatchInputError(f"cannot reach the Ray cluster at {address} ({e.strerror or e}); start one with "
+                              f"'ray start --head' or pass --ray local") from None
+
+
 def _sees_batch(out: str, batch_id: str) -> bool:
     try:
         return json.loads((Path(out) / MANIFEST).read_text()).get("id") == batch_id
@@ -69,6 +85,8 @@ class RayPool:
     """The driver's view of the cluster: same interface as driver.LocalPool."""
 
     def __init__(self, opts, out: Path):
+        if opts.ray != "local" and "RAY_AUTH_MODE" not in os.environ and (Path.home() / ".ray" / "auth_token").exists():
+            os.environ["RAY_AUTH_MODE"] = "token"   # as `ray start` does when this machine has a token (before import)
         try:
             import ray
         except ImportError:

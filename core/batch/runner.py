@@ -192,6 +192,8 @@ class ObjectRun:
                 o.status, o.error = "killed", "killed by SIGKILL (out of memory? see the system log)"
             else:
                 o.status, o.error = "crashed", f"the scan process crashed ({_signal_name(sig)}); see {LOG}"
+        elif res.get("status") == "stopped":    # signalled by someone else: kept for the next run
+            o.status, o.error = "stopped", "the scan was stopped by a signal; rerun the batch to continue it"
         elif res.get("status") == "error":
             o.status, o.error = "error", res.get("error") or f"failed (exit status {rc}); see {LOG}"
         else:
