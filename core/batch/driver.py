@@ -17,7 +17,6 @@ from dataclasses import dataclass
 import json
 import os
 from pathlib import Path
-import secrets
 import shutil
 import signal
 import sys
@@ -25,7 +24,7 @@ import time
 
 from ..fileio import atomic_write_text
 from .inputs import BatchInputError, Item, OBJECTS_DIR, expand_inputs, open_manifest
-from .report import write_report
+from .report import read_json, write_report
 from .runner import FAILED, JOB, MARKER, OK, RESULT, ObjectRun, Outcome
 
 EXIT_FAILED_OBJECTS = 3   # the batch ran to its end and some objects failed
@@ -61,11 +60,7 @@ def _stamp(item: Item) -> dict | None:
 
 
 def _read_marker(folder: Path) -> dict | None:
-    try:
-        m = json.loads((folder / MARKER).read_text())
-        return m if isinstance(m, dict) else None
-    except (OSError, ValueError):
-        return None
+    return read_json(folder / MARKER) or None
 
 
 def write_marker(folder: Path, item: Item, outcome: Outcome, attempts: int) -> dict:
@@ -91,7 +86,7 @@ class Progress:
         self.times: list[float] = []
         self.t0 = time.monotonic()
 
-    def eta(self, running: int) -> float | None:
+    def eta(self) -> float | None:
         left = self.total - self.done
         if not self.times or left <= 0:
             return None
@@ -102,7 +97,7 @@ class Progress:
         n, width = self.done + self.skipped, 24
         whole = self.total + self.skipped
         fill = int(width * n / whole) if whole else width
-        eta = self.eta(len(running))
+        eta = self.eta()
         eta_s = "" if eta is None else f"  ETA {eta / 60:.0f} min" if eta >= 90 else f"  ETA {eta:.0f} s"
         now = f"  now: {', '.join(running[:3])}{' ...' if len(running) > 3 else ''}" if running else ""
         fail = f", {self.failed} failed" if self.failed else ""
@@ -124,7 +119,7 @@ class Progress:
         if self.tty:
             self.stream.write("\r\033[K" + msg + "\n" + self.line(running))
         else:
-            eta = self.eta(len(running))
+            eta = self.eta()
             self.stream.write(msg + ("" if eta is None else f"; ETA {eta / 60:.1f} min") + "\n")
         self.stream.flush()
 
@@ -203,14 +198,30 @@ def run_batch(inputs: list[str], out, config, opts: BatchOptions, say=None, prog
     manifest = open_manifest(out, config.to_dict(), items, write=not opts.dry_run)
     if opts.dry_run:
         return _dry_run(items, manifest, out, opts)
-    if "id" not in manifest:
-        manifest["id"] = secrets.token_hex(8)
-        atomic_write_text(out / "batch.json", json.dumps(manifest, indent=1))
-    objects = out / OBJECTS_DIR
+    todo, skipped, skipped_failed, unreadable = _jobs(items, manifest, out, config, opts)
+    say(f"batch of {len(items)} objects in {out}: {len(todo) + unreadable} to do, {skipped} already finished"
+        + (f" ({skipped_failed} failed: --retry-failed retries them)" if skipped_failed else ""))
+    rows = write_report(out, manifest)
+    if not todo:
+        return _exit_code(rows)
+    interrupted = _run_jobs(todo, out, manifest, opts, say, progress_stream, len(items))
+    rows = write_report(out, manifest)
+    if interrupted is not None:
+        say(f"stopped; rerun the same command to continue ({out / 'report.html'})")
+        return 128 + int(interrupted)
+    n_ok = sum(r["status"] == OK for r in rows)
+    say(f"{n_ok} of {len(rows)} objects scanned" + (f" ({len(rows) - n_ok} failed)" if n_ok < len(rows) else "")
+        + f"; report: {out / 'report.html'}")
+    return _exit_code(rows)
+
+
+def _jobs(items: list[Item], manifest: dict, out: Path, config, opts: BatchOptions):
+    """The objects this run scans, as (name, item, job, attempts); unreadable files get their
+    error marker here. Returns (todo, skipped, skipped_failed, unreadable)."""
     todo, skipped, skipped_failed, unreadable = [], 0, 0, 0
     for it in items:
         name = manifest["objects"][it.key]
-        folder = objects / name
+        folder = out / OBJECTS_DIR / name
         marker = _read_marker(folder)
         plan = _plan(it, marker, opts.retry_failed)
         if plan.startswith("skip"):
@@ -222,17 +233,19 @@ def run_batch(inputs: list[str], out, config, opts: BatchOptions, say=None, prog
             write_marker(folder, it, Outcome("error", f"{Path(it.source).name}: {it.problem}"), attempts)
             unreadable += 1
             continue
-        job = {"object": it.spec, "folder": str(folder), "config": config.to_dict(), "batch_out": str(out),
+        job = {"object": it.key, "folder": str(folder), "config": config.to_dict(), "batch_out": str(out),
                "batch_id": manifest["id"], "name": name,
                "fresh": plan == "rescan"}    # the source changed: its old checkpoint is not of it
         todo.append((name, it, job, attempts))
-    say(f"batch of {len(items)} objects in {out}: {len(todo) + unreadable} to do, {skipped} already finished"
-        + (f" ({skipped_failed} failed: --retry-failed retries them)" if skipped_failed else ""))
-    rows = write_report(out, manifest)
-    if not todo:
-        return _exit_code(rows)
+    return todo, skipped, skipped_failed, unreadable
+
+
+def _run_jobs(todo, out: Path, manifest: dict, opts: BatchOptions, say, progress_stream, n_items: int):
+    """Scan ``todo`` on the pool, writing each marker as it ends; returns the signal that
+    stopped the batch, or None."""
+    objects = out / OBJECTS_DIR
     pool = _make_pool(opts, out)
-    progress = Progress(len(todo), len(items) - len(todo), pool.slots, progress_stream)
+    progress = Progress(len(todo), n_items - len(todo), pool.slots, progress_stream)
     queue = list(todo)
     by_name = {name: (it, attempts) for name, it, _job, attempts in todo}
     old = {s: signal.signal(s, _raise_interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -264,14 +277,7 @@ def run_batch(inputs: list[str], out, config, opts: BatchOptions, say=None, prog
             signal.signal(s, h)
         pool.close()
     progress.close()
-    rows = write_report(out, manifest)
-    if interrupted is not None:
-        say(f"stopped; rerun the same command to continue ({out / 'report.html'})")
-        return 128 + int(interrupted)
-    n_ok = sum(r["status"] == OK for r in rows)
-    say(f"{n_ok} of {len(rows)} objects scanned" + (f" ({len(rows) - n_ok} failed)" if n_ok < len(rows) else "")
-        + f"; report: {out / 'report.html'}")
-    return _exit_code(rows)
+    return interrupted
 
 
 def _plan(item: Item, marker: dict | None, retry_failed: bool) -> str:

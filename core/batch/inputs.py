@@ -15,6 +15,7 @@ import json
 import os
 from pathlib import Path
 import re
+import secrets
 
 from ..assets.meshfiles import SUPPORTED_MESH_EXTENSIONS, split_blend_object
 from ..fileio import atomic_write_text
@@ -39,12 +40,8 @@ class Item:
 
     @property
     def key(self) -> str:
+        """The batch's name for the input, and what the scan's ``object`` takes."""
         return self.source + (f":{self.blend_object}" if self.blend_object else "")
-
-    @property
-    def spec(self) -> str:
-        """What the scan's ``object`` takes."""
-        return self.key
 
 
 def _problem(path: Path) -> str | None:
@@ -188,12 +185,13 @@ def open_manifest(out: Path, config: dict, items: list[Item], write: bool = True
     if m is None:
         if out.exists() and any(out.iterdir()):
             raise BatchInputError(f"{out} is not empty and holds no batch; choose an empty or new --out")
-        m = {"format_version": FORMAT_VERSION, "config": config, "objects": {}}
+        m = {"format_version": FORMAT_VERSION, "id": secrets.token_hex(8), "config": config, "objects": {}}
     elif m["config"] != config:
         diff = [k for k in sorted(set(config) | set(m["config"])) if config.get(k) != m["config"].get(k)]
         shown = ", ".join(f"{k} {m['config'].get(k)!r} there, {config.get(k)!r} now" for k in diff[:3])
         raise BatchInputError(f"{out} holds a batch made with other scan settings ({shown}); rerun it with "
                               f"its settings or choose another --out")
+    m.setdefault("id", secrets.token_hex(8))   # Ray tasks recognise shared storage by it
     names = assign_names(items, m["objects"])
     m["objects"] = names
     if write:

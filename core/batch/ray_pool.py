@@ -91,7 +91,7 @@ class RayPool:
             import ray
         except ImportError:
             raise BatchInputError(f"--ray needs Ray, an optional extra: pip install {PIN}") from None
-        self.ray, self.out, self.opts = ray, out, opts
+        self.ray, self.opts = ray, opts
         kw = dict(log_to_driver=False, logging_level="ERROR", ignore_reinit_error=True)
         try:
             if opts.ray == "local":

@@ -47,7 +47,8 @@ def write_thumbnails(out: Path) -> list[str]:
     return written
 
 
-def _read_json(p: Path) -> dict:
+def read_json(p: Path) -> dict:
+    """A JSON object from a file; {} when it is missing, damaged or not an object."""
     try:
         d = json.loads(p.read_text())
         return d if isinstance(d, dict) else {}
@@ -58,8 +59,8 @@ def _read_json(p: Path) -> dict:
 def object_row(name: str, key: str, folder: Path) -> dict:
     """One object's row from its folder (its marker, metrics.json and files)."""
     from .runner import MARKER
-    marker = _read_json(folder / MARKER)
-    metrics = _read_json(folder / "metrics.json") if marker.get("status") == "ok" else {}
+    marker = read_json(folder / MARKER)
+    metrics = read_json(folder / "metrics.json") if marker.get("status") == "ok" else {}
     row = {c: None for c in COLUMNS}
     row.update(name=name, source=key, folder=f"objects/{name}", status=marker.get("status", "pending"),
                error=marker.get("error"), seconds=marker.get("seconds"), peak_memory_mb=marker.get("peak_memory_mb"),
