@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 OUT     ?= out/demo
 
-.PHONY: demo test test-blender venv bench bench-active bench-robot bench-batch bench-ablation bench-uq uq-model extension clean
+.PHONY: demo test test-blender venv bench bench-contention bench-active bench-robot bench-batch bench-ablation bench-uq uq-model extension clean
 
 $(STAMP): requirements.txt requirements-dev.txt pyproject.toml
 	@command -v $(PY) >/dev/null || { echo "error: $(PY) not found: install Python 3.11"; exit 1; }
@@ -35,6 +35,10 @@ test-blender:
 bench: $(STAMP)
 	$(BIN)/python bench/rasterizer.py --json out/bench/rasterizer.json
 	$(BIN)/python bench/train.py --json out/bench/train.json
+
+## Speed beside 1 and 2 busy processes: the libraries' spinning defaults against core/threads.py (about 3 min)
+bench-contention: $(STAMP)
+	$(BIN)/python bench/contention.py --json out/bench/contention.json
 
 ## The extension zips, one per Python line: dist/auto3r-0.1.0-py311-linux-x64.zip (Blender 4.2-5.0)
 ## and dist/auto3r-0.1.0-py313-linux-x64.zip (5.1+: versions from .venv-bpy-5.3.1). LINE=3.11 builds

@@ -17,6 +17,8 @@ def classes() -> tuple:
 
 def register():
     import bpy
+    from .core import threads
+    threads.configure()      # the scan's OpenMP pools must not spin beside Blender's own threads
     from .auto3r_addon import jobs, settings
     for cls in classes():
         bpy.utils.register_class(cls)

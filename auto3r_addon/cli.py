@@ -245,6 +245,8 @@ def run(argv=None) -> int:
 
 
 def main(argv=None):
+    from ..core import threads
+    threads.configure()      # before torch / numba load: idle OpenMP threads sleep (core/threads.py)
     code = run(argv)
     sys.stdout.flush()
     sys.stderr.flush()

@@ -14,6 +14,10 @@ import time
 
 import numpy as np
 
+from auto3r.core import threads
+
+threads.configure()  # as every front end: passive OpenMP waits, before torch / numba load
+
 PRESETS = {
     # CPU, minutes: 64 px, 64 candidates, 32 test views
     "quick": dict(resolution=64, candidates=64, test_views=32, iterations=2000, samples=16,

@@ -213,6 +213,8 @@ def _stage_profile(scene, cam, repeats: int) -> dict:
 
 def worker(cfg: dict) -> dict:
     nthreads = cfg["threads"]
+    from auto3r.core import threads
+    threads.configure()
     import numba
     import numpy as np
     import torch

@@ -19,9 +19,9 @@ import json
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from common import PRESETS, OracleError, capture_pools, run_pooled, write_json
+from common import PRESETS, OracleError, capture_pools, run_pooled, write_json  # first: core.threads
+import torch
 
 VARIANTS = ("full", "no-depth-uq", "no-depth-blend", "depth2")
 

@@ -12,6 +12,10 @@ from pathlib import Path
 
 import pytest
 
+from auto3r.core import threads
+
+threads.configure()  # as the front ends: idle OpenMP threads sleep (a shared CI machine is busy)
+
 REPO = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parent / "data"
 

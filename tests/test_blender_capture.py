@@ -220,7 +220,6 @@ def test_import_mesh_formats(blender, tmp_path, ext):
 
 
 def test_import_textured_obj(blender, tmp_path):
-    bpy = blender
     scene_mod, _ = _modules()
     import trimesh
     from PIL import Image

@@ -3,7 +3,6 @@ cancel, undo, live Gaussians, score colours, and bad input (each a clear report,
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import threading
