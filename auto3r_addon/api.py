@@ -60,8 +60,13 @@ def log_progress(info: dict) -> None:
     stage = info.get("stage")
     if stage == "select":
         psnr = f"; held-out PSNR {info['psnr_mean']:.2f}" if info.get("psnr_mean") is not None else ""
+        pred = (f"; predicted {info['predicted_psnr_mean']:.2f}" if info.get("predicted_psnr_mean") is not None
+                else "")
         print(f"[auto3r] selected candidate {info['selected']} at iteration {info['iteration']} "
-              f"({info['views'] + 1} views; {info['selection_ms']:.0f} ms{psnr})", flush=True)
+              f"({info['views'] + 1} views; {info['selection_ms']:.0f} ms{psnr}{pred})", flush=True)
+    elif stage == "stop":
+        print(f"[auto3r] no more views after {info['views']}: {info['stopped']}; training the rest of the "
+              f"budget", flush=True)
     elif stage == "train":
         print(f"[auto3r] train {info['step']}/{info['iterations']}  loss {info['loss']:.4f}  "
               f"gaussians {info['gaussians']}  {info['seconds']:.1f}s", flush=True)
@@ -192,8 +197,10 @@ def _run(config, out, object, progress, should_stop, policy, store, resume_state
     if result.cancelled:
         say(f"stopped at iteration {metrics['iterations']} with {metrics['views']} views; wrote {out}")
         return metrics
-    say(f"PSNR {metrics['psnr_mean']:.2f} dB (worst 5% {metrics['psnr_worst5']:.2f}), SSIM "
-        f"{metrics['ssim_mean']:.4f}; {metrics['gaussians']} Gaussians; wrote {out}"
+    pred = (f" (predicted {metrics['predicted_psnr_mean']:.2f})" if metrics.get("predicted_psnr_mean") is not None
+            else "")
+    say(f"PSNR {metrics['psnr_mean']:.2f} dB{pred} (worst 5% {metrics['psnr_worst5']:.2f}), SSIM "
+        f"{metrics['ssim_mean']:.4f}; {metrics['gaussians']} Gaussians; {metrics['views']} views; wrote {out}"
         if "psnr_mean" in metrics else f"{metrics['gaussians']} Gaussians; wrote {out}")
     return metrics
 

@@ -111,7 +111,7 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
         elif isinstance(f.default, bool):
             kw.update(action=argparse.BooleanOptionalAction)
         else:
-            kw.update(type=type(f.default) if f.default is not None else int)
+            kw.update(type=type(f.default) if f.default is not None else f.metadata.get("type", int))
         if f.default not in (None, "") and not isinstance(f.default, bool):
             help_text += f" (default {kw['default']})"
         parser.add_argument(cli_flag(f.name), help=help_text, **kw)

@@ -354,9 +354,12 @@ class ScanJob:
             return (f"Cancelled after {n} views, iteration {self.progress.get('iteration', 0)}" + robot
                     + ("; partial asset in " + self.out if res.get("asset") is not None else ""))
         m = res.get("metrics") or {}
-        psnr = m.get("psnr_mean")
+        psnr, pred = m.get("psnr_mean"), m.get("predicted_psnr_mean")
         return (f"Done: {n} views, {m.get('gaussians', '?')} Gaussians"
-                + (f", held-out PSNR {psnr:.2f} dB" if psnr is not None else "") + robot + f"; wrote {self.out}")
+                + (f", held-out PSNR {psnr:.2f} dB" if psnr is not None else "")
+                + (f", predicted {pred:.2f} dB" if pred is not None else "")
+                + (f"; views stopped early: {m['stopped_early']}" if m.get("stopped_early") else "")
+                + robot + f"; wrote {self.out}")
 
     def _push_undo(self):
         """Record the scan's results as one undo step (the timer's edits belong to no operator,
@@ -502,7 +505,11 @@ class ScanJob:
             scores = info["scores"] if "scores" in info else info.get("path_scores", {})
             self._post("scores", (int(info["step"]), dict(scores)))
             self._post("progress", {"step": int(info["step"]) + 1, "iteration": int(info["iteration"]),
-                                    "views": int(info["views"]) + 1, "psnr": info.get("psnr_mean")})
+                                    "views": int(info["views"]) + 1, "psnr": info.get("psnr_mean"),
+                                    "predicted_psnr": info.get("predicted_psnr_mean")})
+        elif stage == "stop":   # the stop rule: no more views, the rest of the budget trains
+            self._post("progress", {"psnr": info.get("psnr_mean"), "predicted_psnr": info.get("predicted_psnr_mean"),
+                                    "stopped": info["stopped"]})
         elif stage == "train":
             self._post("progress", {"iteration": int(info["step"]), "views": int(info["views"]),
                                     "gaussians": int(info["gaussians"]), "loss": info.get("loss")})

@@ -24,15 +24,17 @@ LAYOUTS = [("SPHERE", "Sphere", "Candidates all around the object (a Fibonacci s
            ("ROBOT", "Robot Arm (Piper)", "Camera poses an AgileX Piper arm's wrist camera reaches")]
 
 
-def _preset_item(q: Quality, label: str, note: str):
+def _preset_item(q: Quality, label: str, note: str, number: int):
     p = QUALITY_PRESETS[q]
-    return (q.name, label, f"{p.resolution} px, {p.iterations} iterations, {p.samples} samples{note}")
+    return (q.name, label, f"{p.resolution} px, {p.iterations} iterations, {p.samples} samples{note}", number)
 
 
-QUALITY = [_preset_item(Quality.PREVIEW, "Preview", ": a quick look (~20 s on 2 cores)"),
-           _preset_item(Quality.STANDARD, "Standard", " (~1.5 min on 2 cores)"),
-           _preset_item(Quality.HIGH, "High", " (a GPU or patience)"),
-           ("CUSTOM", "Custom", "Set resolution, iterations and samples yourself")]
+# stable numbers (the .blend stores the number): Artist came after Custom
+QUALITY = [_preset_item(Quality.PREVIEW, "Preview", ": a quick look (~20 s on 2 cores)", 0),
+           _preset_item(Quality.STANDARD, "Standard", " (~1.5 min on 2 cores)", 1),
+           _preset_item(Quality.HIGH, "High", " (a GPU or patience)", 2),
+           _preset_item(Quality.ARTIST, "Artist", ", coarse-to-fine (within 20 min on 2 cores)", 4),
+           ("CUSTOM", "Custom", "Set resolution, iterations and samples yourself", 3)]
 
 # Stable numbers: the .blend stores the number. A method whose policy is not registered falls
 # back to Coverage with a note (see resolve_policy).
@@ -50,7 +52,8 @@ SETTING_LABELS = {"views": "View Budget", "candidates": "Candidates", "layout": 
                   "quality": "Quality", "robot_distance": "Arm Distance", "robot_height": "Height Above Table",
                   "robot_mount": "Camera Mount", "robot_roll": "Roll Limit", "robot_speed": "Arm Speed",
                   "travel": "Travel Weight", "robot_budget": "Robot Budget", "path_frames": "Path Frames",
-                  "path_candidates": "Path Candidates"}
+                  "path_candidates": "Path Candidates", "stop_at": "Stop at PSNR", "stop_gain": "Stop Below Gain",
+                  "estimate": "quality estimate", "mode": "mode"}
 
 
 def _default_method() -> str:
@@ -86,6 +89,12 @@ class AUTO3R_PG_settings(bpy.types.PropertyGroup):
                                         "else there is touched)")
     views: IntProperty(name="View Budget", default=DEFAULTS.views, min=1, soft_max=200,
                        description="Number of views to capture")
+    stop_at: FloatProperty(name="Stop at PSNR", default=DEFAULTS.stop_at, min=0.0, max=100.0, soft_max=40.0,
+                           description="Add no more views once the predicted held-out PSNR reaches this many dB "
+                                       "(0: use the whole view budget)")
+    stop_gain: FloatProperty(name="Stop Below Gain", default=DEFAULTS.stop_gain, min=0.0, max=100.0, soft_max=2.0,
+                             precision=2, description="Add no more views once the last two views each added less "
+                                                      "than this many dB of predicted PSNR (0: never)")
     quality: EnumProperty(name="Quality", items=QUALITY, default=DEFAULTS.quality.name,
                           description="Resolution, iterations and render samples")
     method: EnumProperty(name="Method", items=METHODS, default=_default_method(),
@@ -199,7 +208,8 @@ def config_from_settings(s) -> tuple[ScanConfig, str, str | None]:
                         distance=0.0 if s.auto_radius else s.radius, eval_views=s.eval_views, seed=s.seed,
                         policy=policy, quality=Quality.STANDARD if custom else Quality[s.quality],
                         resolution=s.resolution if custom else None, iterations=s.iterations if custom else None,
-                        samples=s.samples if custom else None, **robot_settings(s))
+                        samples=s.samples if custom else None, stop_at=_decimal(s.stop_at),
+                        stop_gain=_decimal(s.stop_gain), **robot_settings(s))
     try:
         config.validate()
     except ConfigError as e:

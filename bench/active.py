@@ -26,6 +26,7 @@ from common import (ORACLES, PRESETS, ROBOT, ROBOT_VARIANTS, capture_pools, fini
 
 UQ_WEIGHTS = None  # --uq-weights: other uncertainty-model weights for the auto3r policies
 AUTO3R_OPTS: dict = {}  # --auto3r-opt KEY=VALUE: options of the auto3r policies (e.g. spacing_deg=30)
+SCAN_OPTS: dict = {}    # --scan-opt KEY=VALUE: ScanConfig settings of every run (e.g. stop_gain=0.1)
 
 
 def variant_settings(policy: str, obj: str, seed: int, runs: Path, preset_name: str) -> tuple[str, dict]:
@@ -51,7 +52,7 @@ def variant_settings(policy: str, obj: str, seed: int, runs: Path, preset_name: 
 
 def run_one(obj, policy, seed, preset, pools, settings=None) -> dict:
     base = policy.partition("+")[0]
-    settings = dict(settings or {})
+    settings = {**SCAN_OPTS, **(settings or {})}
     if "views" in settings:   # as many views as the pool and the schedule allow (the budget binds)
         from auto3r.core.scan.config import ScanConfig
         from auto3r.core.scan.schedule import view_schedule
@@ -66,7 +67,9 @@ def run_one(obj, policy, seed, preset, pools, settings=None) -> dict:
     res = run_pooled(pools, preset, seed, make_policy(base, pools.cands, UQ_WEIGHTS, **AUTO3R_OPTS), **settings)
     m = res.metrics
     robot = {k: m[k] for k in ("robot_seconds", "moves", "frames") if k in m}
-    return {"object": obj, "policy": policy, "seed": seed, **robot, "notes": m.get("notes", []),
+    est = {k: m.get(k) for k in ("predicted_psnr_mean", "predicted_ssim_mean", "predicted_log10_u",
+                                 "stopped_early", "estimate_seconds")}
+    return {"object": obj, "policy": policy, "seed": seed, **robot, **est, "notes": m.get("notes", []),
             **{k: m[k] for k in ("psnr_mean", "psnr_worst5", "ssim_mean", "ssim_worst5", "gaussians",
                                  "seconds", "selection_seconds", "train_seconds")},
             "lpips": None, "captured": res.captured,
@@ -219,6 +222,8 @@ def main():
                     "(default: the shipped ones; use another --out, runs are cached by policy name)")
     ap.add_argument("--auto3r-opt", action="append", default=[], metavar="KEY=VALUE",
                     help="an option of the auto3r policies, e.g. spacing_deg=30 (use another --out)")
+    ap.add_argument("--scan-opt", action="append", default=[], metavar="KEY=VALUE",
+                    help="a scan setting of every run, e.g. stop_gain=0.1 or estimate=false (use another --out)")
     ap.add_argument("--import-runs", default=None, metavar="RESULTS_JSON",
                     help="seed the run cache from an earlier results.json of the same preset (e.g. "
                     "bench/results/active/results.json), so a benchmark grows across sessions; pools "
@@ -238,6 +243,20 @@ def main():
             AUTO3R_OPTS[k] = float(v)
         except ValueError:
             raise SystemExit(f"--auto3r-opt {kv!r}: expected KEY=NUMBER, e.g. spacing_deg=30")
+    for kv in args.scan_opt:
+        k, _, v = kv.partition("=")
+        SCAN_OPTS[k] = {"true": True, "false": False}.get(v.lower(), v)
+        if isinstance(SCAN_OPTS[k], str):
+            try:
+                SCAN_OPTS[k] = float(v) if "." in v else int(v)
+            except ValueError:
+                pass
+    if SCAN_OPTS:
+        from auto3r.core.scan import ScanConfig
+        try:
+            ScanConfig(**SCAN_OPTS).validate()
+        except ValueError as e:
+            raise SystemExit(f"--scan-opt: {e}")
     import torch
     from auto3r.core.fileio import atomic_write_text
     from auto3r.core.scan.policies import available_policies
@@ -293,6 +312,8 @@ def main():
     if AUTO3R_OPTS or UQ_WEIGHTS:
         note += f"\n\nauto3r policies run with {json.dumps(AUTO3R_OPTS)}" + \
             (f", weights {UQ_WEIGHTS}" if UQ_WEIGHTS else "")
+    if SCAN_OPTS:
+        note += f"\n\nevery scan with {json.dumps(SCAN_OPTS)}"
     md = f"# Active reconstruction, preset `{args.preset}`\n\n{json.dumps(preset)}\n\n" \
          f"Seeds: {seed_ranges(seeds)}{note}\n\n" + table(records, policies, tags)
     rep = Path(args.report or out)
@@ -301,6 +322,7 @@ def main():
     atomic_write_text(rep / "results.json", json.dumps({"preset": args.preset, "settings": preset,
                                                         "objects": tags, "policies": policies, "seeds": seeds,
                                                         "auto3r_options": AUTO3R_OPTS, "uq_weights": UQ_WEIGHTS,
+                                                        "scan_options": SCAN_OPTS,
                                                         "threads": torch.get_num_threads(),
                                                         "seconds": time.perf_counter() - t_all,
                                                         "records": records}, indent=1))

@@ -62,6 +62,8 @@ def _draw_robot(layout, s):
 def _draw_scan_settings(layout, s):
     col = layout.column(align=True)
     col.prop(s, "views")
+    col.prop(s, "stop_at")
+    col.prop(s, "stop_gain")
     col.prop(s, "quality")
     if s.quality == 'CUSTOM':
         col.prop(s, "resolution")
@@ -91,6 +93,10 @@ def _draw_progress(layout, job):
     col.label(text=f"Elapsed {_fmt_seconds(job.elapsed())}   Remaining {_fmt_seconds(job.remaining())}")
     if p.get("psnr") is not None:
         col.label(text=f"Held-out PSNR {p['psnr']:.2f} dB")
+    if p.get("predicted_psnr") is not None:
+        col.label(text=f"Predicted PSNR {p['predicted_psnr']:.2f} dB")
+    if p.get("stopped"):
+        col.label(text=f"Views stopped: {p['stopped']}", icon='INFO')
     if job.message:
         col.label(text=job.message)
     layout.operator("auto3r.cancel_scan", icon='CANCEL')

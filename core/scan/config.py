@@ -27,6 +27,7 @@ class Quality(str, Enum):
     PREVIEW = "preview"
     STANDARD = "standard"
     HIGH = "high"
+    ARTIST = "artist"
 
 
 @dataclass(frozen=True)
@@ -34,13 +35,41 @@ class Preset:
     resolution: int     # square images, px
     iterations: int     # 3DGS training iterations
     samples: int        # Cycles samples per pixel
+    stages: str = ""    # coarse-to-fine training (see parse_stages)
+    densify_until: float = 0.5   # fraction of the budget with densification (INRIA: 15k of 30k)
 
 
 QUALITY_PRESETS = {
     Quality.PREVIEW: Preset(64, 1000, 8),       # a quick look (~20 s on 2 cores)
     Quality.STANDARD: Preset(128, 3000, 32),    # the default (~1.5 min on 2 cores)
     Quality.HIGH: Preset(256, 10000, 64),       # a GPU or patience
+    # 512 px on a CPU: views chosen while training at 128 px, then 256 px, 512 px for the last
+    # quarter; densification runs into the fine stages, so the Gaussians grow with the resolution
+    Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.75", 0.85),
 }
+
+
+def parse_stages(text: str) -> tuple:
+    """'128@0,256@0.5,512@0.8' -> ((0.0, 128), (0.5, 256), (0.8, 512)): from that fraction of the
+    budget on, train at that long side (0 or the capture size: as captured). '' or 'none': ()."""
+    text = (text or "").strip().lower()
+    if text in ("", "none"):
+        return ()
+    out = []
+    for part in text.split(","):
+        px, sep, frac = part.strip().partition("@")
+        try:
+            st = (float(frac), int(px))
+        except ValueError:
+            st = None
+        if not sep or st is None or not (0 <= st[0] < 1) or st[1] < 0 or (0 < st[1] < 16):
+            raise ConfigError(f"{{stages}}: {part.strip()!r} is not PX@FRACTION (a size of at least 16 px or 0, "
+                              f"from a fraction 0 <= f < 1 of the budget), e.g. 128@0,256@0.5", ("stages",))
+        out.append(st)
+    fr = [f for f, _ in out]
+    if fr != sorted(fr) or len(set(fr)) != len(fr):
+        raise ConfigError("{stages}: the fractions must increase, e.g. 128@0,256@0.5,512@0.8", ("stages",))
+    return tuple(out)
 
 
 # upper bounds, each with its reason in validate()'s message
@@ -90,6 +119,13 @@ class ScanConfig:
     uq_weights: str = _opt("", "Auto3R uncertainty-model weights (empty: the shipped ones)")
     views: int = _opt(20, "views to capture and train on")
     initial_views: int = _opt(4, "views before the first selection: candidate 0, then farthest points")
+    # knowing when to stop (core/uncertainty/estimate.py)
+    estimate: bool = _opt(True, "estimate the held-out quality from the uncertainty model at every selection "
+                          "and at the end (predicted_psnr_mean in metrics.json; about a second each on a CPU)")
+    stop_at: float = _opt(0.0, "active: add no more views once the predicted held-out PSNR reaches this "
+                          "many dB (0: never)")
+    stop_gain: float = _opt(0.0, "active: add no more views once the last two views added less than this many "
+                            "dB of predicted PSNR each, on average (0: never)")
     # where the cameras are
     candidates: int = _opt(64, "candidate viewpoints the policy chooses from (the paper uses 256)")
     layout: Layout = _opt(Layout.SPHERE, "candidate layout: a sphere, the upper hemisphere for objects "
@@ -118,10 +154,15 @@ class ScanConfig:
                                 "(0: a path to every reachable candidate)")
     # how well
     quality: Quality = _opt(Quality.STANDARD, "preset of resolution, iterations and samples: preview "
-                            "(64 px, 1000, 8), standard (128 px, 3000, 32), high (256 px, 10000, 64)")
+                            "(64 px, 1000, 8), standard (128 px, 3000, 32), high (256 px, 10000, 64), artist "
+                            "(512 px, 6000, 32, coarse-to-fine: within 20 minutes on 2 CPU cores)")
     resolution: int | None = _opt(None, "image size in px (default: the quality preset's)")
     iterations: int | None = _opt(None, "training iterations (default: the quality preset's)")
     samples: int | None = _opt(None, "Cycles samples per pixel (default: the quality preset's)")
+    stages: str | None = _opt(None, "coarse-to-fine training, 'PX@FRACTION,...': from that fraction of the "
+                              "iterations on, train at that size (e.g. 128@0,256@0.55,512@0.75); none: the capture "
+                              "size throughout (default: the quality preset's; artist: 128@0,256@0.55,512@0.75)",
+                              type=str)
     hdri: str = _opt("courtyard", "Blender world HDRI: city courtyard forest interior night studio "
                      "sunrise sunset")
     init_points: int = _opt(5000, "random initial Gaussians inside the object's bounds")
@@ -152,7 +193,7 @@ class ScanConfig:
         """A copy with resolution, iterations and samples taken from the preset where unset."""
         p = self.preset
         return replace(self, **{k: getattr(p, k) if getattr(self, k) is None else getattr(self, k)
-                                for k in ("resolution", "iterations", "samples")})
+                                for k in ("resolution", "iterations", "samples", "stages")})
 
     @property
     def pool_size(self) -> int:
@@ -200,8 +241,15 @@ class ScanConfig:
         for ok, template, names in checks:
             if not ok:
                 raise ConfigError(template, names)
+        if not (0 <= c.stop_at <= 100 and 0 <= c.stop_gain <= 100):
+            raise ConfigError("{stop_at} and {stop_gain} must be 0 (off) or a positive number of dB",
+                              ("stop_at", "stop_gain"))
+        if (c.stop_at or c.stop_gain) and not (active and c.estimate):
+            raise ConfigError("{stop_at} and {stop_gain} end an active scan early from the quality estimate: they "
+                              "need {mode} active and {estimate} on", ("stop_at", "stop_gain", "mode", "estimate"))
         if not (math.isfinite(c.object_size) and c.object_size >= 0):
             raise ConfigError("{object_size} must be 0 (as it is) or positive", ("object_size",))
+        parse_stages(c.stages)
         self._check_robot(c, active)
         if c.hdri not in HDRI_NAMES:
             raise ConfigError(f"{{hdri}} must be one of {', '.join(HDRI_NAMES)}, not {c.hdri!r}", ("hdri",))
@@ -249,7 +297,7 @@ class ScanConfig:
     def _check_types(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
-            want = type(f.default) if f.default is not None else int
+            want = type(f.default) if f.default is not None else f.metadata.get("type", int)
             if v is None and f.default is None:
                 continue
             if want is float and isinstance(v, int) and not isinstance(v, bool):

@@ -71,8 +71,12 @@ def make_policy(config: ScanConfig) -> Policy | None:
 
 
 def train_config(config: ScanConfig) -> TrainConfig:
+    from .config import parse_stages
+    until = config.preset.densify_until if config.stages == config.preset.stages else 0.5
     return TrainConfig(iterations=config.iterations, seed=config.seed, init_points=config.init_points,
-                       strategy=DefaultStrategy(max_gaussians=config.max_gaussians))
+                       strategy=DefaultStrategy(max_gaussians=config.max_gaussians,
+                                                densify_until=int(round(until * 30000))),
+                       stages=parse_stages(config.stages))
 
 
 def run_scan(config: ScanConfig, setup: ScanSetup, capture: Capture, progress: Progress | None = None,
@@ -114,6 +118,45 @@ class _NoMove(Exception):
     """No available candidate fits the robot budget or has a collision-free move."""
 
 
+class _StopRule(Exception):
+    """The quality estimate says the scan has enough views (config.stop_at / stop_gain)."""
+
+
+def make_estimator(config: ScanConfig):
+    """The quality estimator (None when config.estimate is off); a stop rule without a
+    calibrated uncertainty model fails here, with what to do."""
+    if not config.estimate:
+        return None
+    stop = bool(config.stop_at or config.stop_gain)
+    try:
+        from ..uncertainty.estimate import QualityEstimator, calibration_path
+        est = QualityEstimator(config.uq_weights or None)
+    except (ImportError, ValueError, OSError):   # a build without the uncertainty model: no estimate
+        if stop:
+            raise
+        return None
+    if est.calibration is None and stop:
+        raise ValueError(f"the stop rule needs a PSNR calibration of the uncertainty model, and "
+                         f"{calibration_path(config.uq_weights or None)} is missing or belongs to other weights: "
+                         f"fit one with bench/uq_calibration.py, or scan without --stop-at / --stop-gain")
+    return est
+
+
+def stop_reason(config: ScanConfig, steps: list[dict]) -> str | None:
+    """Why the scan should add no more views after ``steps`` (their ``predicted_psnr_mean``), or None."""
+    p = [s.get("predicted_psnr_mean") for s in steps]
+    if not p or p[-1] is None:
+        return None
+    if config.stop_at and p[-1] >= config.stop_at:
+        return f"the predicted PSNR {p[-1]:.2f} dB reached the target {config.stop_at:g} dB"
+    if config.stop_gain and len(p) >= 3 and None not in p[-3:]:
+        gain = (p[-1] - p[-3]) / 2
+        if gain < config.stop_gain:
+            return (f"the last two views added {gain:+.2f} dB of predicted PSNR each, below the "
+                    f"{config.stop_gain:g} dB threshold")
+    return None
+
+
 class _ScanLoop:
     def __init__(self, config, setup, capture, policy, progress, should_stop, store, extra):
         self.config, self.setup, self.capture, self.policy = config, setup, capture, policy
@@ -144,6 +187,14 @@ class _ScanLoop:
         if setup.robot is not None:
             from .robot import RobotScan
             self.robot = RobotScan(config, setup)
+        self.estimator = make_estimator(config)
+        self.probes = []
+        if self.estimator is not None:
+            from ..uncertainty.estimate import probe_cameras
+            self.probes = probe_cameras(setup.candidates, setup.center)
+        self.estimate_seconds = 0.0
+        self.stopped_early: str | None = None   # the stop rule's reason
+        self.stop_record: dict | None = None    # the step record at which it stopped
 
     def initial_indices(self) -> list[int]:
         if not self.active:
@@ -184,7 +235,8 @@ class _ScanLoop:
                 "path_cameras": [c.to_dict() for c in self.setup.path_cameras],
                 "steps": list(self.steps), "curve": list(self.curve), "next_add": self.next_add,
                 "rng": self.rng.bit_generator.state, "select_seconds": self.select_seconds,
-                "eval_seconds": self.eval_seconds, "seconds": self.seconds(), "completed": False}
+                "eval_seconds": self.eval_seconds, "estimate_seconds": self.estimate_seconds,
+                "stopped_early": self.stopped_early, "stop_record": self.stop_record, "seconds": self.seconds(), "completed": False}
 
     def _state(self) -> dict:
         return {**self._loop_state(), "trainer": self.trainer.state() if self.trainer is not None else None}
@@ -217,6 +269,8 @@ class _ScanLoop:
         self.steps, self.curve, self.next_add = list(st["steps"]), list(st["curve"]), int(st["next_add"])
         self.rng.bit_generator.state = st["rng"]
         self.select_seconds, self.eval_seconds = st["select_seconds"], st["eval_seconds"]
+        self.estimate_seconds, self.stopped_early = st.get("estimate_seconds", 0.0), st.get("stopped_early")
+        self.stop_record = st.get("stop_record")
         self.notes += [n for n in st.get("notes", []) if n not in self.notes]
         self.seconds_before = st["seconds"]
         return True
@@ -240,6 +294,15 @@ class _ScanLoop:
         self.eval_seconds += time.perf_counter() - t0
         rec.update(psnr_mean=m["psnr_mean"], psnr_worst5=m["psnr_worst5"], ssim_mean=m["ssim_mean"])
 
+    def _estimate(self) -> dict:
+        """The predicted held-out quality of the current Gaussians ({} without an estimator)."""
+        if self.estimator is None or self.trainer is None:
+            return {}
+        t0 = time.perf_counter()
+        est = self.estimator.estimate(self.trainer, self.probes, self.config.resolution)
+        self.estimate_seconds += time.perf_counter() - t0
+        return est
+
     def _select_and_add(self, step: int) -> None:
         tr = self.trainer
         before = self._loop_state()     # what a stop during this selection goes back to
@@ -247,6 +310,12 @@ class _ScanLoop:
         try:
             if self.config.eval_each_step and self.test_views:
                 self._evaluate(rec)
+            rec.update(self._estimate())
+            why = stop_reason(self.config, self.steps + [rec])
+            if why is not None:
+                self.stop_record = {**rec, "stopped": why}
+                self.progress({"stage": "stop", **self.stop_record})
+                raise _StopRule(why)
             taken = set(self.captured)
             available = np.array([i for i in range(len(self.setup.candidates)) if i not in taken])
             ctx = SelectionContext(tr, self.setup.candidates, available, list(self.captured), tr.step, step,
@@ -357,6 +426,11 @@ class _ScanLoop:
                     self._select_and_add(self.next_add)
                 except SelectionCancelled:  # cancelled while the policy was scoring
                     return False
+                except _StopRule as e:      # enough views: train the rest of the budget on them
+                    self.stopped_early = str(e)
+                    self.notes.append(f"no view was added after {len(self.captured)}: {e}")
+                    self.next_add = len(self.schedule)
+                    continue
                 except _NoMove:             # the robot budget is spent, or nothing is reachable
                     self.notes.append(f"no view was added after {len(self.captured)}: "
                                       + ("the robot-seconds budget is spent" if self.robot.budget
@@ -411,18 +485,24 @@ class _ScanLoop:
                        completed=tr is not None and tr.step >= c.iterations and not cancelled and not error,
                        nan_recoveries=tr.recoveries if tr else 0, device=str(tr.device) if tr else None,
                        policy=self.policy.name if self.policy is not None else None,
-                       mode=c.mode.value, schedule=self.schedule)
+                       mode=c.mode.value, schedule=self.schedule, stopped_early=self.stopped_early,
+                       stop_record=self.stop_record)
+        if tr is not None and self.estimator is not None:
+            metrics.update(self._estimate(), estimate_seconds=self.estimate_seconds)
         trajectory = None
         if self.robot is not None:
             trajectory = self.robot.trajectory()
             metrics.update(self.robot.metrics(), frames=len(self.view_names))
         if self.notes:
             metrics["notes"] = list(self.notes)
-        curve = sorted([{k: s.get(k) for k in ("iteration", "views", "psnr_mean", "psnr_worst5")}
-                        for s in self.steps] + self.curve, key=lambda r: r["iteration"])
+        keys = ("iteration", "views", "psnr_mean", "psnr_worst5", "predicted_psnr_mean")
+        stops = [self.stop_record] if self.stop_record else []
+        curve = sorted([{k: s.get(k) for k in keys} for s in self.steps + stops] + self.curve,
+                       key=lambda r: r["iteration"])
         if metrics.get("psnr_mean") is not None:
             curve.append({"iteration": tr.step, "views": len(tr.views), "psnr_mean": metrics["psnr_mean"],
                           "psnr_worst5": metrics["psnr_worst5"], "train_seconds": tr.seconds,
+                          "predicted_psnr_mean": metrics.get("predicted_psnr_mean"),
                           "gaussians": len(tr.gaussians)})
         return ScanResult(c, self.setup, tr, self.test_views, metrics, renders, curve, list(self.captured),
                           self.steps, cancelled, error, list(self.view_names), trajectory, list(self.notes))

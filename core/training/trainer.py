@@ -57,6 +57,9 @@ class TrainConfig:
     device: str = "auto"              # "auto": CUDA when available, else CPU
     snapshot_every: int = 100         # in-memory snapshot for NaN recovery
     max_recoveries: int = 5
+    # coarse-to-fine: ((fraction of the budget, long side px), ...) from that iteration on the
+    # views train at that size (0: as captured); () trains at the capture size throughout
+    stages: tuple = ()
 
     @property
     def factor(self) -> float:
@@ -68,7 +71,16 @@ class TrainConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["background"] = list(self.background)
+        d["stages"] = [list(s) for s in self.stages]
         return d
+
+    def side_at(self, step: int) -> int:
+        """The long side views train at in iteration ``step`` (0: the capture size)."""
+        side = 0
+        for frac, px in self.stages:
+            if step >= int(round(frac * self.iterations)):
+                side = int(px)
+        return side
 
 
 def pick_device(name: str = "auto") -> torch.device:
@@ -102,6 +114,7 @@ class Trainer:
         self.views: list[View] = []
         self._targets: list[torch.Tensor] = []
         self._order: list[int] = []
+        self._small: dict = {}            # coarse-to-fine: (camera, target) of each view at a stage's size
         self.bg = torch.tensor(config.background, dtype=torch.float32, device=self.device)
         self.recoveries = 0
         self._snapshot = None
@@ -124,6 +137,23 @@ class Trainer:
         gt = torch.from_numpy(view.composite(self.config.background)).to(self.device)
         self._targets.append(gt)
         self._order = []  # reshuffle including the new view
+
+    def _training_pair(self, i: int) -> tuple[Camera, torch.Tensor]:
+        """View ``i``'s camera and target at this iteration's stage size (area-averaged; cached)."""
+        view, gt = self.views[i], self._targets[i]
+        side = self.config.side_at(self.step)
+        if not side or side >= max(view.camera.width, view.camera.height):
+            return view.camera, gt
+        cache = self._small
+        if cache.get("side") != side:
+            cache.clear()
+            cache["side"] = side
+        if i not in cache:
+            cam = view.camera.scaled_long_side(side)
+            small = torch.nn.functional.interpolate(gt.permute(2, 0, 1)[None], size=(cam.height, cam.width),
+                                                    mode="area")[0].permute(1, 2, 0).contiguous()
+            cache[i] = (cam, small)
+        return cache[i]
 
     @property
     def sh_degree(self) -> int:
@@ -162,18 +192,18 @@ class Trainer:
                 return self._recover("parameters")
             self._take_snapshot()
         i = self._next_view()
-        view, gt = self.views[i], self._targets[i]
+        cam, gt = self._training_pair(i)
         for group in self.optimizer.param_groups:
             if group["name"] == "means":
                 group["lr"] = self._means_lr()
-        res = self.render(view.camera, retain_means2d_grad=True)
+        res = self.render(cam, retain_means2d_grad=True)
         loss = photometric_loss(res.color, gt, self.config.lambda_dssim)
         if not torch.isfinite(loss):
             return self._recover("loss")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         info = self.strategy.step_post_backward(self.gaussians, self.optimizer, self.sstate, self.step,
-                                                res, view.camera.width, view.camera.height, self.extent,
+                                                res, cam.width, cam.height, self.extent,
                                                 self.gen)
         self.optimizer.step()
         if not self._params_finite():

@@ -15,6 +15,7 @@ import os
 import numpy as np
 import torch
 
+from ...uncertainty.estimate import render_views
 from ...uncertainty.network import DEFAULT_WEIGHTS, load_model
 from ...uncertainty.score import view_scores
 from . import register
@@ -47,17 +48,8 @@ class _Auto3RBase:
         self.spacing_deg = float(self.default_spacing_deg if spacing_deg is None else spacing_deg)
         cached_model(weights)             # fail early with a clear error if the weights are bad
 
-    @torch.no_grad()
     def render_candidates(self, tr, cams):
-        rgb, dep, alp = [], [], []
-        for cam in cams:
-            if self.resolution:
-                cam = cam.scaled_long_side(self.resolution)
-            r = tr.render(cam)
-            rgb.append(r.color.clamp(0, 1).float().cpu())
-            dep.append(r.depth.float().cpu())
-            alp.append(r.alpha.clamp(0, 1).float().cpu())
-        return torch.stack(rgb), torch.stack(dep), torch.stack(alp)
+        return render_views(tr, cams, self.resolution)
 
     def score_iteration(self, ctx) -> float:
         """The iteration lam2 sees: on the paper's 30k scale unless iteration_scale is off."""

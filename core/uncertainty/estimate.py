@@ -1,0 +1,153 @@
+"""The scan's own estimate of its held-out quality, from the uncertainty model (no bpy).
+
+No ground truth is needed: the current Gaussians are rendered from *probe* cameras (the
+candidate lattice turned about the vertical axis, so no probe coincides with a captured view,
+and the same probes whatever the policy chose), the colour network predicts each probe's
+per-pixel error U (1 - SSIM), and a calibration fitted on scans of the development objects
+maps each probe's mean U to a PSNR:
+
+    PSNR_view = a + b * log10(mean U) + c * log2(resolution / 64)
+
+``predicted_psnr_mean`` is the mean over the probes, as ``psnr_mean`` is the mean over the
+held-out views (so it is linear in ``predicted_log10_u``, the probes' mean log10 U, and the
+calibration is a least-squares fit of scans' true psnr_mean on it); ``predicted_ssim_mean`` is 1 - mean U (the network's own scale, uncalibrated).
+The calibration (``auto3r_uq_calibration.json`` beside the weights, written by
+bench/uq_calibration.py) belongs to one weights file, named by its SHA-256; other weights get
+no PSNR estimate until calibrated.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+import hashlib
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..cameras import Camera
+from .network import DEFAULT_WEIGHTS
+
+PROBE_TURN = math.pi * (3 - math.sqrt(5)) / 2   # half the golden angle: off every lattice point
+U_FLOOR = 1e-4
+
+
+def calibration_path(weights=None) -> Path:
+    w = Path(weights or DEFAULT_WEIGHTS)
+    return w.with_name(w.stem + "_calibration.json")
+
+
+def weights_sha(weights=None) -> str:
+    h = hashlib.sha256()
+    with open(weights or DEFAULT_WEIGHTS, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@dataclass
+class Calibration:
+    a: float
+    b: float
+    c: float = 0.0
+    weights_sha256: str = ""
+    fitted_on: str = ""
+
+    def psnr(self, log10_u, resolution: int):
+        """PSNR of a view (or the mean over views) from its (mean) log10 U."""
+        return self.a + self.b * np.asarray(log10_u, np.float64) + self.c * math.log2(max(resolution, 1) / 64)
+
+    def save(self, path) -> Path:
+        from ..fileio import atomic_write_text
+        return atomic_write_text(Path(path), json.dumps(asdict(self), indent=1))
+
+    @classmethod
+    def load(cls, weights=None) -> "Calibration | None":
+        """The calibration of ``weights`` (None: the shipped ones), or None where there is none
+        or it was fitted for another file."""
+        path = calibration_path(weights)
+        if not path.exists():
+            return None
+        d = json.loads(path.read_text())
+        cal = cls(**{k: d[k] for k in ("a", "b", "c", "weights_sha256", "fitted_on") if k in d})
+        if cal.weights_sha256 and cal.weights_sha256 != _sha_cached(os.fspath(weights or DEFAULT_WEIGHTS)):
+            return None
+        return cal
+
+
+_SHA: dict = {}
+
+
+def _sha_cached(path: str) -> str:
+    key = (path, os.path.getmtime(path))
+    if key not in _SHA:
+        _SHA[key] = weights_sha(path)
+    return _SHA[key]
+
+
+def turned(cam: Camera, center, angle: float) -> Camera:
+    """``cam`` turned by ``angle`` (radians) about the vertical (z) axis through ``center``."""
+    c, s = math.cos(angle), math.sin(angle)
+    R = np.eye(4)
+    R[:2, :2] = [[c, -s], [s, c]]
+    T = np.eye(4)
+    T[:3, 3] = np.asarray(center, np.float64)
+    Ti = np.eye(4)
+    Ti[:3, 3] = -T[:3, 3]
+    from dataclasses import replace
+    return replace(cam, c2w=T @ R @ Ti @ cam.c2w)
+
+
+def probe_cameras(candidates: list[Camera], center, n: int = 32) -> list[Camera]:
+    """``n`` probes spread over the candidate lattice (every k-th candidate), each turned off it."""
+    if not candidates:
+        return []
+    idx = np.unique(np.linspace(0, len(candidates) - 1, min(n, len(candidates))).round().astype(int))
+    return [turned(candidates[i], center, PROBE_TURN) for i in idx]
+
+
+@torch.no_grad()
+def render_views(trainer, cams: list[Camera], resolution: int = 64):
+    """(rgb (B,H,W,3), depth (B,H,W), alpha (B,H,W)) of the trainer's renders, long side ``resolution``
+    (0: as the cameras are), on the CPU: the uncertainty networks' input."""
+    rgb, dep, alp = [], [], []
+    for cam in cams:
+        if resolution:
+            cam = cam.scaled_long_side(resolution)
+        r = trainer.render(cam)
+        rgb.append(r.color.clamp(0, 1).float().cpu())
+        dep.append(r.depth.float().cpu())
+        alp.append(r.alpha.clamp(0, 1).float().cpu())
+    return torch.stack(rgb), torch.stack(dep), torch.stack(alp)
+
+
+class QualityEstimator:
+    """Predicted held-out quality of a trainer's current Gaussians (see the module docstring)."""
+
+    def __init__(self, weights=None, resolution: int = 64, probes: int = 32, batch: int = 32):
+        from ..scan.policies.auto3r import cached_model
+        self.weights, self.resolution, self.n_probes, self.batch = weights, resolution, probes, batch
+        cached_model(weights)   # bad weights fail here, with the policy's message
+        self.calibration = Calibration.load(weights)
+
+    def view_u(self, trainer, cams: list[Camera]) -> np.ndarray:
+        """Mean predicted U of each camera's render."""
+        from ..scan.policies.auto3r import cached_model
+        model = cached_model(self.weights, trainer.device)
+        out = []
+        for i in range(0, len(cams), self.batch):
+            U, _, _ = model.predict(*render_views(trainer, cams[i:i + self.batch], self.resolution), batch=self.batch)
+            out.append(U.mean((1, 2)).double().numpy())
+        return np.concatenate(out) if out else np.zeros(0)
+
+    def estimate(self, trainer, probes: list[Camera], resolution: int) -> dict:
+        """``predicted_psnr_mean`` (None without a calibration), ``predicted_ssim_mean`` and the
+        probes' mean U, for test views of ``resolution`` px."""
+        u = self.view_u(trainer, probes)
+        if not len(u):
+            return {"predicted_psnr_mean": None, "predicted_ssim_mean": None, "predicted_log10_u": None}
+        log_u = float(np.log10(np.maximum(u, U_FLOOR)).mean())
+        psnr = float(self.calibration.psnr(log_u, resolution)) if self.calibration is not None else None
+        return {"predicted_psnr_mean": psnr, "predicted_ssim_mean": float(1 - u.mean()), "predicted_log10_u": log_u}

@@ -1,0 +1,172 @@
+"""The scan's quality estimate and the stop rule (core only, no bpy), on replayed Cycles renders
+of the default object (tests/data/replay_suzanne) with the shipped uncertainty model."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from auto3r.core.scan import ConfigError, Pool, ScanConfig, ScanSetup, run_scan
+from auto3r.core.scan.checkpoint import ScanStore
+from auto3r.core.scan.loop import stop_reason
+from auto3r.core.scan.outputs import write_outputs
+from auto3r.core.uncertainty.estimate import (Calibration, QualityEstimator, calibration_path, probe_cameras,
+                                              weights_sha)
+from auto3r.core.uncertainty.network import DEFAULT_WEIGHTS
+from auto3r.core.assets.captures import load_views
+
+from conftest import DATA
+
+REPLAY = DATA / "replay_suzanne"
+
+
+@pytest.fixture(scope="module")
+def replay():
+    cands = load_views(REPLAY / "candidates")
+    tests = load_views(REPLAY / "test")
+    return cands, tests, json.loads((REPLAY / "meta.json").read_text())
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _scan(replay, store=None, resume=None, should_stop=None, **kw):
+    cands, tests, meta = replay
+    setup = ScanSetup.from_summary(meta, [v.camera for v in cands], [v.camera for v in tests])
+    config = ScanConfig(**{**dict(candidates=len(cands), eval_views=len(tests), initial_views=3, views=8,
+                                  iterations=240, init_points=800, policy="coverage", resolution=len(cands[0].rgb)),
+                           **kw})
+    return run_scan(config, setup, lambda pool, i: (cands if pool is Pool.CANDIDATE else tests)[i],
+                    store=store, resume=resume, should_stop=should_stop)
+
+
+def test_shipped_weights_have_their_calibration():
+    cal = Calibration.load()
+    assert cal is not None, f"{calibration_path()} is missing: run bench/uq_calibration.py --write"
+    assert cal.weights_sha256 == weights_sha(DEFAULT_WEIGHTS)
+    assert cal.b < 0           # more predicted error, lower PSNR
+    # other weights (a copy of the file, changed) get no calibration, not the shipped one
+    assert Calibration.load(DATA / "no_such.pt") is None
+
+
+def test_calibration_belongs_to_its_weights(tmp_path):
+    w = tmp_path / "mine.pt"
+    shutil.copy(DEFAULT_WEIGHTS, w)
+    Calibration(10.0, -15.0, 1.0, weights_sha(w), "test").save(calibration_path(w))
+    cal = Calibration.load(w)
+    assert cal.a == 10.0 and cal.c == 1.0
+    assert cal.psnr(-1.0, 128) == pytest.approx(10.0 + 15.0 + 1.0)
+    w.write_bytes(w.read_bytes() + b"\0")          # the weights changed: the fit no longer applies
+    assert Calibration.load(w) is None
+
+
+def test_probes_are_off_the_lattice_and_as_far(replay):
+    cands, _, meta = replay
+    center = np.asarray(meta["center"]) if "center" in meta else np.zeros(3)
+    setup = ScanSetup.from_summary(meta, [v.camera for v in cands], [v.camera for v in replay[1]])
+    probes = probe_cameras(setup.candidates, setup.center, n=8)
+    assert len(probes) == min(8, len(cands))
+    c = np.stack([x.center for x in setup.candidates])
+    for p in probes:
+        assert np.linalg.norm(c - p.center, axis=1).min() > 1e-3
+        assert np.linalg.norm(p.center - setup.center) == pytest.approx(
+            np.linalg.norm(c - setup.center, axis=1).mean(), rel=0.2)
+        # still looking at the object: the centre projects inside the image
+        uv = p.K @ (p.w2c[:3, :3] @ setup.center + p.w2c[:3, 3])
+        assert uv[2] > 0 and 0 <= uv[0] / uv[2] <= p.width and 0 <= uv[1] / uv[2] <= p.height
+    del center
+
+
+def test_stop_reason_rules():
+    c = ScanConfig(stop_at=25.0)
+    assert stop_reason(c, [{"predicted_psnr_mean": 24.9}]) is None
+    assert "reached the target 25" in stop_reason(c, [{"predicted_psnr_mean": 25.1}])
+    assert stop_reason(c, [{"predicted_psnr_mean": None}]) is None
+    g = ScanConfig(stop_gain=0.2)
+    steps = [{"predicted_psnr_mean": v} for v in (20.0, 21.0, 21.5)]
+    assert stop_reason(g, steps) is None                                   # +0.75 dB a view
+    assert "below the 0.2 dB threshold" in stop_reason(g, steps + [{"predicted_psnr_mean": 21.6},
+                                                                    {"predicted_psnr_mean": 21.7}])
+    assert stop_reason(g, steps[:2]) is None                               # two gains are needed
+    assert stop_reason(ScanConfig(), steps) is None                        # off by default
+
+
+def test_stop_rule_settings_are_checked():
+    for bad in (dict(stop_at=-1.0), dict(stop_gain=-0.1), dict(stop_at=float("nan")),
+                dict(stop_at=25.0, mode="fixed"), dict(stop_gain=0.1, estimate=False)):
+        with pytest.raises(ConfigError):
+            ScanConfig(**bad).validate()
+
+
+def test_estimate_in_steps_and_metrics(replay, tmp_path):
+    res = _scan(replay)
+    m = res.metrics
+    assert m["views"] == 8 and m["completed"] and m["stopped_early"] is None
+    assert isinstance(m["predicted_psnr_mean"], float) and 5 < m["predicted_psnr_mean"] < 60
+    assert 0 < m["predicted_ssim_mean"] <= 1 and m["estimate_seconds"] > 0
+    assert all(isinstance(s["predicted_psnr_mean"], float) for s in res.steps)
+    assert res.curve[-1]["predicted_psnr_mean"] == m["predicted_psnr_mean"]
+    # the estimate does not depend on the held-out views: the same without them
+    cands, tests, meta = replay
+    est = QualityEstimator()
+    probes = probe_cameras(ScanSetup.from_summary(meta, [v.camera for v in cands], [v.camera for v in tests]).candidates,
+                           res.setup.center)
+    again = est.estimate(res.trainer, probes, res.config.resolution)
+    assert again["predicted_psnr_mean"] == pytest.approx(m["predicted_psnr_mean"], abs=1e-6)
+    write_outputs(res, tmp_path, {"object": "replay"})
+    written = json.loads((tmp_path / "metrics.json").read_text())
+    assert written["predicted_psnr_mean"] == pytest.approx(m["predicted_psnr_mean"])
+    assert "stopped_early" in written
+    off = _scan(replay, estimate=False)
+    assert "predicted_psnr_mean" not in off.metrics and "predicted_psnr_mean" not in off.steps[0]
+
+
+def test_stop_at_a_reached_target(replay):
+    res = _scan(replay, stop_at=1.0)      # any estimate is above 1 dB: no view after the initial ones
+    m = res.metrics
+    assert m["views"] == 3 and len(res.steps) == 0
+    assert m["iterations"] == 240 and m["completed"]          # the rest of the budget still trains
+    assert "reached the target 1 dB" in m["stopped_early"]
+    assert m["stop_record"]["views"] == 3 and m["stop_record"]["predicted_psnr_mean"] >= 1.0
+    assert any("no view was added after 3" in n for n in m["notes"])
+
+
+def test_stop_gain_and_never_beyond_the_budget(replay):
+    res = _scan(replay, stop_gain=50.0)    # no view adds 50 dB: stops once two gains are known
+    assert res.metrics["views"] == 5 and "below the 50 dB threshold" in res.metrics["stopped_early"]
+    full = _scan(replay, stop_at=99.0, stop_gain=0.0)   # an unreachable target: the whole budget
+    assert full.metrics["views"] == 8 and full.metrics["stopped_early"] is None
+
+
+def test_stop_rule_needs_a_calibration(replay, tmp_path):
+    w = tmp_path / "uncalibrated.pt"
+    shutil.copy(DEFAULT_WEIGHTS, w)
+    with pytest.raises(ValueError, match="calibration"):
+        _scan(replay, uq_weights=str(w), stop_at=20.0)
+    res = _scan(replay, uq_weights=str(w), views=4)   # without a stop rule: SSIM only, no PSNR estimate
+    assert res.metrics["predicted_psnr_mean"] is None and res.metrics["predicted_ssim_mean"] > 0
+
+
+def test_a_scan_the_rule_stopped_resumes_stopped(replay, tmp_path):
+    (tmp_path / "scan").mkdir()
+    store = ScanStore(tmp_path / "scan")
+    calls = {"n": 0}
+
+    def interrupt():          # cancel well after the rule stopped the views
+        calls["n"] += 1
+        return calls["n"] > 200
+    first = _scan(replay, store=store, stop_at=1.0, should_stop=interrupt)
+    assert first.cancelled and first.metrics["views"] == 3
+    state = store.load()
+    assert "reached the target" in state["stopped_early"] and state["stop_record"]["views"] == 3
+    res = _scan(replay, store=store, resume=state, stop_at=1.0)
+    assert res.metrics["completed"] and res.metrics["views"] == 3
+    assert res.metrics["stopped_early"] == first.metrics["stopped_early"]
