@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 OUT     ?= out/demo
 
-.PHONY: demo test test-blender venv bench bench-contention bench-active bench-robot bench-batch bench-ablation bench-uq uq-model extension clean
+.PHONY: demo test test-blender venv bench bench-contention bench-presets bench-calibration bench-active bench-robot bench-batch bench-ablation bench-uq uq-model extension clean
 
 $(STAMP): requirements.txt requirements-dev.txt pyproject.toml
 	@command -v $(PY) >/dev/null || { echo "error: $(PY) not found: install Python 3.11"; exit 1; }
@@ -78,6 +78,21 @@ bench-ablation: $(STAMP)
 bench-batch: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
 	cd bench && ../$(BIN)/python batch.py --json ../out/bench/batch.json --work ../out/bench/batch
+
+## The 128 px, 256 px and 512 px (coarse-to-fine) presets end to end on suzanne and the duck (about 1 hour)
+bench-presets: $(STAMP)
+	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
+	cd bench && ../$(BIN)/python presets.py --objects suzanne,duck --qualities standard,high,artist --out ../out/bench/presets --json ../out/bench/presets.json
+
+## The quality estimate: scans on the quick and standard presets, the calibration fit (written to
+## core/weights/), then the stop rule against the full 20-view budget (about 1 hour, resumable)
+bench-calibration: $(STAMP)
+	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,coverage --seeds 0-4 --preset quick --out out/bench/cal_quick
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r --seeds 0-1 --preset standard --out out/bench/cal_standard
+	$(BIN)/python bench/uq_calibration.py --runs out/bench/cal_quick,out/bench/cal_standard --write core/weights/auto3r_uq_calibration.json
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r --seeds 0-4 --preset quick --scan-opt stop_gain=0.3 --out out/bench/stop_quick
+	$(BIN)/python bench/uq_calibration.py --runs out/bench/cal_quick,out/bench/cal_standard --stop out/bench/stop_quick:out/bench/cal_quick
 
 ## Uncertainty quality (Spearman vs true view error) and selection speed
 bench-uq: $(STAMP)

@@ -9,6 +9,10 @@ too) and fits PSNR = a + b * log10 U + c * log2(resolution / 64) by least square
 development objects' runs. Reports, per object, the mean absolute error and the Pearson
 correlation of predicted against true PSNR over all states, in-sample and leave-one-object-out
 (the fit without that object: how the estimate does on an object it was not fitted on).
+
+``--stop DIR:BUDGET_DIR`` pairs the runs of a stop-rule benchmark (bench/active.py --scan-opt
+stop_gain=G --out DIR) with the same object, policy and seed's full-budget runs: views used and
+final held-out PSNR against the fixed budget's.
 """
 from __future__ import annotations
 
@@ -23,11 +27,31 @@ from common import write_json
 DEV_OBJECTS = ("suzanne", "duck", "bunny")
 
 
+def scan_states(d: Path) -> list[dict]:
+    """The states of one scan folder (metrics.json: bench/presets.py's scans, any auto3r scan)."""
+    m = json.loads((d / "metrics.json").read_text())
+    obj = Path(str(m.get("object", d.name))).stem.lower() if m.get("object") else d.name
+    c = m.get("config", {})
+    rows = []
+    for s, final in [(s, False) for s in m.get("steps", [])] + [(m, True)]:
+        if s.get("predicted_log10_u") is None or s.get("psnr_mean") is None:
+            continue
+        rows.append({"object": obj, "policy": c.get("policy"), "seed": c.get("seed"), "resolution": c["resolution"],
+                     "views": s["views"], "log10_u": s["predicted_log10_u"], "psnr": s["psnr_mean"], "final": final,
+                     "run": str(d)})
+    return rows
+
+
 def states(run_dirs) -> list[dict]:
-    """One row per scan state: object, policy, seed, resolution, views, log10 U, true PSNR, final?"""
+    """One row per scan state: object, policy, seed, resolution, views, log10 U, true PSNR, final?
+    ``run_dirs``: bench/active.py --out folders, or folders of scan folders (bench/presets.py)."""
     rows = []
     for d in run_dirs:
         d = Path(d)
+        if not (d / "runs").is_dir():
+            for m in sorted(d.glob("*/metrics.json")):
+                rows += scan_states(m.parent)
+            continue
         meta = json.loads((d / "results.json").read_text()) if (d / "results.json").exists() else {}
         for f in sorted((d / "runs").glob("*.json")):
             r = json.loads(f.read_text())
@@ -71,6 +95,40 @@ def scores(pred, rows) -> dict:
             "final_states": int(fin.sum())}
 
 
+def stop_table(stop_dir: Path, budget_dir: Path) -> dict:
+    """The stop-rule runs against the same (object, policy, seed) run with the whole view budget."""
+    pairs = []
+    for f in sorted((stop_dir / "runs").glob("*.json")):
+        ref = budget_dir / "runs" / f.name
+        if not ref.exists():
+            continue
+        s, b = json.loads(f.read_text()), json.loads(ref.read_text())
+        pairs.append({"object": s["object"], "seed": s["seed"], "policy": s["policy"],
+                      "views": s["final"]["views"], "budget_views": b["final"]["views"],
+                      "psnr": s["psnr_mean"], "budget_psnr": b["psnr_mean"], "stopped": s.get("stopped_early"),
+                      "seconds": s["seconds"], "budget_seconds": b["seconds"]})
+    if not pairs:
+        raise SystemExit(f"no run of {stop_dir} has a full-budget twin in {budget_dir}")
+    out = {"pairs": pairs, "objects": {}}
+    print(f"\nStop rule ({stop_dir}) against the full budget ({budget_dir}):\n")
+    print("| object | runs | views (budget) | fewer views | PSNR | budget PSNR | d PSNR (stop - budget) | seconds (budget) |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for o in sorted({p["object"] for p in pairs}) + ["all"]:
+        ps = [p for p in pairs if o in ("all", p["object"])]
+        v, bv = np.mean([p["views"] for p in ps]), np.mean([p["budget_views"] for p in ps])
+        d = np.array([p["psnr"] - p["budget_psnr"] for p in ps])
+        se = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else 0.0
+        row = {"runs": len(ps), "views": float(v), "budget_views": float(bv), "fewer_views": float(1 - v / bv),
+               "psnr": float(np.mean([p["psnr"] for p in ps])), "budget_psnr": float(np.mean([p["budget_psnr"] for p in ps])),
+               "d_psnr": float(d.mean()), "d_psnr_se": float(se),
+               "seconds": float(np.mean([p["seconds"] for p in ps])),
+               "budget_seconds": float(np.mean([p["budget_seconds"] for p in ps]))}
+        out["objects"][o] = row
+        print(f"| {o} | {row['runs']} | {v:.1f} ({bv:.0f}) | {100 * row['fewer_views']:.0f} % | {row['psnr']:.2f} | "
+              f"{row['budget_psnr']:.2f} | {row['d_psnr']:+.2f} ± {se:.2f} | {row['seconds']:.0f} ({row['budget_seconds']:.0f}) |")
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", required=True, help="comma-separated bench/active.py --out folders")
@@ -78,6 +136,8 @@ def main():
     ap.add_argument("--write", default=None, help="write the calibration file here")
     ap.add_argument("--weights", default=None, help="the weights the runs used (default: the shipped ones)")
     ap.add_argument("--json", default="out/bench/uq_calibration.json")
+    ap.add_argument("--stop", action="append", default=[], metavar="DIR:BUDGET_DIR",
+                    help="also compare a stop-rule benchmark's runs with the full-budget runs")
     args = ap.parse_args()
     from auto3r.core.uncertainty.estimate import Calibration, weights_sha
     objects = [o for o in args.objects.split(",") if o]
@@ -100,6 +160,9 @@ def main():
             f = lambda v: "-" if v is None else f"{v:.2f}"
             print(f"| {o} | {res} | {ins['states']} | {ins['mae_db']:.2f} | {ins['bias_db']:+.2f} | {f(ins['pearson'])} | "
                   f"{f(ins['final_mae_db'])} | {f(lo.get('mae_db'))} | {f(lo.get('pearson'))} | {f(lo.get('final_mae_db'))} |")
+    for spec in args.stop:
+        s, _, b = spec.partition(":")
+        report.setdefault("stop", {})[s] = stop_table(Path(s), Path(b or args.runs.split(",")[0]))
     if args.write:
         cal = Calibration(float(coef[0]), float(coef[1]), float(coef[2]), weights_sha(args.weights),
                           f"bench/uq_calibration.py: {len(rows)} scan states of {', '.join(objects)} ({args.runs})")

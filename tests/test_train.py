@@ -17,7 +17,7 @@ from auto3r.core.assets.formats import read_ply
 from auto3r.core.cameras import Camera, look_at
 from auto3r.core.training.densify import DefaultStrategy
 from auto3r.core.training.losses import photometric_loss
-from auto3r.core.scan import Pool, ScanConfig, ScanMode, ScanSetup, run_scan, write_outputs
+from auto3r.core.scan import ConfigError, Pool, ScanConfig, ScanMode, ScanSetup, run_scan, write_outputs
 from auto3r.core.scan.evaluation import evaluate
 from auto3r.core.mathutil import logit
 from auto3r.core.render import render
@@ -521,3 +521,39 @@ def test_initialisation_uses_one_thread_for_cdist(monkeypatch):
         torch.set_num_threads(before)
     ref = torch.topk(real(x, x), 4, largest=False).values[:, 1:].mean(1)
     torch.testing.assert_close(d, ref)
+
+
+def test_coarse_to_fine_stages(data):
+    """Stages train at the stage's size (area-averaged targets) and switch at their fraction of the
+    budget; the last stage at the capture size; a checkpoint resumes at the right stage."""
+    train, evals = data
+    t = _trainer(train[:4], stages=((0.0, 16), (0.5, 0)))
+    assert [t.config.side_at(s) for s in (0, 19, 20, 39)] == [16, 16, 0, 0]
+    cam, gt = t._training_pair(0)
+    assert (cam.width, cam.height) == (16, 16) and tuple(gt.shape) == (16, 16, 3)
+    full = torch.from_numpy(train[0].composite(t.config.background))
+    assert torch.allclose(gt, full.reshape(16, 2, 16, 2, 3).mean((1, 3)), atol=1e-6)   # area average
+    assert cam.fx == pytest.approx(train[0].camera.fx / 2)
+    sizes = []
+    real = t.render
+
+    def spy(camera, **kw):
+        sizes.append(camera.width)
+        return real(camera, **kw)
+    t.render = spy
+    t.train(40)
+    assert sizes[:20] == [16] * 20 and sizes[20:] == [RES] * 20
+    assert t._training_pair(0)[0] is train[0].camera
+    # the stages leave the checkpoint format alone and a trainer resumed mid-way continues the same
+    a = _trainer(train[:4], stages=((0.0, 16), (0.5, 0)))
+    a.train(15)
+    st = a.state()
+    b = _trainer(train[:4], stages=((0.0, 16), (0.5, 0)))
+    b.load_state(st)
+    a.train(25)
+    b.train(25)
+    _assert_identical(_params(a), _params(b))
+    with pytest.raises(ConfigError, match="PX@FRACTION"):
+        ScanConfig(stages="64").validate()
+    assert ScanConfig(quality="artist").resolved().stages == "128@0,256@0.55,512@0.75"
+    assert ScanConfig(quality="artist", stages="none").validate().resolved().stages == "none"

@@ -333,6 +333,30 @@ def test_panel_draws_settings_progress_and_legend(addon, tmp_path):
     assert any(k == "label" and t.startswith("Cancelled") for k, t in log)
 
 
+def test_panel_shows_the_estimate_and_why_the_views_stopped(addon, tmp_path):
+    bpy = addon
+    suzanne(bpy)
+    out = tmp_path / "scan"
+    small(bpy, out, iterations=200, method='COVERAGE', stop_at=1.0)   # any estimate is above 1 dB
+    for name in ("stop_at", "stop_gain"):
+        assert ("prop", name) in draw_panel(bpy)
+    from auto3r.auto3r_addon import jobs
+    bpy.ops.auto3r.start_scan(mode='BACKGROUND')
+    job = jobs.current()
+    pump_until(job, lambda: job.progress.get("stopped") or not job.running)
+    assert job.running, "the scan ended before the panel could show the stop"
+    log = draw_panel(bpy)
+    assert any(k == "label" and t.startswith("Predicted PSNR") and t.endswith(" dB") for k, t in log)
+    assert any(k == "label" and t.startswith("Views stopped: the predicted PSNR") for k, t in log)
+    pump_until(job, lambda: not job.running)
+    assert job.state == "DONE", job.message
+    status = bpy.context.scene.auto3r.status
+    assert status.startswith("Done: 4 views") and "predicted" in status and "views stopped early" in status
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["views"] == 4 and m["iterations"] == 200 and "reached the target 1 dB" in m["stopped_early"]
+    assert m["predicted_psnr_mean"] > 1.0
+
+
 def test_cancel_mid_scan_keeps_partial_asset(addon, tmp_path):
     bpy = addon
     obj = suzanne(bpy)

@@ -39,12 +39,12 @@ class DefaultStrategy:
     def initialize_state(self, n: int) -> dict:
         return {"grad2d": torch.zeros(n), "count": torch.zeros(n), "max_radius": torch.zeros(n)}
 
-    def _accumulate(self, state, res: RenderResult, width, height):
+    def _accumulate(self, state, res: RenderResult, width, height, grad_scale: float = 1.0):
         g = res.means2d.grad
         if g is None:
             return
         vis = res.visible
-        gn = torch.stack([g[:, 0] * width / 2, g[:, 1] * height / 2], -1).norm(dim=-1)
+        gn = torch.stack([g[:, 0] * width / 2, g[:, 1] * height / 2], -1).norm(dim=-1) * grad_scale
         state["grad2d"][vis] += gn[vis]
         state["count"][vis] += 1
         r = res.radii.float() / max(width, height)
@@ -52,12 +52,15 @@ class DefaultStrategy:
 
     def step_post_backward(self, gaussians: G.Gaussians, optimizer, state: dict, step: int,
                            res: RenderResult, width: int, height: int, extent: float,
-                           generator: torch.Generator | None = None) -> dict:
-        """Call after loss.backward() and before optimizer.step(). Returns stats of changes."""
+                           generator: torch.Generator | None = None, grad_scale: float = 1.0) -> dict:
+        """Call after loss.backward() and before optimizer.step(). Returns stats of changes.
+        ``grad_scale`` multiplies the screen-space gradients (coarse-to-fine: a stage k times the
+        first one's size sees gradients about 1/k as large per pixel; k keeps them comparable, so
+        the Gaussians grow as the resolution rises)."""
         info = {}
         if step >= self.densify_until:
             return info
-        self._accumulate(state, res, width, height)
+        self._accumulate(state, res, width, height, grad_scale)
         if step > self.densify_from and step % self.densify_every == 0:
             info.update(self._grow_and_prune(gaussians, optimizer, state, step, extent, generator))
         if step > 0 and step % self.reset_every == 0:

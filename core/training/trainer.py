@@ -138,6 +138,13 @@ class Trainer:
         self._targets.append(gt)
         self._order = []  # reshuffle including the new view
 
+    def _grad_scale(self, cam: Camera) -> float:
+        """Coarse-to-fine: this stage's size over the first stage's (1 without stages)."""
+        if not self.config.stages:
+            return 1.0
+        first = self.config.stages[0][1] or max(cam.width, cam.height)
+        return max(1.0, max(cam.width, cam.height) / first)
+
     def _training_pair(self, i: int) -> tuple[Camera, torch.Tensor]:
         """View ``i``'s camera and target at this iteration's stage size (area-averaged; cached)."""
         view, gt = self.views[i], self._targets[i]
@@ -204,7 +211,7 @@ class Trainer:
         loss.backward()
         info = self.strategy.step_post_backward(self.gaussians, self.optimizer, self.sstate, self.step,
                                                 res, cam.width, cam.height, self.extent,
-                                                self.gen)
+                                                self.gen, self._grad_scale(cam))
         self.optimizer.step()
         if not self._params_finite():
             return self._recover("parameters")
