@@ -10,7 +10,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMING = {"seconds", "train_seconds", "selection_seconds", "total_seconds", "selection_ms", "capture_ms",
-          "ms_per_candidate", "environment", "object"}
+          "ms_per_candidate", "estimate_seconds", "environment", "object"}
 
 
 def _files(folder: Path) -> list[str]:
