@@ -54,11 +54,11 @@ def set_threads(n: int) -> None:
     import numba
     import torch
     n = max(1, int(n))
+    m = min(n, numba.config.NUMBA_NUM_THREADS)
+    if numba.get_num_threads() != m:   # first: launching numba's omp layer resets OpenMP's count
+        numba.set_num_threads(m)
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
-    m = min(n, numba.config.NUMBA_NUM_THREADS)
-    if numba.get_num_threads() != m:
-        numba.set_num_threads(m)
 
 
 def describe() -> dict:

@@ -72,7 +72,7 @@ def make_policy(config: ScanConfig) -> Policy | None:
 
 def train_config(config: ScanConfig) -> TrainConfig:
     from .config import parse_stages
-    until = config.preset.densify_until if config.stages == config.preset.stages else 0.5
+    until = config.preset.densify_until   # artist: into the fine stages
     return TrainConfig(iterations=config.iterations, seed=config.seed, init_points=config.init_points,
                        strategy=DefaultStrategy(max_gaussians=config.max_gaussians,
                                                 densify_until=int(round(until * 30000))),
@@ -236,7 +236,8 @@ class _ScanLoop:
                 "steps": list(self.steps), "curve": list(self.curve), "next_add": self.next_add,
                 "rng": self.rng.bit_generator.state, "select_seconds": self.select_seconds,
                 "eval_seconds": self.eval_seconds, "estimate_seconds": self.estimate_seconds,
-                "stopped_early": self.stopped_early, "stop_record": self.stop_record, "seconds": self.seconds(), "completed": False}
+                "stopped_early": self.stopped_early, "stop_record": self.stop_record, "seconds": self.seconds(),
+                "completed": False}
 
     def _state(self) -> dict:
         return {**self._loop_state(), "trainer": self.trainer.state() if self.trainer is not None else None}
@@ -487,7 +488,7 @@ class _ScanLoop:
                        policy=self.policy.name if self.policy is not None else None,
                        mode=c.mode.value, schedule=self.schedule, stopped_early=self.stopped_early,
                        stop_record=self.stop_record)
-        if tr is not None and self.estimator is not None:
+        if tr is not None and self.estimator is not None and not cancelled:   # a cancel returns at once
             metrics.update(self._estimate(), estimate_seconds=self.estimate_seconds)
         trajectory = None
         if self.robot is not None:
