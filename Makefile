@@ -23,7 +23,7 @@ demo: $(STAMP)
 
 ## The whole test suite (core tests, then Blender tests through the bpy module)
 test: $(STAMP)
-	PYTHONNOUSERSITE=1 $(BIN)/python -m pytest -q tests
+	PYTHONNOUSERSITE=1 $(BIN)/python -m pytest -q --durations=15 tests
 
 ## Every Blender-facing test on one PyPI bpy (4.2.23, 4.5.17, 5.0.1 on Python 3.11; 5.3.1 on 3.13),
 ## in a venv of its own (.venv-bpy-VERSION, built once by tools/blender_venv.sh)
@@ -88,10 +88,10 @@ bench-presets: $(STAMP)
 ## core/weights/), then the stop rule against the full 20-view budget (about 1 hour, resumable)
 bench-calibration: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,coverage --seeds 0-4 --preset quick --out out/bench/cal_quick
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r --seeds 0-1 --preset standard --out out/bench/cal_standard
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,coverage --seeds 0-2 --preset quick --out out/bench/cal_quick
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r --seeds 0 --preset standard --out out/bench/cal_standard
 	$(BIN)/python bench/uq_calibration.py --runs out/bench/cal_quick,out/bench/cal_standard --write core/weights/auto3r_uq_calibration.json
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r --seeds 0-4 --preset quick --scan-opt stop_gain=0.3 --out out/bench/stop_quick
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r --seeds 0-2 --preset quick --scan-opt stop_gain=0.3 --out out/bench/stop_quick
 	$(BIN)/python bench/uq_calibration.py --runs out/bench/cal_quick,out/bench/cal_standard --stop out/bench/stop_quick:out/bench/cal_quick
 
 ## Uncertainty quality (Spearman vs true view error) and selection speed

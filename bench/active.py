@@ -67,8 +67,8 @@ def run_one(obj, policy, seed, preset, pools, settings=None) -> dict:
     res = run_pooled(pools, preset, seed, make_policy(base, pools.cands, UQ_WEIGHTS, **AUTO3R_OPTS), **settings)
     m = res.metrics
     robot = {k: m[k] for k in ("robot_seconds", "moves", "frames") if k in m}
-    est = {k: m.get(k) for k in ("predicted_psnr_mean", "predicted_ssim_mean", "predicted_log10_u",
-                                 "stopped_early", "estimate_seconds")}
+    est = {k: m.get(k) for k in ("predicted_psnr_mean", "predicted_ssim_mean", "predicted_log10_u", "train_psnr",
+                                 "train_log10_u", "stopped_early", "estimate_seconds")}
     return {"object": obj, "policy": policy, "seed": seed, **robot, **est, "notes": m.get("notes", []),
             **{k: m[k] for k in ("psnr_mean", "psnr_worst5", "ssim_mean", "ssim_worst5", "gaussians",
                                  "seconds", "selection_seconds", "train_seconds")},

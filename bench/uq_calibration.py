@@ -3,12 +3,13 @@
     .venv/bin/python bench/uq_calibration.py --runs out/bench/cal_quick,out/bench/cal_standard \
         --write core/weights/auto3r_uq_calibration.json --json out/bench/uq_calibration.json
 
-Reads bench/active.py's cached runs (every selection step records the probes' mean log10 U,
-core/uncertainty/estimate.py, and the true held-out PSNR of the same state; the final state
-too) and fits PSNR = a + b * log10 U + c * log2(resolution / 64) by least squares on the
-development objects' runs. Reports, per object, the mean absolute error and the Pearson
-correlation of predicted against true PSNR over all states, in-sample and leave-one-object-out
-(the fit without that object: how the estimate does on an object it was not fitted on).
+Reads bench/active.py's cached runs (every selection step records the estimate's features,
+core/uncertainty/estimate.py: the probes' mean log10 U, the training views' measured PSNR and
+predicted log10 U, and the true held-out PSNR of the same state; the final state too) and fits
+the linear calibration by least squares on the development objects' runs. Reports, per object,
+the mean absolute error and the Pearson correlation of predicted against true PSNR over all
+states, in-sample and leave-one-object-out (the fit without that object: how the estimate does
+on an object it was not fitted on), for each feature set (``SETS``); writes the ``full`` one.
 
 ``--stop DIR:BUDGET_DIR`` pairs the runs of a stop-rule benchmark (bench/active.py --scan-opt
 stop_gain=G --out DIR) with the same object, policy and seed's full-budget runs: views used and
@@ -25,6 +26,7 @@ import numpy as np
 from common import write_json
 
 DEV_OBJECTS = ("suzanne", "duck", "bunny")
+SETS = {"probes": ("log10_u", "log2_res"), "full": ("log10_u", "log2_res", "train_psnr", "train_log10_u")}
 
 
 def scan_states(d: Path) -> list[dict]:
@@ -37,7 +39,7 @@ def scan_states(d: Path) -> list[dict]:
         if s.get("predicted_log10_u") is None or s.get("psnr_mean") is None:
             continue
         rows.append({"object": obj, "policy": c.get("policy"), "seed": c.get("seed"), "resolution": c["resolution"],
-                     "views": s["views"], "log10_u": s["predicted_log10_u"], "psnr": s["psnr_mean"], "final": final,
+                     "views": s["views"], **_feats(s, c["resolution"]), "psnr": s["psnr_mean"], "final": final,
                      "run": str(d)})
     return rows
 
@@ -60,10 +62,17 @@ def states(run_dirs) -> list[dict]:
             for s, final in pts:
                 if s.get("predicted_log10_u") is None or s.get("psnr_mean") is None:
                     continue
+                if s.get("train_psnr") is None:
+                    continue
                 rows.append({"object": r["object"], "policy": r["policy"], "seed": r["seed"], "resolution": res,
-                             "views": s["views"], "log10_u": s["predicted_log10_u"], "psnr": s["psnr_mean"],
+                             "views": s["views"], **_feats(s, res), "psnr": s["psnr_mean"],
                              "final": final, "run": str(f)})
     return rows
+
+
+def _feats(s: dict, resolution: int) -> dict:
+    from auto3r.core.uncertainty.estimate import features
+    return features(s, resolution)
 
 
 def _preset_res(stem: str) -> int:
@@ -71,18 +80,20 @@ def _preset_res(stem: str) -> int:
     return PRESETS[stem.rsplit("_", 1)[-1]]["resolution"]
 
 
-def fit(rows) -> np.ndarray:
-    X = np.array([[1.0, r["log10_u"], np.log2(r["resolution"] / 64)] for r in rows])
-    y = np.array([r["psnr"] for r in rows])
-    if len({r["resolution"] for r in rows}) < 2:
-        coef, *_ = np.linalg.lstsq(X[:, :2], y, rcond=None)
-        return np.array([coef[0], coef[1], 0.0])
-    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
-    return coef
+def _X(rows, names) -> np.ndarray:
+    return np.array([[1.0] + [float(r[k]) for k in names] for r in rows])
 
 
-def predict(coef, rows) -> np.ndarray:
-    return np.array([coef[0] + coef[1] * r["log10_u"] + coef[2] * np.log2(r["resolution"] / 64) for r in rows])
+def fit(rows, names) -> np.ndarray:
+    """Least-squares coefficients (intercept first); a resolution term only with two resolutions."""
+    names = [k for k in names if k != "log2_res" or len({r["resolution"] for r in rows}) > 1]
+    coef, *_ = np.linalg.lstsq(_X(rows, names), np.array([r["psnr"] for r in rows]), rcond=None)
+    return dict(zip(["intercept", *names], coef.tolist()))
+
+
+def predict(coef: dict, rows) -> np.ndarray:
+    return np.array([coef["intercept"] + sum(w * float(r[k]) for k, w in coef.items() if k != "intercept")
+                     for r in rows])
 
 
 def scores(pred, rows) -> dict:
@@ -144,27 +155,32 @@ def main():
     rows = [r for r in states(args.runs.split(",")) if r["object"] in objects]
     if not rows:
         raise SystemExit(f"no runs with quality estimates of {objects} in {args.runs}")
-    coef = fit(rows)
-    report = {"coef": coef.tolist(), "runs": args.runs, "objects": {}, "all": scores(predict(coef, rows), rows)}
-    print(f"PSNR = {coef[0]:.3f} + {coef[1]:.3f} log10 U + {coef[2]:.3f} log2(res/64)   ({len(rows)} states)")
-    print("\n| object | resolution | states | MAE dB | bias dB | Pearson | final MAE dB | LOO MAE dB | LOO Pearson | LOO final MAE dB |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for o in objects:
-        for res in sorted({r["resolution"] for r in rows if r["object"] == o}):
-            sub = [r for r in rows if r["object"] == o and r["resolution"] == res]
+    report = {"runs": args.runs, "sets": {}}
+    f = lambda v: "-" if v is None else f"{v:.2f}"
+    for set_name, names in SETS.items():
+        coef = fit(rows, names)
+        rep = {"coef": coef, "all": scores(predict(coef, rows), rows), "objects": {}}
+        print(f"\n{set_name}: PSNR = " + " + ".join(f"{w:.3f} {k}" for k, w in coef.items()) + f"   ({len(rows)} states)")
+        print("\n| object | resolution | states | MAE dB | bias dB | Pearson | final MAE dB | LOO MAE dB | LOO Pearson | LOO final MAE dB |")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+        for o in objects:
             rest = [r for r in rows if r["object"] != o]
-            ins = scores(predict(coef, sub), sub)
-            loo = scores(predict(fit(rest), sub), sub) if rest else None
-            report["objects"][f"{o}@{res}"] = {"in_sample": ins, "leave_one_out": loo}
-            lo = loo or {}
-            f = lambda v: "-" if v is None else f"{v:.2f}"
-            print(f"| {o} | {res} | {ins['states']} | {ins['mae_db']:.2f} | {ins['bias_db']:+.2f} | {f(ins['pearson'])} | "
-                  f"{f(ins['final_mae_db'])} | {f(lo.get('mae_db'))} | {f(lo.get('pearson'))} | {f(lo.get('final_mae_db'))} |")
+            loo_coef = fit(rest, names) if rest else None
+            for res in sorted({r["resolution"] for r in rows if r["object"] == o}):
+                sub = [r for r in rows if r["object"] == o and r["resolution"] == res]
+                ins = scores(predict(coef, sub), sub)
+                lo = scores(predict(loo_coef, sub), sub) if loo_coef else {}
+                rep["objects"][f"{o}@{res}"] = {"in_sample": ins, "leave_one_out": lo or None}
+                print(f"| {o} | {res} | {ins['states']} | {ins['mae_db']:.2f} | {ins['bias_db']:+.2f} | {f(ins['pearson'])} | "
+                      f"{f(ins['final_mae_db'])} | {f(lo.get('mae_db'))} | {f(lo.get('pearson'))} | {f(lo.get('final_mae_db'))} |")
+        report["sets"][set_name] = rep
+    coef = report["sets"]["full"]["coef"]
     for spec in args.stop:
         s, _, b = spec.partition(":")
         report.setdefault("stop", {})[s] = stop_table(Path(s), Path(b or args.runs.split(",")[0]))
     if args.write:
-        cal = Calibration(float(coef[0]), float(coef[1]), float(coef[2]), weights_sha(args.weights),
+        cal = Calibration(coef["intercept"], {k: w for k, w in coef.items() if k != "intercept"},
+                          weights_sha(args.weights),
                           f"bench/uq_calibration.py: {len(rows)} scan states of {', '.join(objects)} ({args.runs})")
         print(f"wrote {cal.save(args.write)}")
     print(f"wrote {write_json(args.json, report)}")

@@ -13,8 +13,8 @@ from auto3r.core.scan import ConfigError, Pool, ScanConfig, ScanSetup, run_scan
 from auto3r.core.scan.checkpoint import ScanStore
 from auto3r.core.scan.loop import stop_reason
 from auto3r.core.scan.outputs import write_outputs
-from auto3r.core.uncertainty.estimate import (Calibration, QualityEstimator, calibration_path, probe_cameras,
-                                              weights_sha)
+from auto3r.core.uncertainty.estimate import (Calibration, QualityEstimator, calibration_path, features,
+                                              probe_cameras, weights_sha)
 from auto3r.core.uncertainty.network import DEFAULT_WEIGHTS
 from auto3r.core.assets.captures import load_views
 
@@ -52,7 +52,7 @@ def test_shipped_weights_have_their_calibration():
     cal = Calibration.load()
     assert cal is not None, f"{calibration_path()} is missing: run bench/uq_calibration.py --write"
     assert cal.weights_sha256 == weights_sha(DEFAULT_WEIGHTS)
-    assert cal.b < 0           # more predicted error, lower PSNR
+    assert cal.coef["log10_u"] < 0           # more predicted error on the probes, lower PSNR
     # other weights (a copy of the file, changed) get no calibration, not the shipped one
     assert Calibration.load(DATA / "no_such.pt") is None
 
@@ -60,10 +60,13 @@ def test_shipped_weights_have_their_calibration():
 def test_calibration_belongs_to_its_weights(tmp_path):
     w = tmp_path / "mine.pt"
     shutil.copy(DEFAULT_WEIGHTS, w)
-    Calibration(10.0, -15.0, 1.0, weights_sha(w), "test").save(calibration_path(w))
+    Calibration(10.0, {"log10_u": -15.0, "log2_res": 1.0, "train_psnr": 0.5}, weights_sha(w), "test").save(
+        calibration_path(w))
     cal = Calibration.load(w)
-    assert cal.a == 10.0 and cal.c == 1.0
-    assert cal.psnr(-1.0, 128) == pytest.approx(10.0 + 15.0 + 1.0)
+    assert cal.intercept == 10.0 and cal.coef["log2_res"] == 1.0
+    feats = features({"predicted_log10_u": -1.0, "train_psnr": 30.0}, 128)
+    assert cal.psnr(feats) == pytest.approx(10.0 + 15.0 + 1.0 + 15.0)
+    assert cal.psnr({**feats, "train_psnr": None}) is None      # a feature it uses is missing
     w.write_bytes(w.read_bytes() + b"\0")          # the weights changed: the fit no longer applies
     assert Calibration.load(w) is None
 
@@ -90,12 +93,13 @@ def test_stop_reason_rules():
     assert stop_reason(c, [{"predicted_psnr_mean": 24.9}]) is None
     assert "reached the target 25" in stop_reason(c, [{"predicted_psnr_mean": 25.1}])
     assert stop_reason(c, [{"predicted_psnr_mean": None}]) is None
-    g = ScanConfig(stop_gain=0.2)
-    steps = [{"predicted_psnr_mean": v} for v in (20.0, 21.0, 21.5)]
-    assert stop_reason(g, steps) is None                                   # +0.75 dB a view
-    assert "below the 0.2 dB threshold" in stop_reason(g, steps + [{"predicted_psnr_mean": 21.6},
-                                                                    {"predicted_psnr_mean": 21.7}])
+    g = ScanConfig(stop_gain=0.2, views=20)
+    steps = [{"predicted_psnr_mean": v, "views": 8 + k} for k, v in enumerate((20.0, 21.0, 21.5, 21.6, 21.7))]
+    assert stop_reason(g, steps[:3]) is None                               # +0.75 dB a view
+    assert "below the 0.2 dB threshold" in stop_reason(g, steps)          # +0.1 dB a view, at 12 views
     assert stop_reason(g, steps[:2]) is None                               # two gains are needed
+    early = [{**s, "views": s["views"] - 6} for s in steps]                # 6 views: under half the budget
+    assert stop_reason(g, early) is None
     assert stop_reason(ScanConfig(), steps) is None                        # off by default
 
 
@@ -112,6 +116,7 @@ def test_estimate_in_steps_and_metrics(replay, tmp_path):
     assert m["views"] == 8 and m["completed"] and m["stopped_early"] is None
     assert isinstance(m["predicted_psnr_mean"], float) and 5 < m["predicted_psnr_mean"] < 60
     assert 0 < m["predicted_ssim_mean"] <= 1 and m["estimate_seconds"] > 0
+    assert m["train_psnr"] > 5 and m["train_log10_u"] < 0 and m["predicted_log10_u"] < 0
     assert all(isinstance(s["predicted_psnr_mean"], float) for s in res.steps)
     assert res.curve[-1]["predicted_psnr_mean"] == m["predicted_psnr_mean"]
     # the estimate does not depend on the held-out views: the same without them
@@ -142,6 +147,8 @@ def test_stop_at_a_reached_target(replay):
 def test_stop_gain_and_never_beyond_the_budget(replay):
     res = _scan(replay, stop_gain=50.0)    # no view adds 50 dB: stops once two gains are known
     assert res.metrics["views"] == 5 and "below the 50 dB threshold" in res.metrics["stopped_early"]
+    half = _scan(replay, stop_gain=50.0, views=12, iterations=300)   # ... and half of 12 views are taken
+    assert half.metrics["views"] == 6
     full = _scan(replay, stop_at=99.0, stop_gain=0.0)   # an unreachable target: the whole budget
     assert full.metrics["views"] == 8 and full.metrics["stopped_early"] is None
 

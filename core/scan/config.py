@@ -125,7 +125,7 @@ class ScanConfig:
     stop_at: float = _opt(0.0, "active: add no more views once the predicted held-out PSNR reaches this "
                           "many dB (0: never)")
     stop_gain: float = _opt(0.0, "active: add no more views once the last two views added less than this many "
-                            "dB of predicted PSNR each, on average (0: never)")
+                            "dB of predicted PSNR each, on average, and half the view budget is taken (0: never)")
     # where the cameras are
     candidates: int = _opt(64, "candidate viewpoints the policy chooses from (the paper uses 256)")
     layout: Layout = _opt(Layout.SPHERE, "candidate layout: a sphere, the upper hemisphere for objects "

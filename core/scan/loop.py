@@ -149,7 +149,8 @@ def stop_reason(config: ScanConfig, steps: list[dict]) -> str | None:
         return None
     if config.stop_at and p[-1] >= config.stop_at:
         return f"the predicted PSNR {p[-1]:.2f} dB reached the target {config.stop_at:g} dB"
-    if config.stop_gain and len(p) >= 3 and None not in p[-3:]:
+    half = steps[-1].get("views", 0) >= (config.views + 1) // 2   # the gain rule keeps half the budget
+    if config.stop_gain and half and len(p) >= 3 and None not in p[-3:]:
         gain = (p[-1] - p[-3]) / 2
         if gain < config.stop_gain:
             return (f"the last two views added {gain:+.2f} dB of predicted PSNR each, below the "

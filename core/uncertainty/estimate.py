@@ -1,19 +1,19 @@
 """The scan's own estimate of its held-out quality, from the uncertainty model (no bpy).
 
-No ground truth is needed: the current Gaussians are rendered from *probe* cameras (the
+No held-out ground truth is needed. The current Gaussians are rendered from *probe* cameras (the
 candidate lattice turned about the vertical axis, so no probe coincides with a captured view,
-and the same probes whatever the policy chose), the colour network predicts each probe's
-per-pixel error U (1 - SSIM), and a calibration fitted on scans of the development objects
-maps each probe's mean U to a PSNR:
+and the same probes whatever the policy chose) and the colour network predicts each probe's
+per-pixel error U (1 - SSIM). The training views anchor it to the object: their PSNR against
+their own captures is measured, and the network's U on them predicted too. A calibration fitted
+on scans of the development objects combines these features linearly:
 
-    PSNR_view = a + b * log10(mean U) + c * log2(resolution / 64)
+    PSNR = a + b log10 U_probes + c log2(resolution / 64) + d PSNR_train + e log10 U_train
 
-``predicted_psnr_mean`` is the mean over the probes, as ``psnr_mean`` is the mean over the
-held-out views (so it is linear in ``predicted_log10_u``, the probes' mean log10 U, and the
-calibration is a least-squares fit of scans' true psnr_mean on it); ``predicted_ssim_mean`` is 1 - mean U (the network's own scale, uncalibrated).
-The calibration (``auto3r_uq_calibration.json`` beside the weights, written by
-bench/uq_calibration.py) belongs to one weights file, named by its SHA-256; other weights get
-no PSNR estimate until calibrated.
+(log10 U: the mean over views of each view's mean U; PSNR_train: the mean over up to 8 training
+views). ``predicted_psnr_mean`` estimates ``psnr_mean``; ``predicted_ssim_mean`` is 1 - mean U of
+the probes (the network's own scale, uncalibrated). The calibration (``auto3r_uq_calibration.json``
+beside the weights, written by bench/uq_calibration.py) belongs to one weights file, named by its
+SHA-256; other weights get no PSNR estimate until calibrated.
 """
 from __future__ import annotations
 
@@ -47,17 +47,32 @@ def weights_sha(weights=None) -> str:
     return h.hexdigest()
 
 
+FEATURES = ("log10_u", "log2_res", "train_psnr", "train_log10_u")
+
+
+def features(est: dict, resolution: int) -> dict:
+    """The calibration's inputs from an estimate's ``predicted_*`` / ``train_*`` fields."""
+    return {"log10_u": est["predicted_log10_u"], "log2_res": math.log2(max(resolution, 1) / 64),
+            "train_psnr": est.get("train_psnr"), "train_log10_u": est.get("train_log10_u")}
+
+
 @dataclass
 class Calibration:
-    a: float
-    b: float
-    c: float = 0.0
+    intercept: float
+    coef: dict                 # FEATURES name -> weight (absent: 0)
     weights_sha256: str = ""
     fitted_on: str = ""
 
-    def psnr(self, log10_u, resolution: int):
-        """PSNR of a view (or the mean over views) from its (mean) log10 U."""
-        return self.a + self.b * np.asarray(log10_u, np.float64) + self.c * math.log2(max(resolution, 1) / 64)
+    def psnr(self, feats: dict) -> float | None:
+        """The predicted PSNR from :func:`features` (None where a used feature is missing)."""
+        total = self.intercept
+        for k, w in self.coef.items():
+            if w == 0:
+                continue
+            if feats.get(k) is None:
+                return None
+            total += w * float(feats[k])
+        return float(total)
 
     def save(self, path) -> Path:
         from ..fileio import atomic_write_text
@@ -71,7 +86,7 @@ class Calibration:
         if not path.exists():
             return None
         d = json.loads(path.read_text())
-        cal = cls(**{k: d[k] for k in ("a", "b", "c", "weights_sha256", "fitted_on") if k in d})
+        cal = cls(**{k: d[k] for k in ("intercept", "coef", "weights_sha256", "fitted_on") if k in d})
         if cal.weights_sha256 and cal.weights_sha256 != _sha_cached(os.fspath(weights or DEFAULT_WEIGHTS)):
             return None
         return cal
@@ -142,12 +157,27 @@ class QualityEstimator:
             out.append(U.mean((1, 2)).double().numpy())
         return np.concatenate(out) if out else np.zeros(0)
 
+    def train_features(self, trainer, n: int = 8) -> dict:
+        """The training views' measured PSNR and predicted log10 U (up to ``n``, spread evenly)."""
+        from ..metrics import psnr
+        views = trainer.views
+        if not views:
+            return {"train_psnr": None, "train_log10_u": None}
+        idx = np.unique(np.linspace(0, len(views) - 1, min(n, len(views))).round().astype(int))
+        bg = trainer.config.background
+        ps = [psnr(trainer.render_image(views[i].camera), views[i].composite(bg)) for i in idx]
+        u = self.view_u(trainer, [views[i].camera for i in idx])
+        return {"train_psnr": float(np.mean(ps)), "train_log10_u": float(np.log10(np.maximum(u, U_FLOOR)).mean())}
+
     def estimate(self, trainer, probes: list[Camera], resolution: int) -> dict:
-        """``predicted_psnr_mean`` (None without a calibration), ``predicted_ssim_mean`` and the
-        probes' mean U, for test views of ``resolution`` px."""
+        """``predicted_psnr_mean`` (None without a calibration), ``predicted_ssim_mean``, and the
+        features (the probes' mean log10 U, the training views' PSNR and log10 U), for test views
+        of ``resolution`` px."""
         u = self.view_u(trainer, probes)
         if not len(u):
             return {"predicted_psnr_mean": None, "predicted_ssim_mean": None, "predicted_log10_u": None}
-        log_u = float(np.log10(np.maximum(u, U_FLOOR)).mean())
-        psnr = float(self.calibration.psnr(log_u, resolution)) if self.calibration is not None else None
-        return {"predicted_psnr_mean": psnr, "predicted_ssim_mean": float(1 - u.mean()), "predicted_log10_u": log_u}
+        out = {"predicted_log10_u": float(np.log10(np.maximum(u, U_FLOOR)).mean()),
+               "predicted_ssim_mean": float(1 - u.mean()), **self.train_features(trainer)}
+        cal = self.calibration
+        out["predicted_psnr_mean"] = cal.psnr(features(out, resolution)) if cal is not None else None
+        return out
