@@ -69,6 +69,9 @@ def test_calibration_belongs_to_its_weights(tmp_path):
     assert cal.psnr({**feats, "train_psnr": None}) is None      # a feature it uses is missing
     w.write_bytes(w.read_bytes() + b"\0")          # the weights changed: the fit no longer applies
     assert Calibration.load(w) is None
+    for bad in ("{not json", '{"a": 1, "b": -15}', '{"intercept": 1, "coef": {"mystery": 2}}'):
+        calibration_path(w).write_text(bad)       # unreadable or of another format: no estimate, no crash
+        assert Calibration.load(w) is None
 
 
 def test_probes_are_off_the_lattice_and_as_far(replay):

@@ -555,5 +555,5 @@ def test_coarse_to_fine_stages(data):
     _assert_identical(_params(a), _params(b))
     with pytest.raises(ConfigError, match="PX@FRACTION"):
         ScanConfig(stages="64").validate()
-    assert ScanConfig(quality="artist").resolved().stages == "128@0,256@0.55,512@0.75"
+    assert ScanConfig(quality="artist").resolved().stages == "128@0,256@0.55,512@0.8"
     assert ScanConfig(quality="artist", stages="none").validate().resolved().stages == "none"

@@ -44,8 +44,8 @@ QUALITY_PRESETS = {
     Quality.STANDARD: Preset(128, 3000, 32),    # the default (~1.5 min on 2 cores)
     Quality.HIGH: Preset(256, 10000, 64),       # a GPU or patience
     # 512 px on a CPU: views chosen while training at 128 px, then 256 px, 512 px for the last
-    # quarter; densification runs into the fine stages, so the Gaussians grow with the resolution
-    Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.75", 0.85),
+    # fifth; densification runs into the fine stages, so the Gaussians grow with the resolution
+    Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.8", 0.85),
 }
 
 
@@ -160,8 +160,8 @@ class ScanConfig:
     iterations: int | None = _opt(None, "training iterations (default: the quality preset's)")
     samples: int | None = _opt(None, "Cycles samples per pixel (default: the quality preset's)")
     stages: str | None = _opt(None, "coarse-to-fine training, 'PX@FRACTION,...': from that fraction of the "
-                              "iterations on, train at that size (e.g. 128@0,256@0.55,512@0.75); none: the capture "
-                              "size throughout (default: the quality preset's; artist: 128@0,256@0.55,512@0.75)",
+                              "iterations on, train at that size (e.g. 128@0,256@0.55,512@0.8); none: the capture "
+                              "size throughout (default: the quality preset's; artist: 128@0,256@0.55,512@0.8)",
                               type=str)
     hdri: str = _opt("courtyard", "Blender world HDRI: city courtyard forest interior night studio "
                      "sunrise sunset")

@@ -85,8 +85,13 @@ class Calibration:
         path = calibration_path(weights)
         if not path.exists():
             return None
-        d = json.loads(path.read_text())
-        cal = cls(**{k: d[k] for k in ("intercept", "coef", "weights_sha256", "fitted_on") if k in d})
+        try:
+            d = json.loads(path.read_text())
+            cal = cls(**{k: d[k] for k in ("intercept", "coef", "weights_sha256", "fitted_on") if k in d})
+            if not set(cal.coef) <= set(FEATURES):
+                return None
+        except (OSError, ValueError, TypeError, AttributeError):   # unreadable or another format: no estimate
+            return None
         if cal.weights_sha256 and cal.weights_sha256 != _sha_cached(os.fspath(weights or DEFAULT_WEIGHTS)):
             return None
         return cal
