@@ -33,7 +33,7 @@ def configure(threads: int | None = None) -> dict:
     ``AUTO3R_THREADS`` if set, else the libraries' own count: every core). Cheap: imports
     neither library. The wait policy takes effect only where torch and numba are imported after
     this call (:func:`describe` says whether they were); thread counts apply either way."""
-    late = [m for m in ("torch", "numba") if m in sys.modules]
+    late = [m for m in ("torch", "numba") if sys.modules.get(m) is not None]
     for k, v in WAIT_ENV.items():
         os.environ.setdefault(k, v)
     if threads is None:
@@ -42,7 +42,7 @@ def configure(threads: int | None = None) -> dict:
     if threads:
         n = str(max(1, int(threads)))
         os.environ.update(OMP_NUM_THREADS=n, MKL_NUM_THREADS=n, OPENBLAS_NUM_THREADS=n)
-        if "numba" not in sys.modules:
+        if sys.modules.get("numba") is None:
             os.environ["NUMBA_NUM_THREADS"] = n
         if late:
             set_threads(int(n))
@@ -65,8 +65,8 @@ def describe() -> dict:
     """What the pools run with (torch and numba thread counts where they are imported)."""
     out = {"wait_policy": os.environ.get("OMP_WAIT_POLICY", "(default: spin)"), "cores": cores(),
            "threads": _configured.get("threads"), "imported_before": _configured.get("late", [])}
-    if "torch" in sys.modules:
-        out["torch_threads"] = sys.modules["torch"].get_num_threads()
-    if "numba" in sys.modules:
-        out["numba_threads"] = sys.modules["numba"].get_num_threads()
+    for name in ("torch", "numba"):
+        mod = sys.modules.get(name)     # None: imported as absent (a test, or a build without it)
+        if mod is not None:
+            out[f"{name}_threads"] = mod.get_num_threads()
     return out
