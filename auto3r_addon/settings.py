@@ -94,7 +94,8 @@ class AUTO3R_PG_settings(bpy.types.PropertyGroup):
                                        "(0: use the whole view budget)")
     stop_gain: FloatProperty(name="Stop Below Gain", default=DEFAULTS.stop_gain, min=0.0, max=100.0, soft_max=2.0,
                              precision=2, description="Add no more views once the last two views each added less "
-                                                      "than this many dB of predicted PSNR (0: never)")
+                                                      "than this many dB of predicted PSNR and half the View Budget "
+                                                      "is taken (0: never)")
     quality: EnumProperty(name="Quality", items=QUALITY, default=DEFAULTS.quality.name,
                           description="Resolution, iterations and render samples")
     method: EnumProperty(name="Method", items=METHODS, default=_default_method(),
