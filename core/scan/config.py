@@ -155,7 +155,7 @@ class ScanConfig:
     # how well
     quality: Quality = _opt(Quality.STANDARD, "preset of resolution, iterations and samples: preview "
                             "(64 px, 1000, 8), standard (128 px, 3000, 32), high (256 px, 10000, 64), artist "
-                            "(512 px, 6000, 32, coarse-to-fine: within 20 minutes on 2 CPU cores)")
+                            "(512 px, 6000, 32, coarse-to-fine; experimental, about 20 minutes on 2 CPU cores)")
     resolution: int | None = _opt(None, "image size in px (default: the quality preset's)")
     iterations: int | None = _opt(None, "training iterations (default: the quality preset's)")
     samples: int | None = _opt(None, "Cycles samples per pixel (default: the quality preset's)")
