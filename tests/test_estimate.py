@@ -7,7 +7,6 @@ import shutil
 
 import numpy as np
 import pytest
-import torch
 
 from auto3r.core.scan import ConfigError, Pool, ScanConfig, ScanSetup, run_scan
 from auto3r.core.scan.checkpoint import ScanStore
@@ -30,12 +29,7 @@ def replay():
     return cands, tests, json.loads((REPLAY / "meta.json").read_text())
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")   # conftest.py
 
 
 def _scan(replay, store=None, resume=None, should_stop=None, **kw):
@@ -76,7 +70,6 @@ def test_calibration_belongs_to_its_weights(tmp_path):
 
 def test_probes_are_off_the_lattice_and_as_far(replay):
     cands, _, meta = replay
-    center = np.asarray(meta["center"]) if "center" in meta else np.zeros(3)
     setup = ScanSetup.from_summary(meta, [v.camera for v in cands], [v.camera for v in replay[1]])
     probes = probe_cameras(setup.candidates, setup.center, n=8)
     assert len(probes) == min(8, len(cands))
@@ -88,7 +81,6 @@ def test_probes_are_off_the_lattice_and_as_far(replay):
         # still looking at the object: the centre projects inside the image
         uv = p.K @ (p.w2c[:3, :3] @ setup.center + p.w2c[:3, 3])
         assert uv[2] > 0 and 0 <= uv[0] / uv[2] <= p.width and 0 <= uv[1] / uv[2] <= p.height
-    del center
 
 
 def test_stop_reason_rules():
