@@ -211,8 +211,9 @@ def main():
     ap.add_argument("--policies", default="random,coverage,fisherrf,auto3r")
     ap.add_argument("--seeds", default="0,1,2", help="comma-separated seeds and ranges, e.g. 0-29 or 0,3,10-19")
     ap.add_argument("--preset", default="quick", choices=sorted(PRESETS))
-    ap.add_argument("--layout", default="sphere", choices=("sphere", "robot"),
-                    help="robot: the Piper arm's reachable poses (objects scaled to 12 cm, 12 views); "
+    ap.add_argument("--layout", default="sphere", choices=("sphere", "hemisphere", "robot"),
+                    help="hemisphere: candidates and test views on the upper half (an object on a table); "
+                    "robot: the Piper arm's reachable poses (objects scaled to 12 cm, 12 views); "
                     "policies may add +travel, +path, +time rows (use another --out)")
     ap.add_argument("--out", default="out/bench/active")
     ap.add_argument("--report", default=None, metavar="DIR",
@@ -270,7 +271,8 @@ def main():
             raise SystemExit(f"unknown policy {p!r}; available: {', '.join(available_policies() + list(ORACLES))}")
     for o in objects:
         resolve_object(o)
-    preset = PRESETS[args.preset] if args.layout == "sphere" else {**PRESETS[args.preset], **ROBOT}
+    preset = {"sphere": PRESETS[args.preset], "hemisphere": {**PRESETS[args.preset], "layout": "hemisphere"},
+              "robot": {**PRESETS[args.preset], **ROBOT}}[args.layout]
     out = Path(args.out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     if args.import_runs:
@@ -289,9 +291,11 @@ def main():
                 elif args.cached_only:
                     continue
                 else:
+                    meta = out / "cache" / tag / "meta.json"
+                    if meta.exists() and json.loads(meta.read_text())["preset"].get("layout", "sphere") != \
+                            preset.get("layout", "sphere"):
+                        raise SystemExit(f"{out}/cache/{tag} holds pools of another layout: use another --out")
                     pools = pools or capture_pools(o, preset, out / "cache" / tag)
-                    if args.layout == "robot" and pools.setup.robot is None:
-                        raise SystemExit(f"{out}/cache/{tag} holds sphere-layout pools: use another --out")
                     t0 = time.perf_counter()
                     _, settings = variant_settings(p, tag, seed, out / "runs", args.preset)
                     rec = run_one(tag, p, seed, preset, pools, settings)

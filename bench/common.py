@@ -51,9 +51,29 @@ def preset_config(preset: dict, seed: int = 0, policy: str = "auto3r", **setting
                       **{**extra, **settings})
 
 
+HOLDOUT_DIR = Path("out/holdout")  # bench/holdout_objects.py's objects (never trained on)
+HOLDOUT_OBJECTS = ("mug", "bowl", "vase", "chair", "knot", "crate", "gear", "globe")
+# --objects groups
+OBJECT_GROUPS = {"dev": ("suzanne", "duck", "bunny"), "holdout": HOLDOUT_OBJECTS}
+
+
+def expand_objects(spec: str) -> list[str]:
+    """'suzanne,holdout' -> ['suzanne', 'mug', 'bowl', ...] (groups: dev, holdout)."""
+    out = []
+    for o in (x for x in spec.split(",") if x):
+        out += list(OBJECT_GROUPS.get(o, (o,)))
+    return out
+
+
 def resolve_object(name: str) -> str:
     if name == "suzanne" or os.path.exists(name):
         return name
+    if name in HOLDOUT_OBJECTS:
+        path = HOLDOUT_DIR / f"{name}.blend"
+        if not path.exists():
+            raise SystemExit(f"held-out object {name!r} is not built: run "
+                             f"'.venv/bin/python bench/holdout_objects.py --out {HOLDOUT_DIR}' first")
+        return str(path)
     if name in PYBULLET_OBJECTS:
         try:
             import pybullet_data

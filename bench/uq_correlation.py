@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from common import PRESETS, capture_pools, context, finish, policy_kwargs, trained_state, view_errors, write_json
+from common import PRESETS, capture_pools, expand_objects, context, finish, policy_kwargs, trained_state, view_errors, write_json
 
 STAGES = [(4, 300), (4, 1000), (8, 1000), (12, 1000)]  # (training views, iterations)
 METHODS = ["auto3r", "auto3r-no-depth-uq", "auto3r-no-depth-blend", "auto3r-depth2", "fisherrf", "coverage"]
@@ -24,7 +24,8 @@ METHODS = ["auto3r", "auto3r-no-depth-uq", "auto3r-no-depth-blend", "auto3r-dept
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--objects", default="suzanne,duck,bunny")
+    ap.add_argument("--objects", default="suzanne,duck,bunny",
+                    help="names, mesh paths or groups: dev (suzanne,duck,bunny), holdout (bench/holdout_objects.py)")
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--seed", type=int, default=0)
@@ -42,7 +43,7 @@ def main():
     preset = PRESETS[args.preset]
     results = {"stages": STAGES, "methods": methods, "preset": args.preset, "objects": {}}
     t_all = time.perf_counter()
-    for o in [x for x in args.objects.split(",") if x]:
+    for o in expand_objects(args.objects):
         tag = Path(o).stem if o != "suzanne" else o
         pools = capture_pools(o, preset, Path(args.cache) / tag)
         per = []

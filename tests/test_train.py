@@ -372,6 +372,19 @@ def _check_bound(gs, opt):
             assert opt.state[p][key].shape == p.shape
 
 
+def test_opacity_resets_stop_at_reset_until(data):
+    """Densification may run past reset_until (the artist preset densifies to 85 %), resets do not."""
+    strategy = DefaultStrategy(densify_from=5, densify_until=35, densify_every=10, reset_every=10,
+                               reset_until=25, prune_big_after=15, grow_scale=0.05)
+    infos = []
+    _trainer(data[0][:2], strategy=strategy).train(40, infos.append)
+    assert [i["step"] for i in infos if i.get("reset")] == [11, 21]
+    assert [i["step"] for i in infos if "cloned" in i] == [11, 21, 31]
+    from auto3r.core.scan.loop import train_config
+    art = train_config(ScanConfig(quality="artist").resolved()).scaled_strategy()
+    assert (art.densify_until, art.reset_until) == (5100, 3000)   # of 6000 iterations
+
+
 def test_prune_append_reset_keep_adam_rows_aligned():
     gen = torch.Generator().manual_seed(0)
     gs = G.Gaussians.random_in_box(20, BOX_MIN, BOX_MAX, gen)
@@ -433,8 +446,8 @@ def test_prune_append_reset_keep_adam_rows_aligned():
 def test_strategy_scaled_and_sh_schedule():
     base = DefaultStrategy()
     s = base.scaled(0.1)
-    assert (s.densify_from, s.densify_until, s.densify_every, s.reset_every, s.prune_big_after) == \
-        (50, 1500, 10, 300, 300)
+    assert (s.densify_from, s.densify_until, s.densify_every, s.reset_every, s.prune_big_after, s.reset_until) == \
+        (50, 1500, 10, 300, 300, 1500)
     assert s.grad_threshold == base.grad_threshold and s.max_gaussians == base.max_gaussians
     assert base.densify_from == 500  # not modified in place
     tiny = base.scaled(0.001, min_every=20)
@@ -556,4 +569,9 @@ def test_coarse_to_fine_stages(data):
     with pytest.raises(ConfigError, match="PX@FRACTION"):
         ScanConfig(stages="64").validate()
     assert ScanConfig(quality="artist").resolved().stages == "128@0,256@0.55,512@0.8"
+    # screen gradients grow with the stage size ** stage_grad_power (16 px first, 32 px capture)
+    full = train[0].camera
+    assert [_trainer(train[:1], stages=((0.0, 16), (0.5, 0)), stage_grad_power=p)._grad_scale(full)
+            for p in (1.0, 0.5, 0.0)] == pytest.approx([RES / 16, (RES / 16) ** 0.5, 1.0])
+    assert _trainer(train[:1])._grad_scale(full) == 1.0
     assert ScanConfig(quality="artist", stages="none").validate().resolved().stages == "none"

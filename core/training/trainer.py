@@ -60,6 +60,7 @@ class TrainConfig:
     # coarse-to-fine: ((fraction of the budget, long side px), ...) from that iteration on the
     # views train at that size (0: as captured); () trains at the capture size throughout
     stages: tuple = ()
+    stage_grad_power: float = 1.0     # screen gradients x (stage size / first size) ** this
 
     @property
     def factor(self) -> float:
@@ -139,11 +140,11 @@ class Trainer:
         self._order = []  # reshuffle including the new view
 
     def _grad_scale(self, cam: Camera) -> float:
-        """Coarse-to-fine: this stage's size over the first stage's (1 without stages)."""
+        """Coarse-to-fine: (this stage's size over the first stage's) ** stage_grad_power (1 without stages)."""
         if not self.config.stages:
             return 1.0
         first = self.config.stages[0][1] or max(cam.width, cam.height)
-        return max(1.0, max(cam.width, cam.height) / first)
+        return max(1.0, max(cam.width, cam.height) / first) ** self.config.stage_grad_power
 
     def _training_pair(self, i: int) -> tuple[Camera, torch.Tensor]:
         """View ``i``'s camera and target at this iteration's stage size (area-averaged; cached)."""
