@@ -21,7 +21,8 @@ import time
 
 import numpy as np
 
-from common import (ORACLES, PRESETS, ROBOT, ROBOT_VARIANTS, capture_pools, finish, make_policy, object_tag,
+from common import (ORACLES, PRESETS, ROBOT, ROBOT_VARIANTS, capture_pools, expand_objects, finish, make_policy,
+                    object_tag,
                     resolve_object, run_pooled)
 
 UQ_WEIGHTS = None  # --uq-weights: other uncertainty-model weights for the auto3r policies
@@ -261,7 +262,7 @@ def main():
     import torch
     from auto3r.core.fileio import atomic_write_text
     from auto3r.core.scan.policies import available_policies
-    objects = [o for o in args.objects.split(",") if o]
+    objects = expand_objects(args.objects)
     policies = [p for p in args.policies.split(",") if p]
     seeds = parse_seeds(args.seeds)
     for p in policies:
