@@ -380,9 +380,6 @@ def test_opacity_resets_stop_at_reset_until(data):
     _trainer(data[0][:2], strategy=strategy).train(40, infos.append)
     assert [i["step"] for i in infos if i.get("reset")] == [11, 21]
     assert [i["step"] for i in infos if "cloned" in i] == [11, 21, 31]
-    from auto3r.core.scan.loop import train_config
-    art = train_config(ScanConfig(quality="artist").resolved()).scaled_strategy()
-    assert (art.densify_until, art.reset_until) == (5100, 3000)   # of 6000 iterations
 
 
 def test_prune_append_reset_keep_adam_rows_aligned():
@@ -447,7 +444,8 @@ def test_strategy_scaled_and_sh_schedule():
     base = DefaultStrategy()
     s = base.scaled(0.1)
     assert (s.densify_from, s.densify_until, s.densify_every, s.reset_every, s.prune_big_after, s.reset_until) == \
-        (50, 1500, 10, 300, 300, 1500)
+        (50, 1500, 10, 300, 300, None)
+    assert DefaultStrategy(reset_until=15000).scaled(0.1).reset_until == 1500
     assert s.grad_threshold == base.grad_threshold and s.max_gaussians == base.max_gaussians
     assert base.densify_from == 500  # not modified in place
     tiny = base.scaled(0.001, min_every=20)

@@ -27,7 +27,7 @@ class DefaultStrategy:
     densify_every: int = 100
     reset_every: int = 3000
     reset_value: float = 0.01
-    reset_until: int = 15000          # no opacity reset from here on (INRIA: with densification's end)
+    reset_until: int | None = None    # no opacity reset from here on (None: densify_until, as INRIA)
     max_gaussians: int = 200_000      # hard cap for CPU budgets
 
     def scaled(self, factor: float, min_every: int = 1) -> "DefaultStrategy":
@@ -35,7 +35,8 @@ class DefaultStrategy:
         s = lambda x: max(min_every, int(round(x * factor)))
         return replace(self, prune_big_after=s(self.prune_big_after), densify_from=s(self.densify_from),
                        densify_until=s(self.densify_until), densify_every=s(self.densify_every),
-                       reset_every=s(self.reset_every), reset_until=s(self.reset_until))
+                       reset_every=s(self.reset_every),
+                       reset_until=None if self.reset_until is None else s(self.reset_until))
 
     def initialize_state(self, n: int) -> dict:
         return {"grad2d": torch.zeros(n), "count": torch.zeros(n), "max_radius": torch.zeros(n)}
@@ -64,7 +65,8 @@ class DefaultStrategy:
         self._accumulate(state, res, width, height, grad_scale)
         if step > self.densify_from and step % self.densify_every == 0:
             info.update(self._grow_and_prune(gaussians, optimizer, state, step, extent, generator))
-        if 0 < step < self.reset_until and step % self.reset_every == 0:
+        until = self.densify_until if self.reset_until is None else self.reset_until
+        if 0 < step < until and step % self.reset_every == 0:
             G.reset_opacity(gaussians, optimizer, self.reset_value)
             info["reset"] = True
         return info
