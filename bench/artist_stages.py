@@ -50,14 +50,20 @@ def _scores(tr, tests, background) -> dict:
 class Replay:
     """A finished scan's training, replayed: its views in its order at its iterations."""
 
-    def __init__(self, scan: Path):
+    def __init__(self, scan: Path, train_over: dict | None = None, strat_over: dict | None = None):
+        from dataclasses import replace
         from auto3r.core.assets.captures import load_views
         from auto3r.core.scan import ScanConfig
         from auto3r.core.scan.loop import train_config
         from auto3r.core.training.trainer import Trainer
         m = json.loads((scan / "metrics.json").read_text())
         self.metrics = m
-        self.tc = train_config(ScanConfig.from_dict(m["config"]))
+        tc = train_config(ScanConfig.from_dict(m["config"]))
+        over = dict(train_over or {})
+        if over.get("stages") == "drop-last":
+            over["stages"] = tc.stages[:-1]
+        strat = {k: v for k, v in (strat_over or {}).items() if v != "fork"}
+        self.tc = replace(tc, **over, strategy=replace(tc.strategy, **strat))
         train = {v.name: v for v in load_views(scan / "captures" / "train")}
         self.order = [train[f"cand_{i:03d}"] for i in m["captured"]]
         self.tests = load_views(scan / "captures" / "eval")
@@ -103,6 +109,8 @@ def main():
     ap.add_argument("--scan", required=True, help="a finished scan folder (api.scan / auto3r scan --out)")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--json", default="out/bench/artist_stages.json")
+    ap.add_argument("--from-start", action="store_true",
+                    help="apply each variant from iteration 0 (no shared fork), scored along the way")
     args = ap.parse_args()
     import copy
     scan = Path(args.scan)
@@ -114,6 +122,23 @@ def main():
     results = json.loads(out.read_text()) if out.exists() else {}
     if results.get("scan") != str(scan):
         results = {"scan": str(scan), "variants": {}}
+    if args.from_start:     # each variant trains from scratch; scores along the way
+        for v in names:
+            key = f"{v} from the start"
+            if key in results["variants"]:
+                continue
+            rep = Replay(scan, *VARIANTS[v])
+            last_view = rep.metrics["curve"][-2]["iteration"]
+            end = rep.tc.iterations
+            marks = sorted({last_view, rep.fork, end} | {int(round(f * end)) for f in (0.55, 0.7)})
+            t0 = time.perf_counter()
+            curve = rep.run_to(end, checkpoints=marks)
+            results["variants"][key] = {**curve[-1], "curve": curve, "finish_seconds": time.perf_counter() - t0}
+            write_json(out, results)
+            print(f"{key}: " + "  ".join(f"@{c['step']} {c['psnr_mean']:.2f} dB {c['gaussians']} G" for c in curve),
+                  flush=True)
+        finish()
+        return
     rep = Replay(scan)
     results["scan_psnr_mean"] = rep.metrics["psnr_mean"]
     t0 = time.perf_counter()

@@ -235,3 +235,23 @@ def test_view_spacing_damps_views_next_to_captured_ones():
     # the plain paper argmax is a registered variant
     from auto3r.core.scan.policies import available_policies
     assert "auto3r-no-spacing" in available_policies()
+
+
+def test_cover_set_keeps_the_views_far_from_the_captured_ones():
+    from auto3r.core.scan.policies.auto3r import cover_set
+    from auto3r.core.scan.layouts import fibonacci_directions
+    dirs = fibonacci_directions(64)
+    c = np.array([0.5, -1.0, 2.0])
+    pos = c + 3.0 * dirs
+    got = pos[[0, 20, 40]]
+    ang = np.arccos(np.clip((dirs @ dirs[[0, 20, 40]].T).max(1), -1, 1))
+    assert np.array_equal(cover_set(pos, got, c, 0.0), np.arange(64))       # off: every candidate
+    assert np.array_equal(cover_set(pos, [], c, 0.8), np.arange(64))        # nothing captured yet
+    keep = cover_set(pos, got, c, 0.8)
+    assert np.array_equal(keep, np.flatnonzero(ang >= 0.8 * ang.max() - 1e-12))
+    assert int(np.argmax(ang)) in keep and not {0, 20, 40} & set(keep.tolist())
+    assert np.array_equal(cover_set(pos, got, c, 1.0), np.flatnonzero(ang >= ang.max() - 1e-12))  # farthest point
+    from auto3r.core.scan.policies import get_policy
+    with pytest.raises(ValueError, match="cover_frac"):
+        get_policy("auto3r", cover_frac=1.5)
+    assert get_policy("auto3r", cover_frac=0.7).cover_frac == 0.7 and get_policy("auto3r").cover_frac == 0.0

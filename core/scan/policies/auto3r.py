@@ -37,15 +37,21 @@ def cached_model(weights=None, device="cpu"):
 class _Auto3RBase:
     variant = "full"
     default_spacing_deg = SPACING_DEG
+    default_cover_frac = 0.0
 
     def __init__(self, weights: str | None = None, resolution: int = 64, batch: int = 32,
-                 iteration_scale: bool = True, spacing_deg: float | None = None):
+                 iteration_scale: bool = True, spacing_deg: float | None = None, cover_frac: float | None = None):
         self.weights = weights            # None: the shipped weights
         self.resolution = resolution      # candidates are rendered at this size (0 = capture size)
         self.batch = batch
         self.iteration_scale = iteration_scale  # lam2 uses the iteration on the paper's 30k scale
         # damp views close to a captured one (see spacing); 0 = the paper's plain argmax
         self.spacing_deg = float(self.default_spacing_deg if spacing_deg is None else spacing_deg)
+        # only candidates at least this fraction of the farthest one's angle from the captured
+        # views are scored (see cover_set); 0: all of them
+        self.cover_frac = float(self.default_cover_frac if cover_frac is None else cover_frac)
+        if not 0.0 <= self.cover_frac <= 1.0:
+            raise ValueError(f"cover_frac must be in [0, 1], got {self.cover_frac}")
         cached_model(weights)             # fail early with a clear error if the weights are bad
 
     def render_candidates(self, tr, cams):
@@ -80,8 +86,28 @@ class _Auto3RBase:
                        [ctx.candidates[j].center for j in ctx.captured], ctx.center, self.spacing_deg)
 
     def score(self, ctx):
-        s = self.raw_scores(ctx, list(ctx.available))
+        avail = list(ctx.available)
+        keep = cover_set([ctx.candidates[j].center for j in avail], [ctx.candidates[j].center for j in ctx.captured],
+                         ctx.center, self.cover_frac)
+        s = np.zeros(len(avail))
+        s[keep] = self.raw_scores(ctx, [avail[k] for k in keep])   # only these are rendered
         return s if self.spacing_deg <= 0 else s * self.spacing_factor(ctx)
+
+
+def _unit(x, center) -> np.ndarray:
+    x = np.asarray(x, np.float64).reshape(-1, 3) - np.asarray(center, np.float64)
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
+def cover_set(centers, captured, center, frac: float) -> np.ndarray:
+    """Indices of the candidates whose angle to the nearest captured view is at least ``frac``
+    times the largest such angle: the uncertainty chooses among the views that keep the scan's
+    coverage nearly farthest-point (frac 0: every candidate)."""
+    n = len(centers)
+    if frac <= 0 or len(captured) == 0 or n == 0:
+        return np.arange(n)
+    ang = np.arccos(np.clip((_unit(centers, center) @ _unit(captured, center).T).max(1), -1, 1))
+    return np.flatnonzero(ang >= frac * ang.max() - 1e-12)
 
 
 def spacing(centers, captured, center, sigma_deg: float) -> np.ndarray:
@@ -89,12 +115,9 @@ def spacing(centers, captured, center, sigma_deg: float) -> np.ndarray:
     from the object centre) to the nearest captured view: a view next to a captured one adds
     little that is new. sigma 20 deg: 0.54 at 25 deg (about the spacing of 64 candidates), 0.91
     at 45 deg."""
-    def unit(x):
-        x = np.asarray(x, np.float64).reshape(-1, 3) - np.asarray(center, np.float64)
-        return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
     if len(captured) == 0:
         return np.ones(len(centers))
-    cos = (unit(centers) @ unit(captured).T).max(1)
+    cos = (_unit(centers, center) @ _unit(captured, center).T).max(1)
     return 1.0 - np.exp((cos - 1.0) / np.radians(sigma_deg) ** 2)
 
 
