@@ -28,6 +28,7 @@ VARIANTS = {
     "flat": ({"stage_grad_power": 0.0}, {}),               # no screen-gradient scaling
     "no-densify": ({}, {"densify_until": "fork"}),         # the Gaussians stop growing at the fork
     "stay-256": ({"stages": "drop-last"}, {}),             # no finishing stage: 256 px to the end
+    "densify50": ({}, {"densify_until": 15000}),           # densification to half the budget (INRIA, standard)
 }
 
 

@@ -207,7 +207,23 @@ class OracleErrorSpaced(OracleError):
                                             ctx.center, SPACING_DEG)
 
 
-ORACLES = {c.name: c for c in (OracleError, OracleErrorSpaced)}
+class OracleErrorCover(OracleErrorSpaced):
+    """Diagnostic only: the spaced oracle restricted to the auto3r policy's cover set (cover_frac
+    0.8: candidates at least 0.8 of the farthest one's angle from the captured views), the upper
+    bound of ``auto3r --auto3r-opt cover_frac=0.8``."""
+    name = "oracle-error-cover"
+    frac = 0.8
+
+    def score(self, ctx):
+        from auto3r.core.scan.policies.auto3r import cover_set
+        keep = cover_set([self.cands[j].camera.center for j in ctx.available],
+                         [self.cands[j].camera.center for j in ctx.captured], ctx.center, self.frac)
+        s = np.zeros(len(ctx.available))
+        s[keep] = super().score(ctx)[keep]
+        return s
+
+
+ORACLES = {c.name: c for c in (OracleError, OracleErrorSpaced, OracleErrorCover)}
 
 
 def policy_kwargs(policy: str, weights=None, **opts) -> dict:

@@ -132,3 +132,5 @@ Auto3RNoDepthBlend = _variant("auto3r-no-depth-blend", "no-depth-blend", "Ablati
 Auto3RDepth2 = _variant("auto3r-depth2", "depth2", "Ablation: the blend weighted by D^2 instead of D.")
 Auto3RNoSpacing = _variant("auto3r-no-spacing", "full", "The paper's plain argmax of the full score (no "
                            "view-spacing term).", default_spacing_deg=0.0)
+Auto3RCover = _variant("auto3r-cover", "full", "The full score, spaced, chosen among the candidates at least 0.8 "
+                       "of the farthest one's angle from the captured views (cover_frac 0.8).", default_cover_frac=0.8)
