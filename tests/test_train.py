@@ -567,6 +567,9 @@ def test_coarse_to_fine_stages(data):
     with pytest.raises(ConfigError, match="PX@FRACTION"):
         ScanConfig(stages="64").validate()
     assert ScanConfig(quality="artist").resolved().stages == "128@0,256@0.55,512@0.8"
+    # its densification ends at half the budget: running it into the fine stages cost the duck 8 dB
+    from auto3r.core.scan.loop import train_config
+    assert train_config(ScanConfig(quality="artist").resolved()).scaled_strategy().densify_until == 3000
     # screen gradients grow with the stage size ** stage_grad_power (16 px first, 32 px capture)
     full = train[0].camera
     assert [_trainer(train[:1], stages=((0.0, 16), (0.5, 0)), stage_grad_power=p)._grad_scale(full)

@@ -44,8 +44,9 @@ QUALITY_PRESETS = {
     Quality.STANDARD: Preset(128, 3000, 32),    # the default (~1.5 min on 2 cores)
     Quality.HIGH: Preset(256, 10000, 64),       # a GPU or patience
     # 512 px on a CPU: views chosen while training at 128 px, then 256 px, 512 px for the last
-    # fifth; densification runs into the fine stages, so the Gaussians grow with the resolution
-    Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.8", 0.85),
+    # fifth; densification ends at half the budget, as INRIA's (into the fine stages it grew
+    # opaque clusters the views could not remove: docs/results.md)
+    Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.8"),
 }
 
 

@@ -72,7 +72,7 @@ def make_policy(config: ScanConfig) -> Policy | None:
 
 def train_config(config: ScanConfig) -> TrainConfig:
     from .config import parse_stages
-    until = config.preset.densify_until   # artist: into the fine stages
+    until = config.preset.densify_until   # a fraction of the budget (0.5: INRIA)
     return TrainConfig(iterations=config.iterations, seed=config.seed, init_points=config.init_points,
                        strategy=DefaultStrategy(max_gaussians=config.max_gaussians,
                                                 densify_until=int(round(until * 30000))),
