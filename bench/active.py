@@ -22,8 +22,7 @@ import time
 import numpy as np
 
 from common import (ORACLES, PRESETS, ROBOT, ROBOT_VARIANTS, capture_pools, expand_objects, finish, make_policy,
-                    object_tag,
-                    resolve_object, run_pooled)
+                    object_tag, resolve_object, run_pooled)
 
 UQ_WEIGHTS = None  # --uq-weights: other uncertainty-model weights for the auto3r policies
 AUTO3R_OPTS: dict = {}  # --auto3r-opt KEY=VALUE: options of the auto3r policies (e.g. spacing_deg=30)
