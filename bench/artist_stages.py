@@ -48,6 +48,14 @@ def _scores(tr, tests, background) -> dict:
             "ssim_mean": float(np.mean(q)), "gaussians": len(tr.gaussians)}
 
 
+def _resolve(train_over: dict | None, tc) -> dict:
+    """A variant's TrainConfig overrides with "drop-last" stages made concrete."""
+    over = dict(train_over or {})
+    if over.get("stages") == "drop-last":
+        over["stages"] = tc.stages[:-1]
+    return over
+
+
 class Replay:
     """A finished scan's training, replayed: its views in its order at its iterations."""
 
@@ -60,9 +68,7 @@ class Replay:
         m = json.loads((scan / "metrics.json").read_text())
         self.metrics = m
         tc = train_config(ScanConfig.from_dict(m["config"]))
-        over = dict(train_over or {})
-        if over.get("stages") == "drop-last":
-            over["stages"] = tc.stages[:-1]
+        over = _resolve(train_over, tc)
         strat = {k: v for k, v in (strat_over or {}).items() if v != "fork"}
         self.tc = replace(tc, **over, strategy=replace(tc.strategy, **strat))
         train = {v.name: v for v in load_views(scan / "captures" / "train")}
@@ -92,10 +98,7 @@ def finish_variant(rep: Replay, state: dict, train_over: dict, strat_over: dict)
     from dataclasses import replace
     tr = rep.trainer
     tr.load_state(state)
-    over = dict(train_over)
-    if over.get("stages") == "drop-last":
-        over["stages"] = rep.tc.stages[:-1]
-    tr.config = replace(rep.tc, **over)
+    tr.config = replace(rep.tc, **_resolve(train_over, rep.tc))
     strat = {k: (tr.step if v == "fork" else v) for k, v in strat_over.items()}
     tr.strategy = replace(rep.tc.scaled_strategy(), **strat)
     tr._small = {}

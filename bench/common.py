@@ -218,9 +218,12 @@ class OracleErrorCover(OracleErrorSpaced):
         from auto3r.core.scan.policies.auto3r import cover_set
         keep = cover_set([self.cands[j].camera.center for j in ctx.available],
                          [self.cands[j].camera.center for j in ctx.captured], ctx.center, self.frac)
-        s = np.zeros(len(ctx.available))
-        s[keep] = super().score(ctx)[keep]
-        return s
+        from auto3r.core.scan.policies.auto3r import SPACING_DEG, spacing
+        avail, cands = list(ctx.available), self.cands
+        s = np.zeros(len(avail))          # only the cover set is rendered and scored
+        s[keep] = view_errors(ctx.trainer, cands, [avail[k] for k in keep])
+        return s * spacing([cands[j].camera.center for j in avail], [cands[j].camera.center for j in ctx.captured],
+                           ctx.center, SPACING_DEG)
 
 
 ORACLES = {c.name: c for c in (OracleError, OracleErrorSpaced, OracleErrorCover)}
