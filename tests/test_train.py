@@ -566,7 +566,7 @@ def test_coarse_to_fine_stages(data):
     _assert_identical(_params(a), _params(b))
     with pytest.raises(ConfigError, match="PX@FRACTION"):
         ScanConfig(stages="64").validate()
-    assert ScanConfig(quality="artist").resolved().stages == "128@0,256@0.55,512@0.8"
+    assert ScanConfig(quality="artist").resolved().stages == "128@0,256@0.55,512@0.875"
     # its densification ends at half the budget: running it into the fine stages cost the duck 8 dB
     from auto3r.core.scan.loop import train_config
     assert train_config(ScanConfig(quality="artist").resolved()).scaled_strategy().densify_until == 3000

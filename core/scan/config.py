@@ -44,9 +44,9 @@ QUALITY_PRESETS = {
     Quality.STANDARD: Preset(128, 3000, 32),    # the default (~1.5 min on 2 cores)
     Quality.HIGH: Preset(256, 10000, 64),       # a GPU or patience
     # 512 px on a CPU: views chosen while training at 128 px, then 256 px, 512 px for the last
-    # fifth; densification ends at half the budget, as INRIA's (into the fine stages it grew
-    # opaque clusters the views could not remove: docs/results.md)
-    Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.8"),
+    # eighth (a fifth took 20.3-20.7 min); densification ends at half the budget, as INRIA's
+    # (into the fine stages it grew opaque clusters the views could not remove: docs/results.md)
+    Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.875"),
 }
 
 
@@ -157,13 +157,13 @@ class ScanConfig:
     # how well
     quality: Quality = _opt(Quality.STANDARD, "preset of resolution, iterations and samples: preview "
                             "(64 px, 1000, 8), standard (128 px, 3000, 32), high (256 px, 10000, 64), artist "
-                            "(512 px, 6000, 32, coarse-to-fine; experimental, about 20 minutes on 2 CPU cores)")
+                            "(512 px, 6000, 32, coarse-to-fine; about 12 minutes on 2 CPU cores)")
     resolution: int | None = _opt(None, "image size in px (default: the quality preset's)")
     iterations: int | None = _opt(None, "training iterations (default: the quality preset's)")
     samples: int | None = _opt(None, "Cycles samples per pixel (default: the quality preset's)")
     stages: str | None = _opt(None, "coarse-to-fine training, 'PX@FRACTION,...': from that fraction of the "
                               "iterations on, train at that size (e.g. 128@0,256@0.55,512@0.8); none: the capture "
-                              "size throughout (default: the quality preset's; artist: 128@0,256@0.55,512@0.8)",
+                              "size throughout (default: the quality preset's; artist: 128@0,256@0.55,512@0.875)",
                               type=str)
     hdri: str = _opt("courtyard", "Blender world HDRI: city courtyard forest interior night studio "
                      "sunrise sunset")
