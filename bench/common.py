@@ -226,7 +226,21 @@ class OracleErrorCover(OracleErrorSpaced):
                            ctx.center, SPACING_DEG)
 
 
-ORACLES = {c.name: c for c in (OracleError, OracleErrorSpaced, OracleErrorCover)}
+class OracleErrorSpread(OracleErrorSpaced):
+    """Diagnostic only: the true error summed over each candidate's neighbours (the
+    ``auto3r-spread`` policy's kernel, 20 deg), spaced: its upper bound."""
+    name = "oracle-error-spread"
+    sigma = 20.0
+
+    def score(self, ctx):
+        from auto3r.core.scan.policies.auto3r import SPACING_DEG, spacing, spread
+        avail, cands = list(ctx.available), self.cands
+        cen = [cands[j].camera.center for j in avail]
+        s = spread(cen, view_errors(ctx.trainer, cands, avail), ctx.center, self.sigma)
+        return s * spacing(cen, [cands[j].camera.center for j in ctx.captured], ctx.center, SPACING_DEG)
+
+
+ORACLES = {c.name: c for c in (OracleError, OracleErrorSpaced, OracleErrorCover, OracleErrorSpread)}
 
 
 def policy_kwargs(policy: str, weights=None, **opts) -> dict:

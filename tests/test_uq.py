@@ -255,3 +255,27 @@ def test_cover_set_keeps_the_views_far_from_the_captured_ones():
     with pytest.raises(ValueError, match="cover_frac"):
         get_policy("auto3r", cover_frac=1.5)
     assert get_policy("auto3r", cover_frac=0.7).cover_frac == 0.7 and get_policy("auto3r").cover_frac == 0.0
+
+
+def test_spread_scores_the_uncertainty_around_a_view():
+    from auto3r.core.scan.policies import get_policy
+    from auto3r.core.scan.policies.auto3r import spread
+    from auto3r.core.scan.layouts import fibonacci_directions
+    dirs = fibonacci_directions(64)
+    c = np.array([0.5, -1.0, 2.0])
+    pos = c + 3.0 * dirs
+    s = np.zeros(64)
+    s[10] = 1.0                                   # one bad view: its neighbours share it, by angle
+    out = spread(pos, s, c, 20.0)
+    ang = np.arccos(np.clip(dirs @ dirs[10], -1, 1))
+    assert out[10] == pytest.approx(1.0) and np.all(np.diff(out[np.argsort(ang)]) <= 1e-12)
+    assert np.allclose(out, np.exp((np.cos(ang) - 1) / np.radians(20.0) ** 2))
+    s[:] = 0.0
+    s[[30, 31, 32]] = 0.6                         # a wide patch of moderate error beats one worse view
+    s[5] = 1.0
+    near = np.argsort(np.arccos(np.clip(dirs @ dirs[31], -1, 1)))[:4]
+    s[near] = 0.6
+    assert np.argmax(s) == 5 and np.argmax(spread(pos, s, c, 20.0)) in set(near.tolist())
+    with pytest.raises(ValueError, match="spread_deg"):
+        get_policy("auto3r", spread_deg=-1)
+    assert get_policy("auto3r-spread").spread_deg == 20.0 and get_policy("auto3r").spread_deg == 0.0

@@ -38,9 +38,11 @@ class _Auto3RBase:
     variant = "full"
     default_spacing_deg = SPACING_DEG
     default_cover_frac = 0.0
+    default_spread_deg = 0.0
 
     def __init__(self, weights: str | None = None, resolution: int = 64, batch: int = 32,
-                 iteration_scale: bool = True, spacing_deg: float | None = None, cover_frac: float | None = None):
+                 iteration_scale: bool = True, spacing_deg: float | None = None, cover_frac: float | None = None,
+                 spread_deg: float | None = None):
         self.weights = weights            # None: the shipped weights
         self.resolution = resolution      # candidates are rendered at this size (0 = capture size)
         self.batch = batch
@@ -52,6 +54,10 @@ class _Auto3RBase:
         self.cover_frac = float(self.default_cover_frac if cover_frac is None else cover_frac)
         if not 0.0 <= self.cover_frac <= 1.0:
             raise ValueError(f"cover_frac must be in [0, 1], got {self.cover_frac}")
+        # a view's score is the uncertainty of the candidates around it (see spread); 0: its own
+        self.spread_deg = float(self.default_spread_deg if spread_deg is None else spread_deg)
+        if self.spread_deg < 0:
+            raise ValueError(f"spread_deg must be >= 0, got {self.spread_deg}")
         cached_model(weights)             # fail early with a clear error if the weights are bad
 
     def render_candidates(self, tr, cams):
@@ -91,6 +97,8 @@ class _Auto3RBase:
                          ctx.center, self.cover_frac)
         s = np.zeros(len(avail))
         s[keep] = self.raw_scores(ctx, [avail[k] for k in keep])   # only these are rendered
+        if self.spread_deg > 0:
+            s = spread([ctx.candidates[j].center for j in avail], s, ctx.center, self.spread_deg)
         return s if self.spacing_deg <= 0 else s * self.spacing_factor(ctx)
 
 
@@ -108,6 +116,15 @@ def cover_set(centers, captured, center, frac: float) -> np.ndarray:
         return np.arange(n)
     ang = np.arccos(np.clip((_unit(centers, center) @ _unit(captured, center).T).max(1), -1, 1))
     return np.flatnonzero(ang >= frac * ang.max() - 1e-12)
+
+
+def spread(centers, scores, center, sigma_deg: float) -> np.ndarray:
+    """Each candidate's score replaced by the kernel-weighted sum of its neighbours' scores,
+    exp((cos theta - 1) / sigma^2) (itself weighted 1): a view also fixes the views around it,
+    so the best next view is where the uncertainty is spread widest, not where one view is worst."""
+    u = _unit(centers, center)
+    w = np.exp((u @ u.T - 1.0) / np.radians(sigma_deg) ** 2)
+    return w @ np.asarray(scores, np.float64)
 
 
 def spacing(centers, captured, center, sigma_deg: float) -> np.ndarray:
@@ -134,3 +151,5 @@ Auto3RNoSpacing = _variant("auto3r-no-spacing", "full", "The paper's plain argma
                            "view-spacing term).", default_spacing_deg=0.0)
 Auto3RCover = _variant("auto3r-cover", "full", "The full score, spaced, chosen among the candidates at least 0.8 "
                        "of the farthest one's angle from the captured views (cover_frac 0.8).", default_cover_frac=0.8)
+Auto3RSpread = _variant("auto3r-spread", "full", "The full score summed over each candidate's neighbours (spread_deg "
+                        "20: the uncertainty a view would fix around it), spaced.", default_spread_deg=20.0)
