@@ -271,8 +271,7 @@ def test_spread_scores_the_uncertainty_around_a_view():
     assert out[10] == pytest.approx(1.0) and np.all(np.diff(out[np.argsort(ang)]) <= 1e-12)
     assert np.allclose(out, np.exp((np.cos(ang) - 1) / np.radians(20.0) ** 2))
     s[:] = 0.0
-    s[[30, 31, 32]] = 0.6                         # a wide patch of moderate error beats one worse view
-    s[5] = 1.0
+    s[5] = 1.0                                    # a wide patch of moderate error beats one worse view
     near = np.argsort(np.arccos(np.clip(dirs @ dirs[31], -1, 1)))[:4]
     s[near] = 0.6
     assert np.argmax(s) == 5 and np.argmax(spread(pos, s, c, 20.0)) in set(near.tolist())

@@ -44,7 +44,8 @@ QUALITY_PRESETS = {
     Quality.STANDARD: Preset(128, 3000, 32),    # the default (~1.5 min on 2 cores)
     Quality.HIGH: Preset(256, 10000, 64),       # a GPU or patience
     # 512 px on a CPU: views chosen while training at 128 px, then 256 px, 512 px for the last
-    # eighth (a fifth took 20.3-20.7 min); densification ends at half the budget, as INRIA's
+    # eighth (11-12 min measured; 450 fewer 512 px iterations than a fifth cost 0.05-0.07 dB);
+    # densification ends at half the budget, as INRIA's
     # (into the fine stages it grew opaque clusters the views could not remove: docs/results.md)
     Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.875"),
 }
