@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 from common import (ORACLES, PRESETS, ROBOT, ROBOT_VARIANTS, capture_pools, expand_objects, finish, make_policy,
-                    object_tag, resolve_object, run_pooled)
+                    object_tag, parse_seeds, resolve_object, run_pooled)
 
 UQ_WEIGHTS = None  # --uq-weights: other uncertainty-model weights for the auto3r policies
 AUTO3R_OPTS: dict = {}  # --auto3r-opt KEY=VALUE: options of the auto3r policies (e.g. spacing_deg=30)
@@ -183,20 +183,6 @@ def curves(records, policies, path: Path):
     axes[0].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-
-
-def parse_seeds(text: str) -> list[int]:
-    """'0-3,7' -> [0, 1, 2, 3, 7]."""
-    seeds = []
-    try:
-        for part in filter(None, text.split(",")):
-            a, sep, b = part.partition("-")
-            seeds += list(range(int(a), int(b) + 1)) if sep else [int(a)]
-    except ValueError:
-        raise SystemExit(f"--seeds {text!r}: expected numbers and ranges, e.g. 0-29 or 0,3,10-19")
-    if not seeds:
-        raise SystemExit("--seeds: no seed given")
-    return seeds
 
 
 def seed_ranges(seeds) -> str:

@@ -65,6 +65,20 @@ def expand_objects(spec: str) -> list[str]:
     return out
 
 
+def parse_seeds(text: str) -> list[int]:
+    """'0-3,7' -> [0, 1, 2, 3, 7]."""
+    seeds = []
+    try:
+        for part in filter(None, text.split(",")):
+            a, sep, b = part.partition("-")
+            seeds += list(range(int(a), int(b) + 1)) if sep else [int(a)]
+    except ValueError:
+        raise SystemExit(f"--seeds {text!r}: expected numbers and ranges, e.g. 0-29 or 0,3,10-19")
+    if not seeds:
+        raise SystemExit("--seeds: no seed given")
+    return seeds
+
+
 def resolve_object(name: str) -> str:
     if name == "suzanne" or os.path.exists(name):
         return name
@@ -200,11 +214,14 @@ class OracleErrorSpaced(OracleError):
     name = "oracle-error-spaced"
 
     def score(self, ctx):
+        return self.spaced(ctx, super().score(ctx))
+
+    def spaced(self, ctx, s):
+        """``s`` (one score per available candidate) times the auto3r policy's spacing factor."""
         from auto3r.core.scan.policies.auto3r import SPACING_DEG, spacing
         cands = self.cands
-        return super().score(ctx) * spacing([cands[j].camera.center for j in ctx.available],
-                                            [cands[j].camera.center for j in ctx.captured],
-                                            ctx.center, SPACING_DEG)
+        return s * spacing([cands[j].camera.center for j in ctx.available],
+                           [cands[j].camera.center for j in ctx.captured], ctx.center, SPACING_DEG)
 
 
 class OracleErrorCover(OracleErrorSpaced):
@@ -218,12 +235,10 @@ class OracleErrorCover(OracleErrorSpaced):
         from auto3r.core.scan.policies.auto3r import cover_set
         keep = cover_set([self.cands[j].camera.center for j in ctx.available],
                          [self.cands[j].camera.center for j in ctx.captured], ctx.center, self.frac)
-        from auto3r.core.scan.policies.auto3r import SPACING_DEG, spacing
-        avail, cands = list(ctx.available), self.cands
+        avail = list(ctx.available)
         s = np.zeros(len(avail))          # only the cover set is rendered and scored
-        s[keep] = view_errors(ctx.trainer, cands, [avail[k] for k in keep])
-        return s * spacing([cands[j].camera.center for j in avail], [cands[j].camera.center for j in ctx.captured],
-                           ctx.center, SPACING_DEG)
+        s[keep] = view_errors(ctx.trainer, self.cands, [avail[k] for k in keep])
+        return self.spaced(ctx, s)
 
 
 class OracleErrorSpread(OracleErrorSpaced):
@@ -233,11 +248,9 @@ class OracleErrorSpread(OracleErrorSpaced):
     sigma = 20.0
 
     def score(self, ctx):
-        from auto3r.core.scan.policies.auto3r import SPACING_DEG, spacing, spread
-        avail, cands = list(ctx.available), self.cands
-        cen = [cands[j].camera.center for j in avail]
-        s = spread(cen, view_errors(ctx.trainer, cands, avail), ctx.center, self.sigma)
-        return s * spacing(cen, [cands[j].camera.center for j in ctx.captured], ctx.center, SPACING_DEG)
+        from auto3r.core.scan.policies.auto3r import spread
+        cen = [self.cands[j].camera.center for j in ctx.available]
+        return self.spaced(ctx, spread(cen, view_errors(ctx.trainer, self.cands, ctx.available), ctx.center, self.sigma))
 
 
 ORACLES = {c.name: c for c in (OracleError, OracleErrorSpaced, OracleErrorCover, OracleErrorSpread)}

@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from common import PRESETS, expand_objects, finish, load_pools, object_tag, run_pooled, write_json
+from common import PRESETS, expand_objects, finish, load_pools, object_tag, parse_seeds, run_pooled, write_json
 
 
 class Replayed:
@@ -68,14 +68,14 @@ def predicted(rec: dict, resolution: int) -> list[tuple[int, float, float]]:
 
 # stop rules on the recorded steps: name -> f(steps [(views, iteration, predicted)], budget views,
 # iterations) -> views at the stop (the budget when it never fires)
-def gain_rule(threshold: float, min_frac: float = 0.5):
-    """The shipped --stop-gain: the last two views added under ``threshold`` dB each, after half."""
+def gain_rule(threshold: float):
+    """The shipped --stop-gain (core.scan.loop.stop_reason), applied step by step."""
     def rule(steps, budget, iterations):
-        p = [s[2] for s in steps]
-        for j in range(2, len(steps)):
-            if steps[j][0] >= (budget + 1) // 2 and (p[j] - p[j - 2]) / 2 < threshold:
-                return steps[j][0]
-        return budget
+        from auto3r.core.scan import ScanConfig
+        from auto3r.core.scan.loop import stop_reason
+        config = ScanConfig(views=budget, stop_gain=threshold)
+        recs = [{"views": v, "predicted_psnr_mean": p} for v, _, p in steps]
+        return next((recs[j - 1]["views"] for j in range(1, len(recs) + 1) if stop_reason(config, recs[:j])), budget)
     rule.__name__ = f"gain<{threshold:g}"
     return rule
 
@@ -114,8 +114,7 @@ def main():
     root, preset = Path(args.runs), PRESETS[args.preset]
     budget = preset["final_views"]
     ks = sorted({int(k) for k in args.views.split(",") if k} | {budget})
-    seeds = [int(s) for part in args.seeds.split(",") for s in
-             (range(int(part.split("-")[0]), int(part.split("-")[1]) + 1) if "-" in part else [part])]
+    seeds = parse_seeds(args.seeds)
     out = Path(args.json)
     results = json.loads(out.read_text()) if out.exists() else {}
     results.setdefault("runs", {})
