@@ -13,7 +13,9 @@ import numpy as np
 import torch
 
 from ..cameras import Camera
-from . import project_cpu
+from . import kernel_cache
+kernel_cache.install()   # before the kernel modules: one compiled copy per user
+from . import project_cpu  # noqa: E402
 from .project_cpu import COV2D_BLUR, SH_C0, SH_C1, SH_C2, SH_C3
 from .raster_cpu import ALPHA_MIN, CpuRasterizer
 from .raster_torch import rasterize_torch

@@ -34,6 +34,19 @@ def _rotmat(qw, qx, qy, qz):
             2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
 
 
+@nb.njit(**_jit)
+def _rigid(w2c):
+    """Rotation (3, 3) and translation (3,) of a 4x4 world-to-camera matrix, as contiguous copies
+    (element loops: numba's slice copies take seconds longer to compile)."""
+    V = np.empty((3, 3), w2c.dtype)
+    t = np.empty(3, w2c.dtype)
+    for i in range(3):
+        for j in range(3):
+            V[i, j] = w2c[i, j]
+        t[i] = w2c[i, 3]
+    return V, t
+
+
 @nb.njit(inline="always", **_jit)
 def _setup(means, quats, scales, V, t, g, fx, fy, limx, limy, near):
     """Shared by forward and backward: camera-space mean, Jacobian rows, M = R(q) S, P = J V M."""
@@ -76,8 +89,7 @@ def project_fwd(means, quats, scales, opacities, w2c, fx, fy, cx, cy, width, hei
     radii = np.zeros(n, np.int32)
     limx = 1.3 * 0.5 * width / fx
     limy = 1.3 * 0.5 * height / fy
-    V = np.ascontiguousarray(w2c[:3, :3])
-    t = np.ascontiguousarray(w2c[:3, 3])
+    V, t = _rigid(w2c)
     for g in nb.prange(n):
         (x, y, z, zs, u, v, t00, t01, t02, t10, t11, t12, w, qx, qy, qz, qn,
          r00, r01, r02, r10, r11, r12, r20, r21, r22, m00, m01, m02, m10, m11, m12, m20, m21, m22,
@@ -117,8 +129,7 @@ def project_bwd(means, quats, scales, w2c, fx, fy, cx, cy, width, height, near,
     gs = np.zeros((n, 3), np.float32)
     limx = 1.3 * 0.5 * width / fx
     limy = 1.3 * 0.5 * height / fy
-    V = np.ascontiguousarray(w2c[:3, :3])
-    t = np.ascontiguousarray(w2c[:3, 3])
+    V, t = _rigid(w2c)
     for g in nb.prange(n):
         (x, y, z, zs, u, v, t00, t01, t02, t10, t11, t12, w, qx, qy, qz, qn,
          r00, r01, r02, r10, r11, r12, r20, r21, r22, m00, m01, m02, m10, m11, m12, m20, m21, m22,

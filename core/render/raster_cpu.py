@@ -71,7 +71,8 @@ def _depth_order(rect, depths):
     made from the float32 bit patterns (-0.0 and +0.0 equal)."""
     n = rect.shape[0]
     d32 = np.empty(n, np.float32)
-    d32[:] = depths  # the kernels' precision (float32 inputs: an exact copy)
+    for g in range(n):  # the kernels' precision (float32 inputs: an exact copy); a loop compiles 4 s faster
+        d32[g] = depths[g]
     bits = d32.view(np.uint32)
     m = 0
     for g in range(n):
@@ -102,7 +103,10 @@ def _depth_order(rect, depths):
         cnt = np.zeros(2049, np.int64)
         for j in range(m):
             cnt[((key[j] >> shift) & 0x7FF) + 1] += 1
-        if cnt.max() == m:
+        single = False
+        for v in range(2049):
+            single = single or cnt[v] == m
+        if single:
             continue  # one digit value: this pass would not move anything
         for v in range(2048):
             cnt[v + 1] += cnt[v]
