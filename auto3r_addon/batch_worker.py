@@ -119,7 +119,7 @@ def main(argv: list[str]) -> int:
         print(f"auto3r: error: {e}", file=sys.stderr, flush=True)
     except Exception as e:
         from ..core.scan.protocol import ScanFailed
-        from ..core.training.trainer import TrainingDiverged
+        from ..core.training import TrainingDiverged
         if isinstance(e, (ScanFailed, TrainingDiverged)):
             result, code = {"status": "error", "error": str(e)}, 2
         else:

@@ -155,7 +155,10 @@ def _scan(args) -> int:
     else:
         if not args.out:
             raise ValueError("--out is required (or --resume DIR)")
-        config_from_args(args).validate()   # a bad flag or folder fails before bpy is even imported
+        config_from_args(args).validate()   # a bad flag, file or folder fails before bpy is even imported
+        if args.object.lower() != DEFAULT_OBJECT:
+            from ..core.assets.meshfiles import check_mesh_path, split_blend_object
+            check_mesh_path(split_blend_object(args.object)[0])
         from ..core.scan.folder import prepare_output
         out = str(prepare_output(args.out, args.overwrite))
     from . import api
@@ -221,7 +224,7 @@ def run(argv=None) -> int:
         print(f"auto3r: error: {e}", file=sys.stderr)
         return 2
     from ..core.fileio import OutputError
-    from ..core.training.trainer import TrainingDiverged
+    from ..core.training import TrainingDiverged
     warnings.simplefilter("default", RuntimeWarning)
     try:
         try:

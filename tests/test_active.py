@@ -192,6 +192,17 @@ def test_config_errors(replay):
     assert {"random", "coverage", "fisherrf"} <= set(available_policies())
 
 
+def test_the_builtin_table_names_what_the_modules_register():
+    import subprocess, sys
+    # without importing a policy module (no torch), then after importing them all
+    code = ("import sys; from auto3r.core.scan import policies as P; names = P.available_policies(); "
+            "assert 'torch' not in sys.modules, 'torch imported'; P._load_builtin(); "
+            "assert names == sorted(P._REGISTRY) == sorted(P.BUILTIN), (names, sorted(P._REGISTRY))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert type(get_policy("auto3r-spread")).name == "auto3r-spread"
+
+
 # --- policy contract ------------------------------------------------------------------------
 
 def _context(replay, captured, seed=0):

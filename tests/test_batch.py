@@ -277,21 +277,30 @@ def _report_shape(out: Path) -> list:
     return re.findall(r'<tr id="([^"]+)">.*?class="status \w+">([^<]+)<', html)
 
 
+# on Ray: a good mesh file, a .blend object, a crash, a memory hog, a corrupt and an empty file (the
+# hang's timeout is the same ObjectRun code inside a Ray task as locally, and costs 30 s)
+RAY_SUBSET = ("crate", "shelf-Bottle", "crash", "hog", "broken", "empty")
+
+
 @needs_bpy
 @pytest.mark.slow
 def test_batch_on_a_local_ray_cluster_matches(local_batch, fixtures, ray_cluster, tmp_path):
     out = tmp_path / "ray"
-    r = _batch(_inputs(fixtures), out, "--ray", ray_cluster, "--workers", "2", "--ray-transfer", "return")
+    inputs = [str(fixtures / f) for f in ("props/crate.obj", "bad/crash.ply", "bad/hog.stl", "bad/broken.glb",
+                                          "bad/empty.obj")] + [str(fixtures / "shelf.blend") + ":Bottle"]
+    r = _batch(inputs, out, "--ray", ray_cluster, "--workers", "2", "--ray-transfer", "return")
     assert r.returncode == 3, r.stdout + r.stderr
-    _check_complete(out)
     local = local_batch[0]
-    assert _comparable(out) == _comparable(local)
-    assert _report_shape(out) == _report_shape(local) and len(_report_shape(out)) == len(EXPECTED)
-    for name, status in EXPECTED.items():   # the same scans, bit for bit
-        if status == "ok":
+    assert _comparable(out) == {n: row for n, row in _comparable(local).items() if n in RAY_SUBSET}
+    assert {n: json.loads((out / "objects" / n / "done.json").read_text())["status"] for n in RAY_SUBSET} == \
+        {n: EXPECTED[n] for n in RAY_SUBSET}
+    assert sorted(_report_shape(out)) == sorted(t for t in _report_shape(local) if t[0] in RAY_SUBSET)
+    for name in RAY_SUBSET:   # the same scans, bit for bit
+        if EXPECTED[name] == "ok":
             assert (out / "objects" / name / "asset.ply").read_bytes() == (local / "objects" / name / "asset.ply").read_bytes()
     files = lambda root, n: sorted(str(p.relative_to(root)) for p in (root / "objects" / n).rglob("*"))
     assert files(out, "crate") == files(local, "crate")   # a returned folder is the whole folder
+    assert not [p for p in out.rglob("*") if ".tmp" in p.name or p.name in (".result.json", ".job.json")]
 
 
 @needs_bpy

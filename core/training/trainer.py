@@ -24,12 +24,9 @@ from ..fileio import atomic_write_bytes
 from .losses import photometric_loss
 from ..render import RenderResult, render
 from ..assets.captures import View
+from . import TrainingDiverged
 
 log = logging.getLogger("auto3r.train")
-
-
-class TrainingDiverged(RuntimeError):
-    """NaN/inf kept coming back after several recoveries."""
 
 
 @dataclass
