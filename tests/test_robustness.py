@@ -20,9 +20,10 @@ from test_cli import _command
 pytestmark = [pytest.mark.blender,
               pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs the bpy module")]
 
-# long enough to be stopped mid-training (600 iterations, a progress line every 30)
+# long enough to be stopped mid-training (400 iterations, a progress line every 20)
+ITERATIONS = 400
 SMALL = ["--views", "6", "--initial-views", "3", "--candidates", "12", "--eval-views", "4", "--resolution", "32",
-         "--iterations", "600", "--samples", "4", "--warmup", "60", "--init-points", "2000",
+         "--iterations", str(ITERATIONS), "--samples", "4", "--warmup", "60", "--init-points", "2000",
          "--checkpoint-every", "100"]
 
 
@@ -110,7 +111,7 @@ def reference(tmp_path_factory):
 
 def _same_scan(out: Path, reference: Path) -> None:
     a, b = _metrics(out), _metrics(reference)
-    assert a["completed"] and a["iterations"] == 600 and a["captured"] == b["captured"]
+    assert a["completed"] and a["iterations"] == ITERATIONS and a["captured"] == b["captured"]
     assert a["psnr_mean"] == pytest.approx(b["psnr_mean"], abs=1e-6)
     assert (out / "asset.ply").read_bytes() == (reference / "asset.ply").read_bytes()
 
@@ -121,8 +122,8 @@ def _same_scan(out: Path, reference: Path) -> None:
 def test_a_signal_stops_keeps_the_work_and_resume_finishes_the_scan(tmp_path, reference, sig, stage, resume):
     out, tmp = tmp_path / "scan", tmp_path / "tmp"
     r = Run("scan", "--out", out, *SMALL, tmp=tmp)
-    # "object ..." comes just before the held-out views are rendered; "train 120/600" mid-training
-    r.wait_for("[auto3r] object" if stage == "capture" else "train 120/600")
+    # "object ..." comes just before the held-out views are rendered; "train 120/..." mid-training
+    r.wait_for("[auto3r] object" if stage == "capture" else f"train 120/{ITERATIONS}")
     t0 = time.monotonic()
     r.p.send_signal(sig)
     rc = r.finish()
@@ -134,7 +135,7 @@ def test_a_signal_stops_keeps_the_work_and_resume_finishes_the_scan(tmp_path, re
     assert m["cancelled"] is True and m["completed"] is False
     assert (out / "checkpoint.pt").is_file()
     if stage == "train":
-        assert 120 <= m["iterations"] < 600 and (out / "asset.ply").is_file() and m["gaussians"] > 0
+        assert 120 <= m["iterations"] < ITERATIONS and (out / "asset.ply").is_file() and m["gaussians"] > 0
     else:
         assert m["iterations"] == 0 and not (out / "asset.ply").exists()
     assert _leftovers(tmp) == []
@@ -151,14 +152,14 @@ def test_a_signal_stops_keeps_the_work_and_resume_finishes_the_scan(tmp_path, re
 def test_sigkill_then_resume_loses_at_most_the_last_checkpoint_interval(tmp_path, reference):
     out, tmp = tmp_path / "scan", tmp_path / "tmp"
     r = Run("scan", "--out", out, *SMALL, tmp=tmp)
-    r.wait_for("train 330/600")
+    r.wait_for(f"train 240/{ITERATIONS}")
     r.p.kill()
     r.finish()
     assert not (out / "metrics.json").exists()
     resumed = _run("scan", "--resume", out, tmp=tmp)
     assert resumed.p.returncode == 0, resumed.output
     start = int(resumed.output.split("resuming at iteration ")[1].split()[0])
-    assert 300 <= start <= 330        # the checkpoint of iteration 300 (checkpoint every 100)
+    assert 200 <= start <= 240        # the checkpoint of iteration 200 (checkpoint every 100)
     _same_scan(out, reference)
     assert _leftovers(tmp) == []      # the killed process's temporary folders were swept
 

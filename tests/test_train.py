@@ -15,6 +15,7 @@ from auto3r.core import fileio
 from auto3r.core.training import gaussians as G
 from auto3r.core.assets.formats import read_ply
 from auto3r.core.cameras import Camera, look_at
+from auto3r.core.training.adam import Adam
 from auto3r.core.training.densify import DefaultStrategy
 from auto3r.core.training.losses import photometric_loss
 from auto3r.core.scan import ConfigError, Pool, ScanConfig, ScanMode, ScanSetup, run_scan, write_outputs
@@ -349,7 +350,7 @@ def test_nan_recovery_and_divergence(data):
 # --- tensor surgery keeps Adam in step ----------------------------------------------------------
 
 def _optimizer_with_row_ids(gs: G.Gaussians):
-    opt = torch.optim.Adam([{"params": [gs.params[n]], "lr": 1e-3, "name": n} for n in G.PARAM_NAMES])
+    opt = Adam([{"params": [gs.params[n]], "lr": 1e-3, "name": n} for n in G.PARAM_NAMES])
     for p in gs.params.values():
         p.grad = torch.ones_like(p)
     opt.step()
@@ -380,6 +381,40 @@ def test_opacity_resets_stop_at_reset_until(data):
     _trainer(data[0][:2], strategy=strategy).train(40, infos.append)
     assert [i["step"] for i in infos if i.get("reset")] == [11, 21]
     assert [i["step"] for i in infos if "cloned" in i] == [11, 21, 31]
+
+
+def test_our_adam_is_torch_adam_bit_for_bit():
+    """Per-group learning rates changed between steps, a parameter replaced (as pruning does),
+    a parameter without a gradient: the same parameters and moments as torch.optim.Adam."""
+    gen = torch.Generator().manual_seed(0)
+    init = [torch.randn(50, 3, generator=gen), torch.randn(50, 16, 3, generator=gen), torch.randn(50, generator=gen)]
+    runs = []
+    for make in (lambda g: torch.optim.Adam(g, lr=0.0, eps=1e-15), lambda g: Adam(g, lr=0.0, eps=1e-15)):
+        ps = [t.clone().requires_grad_(True) for t in init]
+        opt = make([{"params": [p], "lr": lr, "name": str(i)} for i, (p, lr) in enumerate(zip(ps, (1e-2, 3e-3, 5e-2)))])
+        g = torch.Generator().manual_seed(1)
+        for step in range(60):
+            opt.zero_grad(set_to_none=True)
+            for i, p in enumerate(opt.param_groups):
+                q = p["params"][0]
+                if not (i == 2 and step % 7 == 3):       # sometimes no gradient
+                    q.grad = torch.randn(q.shape, generator=g) * (10.0 ** -i)
+            opt.param_groups[0]["lr"] = 1e-2 * 0.97 ** step
+            opt.step()
+            if step == 30:                               # prune rows: new tensors carry the moments
+                keep = torch.arange(50) % 3 != 0
+                for group in opt.param_groups:
+                    old = group["params"][0]
+                    new = old.detach()[keep].clone().requires_grad_(True)
+                    st = opt.state.pop(old)
+                    st["exp_avg"], st["exp_avg_sq"] = st["exp_avg"][keep].clone(), st["exp_avg_sq"][keep].clone()
+                    opt.state[new] = st
+                    group["params"][0] = new
+        runs.append([(gr["params"][0].detach(), opt.state[gr["params"][0]]) for gr in opt.param_groups])
+    for (pa, sa), (pb, sb) in zip(*runs):
+        assert torch.equal(pa, pb) and torch.equal(sa["exp_avg"], sb["exp_avg"])
+        assert torch.equal(sa["exp_avg_sq"], sb["exp_avg_sq"]) and torch.equal(sa["step"], sb["step"])
+        assert sa["step"].dtype == sb["step"].dtype and sa["step"].device == sb["step"].device
 
 
 def test_prune_append_reset_keep_adam_rows_aligned():

@@ -25,6 +25,7 @@ from .losses import photometric_loss
 from ..render import RenderResult, render
 from ..assets.captures import View
 from . import TrainingDiverged
+from .adam import Adam
 
 log = logging.getLogger("auto3r.train")
 
@@ -126,8 +127,7 @@ class Trainer:
         c, p, b = self.config, self.gaussians.params, self.config.lr_boost
         groups = [("means", c.lr_means * self.extent), ("sh_dc", c.lr_sh_dc), ("sh_rest", c.lr_sh_rest),
                   ("logit_opacity", c.lr_opacity), ("log_scales", c.lr_scales), ("quats", c.lr_quats)]
-        return torch.optim.Adam([{"params": [p[n]], "lr": lr * b, "name": n} for n, lr in groups],
-                                lr=0.0, eps=1e-15)
+        return Adam([{"params": [p[n]], "lr": lr * b, "name": n} for n, lr in groups], lr=0.0, eps=1e-15)
 
     def add_view(self, view: View):
         """Add a training view; takes effect from the next iteration."""
