@@ -2,7 +2,7 @@
 
 numba caches a ``cache=True`` kernel next to its source file (``__pycache__``), so every copy of
 the sources compiles again: the Blender extension, the CLI's venv, an updated extension whose
-kernels did not change. Compiling them all takes a minute or more on a laptop. Here the kernels
+kernels did not change. Compiling them all takes about a minute on 2 cores. Here the kernels
 of this folder are cached in one per-user folder named by the hash of their sources (and the
 numba version): any copy of the same sources finds them, a changed file gets a new folder.
 numba checks each entry against its source's content hash and the machine's CPU as usual.
@@ -68,15 +68,18 @@ class SharedKernelLocator(_USER_WIDE):
     def from_function(cls, py_func, py_file):
         if cls.folder is None or config.CACHE_DIR or Path(py_file).name not in KERNEL_FILES:
             return None
-        if sources_digest(Path(py_file).resolve().parent) != cls.folder.name.split("-")[0]:
-            return None     # another copy with other sources: numba's own locations
+        try:
+            if sources_digest(Path(py_file).resolve().parent) != cls.folder.name.split("-")[0]:
+                return None     # another copy with other sources: numba's own locations
+        except OSError:
+            return None
         return super().from_function(py_func, py_file)   # None where the folder is unwritable
 
 
 def make_folder(root: Path, digest: str | None = None) -> Path | None:
     """This sources' folder under root, marked as in use; None where it cannot be written."""
-    folder = root / f"{digest or sources_digest()}-numba{numba.__version__}"
     try:
+        folder = root / f"{digest or sources_digest()}-numba{numba.__version__}"
         new = not folder.exists()
         folder.mkdir(parents=True, exist_ok=True)
         os.utime(folder)            # in use: not stale
