@@ -10,6 +10,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from auto3r.core.render import kernel_cache
 
 from conftest import REPO
@@ -63,11 +65,17 @@ def test_a_copy_of_the_sources_loads_the_compiled_kernels(tmp_path):
     other = _probe(cache, changed)
     assert other["folder"] != first["folder"] and (other["hits"], other["misses"]) == (0, 1)
     assert sorted(p.name for p in cache.iterdir()) == sorted([folder.name, Path(other["folder"]).name])
-    # NUMBA_CACHE_DIR, when set, is where numba caches (as numba documents)
-    numba_dir = tmp_path / "numba"
-    r = _probe(tmp_path / "cache2", NUMBA_CACHE_DIR=str(numba_dir))
-    assert (r["hits"], r["misses"]) == (0, 1) and list(numba_dir.rglob("raster_cpu._reduce-*.nbi"))
-    assert not list((tmp_path / "cache2").rglob("*.nbi"))
+
+
+def test_numba_cache_dir_wins_and_other_files_are_left_to_numba(monkeypatch):
+    from auto3r.core.render import raster_cpu
+    fn, file = raster_cpu._reduce.py_func, raster_cpu.__file__
+    if kernel_cache.SharedKernelLocator.folder is None:
+        pytest.skip("no writable user cache folder here")
+    assert kernel_cache.SharedKernelLocator.from_function(fn, file) is not None
+    assert kernel_cache.SharedKernelLocator.from_function(fn, str(REPO / "core" / "mathutil.py")) is None
+    monkeypatch.setattr(kernel_cache.config, "CACHE_DIR", "/somewhere")   # NUMBA_CACHE_DIR, as numba documents
+    assert kernel_cache.SharedKernelLocator.from_function(fn, file) is None
 
 
 def test_folders_unwritable_and_stale(tmp_path):
