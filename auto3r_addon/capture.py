@@ -359,6 +359,14 @@ class BlenderCapturer:
         nt.links.new(mapping.outputs["Vector"], env.inputs["Vector"])
         nt.links.new(env.outputs["Color"], bg.inputs["Color"])
         nt.links.new(bg.outputs["Background"], out.inputs["Surface"])
+        # Cycles' automatic importance map is 4096 wide for the 1024-wide bundled HDRIs and costs
+        # 3-4 s before the first render of every scan; twice the image's width (2048 here) takes
+        # ~1 s and renders with the same noise (bench: PSNR against a 1024-sample render within
+        # 0.01 dB at 32 samples; 1024 wide loses 0.1 dB)
+        cw = getattr(world, "cycles", None)
+        if cw is not None and hasattr(cw, "sample_map_resolution"):
+            cw.sampling_method = "MANUAL"
+            cw.sample_map_resolution = int(min(4096, max(256, 2 * env.image.size[0])))
         self.scene.world = world
         self.world = world
 
