@@ -84,6 +84,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="subsets: 3DGS on random 2-25 view subsets; active: replay the active loop's schedule "
                         "with random additions (states a policy really scores)")
     d.add_argument("--eval-per-snapshot", type=int, default=8, help="held-out views rendered per snapshot")
+    d.add_argument("--parts", default="base", choices=["base", "thin"],
+                   help="procedural parts: base (primitives, blobs), or thin (half of the parts rods, "
+                        "leg frames, lattices and grilles: thin and see-through geometry)")
     d.add_argument("--seed", type=int, default=0)
     t = sub.add_parser("uq-train", help="train the uncertainty networks on generated data (resumable)")
     t.add_argument("--data", required=True, help="folder written by 'auto3r uq-data' (or several, comma-separated)")
@@ -127,6 +130,7 @@ def _uq_data(args) -> int:
     its = args.iterations or (2000 if args.mode == "active" else 1500)
     cfg = UQDataConfig(resolution=args.resolution, views=args.views, subsets=args.subsets,
                        iterations=its, seed=args.seed, mode=args.mode, eval_per_snapshot=args.eval_per_snapshot,
+                       parts=args.parts,
                        snapshots=[max(1, its // 10), max(1, its // 3), its])
     n = uqdata.generate(args.out, args.objects, cfg, start=args.start)
     print(f"[auto3r] uq-data: {n} new objects in {args.out}", flush=True)

@@ -17,9 +17,13 @@ import math
 import bpy
 import numpy as np
 
+from ..core.uncertainty.data import PART_SETS
 from .scene import principled_material
 
 PRIMITIVES = ("cube", "uv_sphere", "ico_sphere", "cylinder", "cone", "torus", "blob")
+# parts a few pixels wide or see-through (``parts="thin"``): where error hides from a score that
+# follows the rendered area (legs, rails, crates, grilles)
+THIN_PRIMITIVES = ("rods", "legs", "lattice", "grille")
 TEXTURES = ("solid", "noise", "voronoi", "wave", "checker", "magic")
 
 
@@ -44,9 +48,106 @@ def _add_primitive(kind: str, rng: np.random.Generator):
         tex.noise_scale = float(rng.uniform(0.3, 0.8))
         m = bpy.context.active_object.modifiers.new("Blob", "DISPLACE")
         m.texture, m.strength, m.mid_level = tex, float(rng.uniform(0.15, 0.35)), 0.5
+    elif kind in THIN_PRIMITIVES:
+        return _add_thin_part(kind, rng)
     else:
         raise ValueError(f"unknown primitive {kind!r}")
     return bpy.context.active_object
+
+
+def _rod(a, b, radius: float):
+    """A cylinder of ``radius`` from point a to point b (object mode, selected, active)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    d = b - a
+    length = float(np.linalg.norm(d))
+    bpy.ops.mesh.primitive_cylinder_add(radius=radius, depth=max(length, 1e-3), vertices=8,
+                                        location=tuple(float(x) for x in (a + b) / 2))
+    obj = bpy.context.active_object
+    obj.rotation_mode = "QUATERNION"
+    obj.rotation_quaternion = _z_to(d / max(length, 1e-9))
+    bpy.ops.object.transform_apply(location=True, rotation=True, scale=True)  # the new rod only
+    obj.rotation_mode = "XYZ"
+    return obj
+
+
+def _z_to(d) -> tuple:
+    """Quaternion (w, x, y, z) turning +z onto the unit vector d."""
+    z = np.array([0.0, 0.0, 1.0])
+    c = float(np.dot(z, d))
+    if c < -0.999999:
+        return (0.0, 1.0, 0.0, 0.0)
+    axis = np.cross(z, d)
+    q = np.array([1.0 + c, *axis])
+    q /= np.linalg.norm(q)
+    return tuple(float(x) for x in q)
+
+
+def _join_selected(parts):
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    for o in parts:
+        o.select_set(True)
+    bpy.context.view_layer.objects.active = parts[0]
+    if len(parts) > 1:
+        with bpy.context.temp_override(active_object=parts[0], selected_editable_objects=parts,
+                                       selected_objects=parts):
+            bpy.ops.object.join()
+    return parts[0]
+
+
+def _add_thin_part(kind: str, rng: np.random.Generator):
+    """Thin or see-through geometry in the unit box, as one object with its transforms applied."""
+    if kind == "rods":      # 3-7 struts in random directions through the box
+        r = float(rng.uniform(0.012, 0.04))
+        rods = [_rod(rng.uniform(-0.5, 0.5, 3), rng.uniform(-0.5, 0.5, 3), r)
+                for _ in range(int(rng.integers(3, 8)))]
+        obj = _join_selected(rods)
+    elif kind == "legs":    # a table/chair frame: 3-4 legs, rails between them, sometimes a top
+        r = float(rng.uniform(0.015, 0.045))
+        w, d, h = rng.uniform(0.3, 0.5), rng.uniform(0.3, 0.5), rng.uniform(0.35, 0.5)
+        n = int(rng.integers(3, 5))
+        corners = [(w * np.cos(a), d * np.sin(a)) for a in
+                   (np.arange(n) * 2 * np.pi / n + (np.pi / 4 if n == 4 else 0))]
+        parts = [_rod((x, y, -h), (x, y, h * rng.uniform(0.2, 1.0)), r) for x, y in corners]
+        z = float(rng.uniform(-0.6, 0.3) * h)
+        for k in range(n):
+            if rng.random() < 0.7:
+                (x0, y0), (x1, y1) = corners[k], corners[(k + 1) % n]
+                parts.append(_rod((x0, y0, z), (x1, y1, z), r * 0.8))
+        if rng.random() < 0.5:
+            bpy.ops.mesh.primitive_cube_add(size=1.0, location=(0, 0, h * 0.2))
+            top = bpy.context.active_object
+            top.scale = (2.2 * w, 2.2 * d, float(rng.uniform(0.02, 0.06)))
+            bpy.ops.object.transform_apply(location=False, rotation=False, scale=True)
+            parts.append(top)
+        obj = _join_selected(parts)
+    elif kind == "lattice":  # the edges of a cube, cylinder or sphere as bars: see-through
+        base = str(rng.choice(["cube", "cylinder", "ico_sphere"]))
+        if base == "cube":
+            bpy.ops.mesh.primitive_cube_add(size=1.0)
+        elif base == "cylinder":
+            bpy.ops.mesh.primitive_cylinder_add(radius=0.5, depth=1.0, vertices=int(rng.integers(6, 17)))
+        else:
+            bpy.ops.mesh.primitive_ico_sphere_add(radius=0.5, subdivisions=int(rng.integers(1, 3)))
+        obj = bpy.context.active_object
+        if base != "ico_sphere" and rng.random() < 0.7:
+            m = obj.modifiers.new("Cuts", "SUBSURF")
+            m.subdivision_type = "SIMPLE"
+            m.levels = m.render_levels = int(rng.integers(1, 3))
+        m = obj.modifiers.new("Bars", "WIREFRAME")
+        m.thickness = float(rng.uniform(0.015, 0.05))
+        m.use_even_offset = True
+    else:                   # grille: a thin plate with a grid of holes (wireframe of a grid)
+        nx, ny = int(rng.integers(3, 12)), int(rng.integers(3, 12))
+        bpy.ops.mesh.primitive_grid_add(x_subdivisions=nx, y_subdivisions=ny, size=1.0)
+        obj = bpy.context.active_object
+        m = obj.modifiers.new("Bars", "WIREFRAME")
+        m.thickness = float(rng.uniform(0.012, 0.04))
+        if rng.random() < 0.5:  # curved like a basket or a fence panel
+            m = obj.modifiers.new("Bend", "SIMPLE_DEFORM")
+            m.deform_method, m.angle, m.deform_axis = "BEND", float(rng.uniform(0.8, 3.0)), "X"
+    obj.location = (0.0, 0.0, 0.0)
+    return obj
 
 
 def _add_modifiers(obj, rng: np.random.Generator) -> None:
@@ -136,21 +237,36 @@ def _random_rotation(rng: np.random.Generator) -> tuple:
     return tuple(float(a) for a in rng.uniform(-math.pi, math.pi, 3))
 
 
-def build_random_object(rng: np.random.Generator, name: str = "UQObject") -> "bpy.types.Object":
-    """Compose, modify, material and join a random object in the current scene; returns it."""
+def build_random_object(rng: np.random.Generator, name: str = "UQObject",
+                        parts: str = "base") -> "bpy.types.Object":
+    """Compose, modify, material and join a random object in the current scene; returns it.
+
+    ``parts="thin"`` makes each part thin or see-through (THIN_PRIMITIVES) with probability 1/2;
+    ``"base"`` draws exactly what it always did, so earlier data regenerates bit for bit."""
+    if parts not in PART_SETS:
+        raise ValueError(f"parts must be one of {', '.join(PART_SETS)}, got {parts!r}")
     if bpy.context.object is not None and bpy.context.object.mode != "OBJECT":
         bpy.ops.object.mode_set(mode="OBJECT")
-    parts = []
+    part_set, parts = parts, []
     n = int(rng.integers(1, 5))
     for k in range(n):
-        kind = str(rng.choice(PRIMITIVES, p=[0.2, 0.16, 0.12, 0.16, 0.12, 0.12, 0.12]))
+        if part_set == "thin" and rng.random() < 0.5:
+            kind = str(rng.choice(THIN_PRIMITIVES, p=[0.25, 0.3, 0.25, 0.2]))
+        else:
+            kind = str(rng.choice(PRIMITIVES, p=[0.2, 0.16, 0.12, 0.16, 0.12, 0.12, 0.12]))
         obj = _add_primitive(kind, rng)
         obj.name = f"{name}_part{k}"
         obj.location = tuple(float(x) for x in (rng.normal(0, 0.22, 3) if k else np.zeros(3)))
         obj.rotation_euler = _random_rotation(rng)
         s = rng.uniform(0.5, 1.0) * rng.uniform(0.5, 1.5, 3)
         obj.scale = tuple(float(x) for x in s)
-        _add_modifiers(obj, rng)
+        if kind in THIN_PRIMITIVES:  # subdivision or displacement would melt the bars
+            if rng.random() < 0.3:
+                m = obj.modifiers.new("Deform", "SIMPLE_DEFORM")
+                m.deform_method = str(rng.choice(["TWIST", "TAPER"]))
+                m.angle, m.factor = float(rng.uniform(-0.8, 0.8)), float(rng.uniform(-0.5, 0.5))
+        else:
+            _add_modifiers(obj, rng)
         if kind in ("uv_sphere", "ico_sphere", "torus", "blob") or rng.random() < 0.4:
             obj.data.polygons.foreach_set("use_smooth", np.ones(len(obj.data.polygons), dtype=bool))
         obj.data.materials.append(random_material(f"{name}_mat{k}", rng))

@@ -38,7 +38,7 @@ def render_object(index: int, cfg: U.UQDataConfig):
     """Build object ``index`` and render its views: (views, box_min, box_max, extent, radius, info)."""
     rng = np.random.default_rng([cfg.seed, index])
     S.reset_scene()
-    obj = build_random_object(rng, f"UQObject{index:05d}")
+    obj = build_random_object(rng, f"UQObject{index:05d}", parts=cfg.parts)
     geom = S.object_geometry(obj)
     center, radius = geom.center, geom.radius
     settings = RenderSettings(resolution=cfg.resolution, samples=cfg.samples, hdri=str(rng.choice(HDRI_NAMES)),

@@ -43,6 +43,38 @@ def test_blob_is_organic_and_no_benchmark_shape_is_a_primitive(blender):
     assert len(v) > 2000 and r.std() / r.mean() > 0.03  # displaced, not a sphere
 
 
+def test_thin_parts_are_thin_and_the_base_set_is_unchanged(blender):
+    import bmesh
+    from auto3r.auto3r_addon import procedural as P
+    for i, kind in enumerate(P.THIN_PRIMITIVES + ("cube",)):
+        for seed in range(3):
+            blender.ops.wm.read_factory_settings(use_empty=True)
+            obj = P._add_primitive(kind, np.random.default_rng([seed, i]))
+            bm = bmesh.new()
+            bm.from_mesh(obj.evaluated_get(blender.context.evaluated_depsgraph_get()).to_mesh())
+            # volume over area: a rod's is half its radius, a bar's a quarter of its width
+            thickness = abs(bm.calc_volume()) / sum(f.calc_area() for f in bm.faces)
+            bm.free()
+            assert thickness < 0.035 if kind != "cube" else thickness > 0.15, (kind, seed, thickness)
+    signature = lambda o: (len(o.data.vertices), len(o.data.polygons), len(o.data.materials))
+    real, kinds = P._add_primitive, []
+    P._add_primitive = lambda kind, rng: kinds.append(kind) or real(kind, rng)
+    try:
+        passes = {}
+        for parts in ("thin", "base", "thin"):
+            blender.ops.wm.read_factory_settings(use_empty=True)
+            kinds.clear()
+            sigs = [signature(P.build_random_object(np.random.default_rng([0, 5000 + k]), f"O{k}", parts=parts))
+                    for k in range(3)]
+            assert passes.setdefault(parts, (sigs, set(kinds))) == (sigs, set(kinds))   # deterministic
+    finally:
+        P._add_primitive = real
+    assert passes["thin"][0] != passes["base"][0]
+    assert passes["thin"][1] & set(P.THIN_PRIMITIVES) and not passes["base"][1] & set(P.THIN_PRIMITIVES)
+    with pytest.raises(ValueError, match="parts must be one of"):
+        P.build_random_object(np.random.default_rng(0), parts="wire")
+
+
 def test_generator_tiny_end_to_end_resume_and_train(blender, tmp_path):
     from auto3r.auto3r_addon import uqdata
     from auto3r.core.uncertainty import data as U

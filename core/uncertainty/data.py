@@ -40,6 +40,7 @@ FORMAT_VERSION = 1
 DEPTH_TAU = 0.4     # depth error normaliser, in object radii (3DGS expected depth is biased ~0.1 r)
 FG = 0.5            # alpha threshold for "sees the object"
 MODES = ("subsets", "active")
+PART_SETS = ("base", "thin")  # as auto3r_addon/procedural.py
 
 
 @dataclass
@@ -59,10 +60,13 @@ class UQDataConfig:
     initial_views: int = 4          # active mode: the scan's initial and final view counts
     final_views: int = 20
     warmup: int = 300               # active mode: as ScanConfig.warmup
+    parts: str = "base"             # procedural part set: "base", or "thin" (also rods, frames, grilles)
 
     def validate(self):
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.parts not in PART_SETS:
+            raise ValueError(f"parts must be one of {', '.join(PART_SETS)}, got {self.parts!r}")
         if self.mode == "active":
             if not 1 <= self.initial_views <= self.final_views:
                 raise ValueError("need 1 <= initial_views <= final_views")
