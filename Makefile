@@ -107,4 +107,5 @@ bench-uq: $(STAMP)
 uq-model: $(STAMP)
 	$(BIN)/auto3r uq-data --out data/uq --objects 34
 	$(BIN)/auto3r uq-data --out data/uq --objects 12 --start 1000
-	$(BIN)/auto3r uq-train --data data/uq --out core/weights/auto3r_uq.pt --epochs 24
+	$(BIN)/auto3r uq-data --out data/uq_thin --parts thin --objects 40 --start 5000
+	$(BIN)/auto3r uq-train --data data/uq,data/uq_thin --out core/weights/auto3r_uq.pt --epochs 12
