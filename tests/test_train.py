@@ -263,7 +263,8 @@ def test_checkpoint_round_trip_continues_identically(data, reference_run):
 def test_bad_checkpoint_files_give_value_error(data, reference_run, tmp_path):
     good = reference_run["ckpt"].read_bytes()
     files = {
-        "corrupt.ckpt": os.urandom(4096),
+        "corrupt.ckpt": np.random.default_rng(0).bytes(4096),
+        "persid.ckpt": b"\x80\x02P0\n.",     # pickle's error for it spans two lines
         "truncated.ckpt": good[: len(good) // 2],
         "empty.ckpt": b"",
         "text.ckpt": b"this is not a checkpoint\n",

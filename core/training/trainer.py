@@ -289,8 +289,8 @@ class Trainer:
         """Restore the training state (the views must be re-added by the caller, same order)."""
         try:
             st = torch.load(path, map_location="cpu", weights_only=False)
-        except Exception as e:  # corrupt / truncated / not a checkpoint
-            raise ValueError(f"cannot read checkpoint {path}: {e}") from None
+        except Exception as e:  # corrupt / truncated / not a checkpoint; pickle's messages can span lines
+            raise ValueError(f"cannot read checkpoint {path}: {' '.join(str(e).split()) or type(e).__name__}") from None
         self.load_state(st, str(path))
 
     def load_state(self, st: dict, where: str = "the checkpoint"):
