@@ -43,7 +43,7 @@ def test_blob_is_organic_and_no_benchmark_shape_is_a_primitive(blender):
     assert len(v) > 2000 and r.std() / r.mean() > 0.03  # displaced, not a sphere
 
 
-def test_thin_parts_are_thin_and_the_base_set_is_unchanged(blender):
+def test_thin_parts_are_thin_and_only_the_thin_set_draws_them(blender):
     import bmesh
     from auto3r.auto3r_addon import procedural as P
     for i, kind in enumerate(P.THIN_PRIMITIVES + ("cube",)):
