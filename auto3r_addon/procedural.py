@@ -279,14 +279,7 @@ def build_random_object(rng: np.random.Generator, name: str = "UQObject",
         with bpy.context.temp_override(object=o, active_object=o, selected_objects=[o]):
             for m in list(o.modifiers):
                 bpy.ops.object.modifier_apply(modifier=m.name)
-    for o in parts:
-        o.select_set(True)
-    bpy.context.view_layer.objects.active = parts[0]
-    if len(parts) > 1:
-        with bpy.context.temp_override(active_object=parts[0], selected_editable_objects=parts,
-                                       selected_objects=parts):
-            bpy.ops.object.join()
-    obj = parts[0]
+    obj = _join_selected(parts)
     obj.name = name
     if len(obj.data.vertices) == 0:
         raise RuntimeError("procedural object has no vertices")
