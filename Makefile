@@ -23,7 +23,7 @@ demo: $(STAMP)
 
 ## The whole test suite (core tests, then Blender tests through the bpy module)
 test: $(STAMP)
-	PYTHONNOUSERSITE=1 $(BIN)/python -m pytest -q --durations=15 tests
+	PYTHONNOUSERSITE=1 $(BIN)/python -m pytest -q --durations=40 tests
 
 ## Every Blender-facing test on one PyPI bpy (4.2.23, 4.5.17, 5.0.1 on Python 3.11; 5.3.1 on 3.13),
 ## in a venv of its own (.venv-bpy-VERSION, built once by tools/blender_venv.sh)

@@ -95,6 +95,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--init", default=None, help="start from these weights (fine-tune) instead of from scratch")
     t.add_argument("--out", required=True, help="weights file to write (.pt)")
     t.add_argument("--backbone", default="light", choices=["light", "resnet50"])
+    t.add_argument("--widths", default=None, metavar="W0,W1,...",
+                   help="the light U-Net's channel widths per level (default 8,16,32,64,128)")
     t.add_argument("--epochs", type=int, default=30)
     t.add_argument("--batch", type=int, default=32)
     t.add_argument("--lr", type=float, default=1e-3)
@@ -139,8 +141,17 @@ def _uq_data(args) -> int:
 
 def _uq_train(args) -> int:
     from ..core.uncertainty import training as uqtrain
+    widths = None
+    if args.widths:
+        try:
+            widths = tuple(int(w) for w in args.widths.split(","))
+        except ValueError:
+            raise ValueError(f"--widths {args.widths!r}: expected comma-separated integers, e.g. 8,16,32,64,128")
+        if len(widths) < 2 or min(widths) < 1 or args.backbone != "light":
+            raise ValueError(f"--widths {args.widths!r}: the light backbone's widths, at least two levels, each >= 1")
     cfg = uqtrain.UQTrainConfig(backbone=args.backbone, epochs=args.epochs, batch=args.batch, lr=args.lr,
-                                minutes=args.minutes, seed=args.seed, rank_weight=args.rank_weight, init=args.init)
+                                minutes=args.minutes, seed=args.seed, rank_weight=args.rank_weight, init=args.init,
+                                widths=widths)
     uqtrain.train(args.data, args.out, cfg)
     return 0
 

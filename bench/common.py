@@ -253,7 +253,19 @@ class OracleErrorSpread(OracleErrorSpaced):
         return self.spaced(ctx, spread(cen, view_errors(ctx.trainer, self.cands, ctx.available), ctx.center, self.sigma))
 
 
-ORACLES = {c.name: c for c in (OracleError, OracleErrorSpaced, OracleErrorCover, OracleErrorSpread)}
+class OracleErrorGain(OracleError):
+    """Diagnostic only: the ``auto3r-gain`` score (new coverage weighted by log(1 + e / median e),
+    20 deg) with the true error e: its upper bound."""
+    name = "oracle-error-gain"
+    sigma = 20.0
+
+    def score(self, ctx):
+        from auto3r.core.scan.policies.auto3r import gain
+        return gain([self.cands[j].camera.center for j in ctx.available],
+                    [self.cands[j].camera.center for j in ctx.captured], super().score(ctx), ctx.center, self.sigma)
+
+
+ORACLES = {c.name: c for c in (OracleError, OracleErrorSpaced, OracleErrorCover, OracleErrorSpread, OracleErrorGain)}
 
 
 def policy_kwargs(policy: str, weights=None, **opts) -> dict:

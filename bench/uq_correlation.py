@@ -33,6 +33,8 @@ def main():
     ap.add_argument("--cache", default="out/bench/active/cache", help="bench/active.py's pool cache")
     ap.add_argument("--json", default="out/bench/uq_correlation.json")
     ap.add_argument("--weights", default=None, help="uncertainty model weights (default: shipped)")
+    ap.add_argument("--tta", type=int, default=1, choices=(1, 2, 4),
+                    help="the auto3r methods average the prediction over this many flips of each view")
     args = ap.parse_args()
     import torch
     from scipy.stats import spearmanr
@@ -40,7 +42,8 @@ def main():
 
     methods = [m for m in args.methods.split(",") if m]
     # the networks' view score itself: without the auto3r policy's view-spacing term
-    pols = {m: get_policy(m, **policy_kwargs(m, args.weights, spacing_deg=0.0)) for m in methods}
+    pols = {m: get_policy(m, **policy_kwargs(m, args.weights, spacing_deg=0.0,
+                                             **({"tta": args.tta} if args.tta > 1 else {}))) for m in methods}
     preset = PRESETS[args.preset]
     results = {"stages": STAGES, "methods": methods, "preset": args.preset, "objects": {}}
     t_all = time.perf_counter()
@@ -70,6 +73,7 @@ def main():
                                                      for r in v["stages"]])) for m in methods}
     results["seconds"] = time.perf_counter() - t_all
     results["threads"] = torch.get_num_threads()
+    results["tta"] = args.tta
     lines = ["| Object | " + " | ".join(methods) + " |", "|---|" + "---:|" * len(methods)]
     for tag, v in results["objects"].items():
         lines.append(f"| {tag} | " + " | ".join(f"{v['mean_spearman'][m]:.3f}" for m in methods) + " |")

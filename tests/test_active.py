@@ -215,7 +215,7 @@ def _context(replay, captured, seed=0):
                             np.random.default_rng(seed), np.array(meta["center"]))
 
 
-@pytest.mark.parametrize("policy", ["random", "coverage", "fisherrf", "auto3r"])
+@pytest.mark.parametrize("policy", ["random", "coverage", "fisherrf", "auto3r", "auto3r-gain"])
 def test_policy_contract(replay, policy):
     captured = [0, 5, 11]
     ctx = _context(replay, captured)

@@ -179,6 +179,25 @@ def test_shipped_weights_load_and_fit_budget():
     assert card.is_file() and "Spearman" in card.read_text()
 
 
+
+def test_flip_averaged_prediction_is_flip_equivariant():
+    m = load_model()
+    g = torch.Generator().manual_seed(3)
+    rgb, depth = torch.rand(2, 24, 20, 3, generator=g), torch.rand(2, 24, 20, generator=g)
+    alpha = (torch.rand(2, 24, 20, generator=g) > 0.3).float()
+    U1, d1, _ = m.predict(rgb, depth, alpha)
+    U4, d4, _ = m.predict(rgb, depth, alpha, tta=4)
+    assert U4.shape == U1.shape and not torch.allclose(U4, U1)
+    for f in ((2,), (1,), (1, 2)):     # the mean over all four flips: flipping the input flips the output
+        Uf, df, _ = m.predict(rgb.flip(f), depth.flip(f), alpha.flip(f), tta=4)
+        assert torch.allclose(Uf.flip(f), U4, atol=1e-5) and torch.allclose(df.flip(f), d4, atol=1e-5)
+    with pytest.raises(ValueError, match="tta"):
+        m.predict(rgb, depth, alpha, tta=3)
+    from auto3r.core.scan.policies import get_policy
+    with pytest.raises(ValueError, match="tta"):
+        get_policy("auto3r", tta=3)
+    assert get_policy("auto3r").tta == 1
+
 # --- ranking term ------------------------------------------------------------------------------
 
 def test_ranking_loss_orders_views_within_snapshots_only():
@@ -278,3 +297,50 @@ def test_spread_scores_the_uncertainty_around_a_view():
     with pytest.raises(ValueError, match="spread_deg"):
         get_policy("auto3r", spread_deg=-1)
     assert get_policy("auto3r-spread").spread_deg == 20.0 and get_policy("auto3r").spread_deg == 0.0
+
+
+def test_gain_is_new_coverage_weighted_by_the_uncertainty():
+    from auto3r.core.scan.policies import get_policy
+    from auto3r.core.scan.policies.auto3r import gain
+    from auto3r.core.scan.layouts import fibonacci_directions
+    dirs = fibonacci_directions(96)
+    c = np.array([0.5, -1.0, 2.0])
+    pos = c + 3.0 * dirs
+    cap = [0, 1, 2, 95]
+    avail = [j for j in range(96) if j not in cap]
+    nearest = np.arccos(np.clip((dirs[avail] @ dirs[cap].T).max(1), -1, 1))
+    flat = gain(pos[avail], pos[cap], np.ones(len(avail)), c, 20.0)
+    # uniform uncertainty: pure coverage, the pick is in the largest hole, and a view next to a
+    # captured one adds less than one far from all of them
+    assert nearest[np.argmax(flat)] >= 0.9 * nearest.max()
+    assert flat[np.argmin(nearest)] < 0.5 * flat.max()
+    assert np.array_equal(gain(pos[avail], pos[cap], 7.0 * np.ones(len(avail)), c, 20.0), flat)  # scale-free
+    # high uncertainty around one uncovered view moves the pick there
+    far_ok = int(np.flatnonzero(nearest > np.radians(40))[0])
+    s = np.ones(len(avail))
+    s[np.arccos(np.clip(dirs[avail] @ dirs[avail[far_ok]], -1, 1)) < np.radians(15)] = 20.0
+    pick = int(np.argmax(gain(pos[avail], pos[cap], s, c, 20.0)))
+    assert np.degrees(np.arccos(np.clip(dirs[avail[pick]] @ dirs[avail[far_ok]], -1, 1))) < 20.0
+    # ... and the same uncertainty is worth less next to a captured view than far from all of them
+    near, far = int(np.argmin(nearest)), int(np.argmax(nearest))
+    s = np.ones(len(avail))
+    s[near] = 50.0
+    g_near = gain(pos[avail], pos[cap], s, c, 20.0)[near]
+    s[near], s[far] = 1.0, 50.0
+    assert gain(pos[avail], pos[cap], s, c, 20.0)[far] > 1.5 * g_near
+    assert np.allclose(gain(pos[avail], [], np.zeros(len(avail)), c, 20.0),
+                       np.exp((dirs[avail] @ dirs[avail].T - 1) / np.radians(20.0) ** 2).sum(0))
+    with pytest.raises(ValueError, match="gain_deg"):
+        get_policy("auto3r", gain_deg=-1)
+    p = get_policy("auto3r-gain")
+    assert p.gain_deg == 20.0 and p.spacing_deg == 0.0 and get_policy("auto3r").gain_deg == 0.0
+
+
+@pytest.mark.parametrize("widths, msg", [("a,b", "comma-separated integers"), ("16", "at least two levels"),
+                                         ("8,0,16", "each >= 1")])
+def test_uq_train_widths_flag_errors_are_one_line(tmp_path, capsys, widths, msg):
+    from auto3r.auto3r_addon import cli
+    assert cli.run(["uq-train", "--data", str(tmp_path), "--out", str(tmp_path / "w.pt"), "--widths", widths]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("auto3r: error: --widths") and msg in err[0]
+    assert not (tmp_path / "w.pt").exists()

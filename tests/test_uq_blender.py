@@ -116,6 +116,8 @@ def test_generator_tiny_end_to_end_resume_and_train(blender, tmp_path):
     assert info["train_objects"] == 1 and info["val_objects"] == 1 and len(info["history"]) == 2
     st2 = uqtrain.train(root, w, epochs=2, batch=4, say=lambda m: None)
     assert st2["epoch"] == 2 and st2["history"] == st["history"]
+    with pytest.raises(ValueError, match="another run.*widths"):   # its checkpoint is of other widths
+        uqtrain.train(root, w, epochs=2, batch=4, widths=(4, 8, 16), say=lambda m: None)
     m = load_model(w)
     assert m.info["train_samples"] == n
     from auto3r.core.scan.policies import SelectionContext, get_policy

@@ -171,18 +171,32 @@ class UQModel(nn.Module):
         self.info = dict(info or {})
 
     @torch.no_grad()
-    def predict(self, rgb: torch.Tensor, depth: torch.Tensor, alpha: torch.Tensor, batch: int = 64):
+    def predict(self, rgb: torch.Tensor, depth: torch.Tensor, alpha: torch.Tensor, batch: int = 64, tta: int = 1):
         """rgb (B,H,W,3), depth (B,H,W) (alpha-weighted, as rendered), alpha (B,H,W) ->
-        (U (B,H,W), d (B,H,W), normalised depth (B,H,W))."""
+        (U (B,H,W), d (B,H,W), normalised depth (B,H,W)). ``tta`` 2 or 4: the mean over the
+        image and its flips (horizontal; and vertical, both), as the training augmented them."""
+        if tta not in TTA_FLIPS:
+            raise ValueError(f"tta must be one of {', '.join(map(str, TTA_FLIPS))}, got {tta}")
         self.eval()
         dev = next(self.parameters()).device
         dn = normalize_depth(depth, alpha)
         us, ds = [], []
         for i in range(0, rgb.shape[0], batch):
             sl = slice(i, i + batch)
-            us.append(self.color(color_input(rgb[sl].to(dev)))[:, 0].cpu())
-            ds.append(self.depth(depth_input(dn[sl].to(dev), alpha[sl].to(dev)))[:, 0].cpu())
+            r, z, a = rgb[sl].to(dev), dn[sl].to(dev), alpha[sl].to(dev)
+            u = dd = 0.0
+            for f in TTA_FLIPS[tta]:   # dims 1, 2 are H, W of the (B,H,W) maps and the (B,H,W,3) rgb
+                def fl(x):
+                    return x.flip(f) if f else x
+                u = u + fl(self.color(color_input(fl(r)))[:, 0])
+                dd = dd + fl(self.depth(depth_input(fl(z), fl(a)))[:, 0])
+            us.append((u / len(TTA_FLIPS[tta])).cpu())
+            ds.append((dd / len(TTA_FLIPS[tta])).cpu())
         return torch.cat(us), torch.cat(ds), dn
+
+
+# test-time augmentation: the flips (dims of a (B,H,W) map) whose predictions are averaged
+TTA_FLIPS = {1: [()], 2: [(), (2,)], 4: [(), (2,), (1,), (1, 2)]}
 
 
 # --- weight files -------------------------------------------------------------------------------

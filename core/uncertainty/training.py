@@ -241,8 +241,9 @@ def _resume(ckpt_path: Path, cfg: UQTrainConfig, model, opt, sched, say) -> dict
     if not ckpt_path.exists():
         return None
     ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-    if ck.get("backbone") != cfg.backbone or ck.get("epochs") != cfg.epochs:
-        raise ValueError(f"{ckpt_path} belongs to another run (backbone/epochs differ); delete it to start over")
+    widths = list(cfg.widths) if cfg.widths else None
+    if ck.get("backbone") != cfg.backbone or ck.get("epochs") != cfg.epochs or ck.get("widths") != widths:
+        raise ValueError(f"{ckpt_path} belongs to another run (backbone/epochs/widths differ); delete it to start over")
     model.color.load_state_dict(ck["color"])
     model.depth.load_state_dict(ck["depth"])
     opt.load_state_dict(ck["opt"])
@@ -254,7 +255,8 @@ def _resume(ckpt_path: Path, cfg: UQTrainConfig, model, opt, sched, say) -> dict
 
 def _save_checkpoint(ckpt_path: Path, cfg: UQTrainConfig, model, opt, sched, state: dict) -> None:
     buf = io.BytesIO()
-    torch.save({"backbone": cfg.backbone, "epochs": cfg.epochs, "color": model.color.state_dict(),
+    torch.save({"backbone": cfg.backbone, "epochs": cfg.epochs, "widths": list(cfg.widths) if cfg.widths else None,
+                "color": model.color.state_dict(),
                 "depth": model.depth.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                 "state": state, "rng": torch.get_rng_state()}, buf)
     atomic_write_bytes(ckpt_path, buf.getvalue())

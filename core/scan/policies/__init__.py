@@ -20,7 +20,8 @@ def register(name: str):
 # importing torch (a bad --policy fails at once); tests/test_active.py keeps this table true
 BUILTIN = {"random": "random", "coverage": "coverage", "fisherrf": "fisherrf",
            **{n: "auto3r" for n in ("auto3r", "auto3r-no-depth-uq", "auto3r-no-depth-blend", "auto3r-depth2",
-                                    "auto3r-no-spacing", "auto3r-cover", "auto3r-spread")}}
+                                    "auto3r-no-spacing", "auto3r-cover", "auto3r-spread",
+                                    "auto3r-gain")}}
 
 
 def available_policies() -> list[str]:

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from ...uncertainty.estimate import render_views
-from ...uncertainty.network import DEFAULT_WEIGHTS, load_model
+from ...uncertainty.network import DEFAULT_WEIGHTS, TTA_FLIPS, load_model
 from ...uncertainty.score import view_scores
 from . import register
 
@@ -39,10 +39,11 @@ class _Auto3RBase:
     default_spacing_deg = SPACING_DEG
     default_cover_frac = 0.0
     default_spread_deg = 0.0
+    default_gain_deg = 0.0
 
     def __init__(self, weights: str | None = None, resolution: int = 64, batch: int = 32,
                  iteration_scale: bool = True, spacing_deg: float | None = None, cover_frac: float | None = None,
-                 spread_deg: float | None = None):
+                 spread_deg: float | None = None, gain_deg: float | None = None, tta: int = 1):
         self.weights = weights            # None: the shipped weights
         self.resolution = resolution      # candidates are rendered at this size (0 = capture size)
         self.batch = batch
@@ -58,6 +59,13 @@ class _Auto3RBase:
         self.spread_deg = float(self.default_spread_deg if spread_deg is None else spread_deg)
         if self.spread_deg < 0:
             raise ValueError(f"spread_deg must be >= 0, got {self.spread_deg}")
+        # a view's score is the new coverage it adds, weighted by the uncertainty there (see gain)
+        self.gain_deg = float(self.default_gain_deg if gain_deg is None else gain_deg)
+        if self.gain_deg < 0:
+            raise ValueError(f"gain_deg must be >= 0, got {self.gain_deg}")
+        self.tta = int(tta)               # test-time flips averaged (network.TTA_FLIPS)
+        if self.tta not in TTA_FLIPS:
+            raise ValueError(f"tta must be one of {', '.join(map(str, TTA_FLIPS))}, got {tta}")
         cached_model(weights)             # fail early with a clear error if the weights are bad
 
     def render_candidates(self, tr, cams):
@@ -79,7 +87,7 @@ class _Auto3RBase:
         for i in range(0, len(idx), self.batch):
             ctx.check_stop()
             cams = [ctx.candidates[j] for j in idx[i:i + self.batch]]
-            out.append(model.predict(*self.render_candidates(tr, cams), batch=self.batch))
+            out.append(model.predict(*self.render_candidates(tr, cams), batch=self.batch, tta=self.tta))
         return tuple(torch.cat(m) for m in zip(*out))
 
     def raw_scores(self, ctx, idx) -> np.ndarray:
@@ -97,6 +105,9 @@ class _Auto3RBase:
                          ctx.center, self.cover_frac)
         s = np.zeros(len(avail))
         s[keep] = self.raw_scores(ctx, [avail[k] for k in keep])   # only these are rendered
+        if self.gain_deg > 0:
+            return gain([ctx.candidates[j].center for j in avail], [ctx.candidates[j].center for j in ctx.captured],
+                        s, ctx.center, self.gain_deg)
         if self.spread_deg > 0:
             s = spread([ctx.candidates[j].center for j in avail], s, ctx.center, self.spread_deg)
         return s if self.spacing_deg <= 0 else s * self.spacing_factor(ctx)
@@ -127,6 +138,25 @@ def spread(centers, scores, center, sigma_deg: float) -> np.ndarray:
     return w @ np.asarray(scores, np.float64)
 
 
+def gain(centers, captured, scores, center, sigma_deg: float) -> np.ndarray:
+    """The coverage a view would add, weighted by the uncertainty where it adds it:
+    sum_u w_u max(0, k(u, v) - K_u), k(u, v) = exp((cos theta_uv - 1) / sigma^2) and K_u the
+    coverage the captured views already give candidate u (its largest k to one of them). The
+    candidates sample the sphere evenly, so the sum approximates the held-out views' mean.
+    w = log(1 + s / median(s)): mean PSNR is a log error, so a view where the error is twice as high
+    is worth more but not twice as much (s uniform: pure kernel coverage; s linear: the error
+    oracle's bias to the worst views)."""
+    u = _unit(centers, center)
+    s = np.clip(np.nan_to_num(np.asarray(scores, np.float64), nan=0.0), 0.0, None)
+    med = np.median(s) if len(s) else 0.0
+    w = np.log1p(s / med) if med > 0 else (np.ones(len(s)) if s.max(initial=0.0) <= 0 else s / s.max())
+    r2 = np.radians(sigma_deg) ** 2
+    have = np.zeros(len(u)) if len(captured) == 0 else \
+        np.exp(((u @ _unit(captured, center).T).max(1) - 1.0) / r2)
+    k = np.exp((u @ u.T - 1.0) / r2)                 # k[a, v]: how much view v covers candidate a
+    return (w[:, None] * np.clip(k - have[:, None], 0.0, None)).sum(0)
+
+
 def spacing(centers, captured, center, sigma_deg: float) -> np.ndarray:
     """1 - exp((cos theta - 1) / sigma^2) (~ 1 - exp(-theta^2 / 2 sigma^2)), theta the angle (seen
     from the object centre) to the nearest captured view: a view next to a captured one adds
@@ -153,3 +183,6 @@ Auto3RCover = _variant("auto3r-cover", "full", "The full score, spaced, chosen a
                        "of the farthest one's angle from the captured views (cover_frac 0.8).", default_cover_frac=0.8)
 Auto3RSpread = _variant("auto3r-spread", "full", "The full score summed over each candidate's neighbours (spread_deg "
                         "20: the uncertainty a view would fix around it), spaced.", default_spread_deg=20.0)
+Auto3RGain = _variant("auto3r-gain", "full", "The new coverage a view adds (20 deg kernel), weighted by log(1 + "
+                      "score / median score) where it adds it (see gain); no separate spacing term.",
+                      default_gain_deg=20.0, default_spacing_deg=0.0)
