@@ -128,7 +128,7 @@ def paired(records, policies, reference: str) -> list[str]:
     return out + [""]
 
 
-def table(records, policies, objects) -> str:
+def table(records, policies, objects, reference: str = "auto3r") -> str:
     robot = any("robot_seconds" in r for r in records)
     extra = " robot s | moves | frames |" if robot else ""
     lines = ["| Method | PSNR avg | PSNR worst 5% | SSIM avg | SSIM worst 5% | LPIPS | select ms/candidate |" + extra,
@@ -143,8 +143,8 @@ def table(records, policies, objects) -> str:
                      f"{_fmt([r['ssim_mean'] for r in rs], 4)} | {_fmt([r['ssim_worst5'] for r in rs], 4)} | "
                      f"unavailable | {_fmt([r['ms_per_candidate'] for r in rs], 1)} |" + cells)
     out = ["All objects (mean ± std over objects and seeds):", "", *lines, ""]
-    if "auto3r" in policies:
-        out += paired(records, policies, "auto3r")
+    if reference in policies:
+        out += paired(records, policies, reference)
     for o in objects:
         out += [f"Object `{o}` (mean ± std over seeds):", "",
                 "| Method | PSNR avg | PSNR worst 5% | SSIM avg | SSIM worst 5% |", "|---|---:|---:|---:|---:|"]
@@ -215,6 +215,7 @@ def main():
                     help="seed the run cache from an earlier results.json of the same preset (e.g. "
                     "bench/results/active/results.json), so a benchmark grows across sessions; pools "
                     "re-render bit-identically, so those runs are the runs this machine would make")
+    ap.add_argument("--reference", default="auto3r", help="the policy the others are paired with in the table")
     ap.add_argument("--cached-only", action="store_true",
                     help="run nothing: report the runs already in --out's cache, on the object-seed "
                     "pairs that every policy has")
@@ -305,7 +306,7 @@ def main():
     if SCAN_OPTS:
         note += f"\n\nevery scan with {json.dumps(SCAN_OPTS)}"
     md = f"# Active reconstruction, preset `{args.preset}`\n\n{json.dumps(preset)}\n\n" \
-         f"Seeds: {seed_ranges(seeds)}{note}\n\n" + table(records, policies, tags)
+         f"Seeds: {seed_ranges(seeds)}{note}\n\n" + table(records, policies, tags, args.reference)
     rep = Path(args.report or out)
     rep.mkdir(parents=True, exist_ok=True)
     atomic_write_text(rep / "table.md", md)
