@@ -142,7 +142,8 @@ def gain(centers, captured, scores, center, sigma_deg: float) -> np.ndarray:
     """The coverage a view would add, weighted by the uncertainty where it adds it:
     sum_u w_u max(0, k(u, v) - K_u), k(u, v) = exp((cos theta_uv - 1) / sigma^2) and K_u the
     coverage the captured views already give candidate u (its largest k to one of them). The
-    candidates sample the sphere evenly, so the sum approximates the held-out views' mean.
+    candidates sample the sphere evenly, so the sum approximates the held-out views' mean (on a
+    hemisphere a rim view covers half the candidate mass: it is under-sampled there).
     w = log(1 + s / median(s)): mean PSNR is a log error, so a view where the error is twice as high
     is worth more but not twice as much (s uniform: pure kernel coverage; s linear: the error
     oracle's bias to the worst views)."""
