@@ -51,6 +51,8 @@ def preset_config(preset: dict, seed: int = 0, policy: str = "auto3r", **setting
                       **{**extra, **settings})
 
 
+# the scan states bench/uq_correlation.py and uq_pixel_mean.py score: (training views, iterations)
+CORRELATION_STAGES = [(4, 300), (4, 1000), (8, 1000), (12, 1000)]
 HOLDOUT_DIR = Path("out/holdout")  # bench/holdout_objects.py's objects (never trained on)
 HOLDOUT_OBJECTS = ("mug", "bowl", "vase", "chair", "knot", "crate", "gear", "globe")
 # --objects groups

@@ -16,10 +16,9 @@ import time
 
 import numpy as np
 
-from common import (PRESETS, capture_pools, context, expand_objects, finish, policy_kwargs, trained_state, view_errors,
-                    write_json)
+from common import (CORRELATION_STAGES as STAGES, PRESETS, capture_pools, context, expand_objects, finish,
+                    policy_kwargs, trained_state, view_errors, write_json)
 
-STAGES = [(4, 300), (4, 1000), (8, 1000), (12, 1000)]  # (training views, iterations)
 METHODS = ["auto3r", "auto3r-no-depth-uq", "auto3r-no-depth-blend", "auto3r-depth2", "fisherrf", "coverage"]
 
 

@@ -13,9 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common import PRESETS, capture_pools, context, expand_objects, finish, trained_state, view_errors, write_json
-
-STAGES = [(4, 300), (4, 1000), (8, 1000), (12, 1000)]
+from common import (CORRELATION_STAGES as STAGES, PRESETS, capture_pools, context, expand_objects, finish,
+                    trained_state, view_errors, write_json)
 
 
 def main():

@@ -330,8 +330,15 @@ def test_gain_is_new_coverage_weighted_by_the_uncertainty():
     assert gain(pos[avail], pos[cap], s, c, 20.0)[far] > 1.5 * g_near
     assert np.allclose(gain(pos[avail], [], np.zeros(len(avail)), c, 20.0),
                        np.exp((dirs[avail] @ dirs[avail].T - 1) / np.radians(20.0) ** 2).sum(0))
+    # power 0: the weights drop out (pure kernel coverage); 0.5 lies between
+    rough = 1.0 + 9.0 * (np.arange(len(avail)) % 3 == 0)
+    assert np.allclose(np.log(2.0) * gain(pos[avail], pos[cap], rough, c, 20.0, power=0.0), flat)
+    half = gain(pos[avail], pos[cap], rough, c, 20.0, power=0.5)
+    assert not np.allclose(half, flat) and not np.allclose(half, gain(pos[avail], pos[cap], rough, c, 20.0))
     with pytest.raises(ValueError, match="gain_deg"):
         get_policy("auto3r", gain_deg=-1)
+    with pytest.raises(ValueError, match="gain_power"):
+        get_policy("auto3r-gain", gain_power=-0.5)
     p = get_policy("auto3r-gain")
     assert p.gain_deg == 20.0 and p.spacing_deg == 0.0 and get_policy("auto3r").gain_deg == 0.0
 

@@ -43,7 +43,8 @@ class _Auto3RBase:
 
     def __init__(self, weights: str | None = None, resolution: int = 64, batch: int = 32,
                  iteration_scale: bool = True, spacing_deg: float | None = None, cover_frac: float | None = None,
-                 spread_deg: float | None = None, gain_deg: float | None = None, tta: int = 1):
+                 spread_deg: float | None = None, gain_deg: float | None = None, gain_power: float = 1.0,
+                 tta: int = 1):
         self.weights = weights            # None: the shipped weights
         self.resolution = resolution      # candidates are rendered at this size (0 = capture size)
         self.batch = batch
@@ -63,6 +64,10 @@ class _Auto3RBase:
         self.gain_deg = float(self.default_gain_deg if gain_deg is None else gain_deg)
         if self.gain_deg < 0:
             raise ValueError(f"gain_deg must be >= 0, got {self.gain_deg}")
+        # gain's weights raised to this power: 1 the default, 0 pure kernel coverage (no network run)
+        self.gain_power = float(gain_power)
+        if self.gain_power < 0:
+            raise ValueError(f"gain_power must be >= 0, got {self.gain_power}")
         self.tta = int(tta)               # test-time flips averaged (network.TTA_FLIPS)
         if self.tta not in TTA_FLIPS:
             raise ValueError(f"tta must be one of {', '.join(map(str, TTA_FLIPS))}, got {tta}")
@@ -104,10 +109,13 @@ class _Auto3RBase:
         keep = cover_set([ctx.candidates[j].center for j in avail], [ctx.candidates[j].center for j in ctx.captured],
                          ctx.center, self.cover_frac)
         s = np.zeros(len(avail))
-        s[keep] = self.raw_scores(ctx, [avail[k] for k in keep])   # only these are rendered
+        if self.gain_deg > 0 and self.gain_power == 0:
+            s[keep] = 1.0                                           # uniform weights: nothing to render
+        else:
+            s[keep] = self.raw_scores(ctx, [avail[k] for k in keep])   # only these are rendered
         if self.gain_deg > 0:
             return gain([ctx.candidates[j].center for j in avail], [ctx.candidates[j].center for j in ctx.captured],
-                        s, ctx.center, self.gain_deg)
+                        s, ctx.center, self.gain_deg, self.gain_power)
         if self.spread_deg > 0:
             s = spread([ctx.candidates[j].center for j in avail], s, ctx.center, self.spread_deg)
         return s if self.spacing_deg <= 0 else s * self.spacing_factor(ctx)
@@ -138,7 +146,7 @@ def spread(centers, scores, center, sigma_deg: float) -> np.ndarray:
     return w @ np.asarray(scores, np.float64)
 
 
-def gain(centers, captured, scores, center, sigma_deg: float) -> np.ndarray:
+def gain(centers, captured, scores, center, sigma_deg: float, power: float = 1.0) -> np.ndarray:
     """The coverage a view would add, weighted by the uncertainty where it adds it:
     sum_u w_u max(0, k(u, v) - K_u), k(u, v) = exp((cos theta_uv - 1) / sigma^2) and K_u the
     coverage the captured views already give candidate u (its largest k to one of them). The
@@ -146,11 +154,12 @@ def gain(centers, captured, scores, center, sigma_deg: float) -> np.ndarray:
     hemisphere a rim view covers half the candidate mass: it is under-sampled there).
     w = log(1 + s / median(s)): mean PSNR is a log error, so a view where the error is twice as high
     is worth more but not twice as much (s uniform: pure kernel coverage; s linear: the error
-    oracle's bias to the worst views)."""
+    oracle's bias to the worst views). ``power`` p tempers it: w ** p (0: pure kernel coverage)."""
     u = _unit(centers, center)
     s = np.clip(np.nan_to_num(np.asarray(scores, np.float64), nan=0.0), 0.0, None)
     med = np.median(s) if len(s) else 0.0
     w = np.log1p(s / med) if med > 0 else (np.ones(len(s)) if s.max(initial=0.0) <= 0 else s / s.max())
+    w = np.where(w > 0, w ** power, 0.0) if power != 1.0 else w
     r2 = np.radians(sigma_deg) ** 2
     have = np.zeros(len(u)) if len(captured) == 0 else \
         np.exp(((u @ _unit(captured, center).T).max(1) - 1.0) / r2)
