@@ -335,6 +335,15 @@ def test_gain_is_new_coverage_weighted_by_the_uncertainty():
     assert np.allclose(np.log(2.0) * gain(pos[avail], pos[cap], rough, c, 20.0, power=0.0), flat)
     half = gain(pos[avail], pos[cap], rough, c, 20.0, power=0.5)
     assert not np.allclose(half, flat) and not np.allclose(half, gain(pos[avail], pos[cap], rough, c, 20.0))
+    # a hemisphere (detected): the sum also runs over the mirrored candidates, so a rim view covers
+    # as much as one halfway up; without the mirror it covers about half a kernel
+    hemi = fibonacci_directions(96, hemisphere=True)
+    rim, mid = hemi[:, 2] < 0.1, (hemi[:, 2] > 0.4) & (hemi[:, 2] < 0.8)
+    ones = np.ones(96)
+    g_auto, g_flat = gain(c + 3.0 * hemi, [], ones, c, 20.0), gain(c + 3.0 * hemi, [], ones, c, 20.0, mirror=False)
+    assert np.array_equal(g_auto, gain(c + 3.0 * hemi, [], ones, c, 20.0, mirror=True))
+    assert g_auto[rim].mean() > 0.9 * g_auto[mid].mean() and g_flat[rim].mean() < 0.7 * g_flat[mid].mean()
+    assert np.array_equal(flat, gain(pos[avail], pos[cap], np.ones(len(avail)), c, 20.0, mirror=False))  # sphere
     with pytest.raises(ValueError, match="gain_deg"):
         get_policy("auto3r", gain_deg=-1)
     with pytest.raises(ValueError, match="gain_power"):

@@ -146,12 +146,16 @@ def spread(centers, scores, center, sigma_deg: float) -> np.ndarray:
     return w @ np.asarray(scores, np.float64)
 
 
-def gain(centers, captured, scores, center, sigma_deg: float, power: float = 1.0) -> np.ndarray:
+def gain(centers, captured, scores, center, sigma_deg: float, power: float = 1.0,
+         mirror: bool | None = None) -> np.ndarray:
     """The coverage a view would add, weighted by the uncertainty where it adds it:
     sum_u w_u max(0, k(u, v) - K_u), k(u, v) = exp((cos theta_uv - 1) / sigma^2) and K_u the
     coverage the captured views already give candidate u (its largest k to one of them). The
-    candidates sample the sphere evenly, so the sum approximates the held-out views' mean (on a
-    hemisphere a rim view covers half the candidate mass: it is under-sampled there).
+    candidates sample the sphere evenly, so the sum approximates the held-out views' mean.
+    On a hemisphere (every candidate above the centre's horizontal plane; ``mirror`` None detects
+    it) a rim view would cover only half a kernel of candidates, yet it is the only kind of view
+    that sees the object's underside: the sum also runs over the candidates mirrored below the
+    plane (same weights, covered by the real views), so the rim is not under-sampled.
     w = log(1 + s / median(s)): mean PSNR is a log error, so a view where the error is twice as high
     is worth more but not twice as much (s uniform: pure kernel coverage; s linear: the error
     oracle's bias to the worst views). ``power`` p tempers it: w ** p (0: pure kernel coverage)."""
@@ -161,10 +165,14 @@ def gain(centers, captured, scores, center, sigma_deg: float, power: float = 1.0
     w = np.log1p(s / med) if med > 0 else (np.ones(len(s)) if s.max(initial=0.0) <= 0 else s / s.max())
     w = np.where(w > 0, w ** power, 0.0) if power != 1.0 else w
     r2 = np.radians(sigma_deg) ** 2
-    have = np.zeros(len(u)) if len(captured) == 0 else \
-        np.exp(((u @ _unit(captured, center).T).max(1) - 1.0) / r2)
-    k = np.exp((u @ u.T - 1.0) / r2)                 # k[a, v]: how much view v covers candidate a
-    return (w[:, None] * np.clip(k - have[:, None], 0.0, None)).sum(0)
+    if mirror is None:
+        mirror = len(u) > 0 and bool(u[:, 2].min() > -1e-3)
+    dom = np.concatenate([u, u * [1.0, 1.0, -1.0]]) if mirror else u   # the candidates summed over
+    wd = np.concatenate([w, w]) if mirror else w
+    have = np.zeros(len(dom)) if len(captured) == 0 else \
+        np.exp(((dom @ _unit(captured, center).T).max(1) - 1.0) / r2)
+    k = np.exp((dom @ u.T - 1.0) / r2)               # k[a, v]: how much view v covers candidate a
+    return (wd[:, None] * np.clip(k - have[:, None], 0.0, None)).sum(0)
 
 
 def spacing(centers, captured, center, sigma_deg: float) -> np.ndarray:
