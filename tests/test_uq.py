@@ -350,6 +350,7 @@ def test_gain_is_new_coverage_weighted_by_the_uncertainty():
         get_policy("auto3r-gain", gain_power=-0.5)
     p = get_policy("auto3r-gain")
     assert p.gain_deg == 20.0 and p.spacing_deg == 0.0 and get_policy("auto3r").gain_deg == 0.0
+    assert p.gain_mirror and p.gain_power == 1.0 and not get_policy("auto3r-gain", gain_mirror=0).gain_mirror
 
 
 @pytest.mark.parametrize("widths, msg", [("a,b", "comma-separated integers"), ("16", "at least two levels"),

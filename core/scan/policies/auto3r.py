@@ -44,7 +44,7 @@ class _Auto3RBase:
     def __init__(self, weights: str | None = None, resolution: int = 64, batch: int = 32,
                  iteration_scale: bool = True, spacing_deg: float | None = None, cover_frac: float | None = None,
                  spread_deg: float | None = None, gain_deg: float | None = None, gain_power: float = 1.0,
-                 tta: int = 1):
+                 gain_mirror: bool = True, tta: int = 1):
         self.weights = weights            # None: the shipped weights
         self.resolution = resolution      # candidates are rendered at this size (0 = capture size)
         self.batch = batch
@@ -68,6 +68,7 @@ class _Auto3RBase:
         self.gain_power = float(gain_power)
         if self.gain_power < 0:
             raise ValueError(f"gain_power must be >= 0, got {self.gain_power}")
+        self.gain_mirror = bool(gain_mirror)  # mirror the candidates on a hemisphere (see gain); False: never
         self.tta = int(tta)               # test-time flips averaged (network.TTA_FLIPS)
         if self.tta not in TTA_FLIPS:
             raise ValueError(f"tta must be one of {', '.join(map(str, TTA_FLIPS))}, got {tta}")
@@ -115,7 +116,7 @@ class _Auto3RBase:
             s[keep] = self.raw_scores(ctx, [avail[k] for k in keep])   # only these are rendered
         if self.gain_deg > 0:
             return gain([ctx.candidates[j].center for j in avail], [ctx.candidates[j].center for j in ctx.captured],
-                        s, ctx.center, self.gain_deg, self.gain_power)
+                        s, ctx.center, self.gain_deg, self.gain_power, None if self.gain_mirror else False)
         if self.spread_deg > 0:
             s = spread([ctx.candidates[j].center for j in avail], s, ctx.center, self.spread_deg)
         return s if self.spacing_deg <= 0 else s * self.spacing_factor(ctx)
