@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from common import (CORRELATION_STAGES as STAGES, PRESETS, capture_pools, context, expand_objects, finish,
-                    policy_kwargs, trained_state, view_errors, write_json)
+                    object_tag, policy_kwargs, trained_state, view_errors, write_json)
 
 METHODS = ["auto3r", "auto3r-no-depth-uq", "auto3r-no-depth-blend", "auto3r-depth2", "fisherrf", "coverage"]
 
@@ -47,7 +47,7 @@ def main():
     results = {"stages": STAGES, "methods": methods, "preset": args.preset, "objects": {}}
     t_all = time.perf_counter()
     for o in expand_objects(args.objects):
-        tag = Path(o).stem if o != "suzanne" else o
+        tag = object_tag(o)
         pools = capture_pools(o, preset, Path(args.cache) / tag)
         per = []
         for k, iters in STAGES:

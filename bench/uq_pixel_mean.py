@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from common import (CORRELATION_STAGES as STAGES, PRESETS, capture_pools, context, expand_objects, finish,
-                    trained_state, view_errors, write_json)
+                    object_tag, trained_state, view_errors, write_json)
 
 
 def main():
@@ -32,7 +32,7 @@ def main():
     pol = get_policy("auto3r", spacing_deg=0.0, **({"weights": args.weights} if args.weights else {}))
     rows = []
     for o in expand_objects(args.objects):
-        tag = Path(o).stem if o != "suzanne" else o
+        tag = object_tag(o)
         pools = capture_pools(o, PRESETS["quick"], Path(args.cache) / tag)
         for k, iters in STAGES:
             tr, train_idx, avail = trained_state(pools, k, iters, 0)

@@ -107,18 +107,18 @@ class _Auto3RBase:
 
     def score(self, ctx):
         avail = list(ctx.available)
-        keep = cover_set([ctx.candidates[j].center for j in avail], [ctx.candidates[j].center for j in ctx.captured],
-                         ctx.center, self.cover_frac)
+        cen = [ctx.candidates[j].center for j in avail]
+        cap = [ctx.candidates[j].center for j in ctx.captured]
+        keep = cover_set(cen, cap, ctx.center, self.cover_frac)
         s = np.zeros(len(avail))
         if self.gain_deg > 0 and self.gain_power == 0:
             s[keep] = 1.0                                           # uniform weights: nothing to render
         else:
             s[keep] = self.raw_scores(ctx, [avail[k] for k in keep])   # only these are rendered
         if self.gain_deg > 0:
-            return gain([ctx.candidates[j].center for j in avail], [ctx.candidates[j].center for j in ctx.captured],
-                        s, ctx.center, self.gain_deg, self.gain_power, None if self.gain_mirror else False)
+            return gain(cen, cap, s, ctx.center, self.gain_deg, self.gain_power, None if self.gain_mirror else False)
         if self.spread_deg > 0:
-            s = spread([ctx.candidates[j].center for j in avail], s, ctx.center, self.spread_deg)
+            s = spread(cen, s, ctx.center, self.spread_deg)
         return s if self.spacing_deg <= 0 else s * self.spacing_factor(ctx)
 
 
