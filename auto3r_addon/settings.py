@@ -48,7 +48,7 @@ FALLBACK_POLICY = "coverage"
 # ScanConfig field -> the panel's name for it (ConfigError.render)
 SETTING_LABELS = {"views": "View Budget", "candidates": "Candidates", "layout": "Layout", "distance": "Radius",
                   "eval_views": "Held-out Views", "resolution": "Resolution", "iterations": "Iterations",
-                  "samples": "Samples", "seed": "Seed", "policy": "Method", "initial_views": "initial views",
+                  "samples": "Samples", "seed": "Seed", "policy": "Method", "initial_views": "initial views", "first_view": "first view",
                   "quality": "Quality", "robot_distance": "Arm Distance", "robot_height": "Height Above Table",
                   "robot_mount": "Camera Mount", "robot_roll": "Roll Limit", "robot_speed": "Arm Speed",
                   "travel": "Travel Weight", "robot_budget": "Robot Budget", "path_frames": "Path Frames",

@@ -48,7 +48,7 @@ def _setup(replay) -> ScanSetup:
     return ScanSetup.from_summary(meta, [v.camera for v in cands], [v.camera for v in tests])
 
 
-def _scan(replay, policy, seed=0, iterations=240, final=8, calls=None, should_stop=None, **kw):
+def _scan(replay, policy, seed=0, iterations=240, final=8, calls=None, should_stop=None, first_view=0, **kw):
     """An active scan of the replayed pools with run_scan; the ScanResult."""
     cands, tests, meta = replay
 
@@ -59,7 +59,8 @@ def _scan(replay, policy, seed=0, iterations=240, final=8, calls=None, should_st
 
     name = policy if isinstance(policy, str) else policy.name
     config = ScanConfig(candidates=len(cands), eval_views=len(tests), initial_views=3, views=final,
-                        iterations=iterations, seed=seed, init_points=800, policy=name, resolution=len(cands[0].rgb))
+                        iterations=iterations, seed=seed, init_points=800, policy=name, resolution=len(cands[0].rgb),
+                        first_view=first_view)
     return run_scan(config, _setup(replay), capture, should_stop=should_stop,
                     policy=None if isinstance(policy, str) else policy, **kw)
 
@@ -143,6 +144,24 @@ def test_loop_is_deterministic(replay, policy):
 def test_random_policy_depends_on_seed(replay):
     picks = {tuple(_scan(replay, "random", seed=s, iterations=60, final=6).captured) for s in range(4)}
     assert len(picks) > 1
+
+
+def test_first_view_drawn_from_the_seed(replay):
+    """first_view=-1: each seed spreads its first views from a candidate of its own, so even
+    coverage (no randomness) scans differently per seed; the same seed repeats itself."""
+    pos = np.stack([v.camera.center for v in replay[0]])
+    firsts = set()
+    for seed in range(4):
+        got = _scan(replay, "coverage", seed=seed, iterations=40, final=4, first_view=-1).captured
+        assert got[:3] == VP.farthest_point_order(pos, first=got[0], k=3)
+        firsts.add(got[0])
+    assert len(firsts) > 1
+    again = _scan(replay, "coverage", seed=3, iterations=40, final=4, first_view=-1).captured
+    assert again == got
+    assert _scan(replay, "coverage", iterations=40, final=4, first_view=7).captured[0] == 7
+    for bad in (-2, len(replay[0])):
+        with pytest.raises(ConfigError, match="first_view"):
+            _scan(replay, "coverage", iterations=40, final=4, first_view=bad)
 
 
 def test_cancel_stops_the_loop(replay):

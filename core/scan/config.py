@@ -123,7 +123,9 @@ class ScanConfig:
                        "auto3r-no-depth-blend / auto3r-depth2, fisherrf, coverage, random")
     uq_weights: str = _opt("", "Auto3R uncertainty-model weights (empty: the shipped ones)")
     views: int = _opt(20, "views to capture and train on")
-    initial_views: int = _opt(4, "views before the first selection: candidate 0, then farthest points")
+    initial_views: int = _opt(4, "views before the first selection: the first view (first_view), then farthest points")
+    first_view: int = _opt(0, "the candidate the first views spread from (-1: one drawn from the seed, so every "
+                           "seed, also of a policy without randomness, starts elsewhere)")
     # knowing when to stop (core/uncertainty/estimate.py)
     estimate: bool = _opt(True, "estimate the held-out quality from the uncertainty model at every selection "
                           "and at the end (predicted_psnr_mean in metrics.json; about a second each on a CPU)")
@@ -240,6 +242,9 @@ class ScanConfig:
                    ("warmup", "eval_every", "checkpoint_every")),
                   (not active or 1 <= c.initial_views <= c.views,
                    "{initial_views} must be between 1 and {views}", ("initial_views", "views")),
+                  (not active or -1 <= c.first_view < c.candidates,
+                   "{first_view} must be -1 (drawn from the seed) or a candidate below {candidates}",
+                   ("first_view", "candidates")),
                   (not active or c.candidates >= c.views,
                    f"{c.candidates} {{candidates}} cannot provide {c.views} {{views}}: raise {{candidates}} "
                    f"or lower {{views}}", ("candidates", "views"))]

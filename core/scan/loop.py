@@ -201,7 +201,18 @@ class _ScanLoop:
         if not self.active:
             return list(range(len(self.setup.candidates)))
         pos = np.stack([c.center for c in self.setup.candidates])
-        return farthest_point_order(pos, first=0, k=self.config.initial_views)
+        return farthest_point_order(pos, first=self.first_view(), k=self.config.initial_views)
+
+    def first_view(self) -> int:
+        """The candidate the first views spread from: config.first_view, or -1 drawn from the seed
+        (its own stream, so nothing else a seed draws changes)."""
+        n = len(self.setup.candidates)
+        if self.config.first_view < 0:
+            return int(np.random.default_rng([self.config.seed, 104729]).integers(n))
+        if self.config.first_view >= n:
+            raise ValueError(f"first_view {self.config.first_view}: this scan has only {n} candidates "
+                             f"(use 0 to {n - 1}, or -1)")
+        return self.config.first_view
 
     # --- views: from the store when a resumed scan has them, else captured (and stored) -------
     def _view(self, pool: Pool, idx: int) -> View:
