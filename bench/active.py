@@ -88,6 +88,9 @@ def import_runs(src: Path, preset_name: str, preset: dict, runs: Path) -> int:
     if data.get("preset") != preset_name or data.get("settings") != preset:
         raise SystemExit(f"--import-runs {src}: its runs are of preset {data.get('preset')!r} "
                          f"{data.get('settings')}, not {preset_name!r} {preset}")
+    if data.get("scan_options", {}) != SCAN_OPTS:
+        raise SystemExit(f"--import-runs {src}: its runs were made with --scan-opt {data.get('scan_options', {})}, "
+                         f"not {SCAN_OPTS}: pass the same --scan-opt")
     if data.get("auto3r_options") or data.get("uq_weights"):
         raise SystemExit(f"--import-runs {src}: its auto3r runs used other options or weights "
                          f"({data.get('auto3r_options')}, {data.get('uq_weights')}); import only default runs")
