@@ -344,6 +344,20 @@ def test_gain_is_new_coverage_weighted_by_the_uncertainty():
     assert np.array_equal(g_auto, gain(c + 3.0 * hemi, [], ones, c, 20.0, mirror=True))
     assert g_auto[rim].mean() > 0.9 * g_auto[mid].mean() and g_flat[rim].mean() < 0.7 * g_flat[mid].mean()
     assert np.array_equal(flat, gain(pos[avail], pos[cap], np.ones(len(avail)), c, 20.0, mirror=False))  # sphere
+    # a clustered pool (every direction of one half three times, at other distances, as the arm's
+    # poses): without the density correction a view there covers three times the candidates; with
+    # it, a view in the cluster and its mirror image in the sparse half are worth about the same
+    lone = dirs[dirs[:, 0] > 0.15]
+    mirrored = lone * [-1.0, 1.0, 1.0]
+    clu = np.concatenate([c + r * mirrored for r in (3.0, 3.6, 4.2)] + [c + 3.0 * lone])
+    raw = gain(clu, [], np.ones(len(clu)), c, 20.0, mirror=False)
+    fair = gain(clu, [], np.ones(len(clu)), c, 20.0, mirror=False, pool=clu)
+    n = len(lone)
+    assert raw[:n].mean() > 2.0 * raw[3 * n:].mean()
+    assert 0.8 < fair[:n].mean() / fair[3 * n:].mean() < 1.25
+    assert np.allclose(gain(pos[avail], pos[cap], s, c, 20.0, pool=pos), gain(pos[avail], pos[cap], s, c, 20.0),
+                       rtol=0.05)                                   # an even lattice: about the same
+    assert get_policy("auto3r-gain", gain_density=1).gain_density and not get_policy("auto3r-gain").gain_density
     with pytest.raises(ValueError, match="gain_deg"):
         get_policy("auto3r", gain_deg=-1)
     with pytest.raises(ValueError, match="gain_power"):

@@ -44,7 +44,7 @@ class _Auto3RBase:
     def __init__(self, weights: str | None = None, resolution: int = 64, batch: int = 32,
                  iteration_scale: bool = True, spacing_deg: float | None = None, cover_frac: float | None = None,
                  spread_deg: float | None = None, gain_deg: float | None = None, gain_power: float = 1.0,
-                 gain_mirror: bool = True, tta: int = 1):
+                 gain_mirror: bool = True, gain_density: bool = False, tta: int = 1):
         self.weights = weights            # None: the shipped weights
         self.resolution = resolution      # candidates are rendered at this size (0 = capture size)
         self.batch = batch
@@ -69,6 +69,7 @@ class _Auto3RBase:
         if self.gain_power < 0:
             raise ValueError(f"gain_power must be >= 0, got {self.gain_power}")
         self.gain_mirror = bool(gain_mirror)  # mirror the candidates on a hemisphere (see gain); False: never
+        self.gain_density = bool(gain_density)  # weight each candidate by 1 / the pool's local density (see gain)
         self.tta = int(tta)               # test-time flips averaged (network.TTA_FLIPS)
         if self.tta not in TTA_FLIPS:
             raise ValueError(f"tta must be one of {', '.join(map(str, TTA_FLIPS))}, got {tta}")
@@ -116,7 +117,9 @@ class _Auto3RBase:
         else:
             s[keep] = self.raw_scores(ctx, [avail[k] for k in keep])   # only these are rendered
         if self.gain_deg > 0:
-            return gain(cen, cap, s, ctx.center, self.gain_deg, self.gain_power, None if self.gain_mirror else False)
+            pool = [c.center for c in ctx.candidates] if self.gain_density else None
+            return gain(cen, cap, s, ctx.center, self.gain_deg, self.gain_power, None if self.gain_mirror else False,
+                        pool)
         if self.spread_deg > 0:
             s = spread(cen, s, ctx.center, self.spread_deg)
         return s if self.spacing_deg <= 0 else s * self.spacing_factor(ctx)
@@ -148,7 +151,7 @@ def spread(centers, scores, center, sigma_deg: float) -> np.ndarray:
 
 
 def gain(centers, captured, scores, center, sigma_deg: float, power: float = 1.0,
-         mirror: bool | None = None) -> np.ndarray:
+         mirror: bool | None = None, pool=None) -> np.ndarray:
     """The coverage a view would add, weighted by the uncertainty where it adds it:
     sum_u w_u max(0, k(u, v) - K_u), k(u, v) = exp((cos theta_uv - 1) / sigma^2) and K_u the
     coverage the captured views already give candidate u (its largest k to one of them). The
@@ -159,13 +162,21 @@ def gain(centers, captured, scores, center, sigma_deg: float, power: float = 1.0
     plane (same weights, covered by the real views), so the rim is not under-sampled.
     w = log(1 + s / median(s)): mean PSNR is a log error, so a view where the error is twice as high
     is worth more but not twice as much (s uniform: pure kernel coverage; s linear: the error
-    oracle's bias to the worst views). ``power`` p tempers it: w ** p (0: pure kernel coverage)."""
+    oracle's bias to the worst views). ``power`` p tempers it: w ** p (0: pure kernel coverage).
+    ``pool`` (every candidate's centre, captured ones included): each candidate's weight is divided
+    by the pool's kernel density around it (normalised to mean 1), so the sum approximates an
+    even integral over the directions the pool spans even where the candidates cluster (the arm's
+    reachable poses); on an even lattice it changes little."""
     u = _unit(centers, center)
     s = np.clip(np.nan_to_num(np.asarray(scores, np.float64), nan=0.0), 0.0, None)
     med = np.median(s) if len(s) else 0.0
     w = np.log1p(s / med) if med > 0 else (np.ones(len(s)) if s.max(initial=0.0) <= 0 else s / s.max())
     w = np.where(w > 0, w ** power, 0.0) if power != 1.0 else w
     r2 = np.radians(sigma_deg) ** 2
+    if pool is not None and len(u):
+        p = _unit(pool, center)
+        rho = np.exp((u @ p.T - 1.0) / r2).sum(1)
+        w = w * (rho.mean() / rho)
     if mirror is None:
         mirror = len(u) > 0 and bool(u[:, 2].min() > -1e-3)
     dom = np.concatenate([u, u * [1.0, 1.0, -1.0]]) if mirror else u   # the candidates summed over
