@@ -94,6 +94,20 @@ def test_schedule_warmup():
     assert view_schedule(100, 4, 8, warmup=300)[0] == 25  # capped at a quarter of the budget
 
 
+def test_long_schedules_fit_the_budget():
+    # the growing gaps of 26+ views would end past any budget: compressed, the last view comes at
+    # 80 % of it (so more iterations do help); 22 views and fewer keep the paper's shape
+    for it in (2000, 3000, 30000):
+        for views in (26, 40, 60):
+            s = view_schedule(it, 4, views, warmup=300)
+            assert len(s) == views - 4 and s == sorted(set(s)) and 300 <= s[0] < 0.05 * it + 300
+            assert s[-1] <= round(0.8 * it) + 1 and np.diff(s)[-1] > np.diff(s)[0]
+    assert view_schedule(30000, 4, 22)[-1] == 22500 and view_schedule(30000, 4, 23)[-1] == 24000
+    with pytest.raises(ValueError, match="too few"):
+        view_schedule(50, 4, 60)                       # now the message's advice is true
+    assert view_schedule(400, 4, 60)[-1] < 400
+
+
 def test_pools_are_disjoint_and_shaped():
     for layout in ("sphere", "hemisphere"):
         c = VP.candidate_directions(256, layout)

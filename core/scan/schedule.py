@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
+LAST_VIEW_FRACTION = 0.8  # a long schedule is compressed so its last view still gets 20 % of the training
 PAPER_SCHEDULE = [400, 900, 1500, 2200, 3000, 3900, 4900, 6000, 7200, 8500, 9900, 11400, 13000,
                   14700, 16500, 18400]  # of 30000 iterations, 4 -> 20 views
 
@@ -17,6 +18,10 @@ def view_schedule(iterations: int, initial_views: int = 4, final_views: int = 20
     dozen iterations, when the random initial Gaussians say nothing about the object yet; the
     additions are then spread linearly between the warm-up and the scaled last addition. The
     paper's 30k budget is unaffected by a warm-up below 400.
+
+    Past 22 views (from 4) the growing gaps would reach beyond the budget whatever its length
+    (25 views end at 98 % of it, 26 past it): such a schedule is scaled so that its last view
+    comes at LAST_VIEW_FRACTION of the budget; shorter ones, the paper's among them, are unchanged.
     """
     n_add = final_views - initial_views
     if n_add < 0:
@@ -26,6 +31,8 @@ def view_schedule(iterations: int, initial_views: int = 4, final_views: int = 20
         t.append(cur)
         cur += 100 * (initial_views + k + 1)
     scale = iterations / reference_iterations
+    if t and t[-1] > LAST_VIEW_FRACTION * reference_iterations:
+        scale = LAST_VIEW_FRACTION * iterations / t[-1]
     x = np.array(t, np.float64) * scale
     w = min(int(warmup), iterations // 4)
     if n_add and x[0] < w:
