@@ -194,7 +194,7 @@ def trained_state(pools: Pools, k: int, iterations: int, seed: int = 0, budget: 
 def context(pools: Pools, trainer, captured, avail, seed: int = 0):
     from auto3r.core.scan.policies import SelectionContext
     return SelectionContext(trainer, [v.camera for v in pools.cands], avail, list(captured), trainer.step, 0,
-                            np.random.default_rng(seed), pools.setup.center)
+                            np.random.default_rng(seed), pools.setup.center, radius=float(pools.setup.radius))
 
 
 class OracleError:

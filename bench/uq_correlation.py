@@ -19,7 +19,7 @@ import numpy as np
 from common import (CORRELATION_STAGES as STAGES, PRESETS, capture_pools, context, expand_objects, finish,
                     object_tag, policy_kwargs, trained_state, view_errors, write_json)
 
-METHODS = ["auto3r", "auto3r-no-depth-uq", "auto3r-no-depth-blend", "auto3r-depth2", "fisherrf", "coverage"]
+METHODS = ["auto3r", "auto3r-seen", "auto3r-no-depth-uq", "auto3r-no-depth-blend", "auto3r-depth2", "fisherrf", "coverage"]
 
 
 def main():
@@ -34,6 +34,8 @@ def main():
     ap.add_argument("--weights", default=None, help="uncertainty model weights (default: shipped)")
     ap.add_argument("--tta", type=int, default=1, choices=(1, 2, 4),
                     help="the auto3r methods average the prediction over this many flips of each view")
+    ap.add_argument("--auto3r-opt", action="append", default=[], metavar="KEY=VALUE",
+                    help="an option of the auto3r methods (as bench/active.py), e.g. unseen_power=0.5")
     args = ap.parse_args()
     import torch
     from scipy.stats import spearmanr
@@ -41,7 +43,9 @@ def main():
 
     methods = [m for m in args.methods.split(",") if m]
     # the networks' view score itself: without the auto3r policy's view-spacing term
-    pols = {m: get_policy(m, **policy_kwargs(m, args.weights, spacing_deg=0.0,
+    opts = dict(kv.split("=", 1) for kv in args.auto3r_opt)
+    opts = {k: float(v) for k, v in opts.items()}
+    pols = {m: get_policy(m, **policy_kwargs(m, args.weights, spacing_deg=0.0, **opts,
                                              **({"tta": args.tta} if args.tta > 1 else {}))) for m in methods}
     preset = PRESETS[args.preset]
     results = {"stages": STAGES, "methods": methods, "preset": args.preset, "objects": {}}
@@ -73,6 +77,7 @@ def main():
     results["seconds"] = time.perf_counter() - t_all
     results["threads"] = torch.get_num_threads()
     results["tta"] = args.tta
+    results["auto3r_options"] = opts
     lines = ["| Object | " + " | ".join(methods) + " |", "|---|" + "---:|" * len(methods)]
     for tag, v in results["objects"].items():
         lines.append(f"| {tag} | " + " | ".join(f"{v['mean_spearman'][m]:.3f}" for m in methods) + " |")

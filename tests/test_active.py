@@ -248,7 +248,7 @@ def _context(replay, captured, seed=0):
                             np.random.default_rng(seed), np.array(meta["center"]))
 
 
-@pytest.mark.parametrize("policy", ["random", "coverage", "fisherrf", "auto3r", "auto3r-gain"])
+@pytest.mark.parametrize("policy", ["random", "coverage", "fisherrf", "auto3r", "auto3r-gain", "auto3r-seen"])
 def test_policy_contract(replay, policy):
     captured = [0, 5, 11]
     ctx = _context(replay, captured)
@@ -258,6 +258,32 @@ def test_policy_contract(replay, policy):
     # same inputs, same seed -> same scores
     _, again, _ = select(get_policy(policy), _context(replay, captured))
     np.testing.assert_array_equal(scores, again)
+
+
+def test_seen_scales_the_score_by_the_unseen_fraction(replay):
+    ctx = _context(replay, [0, 5, 11])
+    ctx.trainer.train(120)
+    full = get_policy("auto3r").score(ctx)
+    seen = get_policy("auto3r-seen", unseen_power=1).score(ctx)
+    frac = seen / np.where(full > 0, full, 1.0)
+    assert np.all(full > 0) and np.all((frac >= 0) & (frac <= 1 + 1e-9))
+    assert frac.std() > 0.01                        # it tells the candidates apart
+    ctx.cache.clear()
+    np.testing.assert_allclose(get_policy("auto3r-seen", unseen_power=0).score(ctx), full)
+    half = get_policy("auto3r-seen").score(ctx)                # the default: the square root
+    np.testing.assert_allclose(half, full * np.sqrt(frac), rtol=1e-6)
+    # a view that shows what the captured ones do (a captured view, scored as if available) is
+    # seen; a narrower kernel counts more of every view as unseen
+    pol, renders = get_policy("auto3r-seen"), []
+    pol.maps(ctx, [5] + list(ctx.available), renders)
+    wide = np.concatenate([pol.unseen(ctx, *r) for r in renders])
+    narrow = np.concatenate([get_policy("auto3r-seen", unseen_deg=10).unseen(ctx, *r) for r in renders])
+    assert wide[0] < 0.05 < wide[1:].mean()
+    assert np.all(narrow >= wide - 1e-9) and narrow.mean() > wide.mean()
+    with pytest.raises(ValueError, match="unseen_deg"):
+        get_policy("auto3r", unseen_deg=-1)
+    with pytest.raises(ValueError, match="unseen_power"):
+        get_policy("auto3r-seen", unseen_power=-1)
 
 
 def test_coverage_picks_the_farthest_direction(replay):

@@ -332,7 +332,7 @@ class _ScanLoop:
             taken = set(self.captured)
             available = np.array([i for i in range(len(self.setup.candidates)) if i not in taken])
             ctx = SelectionContext(tr, self.setup.candidates, available, list(self.captured), tr.step, step,
-                                   self.rng, self.setup.center, self.should_stop)
+                                   self.rng, self.setup.center, self.should_stop, self.setup.radius)
             if self.robot is not None and self.robot.path_frames:
                 self._take_path(ctx, rec, before)
                 return
@@ -369,7 +369,7 @@ class _ScanLoop:
         frames = [c for o in options for c in o["cameras"]]
         cams = frames + [setup.candidates[j] for j in self.captured]
         fctx = SelectionContext(tr, cams, np.arange(len(frames)), list(range(len(frames), len(cams))), tr.step,
-                                ctx.step, self.rng, setup.center, self.should_stop)
+                                ctx.step, self.rng, setup.center, self.should_stop, setup.radius)
         _, fscores, dt = select(self.policy, fctx)
         path_scores = np.array([np.mean(fscores[k * n_frames:(k + 1) * n_frames]) for k in range(len(options))])
         if self.robot.travel > 0:

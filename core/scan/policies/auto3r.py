@@ -18,6 +18,7 @@ import torch
 from ...uncertainty.estimate import render_views
 from ...uncertainty.network import DEFAULT_WEIGHTS, TTA_FLIPS, load_model
 from ...uncertainty.score import view_scores
+from ...uncertainty.visibility import observed_angle, unseen_fraction
 from . import register
 
 SPACING_DEG = 20.0
@@ -40,11 +41,14 @@ class _Auto3RBase:
     default_cover_frac = 0.0
     default_spread_deg = 0.0
     default_gain_deg = 0.0
+    default_unseen_deg = 0.0
+    default_unseen_power = 1.0
 
     def __init__(self, weights: str | None = None, resolution: int = 64, batch: int = 32,
                  iteration_scale: bool = True, spacing_deg: float | None = None, cover_frac: float | None = None,
                  spread_deg: float | None = None, gain_deg: float | None = None, gain_power: float = 1.0,
-                 gain_mirror: bool = True, gain_density: bool = False, tta: int = 1):
+                 gain_mirror: bool = True, gain_density: bool = False, tta: int = 1,
+                 unseen_deg: float | None = None, unseen_power: float | None = None):
         self.weights = weights            # None: the shipped weights
         self.resolution = resolution      # candidates are rendered at this size (0 = capture size)
         self.batch = batch
@@ -70,6 +74,15 @@ class _Auto3RBase:
             raise ValueError(f"gain_power must be >= 0, got {self.gain_power}")
         self.gain_mirror = bool(gain_mirror)  # mirror the candidates on a hemisphere (see gain); False: never
         self.gain_density = bool(gain_density)  # weight each candidate by 1 / the pool's local density (see gain)
+        # the score times the fraction of the view's surface no captured view saw within about this
+        # angle (see unseen); 0: off
+        self.unseen_deg = float(self.default_unseen_deg if unseen_deg is None else unseen_deg)
+        if self.unseen_deg < 0:
+            raise ValueError(f"unseen_deg must be >= 0, got {self.unseen_deg}")
+        # the unseen fraction raised to this power (softer below 1)
+        self.unseen_power = float(self.default_unseen_power if unseen_power is None else unseen_power)
+        if self.unseen_power < 0:
+            raise ValueError(f"unseen_power must be >= 0, got {self.unseen_power}")
         self.tta = int(tta)               # test-time flips averaged (network.TTA_FLIPS)
         if self.tta not in TTA_FLIPS:
             raise ValueError(f"tta must be one of {', '.join(map(str, TTA_FLIPS))}, got {tta}")
@@ -86,20 +99,43 @@ class _Auto3RBase:
             it *= tr.config.reference_iterations / max(1, tr.config.iterations)
         return it
 
-    def maps(self, ctx, idx):
-        """Render candidates ``idx`` and predict their (U, d, D) maps, each (len(idx), H, W)."""
+    def maps(self, ctx, idx, renders: list | None = None):
+        """Render candidates ``idx`` and predict their (U, d, D) maps, each (len(idx), H, W);
+        ``renders`` (a list) also receives each batch's (cameras, rgb, depth, alpha)."""
         tr = ctx.trainer
         model = cached_model(self.weights, tr.device)
         out = []
         for i in range(0, len(idx), self.batch):
             ctx.check_stop()
             cams = [ctx.candidates[j] for j in idx[i:i + self.batch]]
-            out.append(model.predict(*self.render_candidates(tr, cams), batch=self.batch, tta=self.tta))
+            r = self.render_candidates(tr, cams)
+            if renders is not None:
+                renders.append((cams, *r))
+            out.append(model.predict(*r, batch=self.batch, tta=self.tta))
         return tuple(torch.cat(m) for m in zip(*out))
 
     def raw_scores(self, ctx, idx) -> np.ndarray:
-        U, d, D = self.maps(ctx, idx)
-        return view_scores(U, d, D, self.score_iteration(ctx), self.variant).double().numpy()
+        renders = [] if self.unseen_deg > 0 else None
+        U, d, D = self.maps(ctx, idx, renders)
+        s = view_scores(U, d, D, self.score_iteration(ctx), self.variant).double().numpy()
+        if renders is not None:
+            s = s * np.concatenate([self.unseen(ctx, *r) for r in renders]) ** self.unseen_power
+        return s
+
+    def unseen(self, ctx, cams, rgb, depth, alpha) -> np.ndarray:
+        """Per candidate (rendered as ``depth``/``alpha``): the fraction of the object it shows
+        that no captured view saw from within about ``unseen_deg`` (visibility.unseen_fraction:
+        occlusion-aware, per surface point)."""
+        if not ctx.captured:
+            return np.ones(len(cams))
+        size = max(depth.shape[-2:])
+        if "captured_renders" not in ctx.cache:     # the captured views' renders, once per step
+            tcams = [ctx.candidates[j] for j in ctx.captured]
+            ctx.cache["captured_renders"] = (tcams, *render_views(ctx.trainer, tcams, size)[1:])
+        tcams, tdep, talp = ctx.cache["captured_renders"]
+        ang = observed_angle([c.scaled_long_side(size) for c in cams], depth, alpha,
+                             [c.scaled_long_side(size) for c in tcams], tdep, talp, ctx.radius)
+        return unseen_fraction(ang, alpha, self.unseen_deg).numpy()
 
     def spacing_factor(self, ctx) -> np.ndarray:
         """The view-spacing factor of every available candidate (see spacing)."""
@@ -216,3 +252,7 @@ Auto3RSpread = _variant("auto3r-spread", "full", "The full score summed over eac
 Auto3RGain = _variant("auto3r-gain", "full", "The new coverage a view adds (20 deg kernel), weighted by log(1 + "
                       "score / median score) where it adds it (see gain); no separate spacing term.",
                       default_gain_deg=20.0, default_spacing_deg=0.0)
+Auto3RSeen = _variant("auto3r-seen", "full", "The full score times the square root of the fraction of the view's "
+                      "surface that no captured view saw from within about 30 deg (unseen_deg 30, unseen_power "
+                      "0.5; occlusion-aware, per surface point), spaced.", default_unseen_deg=30.0,
+                      default_unseen_power=0.5)

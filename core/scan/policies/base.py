@@ -25,6 +25,8 @@ class SelectionContext:
     rng: np.random.Generator        # the only randomness a policy may use
     center: np.ndarray              # object centre
     should_stop: Callable[[], bool] = field(default=lambda: False)  # the scan's cancel flag
+    radius: float = 1.0             # object radius (scan units; the depth tolerance of visibility tests)
+    cache: dict = field(default_factory=dict)  # per-step scratch a policy may fill (renders reused)
 
     def check_stop(self) -> None:
         """Policies call this between candidates: a cancelled scan stops within one candidate."""

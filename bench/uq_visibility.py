@@ -1,0 +1,164 @@
+"""Per decision of real scans: does per-surface-point visibility rank candidates better than the
+network alone, than the view-level coverage angle, or combined with them?
+
+    .venv/bin/python bench/uq_visibility.py --preset standard --objects suzanne,duck,bunny \
+        --seeds 0,1,2 --cache out/bench/std_fv/cache --json out/bench/uq_visibility.json
+
+Replays the `auto3r` policy's scans (the preset's pools, `first_view=-1` as bench/active.py's
+fair pairing) and at every selection step records, for every available candidate: the true
+error (1 - SSIM of its current render, the oracle), the view-spacing factor, the network's score
+(full and colour-only) and, from core/uncertainty/visibility.py, each pixel's angle to the
+nearest captured ray that sees its surface point. The variants are then scored offline on the
+stored rows (``--report`` only: no scan), per decision: the true spaced error of each variant's
+spaced pick as a fraction of the spaced oracle's (1 = the oracle's pick), and the Spearman
+correlation of the unspaced score with the true error (the view-score correlation of
+bench/uq_correlation.py, here on the scan's own states).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from common import PRESETS, OracleError, capture_pools, run_pooled, write_json  # first: core.threads
+import torch
+
+SIGMAS = (10.0, 20.0, 30.0)
+
+
+class Probe:
+    """Picks like the `auto3r` policy; records the raw per-candidate signals of each step
+    (``unseen*`` as the `auto3r-seen` policy computes it, with ``unseen_deg`` 10, 20, 30)."""
+    name = "auto3r"
+
+    def __init__(self, cands, radius: float, weights=None):
+        from auto3r.core.scan.policies.auto3r import Auto3RPolicy
+        self.cands, self.radius, self.pol, self.rows = cands, radius, Auto3RPolicy(weights=weights), []
+
+    @torch.no_grad()
+    def score(self, ctx):
+        from auto3r.core.scan.policies.auto3r import cached_model
+        from auto3r.core.uncertainty.estimate import render_views
+        from auto3r.core.uncertainty.score import view_scores
+        from auto3r.core.uncertainty.visibility import observed_angle, unseen_fraction, unseen_weight
+        pol, avail, tr = self.pol, list(ctx.available), ctx.trainer
+        cams = [ctx.candidates[j] for j in avail]
+        rgb, dep, alp = render_views(tr, cams, pol.resolution)
+        U, d, D = cached_model(pol.weights, tr.device).predict(rgb, dep, alp, batch=pol.batch)
+        it = pol.score_iteration(ctx)
+        tcams = [ctx.candidates[j] for j in ctx.captured]
+        _, tdep, talp = render_views(tr, tcams, pol.resolution)
+        ang = observed_angle([c.scaled_long_side(pol.resolution) for c in cams], dep, alp,
+                             [c.scaled_long_side(pol.resolution) for c in tcams], tdep, talp, self.radius)
+        fg = (alp > 0.5).double()
+        row = {"step": ctx.step, "views": len(ctx.captured), "avail": [int(j) for j in avail],
+               "truth": OracleError(self.cands).score(ctx).tolist(),
+               "spacing": pol.spacing_factor(ctx).tolist(),
+               "full": view_scores(U, d, D, it, "full").double().tolist(),
+               "colour": U.double().mean((1, 2)).tolist(), "fg": fg.mean((1, 2)).tolist()}
+        for s in SIGMAS:
+            row[f"unseen{s:g}"] = unseen_fraction(ang, alp, s).tolist()   # what the auto3r-seen policy uses
+            row[f"u_unseen{s:g}"] = (U.double() * unseen_weight(ang, s) * alp).mean((1, 2)).tolist()
+        self.rows.append(row)
+        return np.asarray(row["full"]) * np.asarray(row["spacing"])
+
+
+def _rank(x):
+    return np.argsort(np.argsort(x)).astype(np.float64)
+
+
+def spearman(a, b) -> float:
+    a, b = _rank(np.asarray(a)), _rank(np.asarray(b))
+    a, b = a - a.mean(), b - b.mean()
+    den = np.sqrt((a * a).sum() * (b * b).sum())
+    return float((a * b).sum() / den) if den > 0 else 0.0
+
+
+def _z(x):
+    x = np.asarray(x, np.float64)
+    return (x - x.mean()) / (x.std() + 1e-12)
+
+
+def variants(row) -> dict:
+    """name -> unspaced score of every available candidate (higher = pick)."""
+    full, col = np.asarray(row["full"]), np.asarray(row["colour"])
+    # coverage: the view-level angle to the nearest captured view (the spacing factor is monotone in it)
+    out = {"full": full, "colour": col, "coverage": np.asarray(row["spacing"])}
+    for s in SIGMAS:
+        un, uu = np.asarray(row[f"unseen{s:g}"]), np.asarray(row[f"u_unseen{s:g}"])
+        out[f"unseen{s:g}"] = un
+        out[f"u_unseen{s:g}"] = uu
+        out[f"full*(1+unseen{s:g})"] = full * (1 + un)
+        out[f"colour+unseen{s:g} (z)"] = _z(col) + _z(un)
+    return out
+
+
+def report(done: dict, spaced: bool = True) -> str:
+    runs = done["runs"]
+    names = list(variants(next(iter(runs.values()))["decisions"][0]).keys())
+    ratio = {k: [] for k in names}
+    rho = {k: [] for k in names}
+    per_obj = {}
+    for key, run in runs.items():
+        obj = key.split("/")[0]
+        for row in run["decisions"]:
+            truth, sp = np.asarray(row["truth"]), np.asarray(row["spacing"])
+            ts = truth * sp
+            best = ts.max()
+            for k, s in variants(row).items():
+                pick = int(np.argmax(s * sp if spaced else s))
+                ratio[k].append(ts[pick] / best)
+                rho[k].append(spearman(s, truth))
+                per_obj.setdefault((obj, k), []).append(spearman(s, truth))
+    objs = sorted({k.split("/")[0] for k in runs})
+    lines = [f"{sum(len(r['decisions']) for r in runs.values())} decisions in {len(runs)} scans. "
+             "Error ratio: the true spaced error of the variant's spaced pick over the spaced oracle's; "
+             "Spearman: unspaced score against the true error, per decision.", "",
+             "| variant | error ratio | oracle's pick | Spearman (mean) | " + " | ".join(objs) + " |",
+             "|---|---:|---:|---:|" + "---:|" * len(objs)]
+    for k in names:
+        r = np.asarray(ratio[k])
+        lines.append(f"| {k} | {r.mean():.3f} | {np.mean(r > 1 - 1e-9):.0%} | {np.mean(rho[k]):.3f} | "
+                     + " | ".join(f"{np.mean(per_obj[(o, k)]):.3f}" for o in objs) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--preset", default="standard", choices=sorted(PRESETS))
+    ap.add_argument("--objects", default="suzanne,duck,bunny")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--cache", default="out/bench/active/cache")
+    ap.add_argument("--weights", default=None, help="uncertainty-model weights (default: shipped)")
+    ap.add_argument("--json", default="out/bench/uq_visibility.json")
+    ap.add_argument("--report", default="", help="only score the rows stored in these JSON files (comma-separated)")
+    args = ap.parse_args()
+    if args.report:
+        done = {"runs": {k: v for f in args.report.split(",") for k, v in json.loads(Path(f).read_text())["runs"].items()}}
+        print(report(done))
+        return
+    out = Path(args.json)
+    done = json.loads(out.read_text()) if out.exists() else {"runs": {}}
+    preset = PRESETS[args.preset]
+    for o in [x for x in args.objects.split(",") if x]:
+        pools = capture_pools(o, preset, Path(args.cache) / o)
+        for seed in [int(s) for s in args.seeds.split(",")]:
+            key = f"{o}/{seed}"
+            if key in done["runs"]:
+                continue
+            probe = Probe(pools.cands, float(pools.setup.radius), args.weights)
+            res = run_pooled(pools, preset, seed, probe, first_view=-1)
+            done["runs"][key] = {"psnr_mean": res.metrics["psnr_mean"], "captured": [int(j) for j in res.captured],
+                                 "decisions": probe.rows}
+            write_json(out, done)
+            print(f"{key}: PSNR {res.metrics['psnr_mean']:.2f}", flush=True)
+    md = report(done)
+    print(md)
+    done["table"] = md
+    write_json(out, done)
+
+
+if __name__ == "__main__":
+    main()

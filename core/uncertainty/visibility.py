@@ -1,0 +1,96 @@
+"""Which surface a candidate view would see that no captured view has seen well (no bpy).
+
+Per pixel of a candidate's render: the surface point under it (the rendered, alpha-normalised
+depth), and the smallest angle, seen from that point, between the candidate's ray and the ray of
+a captured view that sees the point too (in its frustum, not behind the surface that view
+renders opaque there). The view-level coverage heuristic measures the angle to the nearest captured
+camera; this one measures it per surface point with occlusion, so a concavity or the far side of
+a frame that every nearby view misses still counts as unseen.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from ..cameras import Camera
+
+FG = 0.5         # alpha above which a captured view's pixel is an opaque surface (it hides what is behind)
+CAND_FG = 0.05   # alpha above which a candidate's pixel has a surface point to test
+DEPTH_TOL = 0.1  # a point at most this far (in object radii) behind a view's rendered surface is seen
+
+
+def _z(depth: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    return depth / alpha.clamp_min(1e-6)
+
+
+def surface_points(cam: Camera, depth: torch.Tensor, alpha: torch.Tensor, fg: float = CAND_FG):
+    """World points (H*W, 3) under each pixel of ``cam`` (float64) and the mask (H*W,) of the
+    pixels whose alpha exceeds ``fg``."""
+    rays = torch.as_tensor(cam.pixel_rays().reshape(-1, 3))
+    z = _z(depth.double(), alpha.double()).reshape(-1, 1)
+    R = torch.as_tensor(cam.c2w[:3, :3])
+    t = torch.as_tensor(cam.c2w[:3, 3])
+    return (rays * z) @ R.T + t, alpha.reshape(-1) > fg
+
+
+def observed_angle(cams: list[Camera], depth: torch.Tensor, alpha: torch.Tensor, train_cams: list[Camera],
+                   train_depth: torch.Tensor, train_alpha: torch.Tensor, radius: float,
+                   tol: float = DEPTH_TOL) -> torch.Tensor:
+    """(B, H, W) angle in radians to the nearest captured ray that sees each pixel's surface point
+    (pi where none does; NaN on background pixels, alpha at most CAND_FG). ``cams`` match ``depth``/``alpha`` (B, H, W),
+    ``train_cams`` match ``train_depth``/``train_alpha`` (T, h, w): the renders' own sizes."""
+    B, H, W = depth.shape
+    out = torch.full((B, H * W), math.pi, dtype=torch.float64)
+    if not train_cams:
+        return out.reshape(B, H, W).masked_fill(~(alpha.reshape(B, H, W) > CAND_FG), float("nan"))
+    tz = _z(train_depth.double(), train_alpha.double())          # (T, h, w)
+    tfg = train_alpha > FG
+    T, h, w = tz.shape
+    w2c = torch.as_tensor(np.stack([c.w2c for c in train_cams]))  # (T, 4, 4)
+    K = torch.as_tensor(np.stack([[c.fx, c.fy, c.cx, c.cy] for c in train_cams]))
+    tcen = torch.as_tensor(np.stack([c.center for c in train_cams]))  # (T, 3)
+    for b, cam in enumerate(cams):
+        X, fg = surface_points(cam, depth[b], alpha[b])
+        X = X[fg]                                                    # (P, 3)
+        if len(X) == 0:
+            out[b] = float("nan")
+            continue
+        pc = torch.einsum("tij,pj->tpi", w2c[:, :3, :3], X) + w2c[:, None, :3, 3]   # (T, P, 3)
+        zc = pc[..., 2]
+        u = K[:, None, 0] * pc[..., 0] / zc.clamp_min(1e-9) + K[:, None, 2]
+        v = K[:, None, 1] * pc[..., 1] / zc.clamp_min(1e-9) + K[:, None, 3]
+        inside = (zc > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        ui = u.clamp(0, w - 1).long()
+        vi = v.clamp(0, h - 1).long()
+        ti = torch.arange(T)[:, None].expand_as(ui)
+        seen = inside & ~(tfg[ti, vi, ui] & (zc > tz[ti, vi, ui] + tol * radius))   # in view, not occluded
+        dc = X - torch.as_tensor(cam.center)                        # candidate ray at each point
+        dc = dc / dc.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        dt = X[None] - tcen[:, None]                                 # (T, P, 3)
+        dt = dt / dt.norm(dim=2, keepdim=True).clamp_min(1e-12)
+        ang = torch.arccos((dt * dc[None]).sum(2).clamp(-1, 1))
+        ang = torch.where(seen, ang, torch.full_like(ang, math.pi)).amin(0)
+        row = torch.full((H * W,), float("nan"), dtype=torch.float64)
+        row[fg] = ang
+        out[b] = row
+    return out.reshape(B, H, W)
+
+
+def unseen_fraction(angle: torch.Tensor, alpha: torch.Tensor, sigma_deg: float) -> torch.Tensor:
+    """(B,) the alpha-weighted mean of :func:`unseen_weight` over each view's object pixels: how
+    much of what it shows no captured view saw from nearby (1 where nothing is rendered opaque
+    enough to tell, e.g. barely trained Gaussians: no preference)."""
+    a = torch.where(torch.isnan(angle), torch.zeros_like(alpha, dtype=torch.float64), alpha.double())
+    n = a.sum((1, 2))
+    frac = (unseen_weight(angle, sigma_deg) * a).sum((1, 2)) / n.clamp_min(1e-12)
+    return torch.where(n > 1e-6, frac, torch.ones_like(frac))
+
+
+def unseen_weight(angle: torch.Tensor, sigma_deg: float) -> torch.Tensor:
+    """1 - exp(-theta^2 / 2 sigma^2) per pixel (the view-spacing kernel of auto3r's ``spacing``,
+    per surface point): 0 where a captured view looked from the same direction, 1 where none
+    did; 0 on background pixels."""
+    s = math.radians(sigma_deg)
+    return torch.nan_to_num(1.0 - torch.exp(-angle ** 2 / (2 * s * s)), nan=0.0)
