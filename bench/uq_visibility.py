@@ -91,6 +91,8 @@ def variants(row) -> dict:
         out[f"unseen{s:g}"] = un
         out[f"u_unseen{s:g}"] = uu
         out[f"full*(1+unseen{s:g})"] = full * (1 + un)
+        out[f"full*unseen{s:g}"] = full * un
+        out[f"full*sqrt(unseen{s:g})"] = full * np.sqrt(un)     # s = 30: the auto3r-seen policy
         out[f"colour+unseen{s:g} (z)"] = _z(col) + _z(un)
     return out
 
