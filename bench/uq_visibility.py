@@ -138,7 +138,8 @@ def main():
     ap.add_argument("--report", default="", help="only score the rows stored in these JSON files (comma-separated)")
     args = ap.parse_args()
     if args.report:
-        done = {"runs": {k: v for f in args.report.split(",") for k, v in json.loads(Path(f).read_text())["runs"].items()}}
+        files = [json.loads(Path(f).read_text()) for f in args.report.split(",")]
+        done = {"runs": {k: v for d in files for k, v in d["runs"].items()}}
         print(report(done))
         return
     out = Path(args.json)

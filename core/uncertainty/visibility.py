@@ -39,8 +39,9 @@ def observed_angle(cams: list[Camera], depth: torch.Tensor, alpha: torch.Tensor,
                    train_depth: torch.Tensor, train_alpha: torch.Tensor, radius: float,
                    tol: float = DEPTH_TOL) -> torch.Tensor:
     """(B, H, W) angle in radians to the nearest captured ray that sees each pixel's surface point
-    (pi where none does; NaN on background pixels, alpha at most CAND_FG). ``cams`` match ``depth``/``alpha`` (B, H, W),
-    ``train_cams`` match ``train_depth``/``train_alpha`` (T, h, w): the renders' own sizes."""
+    (pi where none does; NaN on background pixels, alpha at most CAND_FG). ``cams`` match
+    ``depth``/``alpha`` (B, H, W), ``train_cams`` match ``train_depth``/``train_alpha`` (T, h, w):
+    the renders' own sizes."""
     B, H, W = depth.shape
     out = torch.full((B, H * W), math.pi, dtype=torch.float64)
     if not train_cams:
