@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 from common import (ORACLES, PRESETS, ROBOT, ROBOT_VARIANTS, capture_pools, expand_objects, finish, make_policy,
-                    object_tag, parse_seeds, resolve_object, run_pooled)
+                    object_tag, parse_auto3r_opts, parse_seeds, resolve_object, run_pooled)
 
 UQ_WEIGHTS = None  # --uq-weights: other uncertainty-model weights for the auto3r policies
 AUTO3R_OPTS: dict = {}  # --auto3r-opt KEY=VALUE: options of the auto3r policies (e.g. spacing_deg=30)
@@ -228,12 +228,7 @@ def main():
                          "leave out --uq-weights and --auto3r-opt")
     global UQ_WEIGHTS
     UQ_WEIGHTS = args.uq_weights
-    for kv in args.auto3r_opt:
-        k, _, v = kv.partition("=")
-        try:
-            AUTO3R_OPTS[k] = float(v)
-        except ValueError:
-            raise SystemExit(f"--auto3r-opt {kv!r}: expected KEY=NUMBER, e.g. spacing_deg=30")
+    AUTO3R_OPTS.update(parse_auto3r_opts(args.auto3r_opt))
     for kv in args.scan_opt:
         k, _, v = kv.partition("=")
         SCAN_OPTS[k] = {"true": True, "false": False}.get(v.lower(), v)

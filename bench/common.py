@@ -270,6 +270,18 @@ class OracleErrorGain(OracleError):
 ORACLES = {c.name: c for c in (OracleError, OracleErrorSpaced, OracleErrorCover, OracleErrorSpread, OracleErrorGain)}
 
 
+def parse_auto3r_opts(pairs) -> dict:
+    """``--auto3r-opt KEY=NUMBER`` values as a dict (a bad one exits with a readable line)."""
+    opts = {}
+    for kv in pairs:
+        k, _, v = kv.partition("=")
+        try:
+            opts[k] = float(v)
+        except ValueError:
+            raise SystemExit(f"--auto3r-opt {kv!r}: expected KEY=NUMBER, e.g. spacing_deg=30")
+    return opts
+
+
 def policy_kwargs(policy: str, weights=None, **opts) -> dict:
     """Keyword arguments of get_policy: weights and options go to the auto3r policies only."""
     if not policy.startswith("auto3r"):

@@ -17,9 +17,10 @@ import time
 import numpy as np
 
 from common import (CORRELATION_STAGES as STAGES, PRESETS, capture_pools, context, expand_objects, finish,
-                    object_tag, policy_kwargs, trained_state, view_errors, write_json)
+                    object_tag, parse_auto3r_opts, policy_kwargs, trained_state, view_errors, write_json)
 
-METHODS = ["auto3r", "auto3r-seen", "auto3r-no-depth-uq", "auto3r-no-depth-blend", "auto3r-depth2", "fisherrf", "coverage"]
+METHODS = ["auto3r", "auto3r-seen", "auto3r-no-depth-uq", "auto3r-no-depth-blend", "auto3r-depth2", "fisherrf",
+           "coverage"]
 
 
 def main():
@@ -43,8 +44,7 @@ def main():
 
     methods = [m for m in args.methods.split(",") if m]
     # the networks' view score itself: without the auto3r policy's view-spacing term
-    opts = dict(kv.split("=", 1) for kv in args.auto3r_opt)
-    opts = {k: float(v) for k, v in opts.items()}
+    opts = parse_auto3r_opts(args.auto3r_opt)
     pols = {m: get_policy(m, **policy_kwargs(m, args.weights, spacing_deg=0.0, **opts,
                                              **({"tta": args.tta} if args.tta > 1 else {}))) for m in methods}
     preset = PRESETS[args.preset]

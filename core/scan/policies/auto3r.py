@@ -35,6 +35,13 @@ def cached_model(weights=None, device="cpu"):
     return _model(path, mtime, str(device))
 
 
+def _nonneg(name: str, value) -> float:
+    value = float(value)
+    if value < 0:
+        raise ValueError(f"{name} must be >= 0, got {value}")
+    return value
+
+
 class _Auto3RBase:
     variant = "full"
     default_spacing_deg = SPACING_DEG
@@ -61,28 +68,18 @@ class _Auto3RBase:
         if not 0.0 <= self.cover_frac <= 1.0:
             raise ValueError(f"cover_frac must be in [0, 1], got {self.cover_frac}")
         # a view's score is the uncertainty of the candidates around it (see spread); 0: its own
-        self.spread_deg = float(self.default_spread_deg if spread_deg is None else spread_deg)
-        if self.spread_deg < 0:
-            raise ValueError(f"spread_deg must be >= 0, got {self.spread_deg}")
+        self.spread_deg = _nonneg("spread_deg", self.default_spread_deg if spread_deg is None else spread_deg)
         # a view's score is the new coverage it adds, weighted by the uncertainty there (see gain)
-        self.gain_deg = float(self.default_gain_deg if gain_deg is None else gain_deg)
-        if self.gain_deg < 0:
-            raise ValueError(f"gain_deg must be >= 0, got {self.gain_deg}")
+        self.gain_deg = _nonneg("gain_deg", self.default_gain_deg if gain_deg is None else gain_deg)
         # gain's weights raised to this power: 1 the default, 0 pure kernel coverage (no network run)
-        self.gain_power = float(gain_power)
-        if self.gain_power < 0:
-            raise ValueError(f"gain_power must be >= 0, got {self.gain_power}")
+        self.gain_power = _nonneg("gain_power", gain_power)
         self.gain_mirror = bool(gain_mirror)  # mirror the candidates on a hemisphere (see gain); False: never
         self.gain_density = bool(gain_density)  # weight each candidate by 1 / the pool's local density (see gain)
         # the score times the fraction of the view's surface no captured view saw within about this
         # angle (see unseen); 0: off
-        self.unseen_deg = float(self.default_unseen_deg if unseen_deg is None else unseen_deg)
-        if self.unseen_deg < 0:
-            raise ValueError(f"unseen_deg must be >= 0, got {self.unseen_deg}")
+        self.unseen_deg = _nonneg("unseen_deg", self.default_unseen_deg if unseen_deg is None else unseen_deg)
         # the unseen fraction raised to this power (softer below 1)
-        self.unseen_power = float(self.default_unseen_power if unseen_power is None else unseen_power)
-        if self.unseen_power < 0:
-            raise ValueError(f"unseen_power must be >= 0, got {self.unseen_power}")
+        self.unseen_power = _nonneg("unseen_power", self.default_unseen_power if unseen_power is None else unseen_power)
         self.tta = int(tta)               # test-time flips averaged (network.TTA_FLIPS)
         if self.tta not in TTA_FLIPS:
             raise ValueError(f"tta must be one of {', '.join(map(str, TTA_FLIPS))}, got {tta}")
