@@ -53,6 +53,7 @@ class Probe:
         ang = observed_angle([c.scaled_long_side(pol.resolution) for c in cams], dep, alp,
                              [c.scaled_long_side(pol.resolution) for c in tcams], tdep, talp, self.radius)
         fg = (alp > 0.5).double()
+        row_pc = photo_rows(tr, cams, rgb, dep, alp, pol.resolution, self.radius, U)
         row = {"step": ctx.step, "views": len(ctx.captured), "avail": [int(j) for j in avail],
                "truth": OracleError(self.cands).score(ctx).tolist(),
                "spacing": pol.spacing_factor(ctx).tolist(),
@@ -61,8 +62,38 @@ class Probe:
         for s in SIGMAS:
             row[f"unseen{s:g}"] = unseen_fraction(ang, alp, s).tolist()   # what the auto3r-seen policy uses
             row[f"u_unseen{s:g}"] = (U.double() * unseen_weight(ang, s) * alp).mean((1, 2)).tolist()
+        row.update(row_pc)
+        row["u_seen"] = (U.double() * (ang < 0.5).double() * alp).mean((1, 2)).tolist()
         self.rows.append(row)
         return np.asarray(row["full"]) * np.asarray(row["spacing"])
+
+
+def photo_rows(tr, cams, rgb, dep, alp, res, radius, U) -> dict:
+    """Photo-consistency of each candidate's render with the captured images reprojected into it
+    (core/uncertainty/visibility.reprojected), as image means (background and unseen pixels 0)."""
+    from auto3r.core.training.losses import ssim_map
+    from auto3r.core.uncertainty.estimate import render_views
+    from auto3r.core.uncertainty.visibility import reprojected
+    tcams = [v.camera.scaled_long_side(res) for v in tr.views]
+    _, tdep, talp = render_views(tr, tcams, 0)
+    timg = torch.stack([torch.nn.functional.interpolate(t.permute(2, 0, 1)[None].float().cpu(),
+                                                        size=(c.height, c.width), mode="area")[0].permute(1, 2, 0)
+                        for t, c in zip(tr._targets, tcams)])
+    ang, col, std = reprojected([c.scaled_long_side(res) for c in cams], dep, alp, tcams, tdep, talp, timg, radius)
+    ok = ~torch.isnan(col[..., 0])
+    r = rgb.double()
+    l1 = torch.where(ok, (r - torch.nan_to_num(col)).abs().mean(-1), torch.zeros_like(ang))
+    pseudo = torch.where(ok[..., None], torch.nan_to_num(col), r)
+    dmap = torch.stack([1 - ssim_map(r[b], pseudo[b]).mean(-1) for b in range(len(r))])
+    dssim = dmap.mean((1, 2))
+    fused = torch.where(ok, dmap, U.double())           # the evidence where there is some, the network elsewhere
+    ang2, col2, _ = reprojected([c.scaled_long_side(res) for c in cams], dep, alp, tcams, tdep, talp, timg, radius,
+                                sample_fg=0.95)
+    ok2 = ~torch.isnan(col2[..., 0])
+    pseudo2 = torch.where(ok2[..., None], torch.nan_to_num(col2), r)
+    dssim2 = torch.stack([1 - ssim_map(r[b], pseudo2[b]).mean() for b in range(len(r))])
+    return {"pc_dssim_in": dssim2.tolist(), "pc_fused": fused.mean((1, 2)).tolist(), "pc_l1": l1.mean((1, 2)).tolist(), "pc_std": torch.nan_to_num(std).mean((1, 2)).tolist(),
+            "pc_dssim": dssim.tolist(), "pc_unseen": (~ok & (alp > 0.05)).double().mean((1, 2)).tolist()}
 
 
 def _rank(x):
@@ -86,6 +117,21 @@ def variants(row) -> dict:
     full, col = np.asarray(row["full"]), np.asarray(row["colour"])
     # coverage: the view-level angle to the nearest captured view (the spacing factor is monotone in it)
     out = {"full": full, "colour": col, "coverage": np.asarray(row["spacing"])}
+    if "pc_l1" in row:
+        l1, sd, ds, pu = (np.asarray(row[k]) for k in ("pc_l1", "pc_std", "pc_dssim", "pc_unseen"))
+        us = np.asarray(row["u_seen"])
+        uu = np.asarray(row["u_unseen30"])
+        if "pc_dssim_in" in row:
+            di = np.asarray(row["pc_dssim_in"])
+            out.update({"pc_dssim_in": di, "pc_dssim_in*sqrt(unseen30)*full^.25":
+                        di * np.sqrt(np.asarray(row["unseen30"])) * np.maximum(full, 0) ** 0.25})
+        out["pc_dssim*sqrt(unseen30)*full^.25"] = ds * np.sqrt(np.asarray(row["unseen30"])) * np.maximum(full, 0) ** 0.25
+        out.update({"pc_fused": np.asarray(row["pc_fused"]), "pc_l1": l1, "pc_std": sd, "pc_dssim": ds, "pc_unseen": pu,
+                    "pc_dssim+u_unseen": ds + uu, "pc_l1+u_unseen": l1 + uu,
+                    "pc_dssim+std": ds + sd, "pc_std+u_unseen": sd + uu,
+                    "pc_dssim*sqrt(unseen30)": ds * np.sqrt(np.asarray(row["unseen30"])),
+                    "full*sqrt(unseen30)*(1+pc_dssim z)": full * np.sqrt(np.asarray(row["unseen30"]))
+                    * np.exp(0.3 * _z(ds)), "u_seen": us})
     for s in SIGMAS:
         un, uu = np.asarray(row[f"unseen{s:g}"]), np.asarray(row[f"u_unseen{s:g}"])
         out[f"unseen{s:g}"] = un

@@ -248,7 +248,8 @@ def _context(replay, captured, seed=0):
                             np.random.default_rng(seed), np.array(meta["center"]))
 
 
-@pytest.mark.parametrize("policy", ["random", "coverage", "fisherrf", "auto3r", "auto3r-gain", "auto3r-seen"])
+@pytest.mark.parametrize("policy", ["random", "coverage", "fisherrf", "auto3r", "auto3r-gain", "auto3r-seen",
+                                    "auto3r-photo"])
 def test_policy_contract(replay, policy):
     captured = [0, 5, 11]
     ctx = _context(replay, captured)
@@ -284,6 +285,22 @@ def test_seen_scales_the_score_by_the_unseen_fraction(replay):
         get_policy("auto3r", unseen_deg=-1)
     with pytest.raises(ValueError, match="unseen_power"):
         get_policy("auto3r-seen", unseen_power=-1)
+
+
+def test_photo_scales_the_seen_score_by_the_captured_images_disagreement(replay):
+    ctx = _context(replay, [0, 5, 11])
+    ctx.trainer.train(120)
+    seen = get_policy("auto3r-seen").score(ctx)
+    np.testing.assert_allclose(get_policy("auto3r-photo", photo_power=0, score_power=1).score(ctx), seen)
+    pol, renders = get_policy("auto3r-photo"), []
+    pol.maps(ctx, [5] + list(ctx.available), renders)
+    err = np.concatenate([pol.photo(ctx, *r) for r in renders])
+    assert np.all(err > 0) and err.std() > 1e-3         # it tells the candidates apart
+    assert err[0] < np.median(err[1:])                  # a captured view agrees with its own image
+    tempered = get_policy("auto3r-seen", score_power=0.25).score(ctx)
+    np.testing.assert_allclose(get_policy("auto3r-photo").score(ctx), tempered * err[1:], rtol=1e-6)
+    with pytest.raises(ValueError, match="photo_power"):
+        get_policy("auto3r", photo_power=-1)
 
 
 def test_coverage_picks_the_farthest_direction(replay):

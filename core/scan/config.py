@@ -120,6 +120,7 @@ class ScanConfig:
                        "auto3r-spread (the uncertainty summed around each view), "
                        "auto3r-gain (the new coverage a view adds, weighted by the uncertainty there), "
                        "auto3r-seen (the score times how much of the view no captured view saw, per surface point), "
+                       "auto3r-photo (auto3r-seen times how much the captured images disagree with the render), "
                        "auto3r-no-spacing (the paper's plain argmax), the ablations auto3r-no-depth-uq / "
                        "auto3r-no-depth-blend / auto3r-depth2, fisherrf, coverage, random")
     uq_weights: str = _opt("", "Auto3R uncertainty-model weights (empty: the shipped ones)")

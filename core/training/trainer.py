@@ -160,6 +160,16 @@ class Trainer:
             cache[i] = (cam, small)
         return cache[i]
 
+    def targets_at(self, side: int) -> tuple[list[Camera], torch.Tensor]:
+        """Every training view's camera and target image (T, H, W, 3), long side ``side``
+        (area-averaged; on the CPU, float32): what the scan captured, at a policy's working size."""
+        cams = [v.camera.scaled_long_side(side) for v in self.views]
+        if not cams:
+            return cams, torch.zeros(0, side, side, 3)
+        imgs = [torch.nn.functional.interpolate(gt.permute(2, 0, 1)[None].float().cpu(), size=(c.height, c.width),
+                                                mode="area")[0].permute(1, 2, 0) for gt, c in zip(self._targets, cams)]
+        return cams, torch.stack(imgs)
+
     @property
     def sh_degree(self) -> int:
         every = max(1, int(round(self.config.sh_every * self.config.factor)))

@@ -35,17 +35,9 @@ def surface_points(cam: Camera, depth: torch.Tensor, alpha: torch.Tensor, fg: fl
     return (rays * z) @ R.T + t, alpha.reshape(-1) > fg
 
 
-def observed_angle(cams: list[Camera], depth: torch.Tensor, alpha: torch.Tensor, train_cams: list[Camera],
-                   train_depth: torch.Tensor, train_alpha: torch.Tensor, radius: float,
-                   tol: float = DEPTH_TOL) -> torch.Tensor:
-    """(B, H, W) angle in radians to the nearest captured ray that sees each pixel's surface point
-    (pi where none does; NaN on background pixels, alpha at most CAND_FG). ``cams`` match
-    ``depth``/``alpha`` (B, H, W), ``train_cams`` match ``train_depth``/``train_alpha`` (T, h, w):
-    the renders' own sizes."""
-    B, H, W = depth.shape
-    out = torch.full((B, H * W), math.pi, dtype=torch.float64)
-    if not train_cams:
-        return out.reshape(B, H, W).masked_fill(~(alpha.reshape(B, H, W) > CAND_FG), float("nan"))
+def _seen_rays(cams, depth, alpha, train_cams, train_depth, train_alpha, radius, tol):
+    """Per candidate b: (fg mask (H*W,), seen (T, P), angle (T, P), u (T, P), v (T, P)) for its P
+    object pixels' surface points in the T captured views (``u``/``v``: pixel coordinates there)."""
     tz = _z(train_depth.double(), train_alpha.double())          # (T, h, w)
     tfg = train_alpha > FG
     T, h, w = tz.shape
@@ -55,9 +47,6 @@ def observed_angle(cams: list[Camera], depth: torch.Tensor, alpha: torch.Tensor,
     for b, cam in enumerate(cams):
         X, fg = surface_points(cam, depth[b], alpha[b])
         X = X[fg]                                                    # (P, 3)
-        if len(X) == 0:
-            out[b] = float("nan")
-            continue
         pc = torch.einsum("tij,pj->tpi", w2c[:, :3, :3], X) + w2c[:, None, :3, 3]   # (T, P, 3)
         zc = pc[..., 2]
         u = K[:, None, 0] * pc[..., 0] / zc.clamp_min(1e-9) + K[:, None, 2]
@@ -72,11 +61,69 @@ def observed_angle(cams: list[Camera], depth: torch.Tensor, alpha: torch.Tensor,
         dt = X[None] - tcen[:, None]                                 # (T, P, 3)
         dt = dt / dt.norm(dim=2, keepdim=True).clamp_min(1e-12)
         ang = torch.arccos((dt * dc[None]).sum(2).clamp(-1, 1))
-        ang = torch.where(seen, ang, torch.full_like(ang, math.pi)).amin(0)
-        row = torch.full((H * W,), float("nan"), dtype=torch.float64)
-        row[fg] = ang
-        out[b] = row
+        yield fg, seen, ang, u, v
+
+
+def observed_angle(cams: list[Camera], depth: torch.Tensor, alpha: torch.Tensor, train_cams: list[Camera],
+                   train_depth: torch.Tensor, train_alpha: torch.Tensor, radius: float,
+                   tol: float = DEPTH_TOL) -> torch.Tensor:
+    """(B, H, W) angle in radians to the nearest captured ray that sees each pixel's surface point
+    (pi where none does; NaN on background pixels, alpha at most CAND_FG). ``cams`` match
+    ``depth``/``alpha`` (B, H, W), ``train_cams`` match ``train_depth``/``train_alpha`` (T, h, w):
+    the renders' own sizes."""
+    B, H, W = depth.shape
+    out = torch.full((B, H * W), float("nan"), dtype=torch.float64)
+    if not train_cams:
+        return torch.full((B, H, W), math.pi, dtype=torch.float64).masked_fill(~(alpha > CAND_FG), float("nan"))
+    for b, (fg, seen, ang, _, _) in enumerate(_seen_rays(cams, depth, alpha, train_cams, train_depth,
+                                                         train_alpha, radius, tol)):
+        out[b, fg] = torch.where(seen, ang, torch.full_like(ang, math.pi)).amin(0)
     return out.reshape(B, H, W)
+
+
+def reprojected(cams: list[Camera], depth: torch.Tensor, alpha: torch.Tensor, train_cams: list[Camera],
+                train_depth: torch.Tensor, train_alpha: torch.Tensor, train_rgb: torch.Tensor, radius: float,
+                tol: float = DEPTH_TOL, sample_fg: float = 0.0):
+    """What the captured images say each candidate pixel's surface point looks like.
+
+    ``train_rgb`` (T, h, w, 3): the captured images at the renders' size. Returns (B, H, W) angle
+    as :func:`observed_angle`, (B, H, W, 3) the colour of the point in the nearest captured view
+    that sees it (NaN where none does or on background), and (B, H, W) the spread (standard
+    deviation, channels averaged) of its colour over every captured view that sees it (NaN below
+    two views): where the rendered geometry is wrong, views disagree about the same point. A
+    sample next to a captured view's silhouette mixes in its background, so a point seen only at
+    the edge of the views reads as disagreeing (the object's rim counts as uncertain) unless
+    ``sample_fg`` > 0 keeps only the samples where that view's rendered alpha exceeds it."""
+    B, H, W = depth.shape
+    ang_o = torch.full((B, H * W), float("nan"), dtype=torch.float64)
+    col_o = torch.full((B, H * W, 3), float("nan"), dtype=torch.float64)
+    std_o = torch.full((B, H * W), float("nan"), dtype=torch.float64)
+    if not train_cams:
+        ang_o[(alpha.reshape(B, -1) > CAND_FG)] = math.pi
+        return ang_o.reshape(B, H, W), col_o.reshape(B, H, W, 3), std_o.reshape(B, H, W)
+    img = torch.cat([train_rgb.double().permute(0, 3, 1, 2), train_alpha.double()[:, None]], 1)  # (T, 4, h, w)
+    T, _, h, w = img.shape
+    for b, (fg, seen, ang, u, v) in enumerate(_seen_rays(cams, depth, alpha, train_cams, train_depth,
+                                                         train_alpha, radius, tol)):
+        grid = torch.stack([u / w * 2 - 1, v / h * 2 - 1], -1)[:, :, None]   # (T, P, 1, 2)
+        c = torch.nn.functional.grid_sample(img, grid, mode="bilinear", padding_mode="border",
+                                            align_corners=False)[..., 0].permute(0, 2, 1)   # (T, P, 4)
+        if sample_fg > 0:
+            seen = seen & (c[..., 3] > sample_fg)
+        c = c[..., :3]
+        a = torch.where(seen, ang, torch.full_like(ang, math.pi))
+        best = a.argmin(0)                                           # (P,)
+        amin = a.gather(0, best[None])[0]
+        P = len(best)
+        near = c[best, torch.arange(P)]
+        ok = amin < math.pi
+        ang_o[b, fg] = amin
+        col_o[b, fg] = torch.where(ok[:, None], near, torch.full_like(near, float("nan")))
+        n = seen.double().sum(0)
+        m = (c * seen[..., None]).sum(0) / n.clamp_min(1)[:, None]
+        var = (((c - m[None]) ** 2) * seen[..., None]).sum(0) / n.clamp_min(1)[:, None]
+        std_o[b, fg] = torch.where(n >= 2, var.mean(1).sqrt(), torch.full_like(n, float("nan")))
+    return ang_o.reshape(B, H, W), col_o.reshape(B, H, W, 3), std_o.reshape(B, H, W)
 
 
 def unseen_fraction(angle: torch.Tensor, alpha: torch.Tensor, sigma_deg: float) -> torch.Tensor:
@@ -95,3 +142,22 @@ def unseen_weight(angle: torch.Tensor, sigma_deg: float) -> torch.Tensor:
     did; 0 on background pixels."""
     s = math.radians(sigma_deg)
     return torch.nan_to_num(1.0 - torch.exp(-angle ** 2 / (2 * s * s)), nan=0.0)
+
+
+def photo_error(cams: list[Camera], rgb: torch.Tensor, depth: torch.Tensor, alpha: torch.Tensor,
+                train_cams: list[Camera], train_depth: torch.Tensor, train_alpha: torch.Tensor,
+                train_rgb: torch.Tensor, radius: float, tol: float = DEPTH_TOL, sample_fg: float = 0.0):
+    """Per pixel of each candidate's render ``rgb`` (B, H, W, 3): the error the captured images
+    show it has. The pseudo ground truth is the render with every pixel whose surface point a
+    captured view sees replaced by that point's colour in the nearest such view (see
+    :func:`reprojected`); the error is 1 - SSIM against it (channels averaged). Returns the
+    (B, H, W) error map and the (B, H, W) mask of pixels with that evidence: elsewhere the map is
+    only what blurring the neighbours gives, and the caller supplies its own guess."""
+    from ..training.losses import ssim_map
+    _, col, _ = reprojected(cams, depth, alpha, train_cams, train_depth, train_alpha, train_rgb, radius, tol,
+                            sample_fg)
+    ok = ~torch.isnan(col[..., 0])
+    r = rgb.double()
+    pseudo = torch.where(ok[..., None], torch.nan_to_num(col), r)
+    err = torch.stack([1 - ssim_map(r[b], pseudo[b]).mean(-1) for b in range(len(r))]) if len(r) else r[..., 0]
+    return err, ok

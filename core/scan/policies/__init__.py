@@ -21,7 +21,7 @@ def register(name: str):
 BUILTIN = {"random": "random", "coverage": "coverage", "fisherrf": "fisherrf",
            **{n: "auto3r" for n in ("auto3r", "auto3r-no-depth-uq", "auto3r-no-depth-blend", "auto3r-depth2",
                                     "auto3r-no-spacing", "auto3r-cover", "auto3r-spread",
-                                    "auto3r-gain", "auto3r-seen")}}
+                                    "auto3r-gain", "auto3r-seen", "auto3r-photo")}}
 
 
 def available_policies() -> list[str]:

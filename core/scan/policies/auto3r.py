@@ -18,7 +18,7 @@ import torch
 from ...uncertainty.estimate import render_views
 from ...uncertainty.network import DEFAULT_WEIGHTS, TTA_FLIPS, load_model
 from ...uncertainty.score import view_scores
-from ...uncertainty.visibility import observed_angle, unseen_fraction
+from ...uncertainty.visibility import observed_angle, photo_error, unseen_fraction
 from . import register
 
 SPACING_DEG = 20.0
@@ -50,12 +50,15 @@ class _Auto3RBase:
     default_gain_deg = 0.0
     default_unseen_deg = 0.0
     default_unseen_power = 1.0
+    default_photo_power = 0.0
+    default_score_power = 1.0
 
     def __init__(self, weights: str | None = None, resolution: int = 64, batch: int = 32,
                  iteration_scale: bool = True, spacing_deg: float | None = None, cover_frac: float | None = None,
                  spread_deg: float | None = None, gain_deg: float | None = None, gain_power: float = 1.0,
                  gain_mirror: bool = True, gain_density: bool = False, tta: int = 1,
-                 unseen_deg: float | None = None, unseen_power: float | None = None):
+                 unseen_deg: float | None = None, unseen_power: float | None = None,
+                 photo_power: float | None = None, score_power: float | None = None):
         self.weights = weights            # None: the shipped weights
         self.resolution = resolution      # candidates are rendered at this size (0 = capture size)
         self.batch = batch
@@ -80,6 +83,10 @@ class _Auto3RBase:
         self.unseen_deg = _nonneg("unseen_deg", self.default_unseen_deg if unseen_deg is None else unseen_deg)
         # the unseen fraction raised to this power (softer below 1)
         self.unseen_power = _nonneg("unseen_power", self.default_unseen_power if unseen_power is None else unseen_power)
+        # the score times the error the captured images show the render has (see photo), to this power; 0: off
+        self.photo_power = _nonneg("photo_power", self.default_photo_power if photo_power is None else photo_power)
+        # the networks' score raised to this power (below 1: it only tempers the other terms)
+        self.score_power = _nonneg("score_power", self.default_score_power if score_power is None else score_power)
         self.tta = int(tta)               # test-time flips averaged (network.TTA_FLIPS)
         if self.tta not in TTA_FLIPS:
             raise ValueError(f"tta must be one of {', '.join(map(str, TTA_FLIPS))}, got {tta}")
@@ -112,11 +119,15 @@ class _Auto3RBase:
         return tuple(torch.cat(m) for m in zip(*out))
 
     def raw_scores(self, ctx, idx) -> np.ndarray:
-        renders = [] if self.unseen_deg > 0 else None
+        renders = [] if self.unseen_deg > 0 or self.photo_power > 0 else None
         U, d, D = self.maps(ctx, idx, renders)
         s = view_scores(U, d, D, self.score_iteration(ctx), self.variant).double().numpy()
-        if renders is not None:
+        if self.score_power != 1.0:
+            s = np.maximum(s, 0.0) ** self.score_power
+        if self.unseen_deg > 0:
             s = s * np.concatenate([self.unseen(ctx, *r) for r in renders]) ** self.unseen_power
+        if self.photo_power > 0:
+            s = s * np.concatenate([self.photo(ctx, *r) for r in renders]) ** self.photo_power
         return s
 
     def unseen(self, ctx, cams, rgb, depth, alpha) -> np.ndarray:
@@ -133,6 +144,22 @@ class _Auto3RBase:
         ang = observed_angle([c.scaled_long_side(size) for c in cams], depth, alpha,
                              [c.scaled_long_side(size) for c in tcams], tdep, talp, ctx.radius)
         return unseen_fraction(ang, alpha, self.unseen_deg).numpy()
+
+    def photo(self, ctx, cams, rgb, depth, alpha) -> np.ndarray:
+        """Per candidate: the mean error of its render against the captured images reprojected
+        into it (visibility.photo_error: 1 - SSIM where a captured view sees the surface point,
+        no error elsewhere). Where the Gaussians' geometry or colour is wrong, the views that saw
+        the surface disagree with the render; a view of well-reconstructed surface scores 0."""
+        if not ctx.captured:
+            return np.ones(len(cams))
+        size = max(depth.shape[-2:])
+        if "captured_photo" not in ctx.cache:       # the captured images and their renders, once per step
+            tcams, timg = ctx.trainer.targets_at(size)
+            ctx.cache["captured_photo"] = (tcams, *render_views(ctx.trainer, tcams, 0)[1:], timg)
+        tcams, tdep, talp, timg = ctx.cache["captured_photo"]
+        err, _ = photo_error([c.scaled_long_side(size) for c in cams], rgb, depth, alpha, tcams, tdep, talp, timg,
+                             ctx.radius)
+        return err.mean((1, 2)).clamp_min(1e-6).numpy()
 
     def spacing_factor(self, ctx) -> np.ndarray:
         """The view-spacing factor of every available candidate (see spacing)."""
@@ -253,3 +280,8 @@ Auto3RSeen = _variant("auto3r-seen", "full", "The full score times the square ro
                       "surface that no captured view saw from within about 30 deg (unseen_deg 30, unseen_power "
                       "0.5; occlusion-aware, per surface point), spaced.", default_unseen_deg=30.0,
                       default_unseen_power=0.5)
+Auto3RPhoto = _variant("auto3r-photo", "full", "auto3r-seen's score, with the networks' part to the power 0.25, times "
+                       "the error the captured images show each render has where they saw its surface (photo "
+                       "consistency, per surface point; photo_power 1, score_power 0.25), spaced.",
+                       default_unseen_deg=30.0, default_unseen_power=0.5, default_photo_power=1.0,
+                       default_score_power=0.25)
