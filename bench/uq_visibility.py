@@ -33,9 +33,10 @@ class Probe:
     (``unseen*`` as the `auto3r-seen` policy computes it, with ``unseen_deg`` 10, 20, 30)."""
     name = "auto3r"
 
-    def __init__(self, cands, radius: float, weights=None):
+    def __init__(self, cands, radius: float, weights=None, full_res: bool = False):
         from auto3r.core.scan.policies.auto3r import Auto3RPolicy
         self.cands, self.radius, self.pol, self.rows = cands, radius, Auto3RPolicy(weights=weights), []
+        self.full_res = full_res
 
     @torch.no_grad()
     def score(self, ctx):
@@ -54,6 +55,16 @@ class Probe:
                              [c.scaled_long_side(pol.resolution) for c in tcams], tdep, talp, self.radius)
         fg = (alp > 0.5).double()
         row_pc = photo_rows(tr, cams, rgb, dep, alp, pol.resolution, self.radius, U)
+        if self.full_res:                         # the photo-consistency error at the capture size too
+            full = max(cams[0].width, cams[0].height)
+            if full != pol.resolution:
+                from auto3r.core.uncertainty.visibility import photo_error
+                frgb, fdep, falp = render_views(tr, cams, full)
+                tcams, timg = tr.targets_at(full)
+                _, tdep2, talp2 = render_views(tr, tcams, 0)
+                e, _ = photo_error([c.scaled_long_side(full) for c in cams], frgb, fdep, falp, tcams, tdep2, talp2,
+                                   timg, self.radius)
+                row_pc["pc_dssim_full"] = e.mean((1, 2)).tolist()
         row = {"step": ctx.step, "views": len(ctx.captured), "avail": [int(j) for j in avail],
                "truth": OracleError(self.cands).score(ctx).tolist(),
                "spacing": pol.spacing_factor(ctx).tolist(),
@@ -125,6 +136,10 @@ def variants(row) -> dict:
             di = np.asarray(row["pc_dssim_in"])
             out.update({"pc_dssim_in": di, "pc_dssim_in*sqrt(unseen30)*full^.25":
                         di * np.sqrt(np.asarray(row["unseen30"])) * np.maximum(full, 0) ** 0.25})
+        if "pc_dssim_full" in row:
+            df = np.asarray(row["pc_dssim_full"])
+            out.update({"pc_dssim_full": df, "pc_dssim_full*sqrt(unseen30)*full^.25":
+                        df * np.sqrt(np.asarray(row["unseen30"])) * np.maximum(full, 0) ** 0.25})
         out["pc_dssim*sqrt(unseen30)*full^.25"] = ds * np.sqrt(np.asarray(row["unseen30"])) * np.maximum(full, 0) ** 0.25
         out.update({"pc_fused": np.asarray(row["pc_fused"]), "pc_l1": l1, "pc_std": sd, "pc_dssim": ds, "pc_unseen": pu,
                     "pc_dssim+u_unseen": ds + uu, "pc_l1+u_unseen": l1 + uu,
@@ -181,6 +196,8 @@ def main():
     ap.add_argument("--cache", default="out/bench/active/cache")
     ap.add_argument("--weights", default=None, help="uncertainty-model weights (default: shipped)")
     ap.add_argument("--json", default="out/bench/uq_visibility.json")
+    ap.add_argument("--full-res", action="store_true",
+                    help="also record the photo-consistency error at the capture size (pc_dssim_full)")
     ap.add_argument("--report", default="", help="only score the rows stored in these JSON files (comma-separated)")
     args = ap.parse_args()
     if args.report:
@@ -197,7 +214,7 @@ def main():
             key = f"{o}/{seed}"
             if key in done["runs"]:
                 continue
-            probe = Probe(pools.cands, float(pools.setup.radius), args.weights)
+            probe = Probe(pools.cands, float(pools.setup.radius), args.weights, args.full_res)
             res = run_pooled(pools, preset, seed, probe, first_view=-1)
             done["runs"][key] = {"psnr_mean": res.metrics["psnr_mean"], "captured": [int(j) for j in res.captured],
                                  "decisions": probe.rows}

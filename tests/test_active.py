@@ -288,19 +288,28 @@ def test_seen_scales_the_score_by_the_unseen_fraction(replay):
 
 
 def test_photo_scales_the_seen_score_by_the_captured_images_disagreement(replay):
+    from auto3r.core.uncertainty.estimate import render_views
     ctx = _context(replay, [0, 5, 11])
     ctx.trainer.train(120)
     seen = get_policy("auto3r-seen").score(ctx)
     np.testing.assert_allclose(get_policy("auto3r-photo", photo_power=0, score_power=1).score(ctx), seen)
     pol, renders = get_policy("auto3r-photo"), []
     pol.maps(ctx, [5] + list(ctx.available), renders)
-    err = np.concatenate([pol.photo(ctx, *r) for r in renders])
-    assert np.all(err > 0) and err.std() > 1e-3         # it tells the candidates apart
-    assert err[0] < np.median(err[1:])                  # a captured view agrees with its own image
+    small = np.concatenate([pol.photo(ctx, *r) for r in renders])          # at the networks' 64 px
+    full = np.concatenate([pol.photo(ctx, r[0], *render_views(ctx.trainer, r[0], 0)) for r in renders])
+    for err in (small, full):
+        assert np.all(err > 0) and err.std() > 1e-3     # it tells the candidates apart
+        assert err[0] < np.median(err[1:])              # a captured view agrees with its own image
+    assert not np.allclose(small, full)
     tempered = get_policy("auto3r-seen", score_power=0.25).score(ctx)
-    np.testing.assert_allclose(get_policy("auto3r-photo").score(ctx), tempered * err[1:], rtol=1e-6)
+    # the default measures the photo error at the capture size; photo_resolution=-1 at the networks'
+    np.testing.assert_allclose(get_policy("auto3r-photo").score(ctx), tempered * full[1:], rtol=1e-6)
+    np.testing.assert_allclose(get_policy("auto3r-photo", photo_resolution=-1).score(ctx), tempered * small[1:],
+                               rtol=1e-6)
     with pytest.raises(ValueError, match="photo_power"):
         get_policy("auto3r", photo_power=-1)
+    with pytest.raises(ValueError, match="photo_resolution"):
+        get_policy("auto3r-photo", photo_resolution=-2)
 
 
 def test_coverage_picks_the_farthest_direction(replay):

@@ -52,13 +52,15 @@ class _Auto3RBase:
     default_unseen_power = 1.0
     default_photo_power = 0.0
     default_score_power = 1.0
+    default_photo_resolution = -1
 
     def __init__(self, weights: str | None = None, resolution: int = 64, batch: int = 32,
                  iteration_scale: bool = True, spacing_deg: float | None = None, cover_frac: float | None = None,
                  spread_deg: float | None = None, gain_deg: float | None = None, gain_power: float = 1.0,
                  gain_mirror: bool = True, gain_density: bool = False, tta: int = 1,
                  unseen_deg: float | None = None, unseen_power: float | None = None,
-                 photo_power: float | None = None, score_power: float | None = None):
+                 photo_power: float | None = None, score_power: float | None = None,
+                 photo_resolution: int | None = None):
         self.weights = weights            # None: the shipped weights
         self.resolution = resolution      # candidates are rendered at this size (0 = capture size)
         self.batch = batch
@@ -87,6 +89,10 @@ class _Auto3RBase:
         self.photo_power = _nonneg("photo_power", self.default_photo_power if photo_power is None else photo_power)
         # the networks' score raised to this power (below 1: it only tempers the other terms)
         self.score_power = _nonneg("score_power", self.default_score_power if score_power is None else score_power)
+        # the photo error is measured at this long side (0: the capture size; -1: the networks' resolution)
+        self.photo_resolution = int(self.default_photo_resolution if photo_resolution is None else photo_resolution)
+        if self.photo_resolution < -1:
+            raise ValueError(f"photo_resolution must be -1, 0 or a size in pixels, got {self.photo_resolution}")
         self.tta = int(tta)               # test-time flips averaged (network.TTA_FLIPS)
         if self.tta not in TTA_FLIPS:
             raise ValueError(f"tta must be one of {', '.join(map(str, TTA_FLIPS))}, got {tta}")
@@ -127,7 +133,11 @@ class _Auto3RBase:
         if self.unseen_deg > 0:
             s = s * np.concatenate([self.unseen(ctx, *r) for r in renders]) ** self.unseen_power
         if self.photo_power > 0:
-            s = s * np.concatenate([self.photo(ctx, *r) for r in renders]) ** self.photo_power
+            if self.photo_resolution == -1 or self.photo_resolution == self.resolution:
+                photo = [self.photo(ctx, *r) for r in renders]
+            else:                                   # the same candidates again, at the photo size
+                photo = [self.photo(ctx, r[0], *render_views(ctx.trainer, r[0], self.photo_resolution)) for r in renders]
+            s = s * np.concatenate(photo) ** self.photo_power
         return s
 
     def unseen(self, ctx, cams, rgb, depth, alpha) -> np.ndarray:
@@ -153,10 +163,11 @@ class _Auto3RBase:
         if not ctx.captured:
             return np.ones(len(cams))
         size = max(depth.shape[-2:])
-        if "captured_photo" not in ctx.cache:       # the captured images and their renders, once per step
+        key = ("captured_photo", size)
+        if key not in ctx.cache:                    # the captured images and their renders, once per step
             tcams, timg = ctx.trainer.targets_at(size)
-            ctx.cache["captured_photo"] = (tcams, *render_views(ctx.trainer, tcams, 0)[1:], timg)
-        tcams, tdep, talp, timg = ctx.cache["captured_photo"]
+            ctx.cache[key] = (tcams, *render_views(ctx.trainer, tcams, 0)[1:], timg)
+        tcams, tdep, talp, timg = ctx.cache[key]
         err, _ = photo_error([c.scaled_long_side(size) for c in cams], rgb, depth, alpha, tcams, tdep, talp, timg,
                              ctx.radius)
         return err.mean((1, 2)).clamp_min(1e-6).numpy()
@@ -282,6 +293,7 @@ Auto3RSeen = _variant("auto3r-seen", "full", "The full score times the square ro
                       default_unseen_power=0.5)
 Auto3RPhoto = _variant("auto3r-photo", "full", "auto3r-seen's score, with the networks' part to the power 0.25, times "
                        "the error the captured images show each render has where they saw its surface (photo "
-                       "consistency, per surface point; photo_power 1, score_power 0.25), spaced.",
+                       "consistency, per surface point, at the capture size; photo_power 1, score_power 0.25, "
+                       "photo_resolution 0), spaced.",
                        default_unseen_deg=30.0, default_unseen_power=0.5, default_photo_power=1.0,
-                       default_score_power=0.25)
+                       default_score_power=0.25, default_photo_resolution=0)
