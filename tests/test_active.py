@@ -302,12 +302,17 @@ def test_photo_scales_the_seen_score_by_the_captured_images_disagreement(replay)
         assert err[0] < np.median(err[1:])              # a captured view agrees with its own image
     assert not np.allclose(small, full)
     tempered = get_policy("auto3r-seen", score_power=0.25).score(ctx)
-    # the default measures the photo error at the capture size; photo_resolution=-1 at the networks'
+    # the default measures the photo error at the capture size (up to 128 px); photo_resolution=-1
+    # at the networks'
+    assert max(renders[0][0][0].width, renders[0][0][0].height) <= 128
     np.testing.assert_allclose(get_policy("auto3r-photo").score(ctx), tempered * full[1:], rtol=1e-6)
     np.testing.assert_allclose(get_policy("auto3r-photo", photo_resolution=-1).score(ctx), tempered * small[1:],
                                rtol=1e-6)
     with pytest.raises(ValueError, match="photo_power"):
         get_policy("auto3r", photo_power=-1)
+    cam = renders[0][0][0]
+    assert pol.photo_side(cam.scaled_long_side(512)) == 128 and pol.photo_side(cam.scaled_long_side(96)) == 96
+    assert get_policy("auto3r-photo", photo_resolution=-1).photo_side(cam.scaled_long_side(512)) == 64
     with pytest.raises(ValueError, match="photo_resolution"):
         get_policy("auto3r-photo", photo_resolution=-2)
 

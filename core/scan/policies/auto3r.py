@@ -89,7 +89,8 @@ class _Auto3RBase:
         self.photo_power = _nonneg("photo_power", self.default_photo_power if photo_power is None else photo_power)
         # the networks' score raised to this power (below 1: it only tempers the other terms)
         self.score_power = _nonneg("score_power", self.default_score_power if score_power is None else score_power)
-        # the photo error is measured at this long side (0: the capture size; -1: the networks' resolution)
+        # the photo error is measured at this long side, at most the capture size (0: the capture size;
+        # -1: the networks' resolution)
         self.photo_resolution = int(self.default_photo_resolution if photo_resolution is None else photo_resolution)
         if self.photo_resolution < -1:
             raise ValueError(f"photo_resolution must be -1, 0 or a size in pixels, got {self.photo_resolution}")
@@ -132,11 +133,10 @@ class _Auto3RBase:
             s = np.maximum(s, 0.0) ** self.score_power
         if self.unseen_deg > 0:
             s = s * np.concatenate([self.unseen(ctx, *r) for r in renders]) ** self.unseen_power
-        if self.photo_power > 0:
-            if self.photo_resolution == -1 or self.photo_resolution == self.resolution:
-                photo = [self.photo(ctx, *r) for r in renders]
-            else:                                   # the same candidates again, at the photo size
-                photo = [self.photo(ctx, r[0], *render_views(ctx.trainer, r[0], self.photo_resolution)) for r in renders]
+        if self.photo_power > 0 and renders:
+            side = self.photo_side(renders[0][0][0])
+            photo = [self.photo(ctx, *r) if side == max(r[2].shape[-2:])      # the networks' renders will do
+                     else self.photo(ctx, r[0], *render_views(ctx.trainer, r[0], side)) for r in renders]
             s = s * np.concatenate(photo) ** self.photo_power
         return s
 
@@ -154,6 +154,13 @@ class _Auto3RBase:
         ang = observed_angle([c.scaled_long_side(size) for c in cams], depth, alpha,
                              [c.scaled_long_side(size) for c in tcams], tdep, talp, ctx.radius)
         return unseen_fraction(ang, alpha, self.unseen_deg).numpy()
+
+    def photo_side(self, cam) -> int:
+        """The long side the photo error of a candidate like ``cam`` is measured at."""
+        full = max(cam.width, cam.height)
+        if self.photo_resolution == -1:
+            return self.resolution or full
+        return min(full, self.photo_resolution) if self.photo_resolution > 0 else full
 
     def photo(self, ctx, cams, rgb, depth, alpha) -> np.ndarray:
         """Per candidate: the mean error of its render against the captured images reprojected
@@ -293,7 +300,7 @@ Auto3RSeen = _variant("auto3r-seen", "full", "The full score times the square ro
                       default_unseen_power=0.5)
 Auto3RPhoto = _variant("auto3r-photo", "full", "auto3r-seen's score, with the networks' part to the power 0.25, times "
                        "the error the captured images show each render has where they saw its surface (photo "
-                       "consistency, per surface point, at the capture size; photo_power 1, score_power 0.25, "
-                       "photo_resolution 0), spaced.",
+                       "consistency, per surface point, at the capture size up to 128 px; photo_power 1, "
+                       "score_power 0.25, photo_resolution 128), spaced.",
                        default_unseen_deg=30.0, default_unseen_power=0.5, default_photo_power=1.0,
-                       default_score_power=0.25, default_photo_resolution=0)
+                       default_score_power=0.25, default_photo_resolution=128)
