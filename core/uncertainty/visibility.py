@@ -6,6 +6,11 @@ a captured view that sees the point too (in its frustum, not behind the surface 
 renders opaque there). The view-level coverage heuristic measures the angle to the nearest captured
 camera; this one measures it per surface point with occlusion, so a concavity or the far side of
 a frame that every nearby view misses still counts as unseen.
+
+The same projection gives each surface point's colour in the captured images
+(:func:`reprojected`), and so a pseudo ground truth for a candidate: :func:`photo_error` is the
+render's error against it: an estimate of the true error wherever the scan has evidence (exact for
+a matte surface whose rendered depth is right).
 """
 from __future__ import annotations
 
