@@ -9,7 +9,7 @@ a frame that every nearby view misses still counts as unseen.
 
 The same projection gives each surface point's colour in the captured images
 (:func:`reprojected`), and so a pseudo ground truth for a candidate: :func:`photo_error` is the
-render's error against it: an estimate of the true error wherever the scan has evidence (exact for
+render's error against it: an estimate of the true error wherever the scan has evidence (close for
 a matte surface whose rendered depth is right).
 """
 from __future__ import annotations
