@@ -38,11 +38,12 @@ QUALITY = [_preset_item(Quality.PREVIEW, "Preview", ": a quick look (~20 s on 2 
 
 # Stable numbers: the .blend stores the number. A method whose policy is not registered falls
 # back to Coverage with a note (see resolve_policy).
-METHODS = [("AUTO3R", "Auto3R", "The data-driven Auto3R next-best-view policy", 0),
+METHODS = [("AUTO3R", "Auto3R", "The data-driven Auto3R next-best-view policy, checked against the captured "
+                                "images (auto3r-photo)", 0),
            ("FISHERRF", "FisherRF", "Fisher information of the current reconstruction", 1),
            ("RANDOM", "Random", "A random candidate each step (baseline)", 2),
            ("COVERAGE", "Coverage", "The candidate farthest from the captured views (heuristic)", 3)]
-METHOD_POLICIES = {"AUTO3R": "auto3r", "FISHERRF": "fisherrf", "RANDOM": "random", "COVERAGE": "coverage"}
+METHOD_POLICIES = {"AUTO3R": "auto3r-photo", "FISHERRF": "fisherrf", "RANDOM": "random", "COVERAGE": "coverage"}
 FALLBACK_POLICY = "coverage"
 
 # ScanConfig field -> the panel's name for it (ConfigError.render)

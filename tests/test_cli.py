@@ -130,10 +130,10 @@ def test_bad_input_fails_cleanly(tmp_path, case):
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "scan") == before
 
 
-@pytest.mark.parametrize("policy", ["auto3r", "fisherrf", "fixed"])
+@pytest.mark.parametrize("policy", ["default", "auto3r", "fisherrf", "fixed"])
 def test_active_and_fixed_scans(tmp_path, policy):
     out = tmp_path / "scan"
-    mode = ["--mode", "fixed"] if policy == "fixed" else ["--policy", policy]
+    mode = {"fixed": ["--mode", "fixed"], "default": []}.get(policy, ["--policy", policy])
     r = auto3r("scan", "--out", out, *mode, "--views", "6", "--candidates", "10",
                "--eval-views", "2", "--resolution", "32", "--iterations", "200", "--samples", "4",
                "--init-points", "800", cwd=tmp_path)
@@ -142,6 +142,7 @@ def test_active_and_fixed_scans(tmp_path, policy):
     if policy == "fixed":
         assert m["steps"] == [] and m["captured"] == list(range(6)) and m["config"]["mode"] == "fixed"
         return
+    assert m["config"]["policy"] == ("auto3r-photo" if policy == "default" else policy)
     assert len(m["steps"]) == 2 and len(m["captured"]) == 6 == len(set(m["captured"]))
     for s in m["steps"]:
         assert s["selected"] in m["captured"] and s["selection_ms"] > 0

@@ -718,8 +718,8 @@ def test_policy_fallback_when_missing(addon, tmp_path):
     from auto3r.auto3r_addon.settings import resolve_policy
     from auto3r.core.scan.policies import available_policies
     name, note = resolve_policy("AUTO3R")
-    if "auto3r" in available_policies():
-        assert name == "auto3r" and note is None
+    if "auto3r-photo" in available_policies():
+        assert name == "auto3r-photo" and note is None
     else:
         assert name == "coverage" and "not available" in note
     assert resolve_policy("FISHERRF") == ("fisherrf", None)

@@ -115,12 +115,13 @@ class ScanConfig:
     # what the scan does
     mode: ScanMode = _opt(ScanMode.ACTIVE, "active: the policy chooses each next view; fixed: train on "
                           "the views of the layout with no selection")
-    policy: str = _opt("auto3r", "next-best-view policy: auto3r (the data-driven uncertainty model), "
+    policy: str = _opt("auto3r-photo", "next-best-view policy: auto3r-photo (the default: the data-driven "
+                       "uncertainty model, where no captured view saw the surface, times how much the captured "
+                       "images disagree with the render where they did), auto3r (the paper's score), "
                        "auto3r-cover (the uncertainty chooses among the views that keep the coverage), "
                        "auto3r-spread (the uncertainty summed around each view), "
                        "auto3r-gain (the new coverage a view adds, weighted by the uncertainty there), "
                        "auto3r-seen (the score times how much of the view no captured view saw, per surface point), "
-                       "auto3r-photo (auto3r-seen times how much the captured images disagree with the render), "
                        "auto3r-no-spacing (the paper's plain argmax), the ablations auto3r-no-depth-uq / "
                        "auto3r-no-depth-blend / auto3r-depth2, fisherrf, coverage, random")
     uq_weights: str = _opt("", "Auto3R uncertainty-model weights (empty: the shipped ones)")
