@@ -100,7 +100,7 @@ bench-uq: $(STAMP)
 	$(BIN)/python bench/uq_correlation.py --objects suzanne,duck,bunny --json out/bench/uq_correlation.json
 	$(BIN)/python bench/select_speed.py --json out/bench/select_speed.json
 	$(BIN)/python bench/holdout_objects.py --out out/holdout
-	$(BIN)/python bench/uq_correlation.py --objects holdout --methods auto3r,auto3r-seen,fisherrf,coverage \
+	$(BIN)/python bench/uq_correlation.py --objects holdout --methods auto3r,auto3r-seen,auto3r-photo,fisherrf,coverage \
 		--json out/bench/uq_corr_holdout.json
 
 ## Regenerate the uncertainty model: training data (resumable, outside git), then the weights
