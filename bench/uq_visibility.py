@@ -1,5 +1,5 @@
-"""Per decision of real scans: does per-surface-point visibility rank candidates better than the
-network alone, than the view-level coverage angle, or combined with them?
+"""Per decision of real scans: do per-surface-point visibility and photo consistency rank
+candidates better than the network alone, than the view-level coverage angle, or combined?
 
     .venv/bin/python bench/uq_visibility.py --preset standard --objects suzanne,duck,bunny \
         --seeds 0,1,2 --cache out/bench/std_fv/cache --json out/bench/uq_visibility.json
@@ -8,7 +8,9 @@ Replays the `auto3r` policy's scans (the preset's pools, `first_view=-1` as benc
 fair pairing) and at every selection step records, for every available candidate: the true
 error (1 - SSIM of its current render, the oracle), the view-spacing factor, the network's score
 (full and colour-only) and, from core/uncertainty/visibility.py, each pixel's angle to the
-nearest captured ray that sees its surface point. The variants are then scored offline on the
+nearest captured ray that sees its surface point, and the photo-consistency terms (``pc_*``:
+the render against the captured images reprojected into it; ``--full-res`` also at the
+capture size). The variants are then scored offline on the
 stored rows (``--report`` only: no scan), per decision: the true spaced error of each variant's
 spaced pick as a fraction of the spaced oracle's (1 = the oracle's pick), and the Spearman
 correlation of the unspaced score with the true error (the view-score correlation of
@@ -85,11 +87,8 @@ def photo_rows(tr, cams, rgb, dep, alp, res, radius, U) -> dict:
     from auto3r.core.training.losses import ssim_map
     from auto3r.core.uncertainty.estimate import render_views
     from auto3r.core.uncertainty.visibility import reprojected
-    tcams = [v.camera.scaled_long_side(res) for v in tr.views]
+    tcams, timg = tr.targets_at(res)
     _, tdep, talp = render_views(tr, tcams, 0)
-    timg = torch.stack([torch.nn.functional.interpolate(t.permute(2, 0, 1)[None].float().cpu(),
-                                                        size=(c.height, c.width), mode="area")[0].permute(1, 2, 0)
-                        for t, c in zip(tr._targets, tcams)])
     ang, col, std = reprojected([c.scaled_long_side(res) for c in cams], dep, alp, tcams, tdep, talp, timg, radius)
     ok = ~torch.isnan(col[..., 0])
     r = rgb.double()
