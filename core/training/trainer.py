@@ -88,6 +88,12 @@ def pick_device(name: str = "auto") -> torch.device:
     return torch.device(name)
 
 
+def _area(img: torch.Tensor, cam: Camera) -> torch.Tensor:
+    """(H, W, C) ``img`` area-averaged to ``cam``'s size."""
+    return torch.nn.functional.interpolate(img.permute(2, 0, 1)[None], size=(cam.height, cam.width),
+                                           mode="area")[0].permute(1, 2, 0).contiguous()
+
+
 class Trainer:
     """Owns the Gaussians, the optimizer, the densification state and the training views."""
 
@@ -155,9 +161,7 @@ class Trainer:
             cache["side"] = side
         if i not in cache:
             cam = view.camera.scaled_long_side(side)
-            small = torch.nn.functional.interpolate(gt.permute(2, 0, 1)[None], size=(cam.height, cam.width),
-                                                    mode="area")[0].permute(1, 2, 0).contiguous()
-            cache[i] = (cam, small)
+            cache[i] = (cam, _area(gt, cam))
         return cache[i]
 
     def targets_at(self, side: int) -> tuple[list[Camera], torch.Tensor]:
@@ -166,9 +170,7 @@ class Trainer:
         cams = [v.camera.scaled_long_side(side) for v in self.views]
         if not cams:
             return cams, torch.zeros(0, side, side, 3)
-        imgs = [torch.nn.functional.interpolate(gt.permute(2, 0, 1)[None].float().cpu(), size=(c.height, c.width),
-                                                mode="area")[0].permute(1, 2, 0) for gt, c in zip(self._targets, cams)]
-        return cams, torch.stack(imgs)
+        return cams, torch.stack([_area(gt.float().cpu(), c) for gt, c in zip(self._targets, cams)])
 
     @property
     def sh_degree(self) -> int:
