@@ -218,6 +218,29 @@ def test_path_mode_scan(path_scan):
     _dry_run(out)
 
 
+def test_path_mode_selection_counts_the_frames_already_taken(tmp_path):
+    """Each path's selection sees every view the scan took: the captured candidates and the frames
+    along the paths before it (the photo and visibility terms use them, like the trainer)."""
+    from auto3r.core.scan import policies as P
+    from auto3r.core.scan.policies.coverage import CoveragePolicy
+    seen = []
+
+    class Recording(CoveragePolicy):
+        def score(self, ctx):
+            seen.append([ctx.candidates[j].center.copy() for j in ctx.captured])
+            return super().score(ctx)
+
+    P.register("test-recording")(Recording)
+    try:
+        m = _scan(tmp_path / "scan", policy="test-recording", path_frames=2, path_candidates=3, views=5,
+                  iterations=120, warmup=20)
+    finally:
+        P._REGISTRY.pop("test-recording", None)
+    assert m["views"] == 5 and [len(s) for s in seen] == [3, 5]    # then 4 views and the first path's frame
+    last = np.array(seen[1])
+    assert np.linalg.norm(last[:, None] - last[None], axis=-1)[np.triu_indices(5, 1)].min() > 1e-6
+
+
 def test_views_beyond_the_reachable_pool_proceed_with_a_note(tmp_path):
     out = tmp_path / "scan"
     # 0.85 m out the arm reaches only a few poses around the object: fewer than the views asked for
@@ -270,3 +293,4 @@ def test_cli_bad_robot_input(tmp_path, args, fragment):
     assert lines[0].startswith("auto3r: error: ") and fragment in lines[0], lines[0]
     assert "Traceback" not in r.stdout
     assert not out.exists() or list(out.rglob("*")) == []
+

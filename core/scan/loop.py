@@ -367,7 +367,8 @@ class _ScanLoop:
         if not options:
             raise _NoMove()
         frames = [c for o in options for c in o["cameras"]]
-        cams = frames + [setup.candidates[j] for j in self.captured]
+        # what the scan has seen: the captured views and the frames taken along earlier paths
+        cams = frames + [setup.candidates[j] for j in self.captured] + list(setup.path_cameras)
         fctx = SelectionContext(tr, cams, np.arange(len(frames)), list(range(len(frames), len(cams))), tr.step,
                                 ctx.step, self.rng, setup.center, self.should_stop, setup.radius)
         _, fscores, dt = select(self.policy, fctx)

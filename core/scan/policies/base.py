@@ -19,7 +19,8 @@ class SelectionContext:
     trainer: object                 # core.train.Trainer: the current reconstruction
     candidates: list[Camera]        # the whole candidate pool
     available: np.ndarray           # indices into ``candidates`` that may be chosen
-    captured: list[int]             # candidate indices captured so far, in order
+    captured: list[int]             # candidate indices captured so far, in order (path mode: and the
+                                    # frames taken along earlier paths, as entries of ``candidates``)
     iteration: int                  # current training iteration
     step: int                       # selection step (0 = first added view)
     rng: np.random.Generator        # the only randomness a policy may use
