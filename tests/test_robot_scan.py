@@ -293,4 +293,3 @@ def test_cli_bad_robot_input(tmp_path, args, fragment):
     assert lines[0].startswith("auto3r: error: ") and fragment in lines[0], lines[0]
     assert "Traceback" not in r.stdout
     assert not out.exists() or list(out.rglob("*")) == []
-
