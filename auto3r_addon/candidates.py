@@ -23,7 +23,7 @@ import bpy
 import numpy as np
 
 from . import compat
-from ..core.scan import layouts as VP
+from ..core import viewpoints as VP
 from ..core.cameras import Camera, look_at
 from ..core.mathutil import srgb_to_linear
 

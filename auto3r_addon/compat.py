@@ -20,7 +20,6 @@ import bpy
 
 VERSION: tuple[int, int, int] = tuple(bpy.app.version)
 
-SUPPORTED_MIN = (4, 2, 0)
 NODES_ALWAYS_ON = VERSION >= (5, 0, 0)
 COMPOSITOR_NODE_GROUP = VERSION >= (5, 0, 0)
 COMPOSITOR_EFFECTS = "compositor_effects" in bpy.types.Scene.bl_rna.properties

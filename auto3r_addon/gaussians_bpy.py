@@ -34,7 +34,7 @@ import bpy
 import numpy as np
 
 from . import compat
-from ..core.assets.formats import GaussianAsset, SH_REST_COUNT
+from ..core.assets.asset import SH_DEGREE_OF_K, SH_REST_COUNT, GaussianAsset
 from ..core.mathutil import logit
 from .splat_display import (MIN_DRAW_OPACITY, PALETTE_ATTRIBUTE, PALETTE_LEVELS, POINTS_GROUP,  # noqa: F401
                             POINTS_MATERIAL, POINTS_MODIFIER, SPLAT_TRANSPARENT_BOUNCES, add_points_display,
@@ -44,7 +44,6 @@ SH_DEGREE_PROP = "auto3r_sh_degree"
 SPLAT_TYPE = 'GAUSSIAN_SPLAT'
 BASE = "radiance:base"
 SH_NAME = "radiance:sh_{}"
-_DEGREE_OF_K = {k: d for d, k in SH_REST_COUNT.items()}
 
 
 def _f32(values) -> np.ndarray:
@@ -212,9 +211,9 @@ def _asset_from_native(data) -> GaussianAsset:
     n = len(data.points)
     base = _get(data, BASE, n, 4, "vector")
     k = _sh_count(data)
-    if k not in _DEGREE_OF_K:
+    if k not in SH_DEGREE_OF_K:
         raise ValueError(f"{data.name!r} has {k} SH rest attributes ({SH_NAME.format('*')}); "
-                         f"expected one of {sorted(_DEGREE_OF_K)}")
+                         f"expected one of {sorted(SH_DEGREE_OF_K)}")
     rest = np.empty((n, k, 3), np.float32)
     for j in range(k):
         rest[:, j] = _get(data, SH_NAME.format(j), n, 3, "vector")
@@ -233,7 +232,7 @@ def _asset_from_raw_ply_mesh(mesh) -> GaussianAsset:
     k3 = 0
     while f"f_rest_{k3}" in mesh.attributes:
         k3 += 1
-    if k3 % 3 or k3 // 3 not in _DEGREE_OF_K:
+    if k3 % 3 or k3 // 3 not in SH_DEGREE_OF_K:
         raise ValueError(f"{mesh.name!r} has {k3} f_rest attributes; a 3DGS PLY has 0, 9, 24 or 45")
     k = k3 // 3
     means = np.empty(n * 3, np.float32)

@@ -173,6 +173,53 @@ def palette_materials() -> list:
     return mats
 
 
+def _named(group, name: str, data_type: str):
+    """A Named Attribute node's output."""
+    nd = group.nodes.new("GeometryNodeInputNamedAttribute")
+    nd.data_type = data_type
+    nd.inputs["Name"].default_value = name
+    return nd.outputs["Attribute"]
+
+
+def _store(group, geometry, name: str, data_type: str, value, domain: str = 'POINT'):
+    """``geometry`` with attribute ``name`` set to ``value``."""
+    nd = group.nodes.new("GeometryNodeStoreNamedAttribute")
+    nd.data_type, nd.domain = data_type, domain
+    nd.inputs["Name"].default_value = name
+    group.links.new(geometry, nd.inputs["Geometry"])
+    group.links.new(value, nd.inputs["Value"])
+    return nd.outputs["Geometry"]
+
+
+def _remove_attributes(group, geometry, names):
+    """``geometry`` without the attributes ``names``."""
+    for name in names:
+        rm = group.nodes.new("GeometryNodeRemoveAttribute")
+        rm.inputs["Name"].default_value = name
+        group.links.new(geometry, rm.inputs["Geometry"])
+        geometry = rm.outputs["Geometry"]
+    return geometry
+
+
+def _store_inverse_rows(group, points, scale, rotation):
+    """``points`` with ``splat_m0..2``, the rows of the inverse linear map (R S)^-1 = S^-1 R^T:
+    row i = (R e_i) / sigma_i."""
+    nodes, links = group.nodes, group.links
+    sep = nodes.new("ShaderNodeSeparateXYZ")
+    links.new(scale, sep.inputs[0])
+    for i, axis in enumerate("XYZ"):
+        rot = nodes.new("FunctionNodeRotateVector")
+        rot.inputs["Vector"].default_value = tuple(float(j == i) for j in range(3))
+        links.new(rotation, rot.inputs["Rotation"])
+        row = nodes.new("ShaderNodeVectorMath")
+        row.operation = 'SCALE'
+        links.new(rot.outputs[0], row.inputs[0])
+        inv = _op(group, 'DIVIDE', 1.0, sep.outputs[axis])
+        links.new(inv.outputs[0], row.inputs["Scale"])
+        points = _store(group, points, f"splat_m{i}", 'FLOAT_VECTOR', row.outputs["Vector"])
+    return points
+
+
 def points_group():
     """Geometry Nodes: one oriented, scaled icosahedron per visible Gaussian (see the module doc)."""
     group = bpy.data.node_groups.get(POINTS_GROUP)
@@ -183,64 +230,27 @@ def points_group():
     _socket(group, "Geometry", 'OUTPUT', 'NodeSocketGeometry')
     nodes, links = group.nodes, group.links
     g_in, g_out = nodes.new("NodeGroupInput"), nodes.new("NodeGroupOutput")
-
-    def named(name, data_type):
-        nd = nodes.new("GeometryNodeInputNamedAttribute")
-        nd.data_type = data_type
-        nd.inputs["Name"].default_value = name
-        return nd.outputs["Attribute"]
-
-    def store(geometry, name, data_type, value, domain='POINT'):
-        nd = nodes.new("GeometryNodeStoreNamedAttribute")
-        nd.data_type, nd.domain = data_type, domain
-        nd.inputs["Name"].default_value = name
-        links.new(geometry, nd.inputs["Geometry"])
-        links.new(value, nd.inputs["Value"])
-        return nd.outputs["Geometry"]
-
-    scale = named("scale", 'FLOAT_VECTOR')
-    rotation = named("rotation", 'QUATERNION')
+    scale = _named(group, "scale", 'FLOAT_VECTOR')
+    rotation = _named(group, "rotation", 'QUATERNION')
     visible = nodes.new("FunctionNodeCompare")
     visible.data_type, visible.operation = 'FLOAT', 'GREATER_THAN'
     visible.inputs["B"].default_value = MIN_DRAW_OPACITY
-    links.new(named("opacity", 'FLOAT'), visible.inputs["A"])
+    links.new(_named(group, "opacity", 'FLOAT'), visible.inputs["A"])
     # only what the display needs is copied to the ~12 vertices per Gaussian of the realised splats
-    source = g_in.outputs[0]
-    for name in ["sh_dc"] + [f"f_rest_{i}" for i in range(45)]:
-        rm = nodes.new("GeometryNodeRemoveAttribute")
-        rm.inputs["Name"].default_value = name
-        links.new(source, rm.inputs["Geometry"])
-        source = rm.outputs["Geometry"]
-    # rows of the inverse linear map (R S)^-1 = S^-1 R^T: row i = (R e_i) / sigma_i
-    sep = nodes.new("ShaderNodeSeparateXYZ")
-    links.new(scale, sep.inputs[0])
-    points = source
-    for i, axis in enumerate("XYZ"):
-        rot = nodes.new("FunctionNodeRotateVector")
-        rot.inputs["Vector"].default_value = tuple(float(j == i) for j in range(3))
-        links.new(rotation, rot.inputs["Rotation"])
-        row = nodes.new("ShaderNodeVectorMath")
-        row.operation = 'SCALE'
-        links.new(rot.outputs[0], row.inputs[0])
-        inv = _op(group, 'DIVIDE', 1.0, sep.outputs[axis])
-        links.new(inv.outputs[0], row.inputs["Scale"])
-        points = store(points, f"splat_m{i}", 'FLOAT_VECTOR', row.outputs["Vector"])
+    source = _remove_attributes(group, g_in.outputs[0], ["sh_dc"] + [f"f_rest_{i}" for i in range(45)])
+    points = _store_inverse_rows(group, source, scale, rotation)
     ico = nodes.new("GeometryNodeMeshIcoSphere")
     ico.inputs["Radius"].default_value = SPLAT_EXTENT
     ico.inputs["Subdivisions"].default_value = 1
-    unit = store(ico.outputs["Mesh"], "splat_p", 'FLOAT_VECTOR', nodes.new("GeometryNodeInputPosition").outputs[0])
+    unit = _store(group, ico.outputs["Mesh"], "splat_p", 'FLOAT_VECTOR',
+                  nodes.new("GeometryNodeInputPosition").outputs[0])
     instance = nodes.new("GeometryNodeInstanceOnPoints")
     links.new(points, instance.inputs["Points"])
     links.new(visible.outputs["Result"], instance.inputs["Selection"])
     links.new(unit, instance.inputs["Instance"])
     links.new(rotation, instance.inputs["Rotation"])
     links.new(scale, instance.inputs["Scale"])
-    instances = instance.outputs["Instances"]
-    for name in ("scale", "rotation"):
-        rm = nodes.new("GeometryNodeRemoveAttribute")
-        rm.inputs["Name"].default_value = name
-        links.new(instances, rm.inputs["Geometry"])
-        instances = rm.outputs["Geometry"]
+    instances = _remove_attributes(group, instance.outputs["Instances"], ("scale", "rotation"))
     realize = nodes.new("GeometryNodeRealizeInstances")
     links.new(instances, realize.inputs["Geometry"])
     # Joining the (face-less) input mesh first, then setting the index, gives the output its material list (the palette)
@@ -250,7 +260,7 @@ def points_group():
     links.new(source, join.inputs["Geometry"])  # the last link is the first input
     set_index = nodes.new("GeometryNodeSetMaterialIndex")
     links.new(join.outputs["Geometry"], set_index.inputs["Geometry"])
-    links.new(named(PALETTE_ATTRIBUTE, 'INT'), set_index.inputs["Material Index"])
+    links.new(_named(group, PALETTE_ATTRIBUTE, 'INT'), set_index.inputs["Material Index"])
     links.new(set_index.outputs["Geometry"], g_out.inputs[0])
     _layout(list(nodes))
     return group

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..core.cameras import Camera, look_at, opencv_from_opengl
 from ..core.scan.config import Layout, ScanConfig
-from ..core.scan.layouts import candidate_directions
+from ..core.viewpoints import candidate_directions
 from ..core.scan.setup import ScanSetup, SetupError
 from . import candidates as C
 from .scene import object_geometry

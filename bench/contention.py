@@ -49,7 +49,7 @@ def _views(res=128, n=8):
     from auto3r.core.assets.captures import View
     from auto3r.core.cameras import Camera, look_at
     from auto3r.core.render import render
-    from auto3r.core.scan.layouts import fibonacci_directions
+    from auto3r.core.viewpoints import fibonacci_directions
     scene, views = _scene(2000), []
     for i, d in enumerate(fibonacci_directions(n)):
         cam = Camera.from_fov(look_at(3.0 * d, np.zeros(3)), res, res, 50.0)

@@ -28,7 +28,7 @@ def main():
     args = ap.parse_args()
     import torch
     from auto3r.auto3r_addon import api
-    from auto3r.core.scan import layouts as VP
+    from auto3r.core import viewpoints as VP
     from auto3r.core.scan import Pool, ScanConfig, ScanMode
     from auto3r.core.scan.policies import SelectionContext, get_policy
     from auto3r.core.training.trainer import Trainer, TrainConfig

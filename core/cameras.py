@@ -189,15 +189,6 @@ class Camera:
                    float(d.get("far", 1000.0)))
 
 
-def ray_distance_from_z(cam: Camera, depth_z: np.ndarray) -> np.ndarray:
-    """Planar z -> Euclidean distance from the camera centre along each pixel ray."""
-    return depth_z * np.linalg.norm(cam.pixel_rays(), axis=-1)
-
-
-def z_from_ray_distance(cam: Camera, dist: np.ndarray) -> np.ndarray:
-    return dist / np.linalg.norm(cam.pixel_rays(), axis=-1)
-
-
 def distance_to_fit(radius: float, fov_rad: float, margin: float = 1.1) -> float:
     """Camera distance at which a sphere of ``radius`` fits inside a field of view ``fov_rad``."""
     if radius <= 0:

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from auto3r.core.cameras import Camera, distance_to_fit, focal_from_lens, look_at, opencv_from_opengl, opengl_from_opencv, ray_distance_from_z, z_from_ray_distance
+from auto3r.core.cameras import Camera, distance_to_fit, focal_from_lens, look_at, opencv_from_opengl, opengl_from_opencv
 
 
 def _random_pose(rng) -> np.ndarray:
@@ -91,18 +91,6 @@ def test_pixel_rays_backproject_project_consistency():
     np.testing.assert_allclose(cam.backproject(depth, mask)[0], pts[5 * 40 + 7])
     with pytest.raises(ValueError):
         cam.backproject(np.ones((40, 30)))
-
-
-def test_ray_distance_z_round_trip():
-    rng = np.random.default_rng(2)
-    cam = _camera(rng, 24, 18)
-    z = rng.uniform(0.5, 3.0, size=(18, 24))
-    dist = ray_distance_from_z(cam, z)
-    assert np.all(dist >= z)
-    np.testing.assert_allclose(z_from_ray_distance(cam, dist), z, rtol=1e-12)
-    # the Euclidean distance between the camera centre and the back-projected point
-    pts = cam.backproject(z, np.ones_like(z, bool))
-    np.testing.assert_allclose(np.linalg.norm(pts - cam.center, axis=1), dist.ravel(), rtol=1e-12)
 
 
 def test_fov_scaled_and_distance_to_fit():

@@ -282,7 +282,7 @@ def test_inria_ply_with_extra_properties_and_any_degree(tmp_path):
     for degree in range(4):
         a = make_asset(20, degree)
         names = F.ply_property_names(degree)
-        table = np.concatenate([F._ply_records(a).view("<f4").reshape(20, -1), np.ones((20, 2), "<f4")], axis=1)
+        table = np.concatenate([F.ply_records(a).view("<f4").reshape(20, -1), np.ones((20, 2), "<f4")], axis=1)
         spec = [(n, "float") for n in names] + [("custom", "float"), ("seg", "float")]
         p = _ply(tmp_path / f"x{degree}.ply", spec, [tuple(r) for r in table])
         b = read_gaussians(p)

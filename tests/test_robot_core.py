@@ -12,7 +12,7 @@ import pytest
 from auto3r.core.cameras import look_at
 from auto3r.core.robot.collision import Obstacles
 from auto3r.core.robot.ik import IKError, camera_roll, ik_solutions, nearest, solve_ik
-from auto3r.core.robot.layout import HOME, WorkspaceError, place_base, robot_candidates
+from auto3r.core.robot.workspace import HOME, WorkspaceError, place_base, robot_candidates
 from auto3r.core.robot.piper import (ACCELERATION_LIMIT, CHECK_POSE_FLANGE_MM, JOINT_MAX, JOINT_MIN,
                                      VELOCITY_LIMIT, CameraMount, MountError, camera_pose, flange_pose,
                                      from_sdk_units, matrix_from_rpy, rpy_from_matrix, to_sdk_units,

@@ -23,7 +23,7 @@ from auto3r.core.scan.evaluation import evaluate
 from auto3r.core.mathutil import logit
 from auto3r.core.render import render
 from auto3r.core.training.trainer import Trainer, TrainConfig, TrainingDiverged
-from auto3r.core.scan.layouts import fibonacci_directions
+from auto3r.core.viewpoints import fibonacci_directions
 from auto3r.core.assets.captures import View
 
 RES = 32

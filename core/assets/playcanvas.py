@@ -17,6 +17,7 @@ import numpy as np
 
 from ..fileio import atomic_write_bytes
 from ..mathutil import SH_C0
+from .asset import GaussianAsset
 
 CHUNK = 256
 CHUNK_PROPS = ["min_x", "min_y", "min_z", "max_x", "max_y", "max_z",
@@ -136,7 +137,6 @@ def encode_compressed_ply(asset) -> bytes:
 
 def write_compressed_ply(path: str | os.PathLike, asset) -> Path:
     """Write ``asset`` as a PlayCanvas ``.compressed.ply`` (Morton order, SH kept), atomically."""
-    from .formats import GaussianAsset
     if not isinstance(asset, GaussianAsset):
         raise TypeError(f"write_compressed_ply expects a GaussianAsset, got {type(asset).__name__}")
     return atomic_write_bytes(path, encode_compressed_ply(asset))
@@ -151,7 +151,6 @@ def is_compressed_layout(elements) -> bool:
 
 def decode_compressed_ply(path, data: bytes, fmt: str, elements, body: int):
     """The :class:`GaussianAsset` of a parsed compressed PLY (ValueError with one line if malformed)."""
-    from .formats import GaussianAsset
     by_name = {e.name: e for e in elements}
     chunk, vertex, sh = by_name.get("chunk"), by_name.get("vertex"), by_name.get("sh")
 
@@ -209,14 +208,3 @@ def decode_compressed_ply(path, data: bytes, fmt: str, elements, body: int):
         rest = ((t - 0.5) * 8).reshape(n, 3, k).transpose(0, 2, 1)
     return GaussianAsset(means=means, scales_log=scales, quats=unpack_smallest_three(v[:, 1]),
                          opacity_logit=np.log(alpha / (1 - alpha)), sh_dc=(rgb - 0.5) / SH_C0, sh_rest=rest)
-
-
-def read_compressed_ply(path: str | os.PathLike):
-    """Read a PlayCanvas compressed PLY (SuperSplat / splat-transform)."""
-    from .formats import _parse_ply_header, _read_bytes
-    path = Path(path)
-    data = _read_bytes(path)
-    if not data.startswith(b"ply"):
-        raise ValueError(f"{path}: not a PLY file (it does not start with 'ply')")
-    fmt, elements, body = _parse_ply_header(path, data)
-    return decode_compressed_ply(path, data, fmt, elements, body)

@@ -27,6 +27,7 @@ import zlib
 import numpy as np
 
 from ..fileio import atomic_write_bytes
+from .asset import GaussianAsset, read_bytes
 from .playcanvas import morton_order
 
 MAX_PALETTE = 4096
@@ -172,7 +173,6 @@ def encode_sog(asset) -> bytes:
 
 def write_sog(path: str | os.PathLike, asset) -> Path:
     """Write ``asset`` as a bundled PlayCanvas SOG (``.sog`` zip), atomically."""
-    from .formats import GaussianAsset
     if not isinstance(asset, GaussianAsset):
         raise TypeError(f"write_sog expects a GaussianAsset, got {type(asset).__name__}")
     return atomic_write_bytes(path, encode_sog(asset))
@@ -198,8 +198,6 @@ def _image(path, z: zipfile.ZipFile, name, count: int, what: str) -> np.ndarray:
 
 
 def decode_sog(z: zipfile.ZipFile, path):
-    from .formats import GaussianAsset
-
     def bad(what):
         return ValueError(f"{path}: not a valid .sog ({what})")
 
@@ -268,9 +266,8 @@ def decode_sog(z: zipfile.ZipFile, path):
 
 def read_sog(path: str | os.PathLike):
     """Read a bundled SOG (a ``.sog`` zip holding meta.json and the WebP images)."""
-    from .formats import _read_bytes
     path = Path(path)
-    data = _read_bytes(path)
+    data = read_bytes(path)
     try:
         z = zipfile.ZipFile(io.BytesIO(data))
     except (zipfile.BadZipFile, OSError):

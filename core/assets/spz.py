@@ -22,6 +22,7 @@ import zlib
 import numpy as np
 
 from ..fileio import atomic_write_bytes
+from .asset import GaussianAsset, read_bytes
 
 MAGIC = 0x5053474E  # "NGSP"
 COLOR_SCALE = 0.15
@@ -141,7 +142,6 @@ def encode_spz(asset, version: int = 3) -> bytes:
 
 def write_spz(path: str | os.PathLike, asset, version: int = 3) -> Path:
     """Write ``asset`` as a Niantic ``.spz`` (SH up to degree 3 kept), atomically."""
-    from .formats import GaussianAsset
     if not isinstance(asset, GaussianAsset):
         raise TypeError(f"write_spz expects a GaussianAsset, got {type(asset).__name__}")
     return atomic_write_bytes(path, encode_spz(asset, version))
@@ -153,7 +153,6 @@ def _bad(path, what: str) -> ValueError:
 
 def decode_spz(data: bytes, path="<bytes>"):
     """Parse ``.spz`` bytes into a :class:`GaussianAsset` (ValueError with one line if not SPZ)."""
-    from .formats import GaussianAsset
     if data[:2] == b"\x1f\x8b":
         try:
             data = zlib.decompress(data, 16 + zlib.MAX_WBITS)
@@ -227,6 +226,5 @@ def decode_spz(data: bytes, path="<bytes>"):
 
 def read_spz(path: str | os.PathLike):
     """Read a Niantic ``.spz`` (versions 2-4, SH degree 0-3)."""
-    from .formats import _read_bytes
     path = Path(path)
-    return decode_spz(_read_bytes(path), path)
+    return decode_spz(read_bytes(path), path)

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 import json
 import os
 from pathlib import Path
-import shutil
 import signal
 import sys
 import time
@@ -323,14 +322,3 @@ def _make_pool(opts: BatchOptions, out: Path):
         from .ray_pool import RayPool
         return RayPool(opts, out)
     return LocalPool(opts)
-
-
-def replace_folder(folder: Path, incoming: Path) -> None:
-    """Put ``incoming`` (a complete object folder) in place of ``folder`` (renames only)."""
-    old = folder.with_name(f".{folder.name}.old")
-    if old.exists():
-        shutil.rmtree(old)
-    if folder.exists():
-        os.replace(folder, old)
-    os.replace(incoming, folder)
-    shutil.rmtree(old, ignore_errors=True)

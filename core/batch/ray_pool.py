@@ -142,7 +142,6 @@ class RayPool:
         return done
 
     def _unpack(self, folder: Path, data: bytes) -> None:
-        from .driver import replace_folder
         incoming = folder.with_name(f".{folder.name}.incoming")
         shutil.rmtree(incoming, ignore_errors=True)
         incoming.mkdir(parents=True)
@@ -163,3 +162,14 @@ class RayPool:
 
     def close(self) -> None:
         self.ray.shutdown()
+
+
+def replace_folder(folder: Path, incoming: Path) -> None:
+    """Put ``incoming`` (a complete object folder) in place of ``folder`` (renames only)."""
+    old = folder.with_name(f".{folder.name}.old")
+    if old.exists():
+        shutil.rmtree(old)
+    if folder.exists():
+        os.replace(folder, old)
+    os.replace(incoming, folder)
+    shutil.rmtree(old, ignore_errors=True)

@@ -118,7 +118,7 @@ def project_fwd(means, quats, scales, opacities, w2c, fx, fy, cx, cy, width, hei
     return means2d, conics, depths, radii
 
 
-# numba kernel, kept specialised and whole (83 lines): the chain rule of project_fwd inlined
+# numba kernel, kept specialised and whole (82 lines): the chain rule of project_fwd inlined
 @nb.njit(parallel=True, **_jit)
 def project_bwd(means, quats, scales, w2c, fx, fy, cx, cy, width, height, near,
                 g_means2d, g_conics, g_depths):

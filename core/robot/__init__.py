@@ -1,2 +1,2 @@
 """The AgileX Piper arm with a wrist D435 (no bpy): kinematics, IK, collisions, planning, the robot
-layout, trajectories and their export (see README, "Scanning with a robot arm")."""
+layout, trajectories and their export (see docs/robot.md)."""

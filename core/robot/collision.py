@@ -17,7 +17,6 @@ from .piper import CameraMount, DH_A, link_frames
 LINKS = (("base", 0, 0.050), ("shoulder", 1, 0.045), ("upper_arm", 2, 0.038), ("elbow", 3, 0.034),
          ("forearm", 4, 0.032), ("wrist", 5, 0.032), ("camera", 6, 0.018))
 CAMERA_HALF_WIDTH = 0.045    # the D435 is 90 x 25 x 25 mm, its long side along the camera's x
-N_CAPSULES = len(LINKS)
 
 
 def link_segments(q, mount: CameraMount = CameraMount()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -48,11 +48,6 @@ def camera_roll(c2w) -> np.ndarray:
     return np.arctan2((x * down).sum(-1), (x * right).sum(-1))
 
 
-def move_time_lower_bound(q0, q1, velocity=VELOCITY_LIMIT) -> np.ndarray:
-    """Seconds a straight joint move needs at least (the slowest joint at full speed)."""
-    return (np.abs(np.asarray(q1) - np.asarray(q0)) / velocity).max(-1)
-
-
 def _solve_spd(A, b):
     """Batched A x = b for small symmetric positive-definite A (B,m,m), b (B,m): Gaussian
     elimination without pivoting, vectorised over the batch (numpy's batched LAPACK call costs

@@ -33,15 +33,6 @@ CHECK_POSE_FLANGE_MM = (56.128, 0.0, 213.266)                # FK at q = 0 (pipe
 SDK_ANGLE_UNIT = math.radians(0.001)                         # JointCtrl: integers of 0.001 degree
 
 
-def _rot_x(a):
-    c, s = np.cos(a), np.sin(a)
-    m = np.zeros(np.shape(a) + (4, 4))
-    m[..., 0, 0] = 1
-    m[..., 1, 1], m[..., 1, 2], m[..., 2, 1], m[..., 2, 2] = c, -s, s, c
-    m[..., 3, 3] = 1
-    return m
-
-
 def link_transform(alpha, a, theta, d) -> np.ndarray:
     """One modified-DH link, batched over ``theta``: RotX(alpha) TransX(a) RotZ(theta) TransZ(d)."""
     theta = np.asarray(theta, np.float64)
@@ -95,10 +86,6 @@ def matrix_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
 def within_limits(q, tol: float = 1e-9) -> np.ndarray:
     q = np.asarray(q, np.float64)
     return np.all((q >= JOINT_MIN - tol) & (q <= JOINT_MAX + tol), axis=-1)
-
-
-def clamp_to_limits(q) -> np.ndarray:
-    return np.clip(np.asarray(q, np.float64), JOINT_MIN, JOINT_MAX)
 
 
 def to_sdk_units(q) -> np.ndarray:

@@ -74,7 +74,7 @@ class Frame:
 
     # --- Gaussians ----------------------------------------------------------------------------
     def asset_to_world(self, asset):
-        """A :class:`~..assets.formats.GaussianAsset` trained in this frame, in world units."""
+        """A :class:`~..assets.asset.GaussianAsset` trained in this frame, in world units."""
         if self.is_identity or asset is None:
             return asset
         return replace(asset, means=self.point_to_world(asset.means),

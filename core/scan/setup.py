@@ -13,13 +13,13 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from ..cameras import Camera, look_at
+from ..viewpoints import candidate_directions, fit_distance, test_directions
 from .config import Layout, ScanConfig
 from .frame import Frame
 from .protocol import Pool
-from .layouts import candidate_directions, fit_distance, test_directions
 
 if TYPE_CHECKING:
-    from ..robot.layout import RobotSetup
+    from ..robot.workspace import RobotSetup
 
 BOX_PAD = 0.02          # the initialisation box is the vertices' box grown by this x radius
 EXTENT_FACTOR = 1.1     # 3DGS scene extent (learning rate and densification scale) x distance
@@ -76,7 +76,7 @@ class ScanSetup:
             cam = make_camera(np.eye(4))
             distance = config.distance or fit_distance(radius, math.degrees(min(cam.fov_x, cam.fov_y)))
         if candidates is None and config.layout is Layout.ROBOT:
-            from ..robot.layout import robot_candidates, test_poses
+            from ..robot.workspace import robot_candidates, test_poses
             from ..robot.piper import CameraMount
             poses, robot = robot_candidates(center, radius, geometry.vert_min, geometry.vert_max, distance,
                                             config.pool_size, config.robot_distance, config.robot_height,
@@ -150,7 +150,7 @@ class ScanSetup:
 
     @classmethod
     def from_state(cls, d: dict) -> "ScanSetup":
-        from ..robot.layout import RobotSetup
+        from ..robot.workspace import RobotSetup
         return cls([Camera.from_dict(c) for c in d["candidates"]], [Camera.from_dict(c) for c in d["test_cameras"]],
                    np.array(d["center"], np.float64), float(d["radius"]), np.array(d["box_min"], np.float64),
                    np.array(d["box_max"], np.float64), float(d["distance"]), Frame.from_dict(d["frame"]),
@@ -159,7 +159,7 @@ class ScanSetup:
     @classmethod
     def from_summary(cls, d: dict, candidates: list[Camera], test_cameras: list[Camera]) -> "ScanSetup":
         """Inverse of :meth:`summary`, with the cameras in world units (as cameras.json stores them)."""
-        from ..robot.layout import RobotSetup
+        from ..robot.workspace import RobotSetup
         f = Frame.from_dict(d.get("frame"))
         loc = f.point_to_local
         return cls([f.camera_to_local(c) for c in candidates], [f.camera_to_local(c) for c in test_cameras],

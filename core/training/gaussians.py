@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..assets.formats import GaussianAsset
+from ..assets.asset import GaussianAsset
 from ..mathutil import SH_C0, logit
 
 PARAM_NAMES = ("means", "quats", "log_scales", "logit_opacity", "sh_dc", "sh_rest")

@@ -1,6 +1,6 @@
-"""The robot layout (no bpy): the object placed in the arm's workspace, and the candidate
-camera poses the arm reaches without its links or camera entering the object's box or the
-table, from a denser lattice of views around the object.
+"""The arm's workspace for the robot layout (no bpy): the object placed in front of the arm, and
+the candidate camera poses the arm reaches without its links or camera entering the object's
+box or the table, from a denser lattice of views around the object.
 
 The scene's units are metres (Blender's default). The arm stands on the table (the plane of
 its base) facing +x; the object keeps its place in the scene and the arm is placed around it:
@@ -50,9 +50,6 @@ class RobotSetup:
     def obstacles(self) -> Obstacles:
         return Obstacles(self.box_min, self.box_max, 0.0)
 
-    def to_world(self, T_base) -> np.ndarray:
-        return self.base_world @ T_base
-
     def to_base(self, T_world) -> np.ndarray:
         return np.linalg.inv(self.base_world) @ T_world
 
@@ -95,7 +92,7 @@ def place_base(center, vert_min, vert_max, distance: float, height: float) -> np
 
 
 def lattice_directions(n: int) -> np.ndarray:
-    from ..scan.layouts import fibonacci_directions
+    from ..viewpoints import fibonacci_directions
     return fibonacci_directions(n, hemisphere=False, offset=0.5, rotation=0.3)
 
 
@@ -107,7 +104,7 @@ def robot_candidates(center, radius: float, vert_min, vert_max, camera_distance:
     lattice of ``lattice`` directions (default 4 x n_candidates) on spheres at :data:`SHELLS` x
     ``camera_distance`` that the arm
     reaches with every link and the camera clear of the object's box and the table."""
-    from ..scan.layouts import farthest_point_order
+    from ..viewpoints import farthest_point_order
     mount.check()
     if radius > MAX_RADIUS:
         raise WorkspaceError(f"the object (radius {radius:.3g} m) is too large for the Piper's workspace: its "
@@ -157,7 +154,7 @@ def robot_candidates(center, radius: float, vert_min, vert_max, camera_distance:
 def test_poses(center, camera_distance: float, n: int, table_z: float) -> list[np.ndarray]:
     """Held-out camera poses (scene) on the upper hemisphere, above the table: simulated views
     for evaluation, not necessarily reachable by the arm."""
-    from ..scan.layouts import test_directions
+    from ..viewpoints import test_directions
     c = np.asarray(center, np.float64)
     out = []
     for d in test_directions(n, "hemisphere"):

@@ -1,11 +1,12 @@
-"""Viewpoint sets around an object (no bpy): Fibonacci spheres / hemispheres looking at the centre."""
+"""Viewpoint sets around an object (no bpy): Fibonacci spheres / hemispheres looking at the centre.
+Below both scan/ (the candidate and test pools) and robot/ (the arm's lattice of views)."""
 from __future__ import annotations
 
 import math
 
 import numpy as np
 
-from ..cameras import Camera, distance_to_fit, look_at
+from .cameras import Camera, distance_to_fit, look_at
 
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 
