@@ -57,21 +57,21 @@ clean:
 ## cached in out/bench/active/runs, so it resumes)
 bench-active: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies random,coverage,fisherrf,auto3r --seeds 0-29 --preset quick --out out/bench/active
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies random,coverage,fisherrf,auto3r,auto3r-paper --seeds 0-29 --preset quick --out out/bench/active
 
 ## The policies on the Piper arm's reachable poses, with the travel-aware, path-mode and equal-robot-time rows
 bench-robot: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
-	$(BIN)/python bench/active.py --layout robot --objects suzanne,duck,bunny --policies random,coverage,fisherrf,auto3r,auto3r+travel,auto3r+path6,auto3r+time6,auto3r+path,auto3r+time --seeds 0-2 --preset quick --out out/bench/robot
+	$(BIN)/python bench/active.py --layout robot --objects suzanne,duck,bunny --policies random,coverage,fisherrf,auto3r,auto3r-paper,auto3r-paper+travel,auto3r-paper+path6,auto3r-paper+time6,auto3r-paper+path,auto3r-paper+time --seeds 0-2 --preset quick --out out/bench/robot
 
 ## The Auto3R score's ablations on the same pools and runs (seeds 0-29); the paper's plain argmax
 ## and the two oracles (seeds 0-9); the ablations of the plain argmax (seeds 0-29); every score
 ## variant's pick against the oracle's at each decision (about 3 hours on 2 cores, resumable)
 bench-ablation: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,auto3r-no-depth-uq,auto3r-no-depth-blend,auto3r-depth2 --seeds 0-29 --preset quick --out out/bench/active --report out/bench/active_ablation
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,auto3r-no-spacing,oracle-error,oracle-error-spaced --seeds 0-9 --preset quick --out out/bench/active --report out/bench/active_diagnostics
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,auto3r-no-depth-uq,auto3r-no-depth-blend,auto3r-depth2 --seeds 0-29 --preset quick --auto3r-opt spacing_deg=0 --out out/bench/active_nospacing
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r-paper,auto3r-no-depth-uq,auto3r-no-depth-blend,auto3r-depth2 --seeds 0-29 --preset quick --reference auto3r-paper --out out/bench/active --report out/bench/active_ablation
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r-paper,auto3r-no-spacing,oracle-error,oracle-error-spaced --seeds 0-9 --preset quick --reference auto3r-paper --out out/bench/active --report out/bench/active_diagnostics
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r-paper,auto3r-no-depth-uq,auto3r-no-depth-blend,auto3r-depth2 --seeds 0-29 --preset quick --reference auto3r-paper --auto3r-opt spacing_deg=0 --out out/bench/active_nospacing
 	$(BIN)/python bench/uq_decisions.py --objects suzanne,duck,bunny --seeds 0,1,2,3,4,5,6,7,8,9 --json out/bench/uq_decisions.json
 
 ## Batch throughput: objects per hour with 1 and 2 workers and on a local Ray cluster (about 30 min)
@@ -88,11 +88,11 @@ bench-presets: $(STAMP)
 ## core/weights/), then the stop rule against the full 20-view budget (about 1 hour, resumable)
 bench-calibration: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r,coverage --seeds 0-2 --preset quick --out out/bench/cal_quick
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r --seeds 0 --preset standard --out out/bench/cal_standard
-	$(BIN)/python bench/uq_calibration.py --runs out/bench/cal_quick,out/bench/cal_standard --write core/weights/auto3r_uq_calibration.json
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r --seeds 0-2 --preset quick --scan-opt stop_gain=0.3 --out out/bench/stop_quick
-	$(BIN)/python bench/uq_calibration.py --runs out/bench/cal_quick,out/bench/cal_standard --stop out/bench/stop_quick:out/bench/cal_quick
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r-paper,coverage --seeds 0-2 --preset quick --out out/bench/cal_quick
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r-paper --seeds 0 --preset standard --out out/bench/cal_standard
+	$(BIN)/python -m auto3r.research calibrate --runs out/bench/cal_quick,out/bench/cal_standard --write core/weights/auto3r_uq_calibration.json
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r-paper --seeds 0-2 --preset quick --scan-opt stop_gain=0.3 --out out/bench/stop_quick
+	$(BIN)/python -m auto3r.research calibrate --runs out/bench/cal_quick,out/bench/cal_standard --stop out/bench/stop_quick:out/bench/cal_quick
 
 ## Uncertainty quality (Spearman vs true view error) and selection speed
 bench-uq: $(STAMP)
@@ -100,12 +100,12 @@ bench-uq: $(STAMP)
 	$(BIN)/python bench/uq_correlation.py --objects suzanne,duck,bunny --json out/bench/uq_correlation.json
 	$(BIN)/python bench/select_speed.py --json out/bench/select_speed.json
 	$(BIN)/python bench/holdout_objects.py --out out/holdout
-	$(BIN)/python bench/uq_correlation.py --objects holdout --methods auto3r,auto3r-seen,auto3r-photo,fisherrf,coverage \
+	$(BIN)/python bench/uq_correlation.py --objects holdout --methods auto3r,auto3r-paper,auto3r-seen,fisherrf,coverage \
 		--json out/bench/uq_corr_holdout.json
 
 ## Regenerate the uncertainty model: training data (resumable, outside git), then the weights
 uq-model: $(STAMP)
-	$(BIN)/auto3r uq-data --out data/uq --objects 34
-	$(BIN)/auto3r uq-data --out data/uq --objects 12 --start 1000
-	$(BIN)/auto3r uq-data --out data/uq_thin --parts thin --objects 40 --start 5000
-	$(BIN)/auto3r uq-train --data data/uq,data/uq_thin --out core/weights/auto3r_uq.pt --epochs 12
+	$(BIN)/python -m auto3r.research uq-data --out data/uq --objects 34
+	$(BIN)/python -m auto3r.research uq-data --out data/uq --objects 12 --start 1000
+	$(BIN)/python -m auto3r.research uq-data --out data/uq_thin --parts thin --objects 40 --start 5000
+	$(BIN)/python -m auto3r.research uq-train --data data/uq,data/uq_thin --out core/weights/auto3r_uq.pt --epochs 12

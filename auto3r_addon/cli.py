@@ -5,9 +5,6 @@
     auto3r scan --resume DIR      continue a stopped (Ctrl-C, SIGTERM) or killed scan
     auto3r batch INPUT... --out DIR [--workers N] [--timeout S] [--retry-failed] [--ray ADDRESS|local]
                 [scan flags]      many objects, one process each, resumable, summary.csv + report.html
-    auto3r uq-data --out DIR --objects N [--start I] [--mode subsets|active] [--resolution PX] ...
-    auto3r uq-train --data DIR[,DIR2] --out WEIGHTS.pt [--epochs E] [--minutes M]
-                    [--backbone light|resnet50] [--rank-weight W] [--init WEIGHTS.pt]
 
 Errors print one readable line and exit with status 2 (bad input) or 1 (unexpected); a scan
 stopped by SIGINT / SIGTERM saves its work and exits with 130 / 143.
@@ -29,7 +26,7 @@ from ..core.scan.protocol import ScanFailed
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="auto3r", description="Auto3R: automatic 3D Gaussian Splatting scans with Blender")
     p.add_argument("--debug", action="store_true", help="print full tracebacks")
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True, metavar="{scan,batch}")
     s = sub.add_parser("scan", help="scan an object headlessly and write a Gaussian asset and a report")
     s.add_argument("--out", help="output folder (refused if it holds a scan, unless --overwrite)")
     s.add_argument("--object", default=DEFAULT_OBJECT,
@@ -69,39 +66,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="scan each object in this Blender binary (default: this Python's bpy module, or the "
                         "running Blender)")
     add_config_arguments(b)
-    w = sub.add_parser("batch-worker", help=argparse.SUPPRESS)
+    w = sub.add_parser("batch-worker")   # internal: one object of a batch (core/batch/runner.py); not listed
     w.add_argument("job")
-    d = sub.add_parser("uq-data", help="generate training data for the uncertainty networks (resumable)")
-    d.add_argument("--out", required=True, help="data folder (outside git); rerun to resume")
-    d.add_argument("--objects", type=int, required=True, help="procedural objects to generate")
-    d.add_argument("--start", type=int, default=0, help="index of the first object")
-    d.add_argument("--resolution", type=int, default=64)
-    d.add_argument("--views", type=int, default=60, help="random views per object (default 60)")
-    d.add_argument("--subsets", type=int, default=2, help="3DGS runs per object on random 2-25 view subsets")
-    d.add_argument("--iterations", type=int, default=None,
-                   help="3DGS iterations per run (default 1500; 2000 in active mode, the quick benchmark's budget)")
-    d.add_argument("--mode", default="subsets", choices=["subsets", "active"],
-                   help="subsets: 3DGS on random 2-25 view subsets; active: replay the active loop's schedule "
-                        "with random additions (states a policy really scores)")
-    d.add_argument("--eval-per-snapshot", type=int, default=8, help="held-out views rendered per snapshot")
-    d.add_argument("--parts", default="base", choices=["base", "thin"],
-                   help="procedural parts: base (primitives, blobs), or thin (half of the parts rods, "
-                        "leg frames, lattices and grilles: thin and see-through geometry)")
-    d.add_argument("--seed", type=int, default=0)
-    t = sub.add_parser("uq-train", help="train the uncertainty networks on generated data (resumable)")
-    t.add_argument("--data", required=True, help="folder written by 'auto3r uq-data' (or several, comma-separated)")
-    t.add_argument("--rank-weight", type=float, default=0.0,
-                   help="weight of a within-snapshot ranking term (default 0: the paper's L1 loss only)")
-    t.add_argument("--init", default=None, help="start from these weights (fine-tune) instead of from scratch")
-    t.add_argument("--out", required=True, help="weights file to write (.pt)")
-    t.add_argument("--backbone", default="light", choices=["light", "resnet50"])
-    t.add_argument("--widths", default=None, metavar="W0,W1,...",
-                   help="the light U-Net's channel widths per level (default 8,16,32,64,128)")
-    t.add_argument("--epochs", type=int, default=30)
-    t.add_argument("--batch", type=int, default=32)
-    t.add_argument("--lr", type=float, default=1e-3)
-    t.add_argument("--minutes", type=float, default=0.0, help="stop (resumably) after this many minutes")
-    t.add_argument("--seed", type=int, default=0)
     return p
 
 
@@ -117,6 +83,8 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
             kw.update(action=argparse.BooleanOptionalAction)
         else:
             kw.update(type=type(f.default) if f.default is not None else f.metadata.get("type", int))
+        if "metavar" in f.metadata:
+            kw["metavar"] = f.metadata["metavar"]
         if f.default not in (None, "") and not isinstance(f.default, bool):
             help_text += f" (default {kw['default']})"
         parser.add_argument(cli_flag(f.name), help=help_text, **kw)
@@ -124,36 +92,6 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args) -> ScanConfig:
     return ScanConfig(**{f.name: getattr(args, f.name) for f in fields(ScanConfig)})
-
-
-def _uq_data(args) -> int:
-    from . import uqdata
-    from ..core.uncertainty.data import UQDataConfig
-    its = args.iterations or (2000 if args.mode == "active" else 1500)
-    cfg = UQDataConfig(resolution=args.resolution, views=args.views, subsets=args.subsets,
-                       iterations=its, seed=args.seed, mode=args.mode, eval_per_snapshot=args.eval_per_snapshot,
-                       parts=args.parts,
-                       snapshots=[max(1, its // 10), max(1, its // 3), its])
-    n = uqdata.generate(args.out, args.objects, cfg, start=args.start)
-    print(f"[auto3r] uq-data: {n} new objects in {args.out}", flush=True)
-    return 0
-
-
-def _uq_train(args) -> int:
-    from ..core.uncertainty import training as uqtrain
-    widths = None
-    if args.widths:
-        try:
-            widths = tuple(int(w) for w in args.widths.split(","))
-        except ValueError:
-            raise ValueError(f"--widths {args.widths!r}: expected comma-separated integers, e.g. 8,16,32,64,128")
-        if len(widths) < 2 or min(widths) < 1 or args.backbone != "light":
-            raise ValueError(f"--widths {args.widths!r}: the light backbone's widths, at least two levels, each >= 1")
-    cfg = uqtrain.UQTrainConfig(backbone=args.backbone, epochs=args.epochs, batch=args.batch, lr=args.lr,
-                                minutes=args.minutes, seed=args.seed, rank_weight=args.rank_weight, init=args.init,
-                                widths=widths)
-    uqtrain.train(args.data, args.out, cfg)
-    return 0
 
 
 def _scan(args) -> int:
@@ -225,9 +163,16 @@ def _stopped_line(signum: int, out: str) -> str:
             f"continue it with: auto3r scan --resume {out}")
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None, _default=warnings.showwarning):
+    """A FutureWarning (a deprecated policy name, ...) as the command line's one line."""
+    if issubclass(category, FutureWarning):
+        print(f"auto3r: warning: {message}", file=sys.stderr, flush=True)
+    else:
+        _default(message, category, filename, lineno, file, line)
+
+
 def _dispatch(args) -> int:
-    return {"scan": _scan, "batch": _batch, "batch-worker": _batch_worker, "uq-data": _uq_data,
-            "uq-train": _uq_train}[args.command](args)
+    return {"scan": _scan, "batch": _batch, "batch-worker": _batch_worker}[args.command](args)
 
 
 def run(argv=None) -> int:
@@ -241,6 +186,7 @@ def run(argv=None) -> int:
     from ..core.fileio import OutputError
     from ..core.training import TrainingDiverged
     warnings.simplefilter("default", RuntimeWarning)
+    warnings.showwarning = _one_line_warning
     try:
         try:
             return _dispatch(args)

@@ -36,15 +36,16 @@ QUALITY = [_preset_item(Quality.PREVIEW, "Preview", ": a quick look (~20 s on 2 
            _preset_item(Quality.ARTIST, "Artist", ", coarse-to-fine (~12 min on 2 cores)", 4),
            ("CUSTOM", "Custom", "Set resolution, iterations and samples yourself", 3)]
 
-# Stable numbers: the .blend stores the number. A method whose policy is not registered falls
-# back to Coverage with a note (see resolve_policy).
+# The five shipped policies (core/scan/policies/registry.py SHIPPED). Stable numbers: the .blend
+# stores the number.
 METHODS = [("AUTO3R", "Auto3R", "The data-driven Auto3R next-best-view policy, checked against the captured "
-                                "images (auto3r-photo)", 0),
+                                "images (auto3r, the default)", 0),
+           ("AUTO3R_PAPER", "Auto3R (paper)", "The paper's Auto3R score alone, with view spacing (auto3r-paper)", 4),
+           ("COVERAGE", "Coverage", "The candidate farthest from the captured views (heuristic)", 3),
            ("FISHERRF", "FisherRF", "Fisher information of the current reconstruction", 1),
-           ("RANDOM", "Random", "A random candidate each step (baseline)", 2),
-           ("COVERAGE", "Coverage", "The candidate farthest from the captured views (heuristic)", 3)]
-METHOD_POLICIES = {"AUTO3R": "auto3r-photo", "FISHERRF": "fisherrf", "RANDOM": "random", "COVERAGE": "coverage"}
-FALLBACK_POLICY = "coverage"
+           ("RANDOM", "Random", "A random candidate each step (baseline)", 2)]
+METHOD_POLICIES = {"AUTO3R": "auto3r", "AUTO3R_PAPER": "auto3r-paper", "COVERAGE": "coverage",
+                   "FISHERRF": "fisherrf", "RANDOM": "random"}
 
 # ScanConfig field -> the panel's name for it (ConfigError.render)
 SETTING_LABELS = {"views": "View Budget", "candidates": "Candidates", "layout": "Layout", "distance": "Radius",
@@ -57,13 +58,8 @@ SETTING_LABELS = {"views": "View Budget", "candidates": "Candidates", "layout": 
                   "estimate": "quality estimate", "mode": "mode"}
 
 
-def _default_method() -> str:
-    import importlib.util
-    try:
-        found = importlib.util.find_spec(__package__.rsplit(".", 1)[0] + ".core.scan.policies.auto3r")
-    except (ImportError, ValueError):
-        found = None
-    return "AUTO3R" if found is not None else "COVERAGE"
+# the panel's default method is the ScanConfig default policy (the CLI's and the API's)
+DEFAULT_METHOD = next(m for m, p in METHOD_POLICIES.items() if p == DEFAULTS.policy)
 
 
 def _is_mesh(self, obj):
@@ -99,7 +95,7 @@ class AUTO3R_PG_settings(bpy.types.PropertyGroup):
                                                       "is taken (0: never)")
     quality: EnumProperty(name="Quality", items=QUALITY, default=DEFAULTS.quality.name,
                           description="Resolution, iterations and render samples")
-    method: EnumProperty(name="Method", items=METHODS, default=_default_method(),
+    method: EnumProperty(name="Method", items=METHODS, default=DEFAULT_METHOD,
                          description="Next-best-view policy")
     resolution: IntProperty(name="Resolution", default=STANDARD.resolution, min=16, soft_max=1024,
                             description="Width and height of each captured view in pixels (Custom quality)")
@@ -159,16 +155,6 @@ class AUTO3R_PG_settings(bpy.types.PropertyGroup):
 CLASSES = (AUTO3R_PG_settings,)
 
 
-def resolve_policy(method: str) -> tuple[str, str | None]:
-    """(policy name, note): a UI method whose policy is not registered falls back to coverage."""
-    from ..core.scan.policies import available_policies
-    name = METHOD_POLICIES.get(method, method.lower())
-    if name in available_policies():
-        return name, None
-    return FALLBACK_POLICY, (f"the {method.title()} policy is not available in this build; "
-                             f"using {FALLBACK_POLICY}")
-
-
 def output_dir(path: str) -> str:
     """Absolute output folder; '//' paths in an unsaved file go to the temporary folder."""
     if path.startswith("//") and not bpy.data.filepath:
@@ -201,10 +187,10 @@ def robot_settings(s) -> dict:
             "path_candidates": s.path_candidates}
 
 
-def config_from_settings(s) -> tuple[ScanConfig, str, str | None]:
-    """(ScanConfig, output folder, note about a policy fallback or None) from ``scene.auto3r``.
-    Raises ConfigError with the message in the panel's words."""
-    policy, note = resolve_policy(s.method)
+def config_from_settings(s) -> tuple[ScanConfig, str]:
+    """(ScanConfig, output folder) from ``scene.auto3r``. Raises ConfigError with the message in
+    the panel's words."""
+    policy = METHOD_POLICIES[s.method]
     custom = s.quality == 'CUSTOM'
     config = ScanConfig(views=s.views, candidates=s.candidates, layout=Layout[s.layout],
                         distance=0.0 if s.auto_radius else s.radius, eval_views=s.eval_views, seed=s.seed,
@@ -216,4 +202,4 @@ def config_from_settings(s) -> tuple[ScanConfig, str, str | None]:
         config.validate()
     except ConfigError as e:
         raise ConfigError(e.render(SETTING_LABELS), ()) from None
-    return config, output_dir(s.output_dir), note
+    return config, output_dir(s.output_dir)

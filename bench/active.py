@@ -78,6 +78,11 @@ def run_one(obj, policy, seed, preset, pools, settings=None) -> dict:
             "final": {"views": m["views"], "psnr_mean": m["psnr_mean"], "psnr_worst5": m["psnr_worst5"]}}
 
 
+# results.json's policy names: 2 since auto3r-photo became auto3r and auto3r became auto3r-paper
+POLICY_NAMES = 2
+RENAMED = {"auto3r": "auto3r-paper", "auto3r-photo": "auto3r"}
+
+
 def import_runs(src: Path, preset_name: str, preset: dict, runs: Path) -> int:
     """Write the records of an earlier results.json as cached runs where none is cached yet."""
     from auto3r.core.fileio import atomic_write_text
@@ -96,6 +101,9 @@ def import_runs(src: Path, preset_name: str, preset: dict, runs: Path) -> int:
                          f"({data.get('auto3r_options')}, {data.get('uq_weights')}); import only default runs")
     n = 0
     for rec in data.get("records", []):
+        if data.get("policy_names", 1) < POLICY_NAMES:      # before the rename: auto3r was the paper's score
+            base, plus, var = rec["policy"].partition("+")
+            rec = {**rec, "policy": RENAMED.get(base, base) + plus + var}
         f = runs / f"{rec['object']}_{rec['policy']}_{rec['seed']}_{preset_name}.json"
         if not f.exists():
             atomic_write_text(f, json.dumps(rec, indent=1))
@@ -216,7 +224,7 @@ def main():
                     help="a scan setting of every run, e.g. stop_gain=0.1 or estimate=false (use another --out)")
     ap.add_argument("--import-runs", default=None, metavar="RESULTS_JSON",
                     help="seed the run cache from an earlier results.json of the same preset (e.g. "
-                    "bench/results/active/results.json), so a benchmark grows across sessions; pools "
+                    "bench/results/active_standard_fv_photo/results.json), so a benchmark grows across sessions; pools "
                     "re-render bit-identically, so those runs are the runs this machine would make")
     ap.add_argument("--reference", default="auto3r", help="the policy the others are paired with in the table")
     ap.add_argument("--cached-only", action="store_true",
@@ -309,7 +317,7 @@ def main():
     rep.mkdir(parents=True, exist_ok=True)
     atomic_write_text(rep / "table.md", md)
     atomic_write_text(rep / "results.json", json.dumps({"preset": args.preset, "settings": preset,
-                                                        "objects": tags, "policies": policies, "seeds": seeds,
+                                                        "policy_names": POLICY_NAMES, "objects": tags, "policies": policies, "seeds": seeds,
                                                         "auto3r_options": AUTO3R_OPTS, "uq_weights": UQ_WEIGHTS,
                                                         "scan_options": SCAN_OPTS,
                                                         "threads": torch.get_num_threads(),

@@ -18,6 +18,10 @@ from auto3r.core import threads
 
 threads.configure()  # as every front end: passive OpenMP waits, before torch / numba load
 
+import research_policies  # noqa: E402
+
+research_policies.register_all()  # the research variants by name: auto3r-seen, auto3r-gain, ...
+
 PRESETS = {
     # CPU, minutes: 64 px, 64 candidates, 32 test views
     "quick": dict(resolution=64, candidates=64, test_views=32, iterations=2000, samples=16,
@@ -180,7 +184,7 @@ def view_errors(trainer, views, indices) -> np.ndarray:
 def trained_state(pools: Pools, k: int, iterations: int, seed: int = 0, budget: int | None = None):
     """(trainer, training indices, available indices): 3DGS on the first ``k`` farthest-point
     candidates, ``iterations`` steps of a ``budget``-iteration schedule (default: the steps)."""
-    from auto3r.core.scan.layouts import farthest_point_order
+    from auto3r.core.viewpoints import farthest_point_order
     from auto3r.core.training.trainer import Trainer, TrainConfig
     order = farthest_point_order(np.stack([v.camera.center for v in pools.cands]), first=0, k=k)
     s = pools.setup
@@ -234,7 +238,7 @@ class OracleErrorCover(OracleErrorSpaced):
     frac = 0.8
 
     def score(self, ctx):
-        from auto3r.core.scan.policies.auto3r import cover_set
+        from research_policies import cover_set
         keep = cover_set([self.cands[j].camera.center for j in ctx.available],
                          [self.cands[j].camera.center for j in ctx.captured], ctx.center, self.frac)
         avail = list(ctx.available)
@@ -250,7 +254,7 @@ class OracleErrorSpread(OracleErrorSpaced):
     sigma = 20.0
 
     def score(self, ctx):
-        from auto3r.core.scan.policies.auto3r import spread
+        from research_policies import spread
         cen = [self.cands[j].camera.center for j in ctx.available]
         return self.spaced(ctx, spread(cen, view_errors(ctx.trainer, self.cands, ctx.available), ctx.center, self.sigma))
 
@@ -262,7 +266,7 @@ class OracleErrorGain(OracleError):
     sigma = 20.0
 
     def score(self, ctx):
-        from auto3r.core.scan.policies.auto3r import gain
+        from research_policies import gain
         return gain([self.cands[j].camera.center for j in ctx.available],
                     [self.cands[j].camera.center for j in ctx.captured], super().score(ctx), ctx.center, self.sigma)
 

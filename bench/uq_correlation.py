@@ -19,7 +19,7 @@ import numpy as np
 from common import (CORRELATION_STAGES as STAGES, PRESETS, capture_pools, context, expand_objects, finish,
                     object_tag, parse_auto3r_opts, policy_kwargs, trained_state, view_errors, write_json)
 
-METHODS = ["auto3r", "auto3r-seen", "auto3r-photo", "auto3r-no-depth-uq", "auto3r-no-depth-blend", "auto3r-depth2",
+METHODS = ["auto3r", "auto3r-paper", "auto3r-seen", "auto3r-no-depth-uq", "auto3r-no-depth-blend", "auto3r-depth2",
            "fisherrf", "coverage"]
 
 

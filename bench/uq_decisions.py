@@ -27,12 +27,12 @@ VARIANTS = ("full", "no-depth-uq", "no-depth-blend", "depth2")
 
 
 class Probe:
-    """Picks like the `auto3r` policy; records every variant's and the oracle's view of each step."""
-    name = "auto3r"
+    """Picks like the `auto3r-paper` policy; records every variant's and the oracle's view of each step."""
+    name = "auto3r-paper"
 
     def __init__(self, cands, weights=None):
-        from auto3r.core.scan.policies.auto3r import Auto3RPolicy
-        self.cands, self.pol, self.rows = cands, Auto3RPolicy(weights=weights), []
+        from auto3r.core.scan.policies.auto3r import Auto3RPaper
+        self.cands, self.pol, self.rows = cands, Auto3RPaper(weights=weights), []
 
     @torch.no_grad()
     def score(self, ctx):

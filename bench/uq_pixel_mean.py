@@ -26,10 +26,10 @@ def main():
     args = ap.parse_args()
     from scipy.stats import spearmanr
     from auto3r.core.scan.policies import get_policy
-    from auto3r.core.scan.policies.auto3r import cached_model
-    from auto3r.core.uncertainty.estimate import render_views
+    from auto3r.core.uncertainty.network import cached_model
+    from auto3r.core.uncertainty.renders import render_views
     from auto3r.core.uncertainty.score import view_scores
-    pol = get_policy("auto3r", spacing_deg=0.0, **({"weights": args.weights} if args.weights else {}))
+    pol = get_policy("auto3r-paper", spacing_deg=0.0, **({"weights": args.weights} if args.weights else {}))
     rows = []
     for o in expand_objects(args.objects):
         tag = object_tag(o)

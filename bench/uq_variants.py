@@ -1,6 +1,6 @@
 """How well each Auto3R score variant ranks views on procedural objects the model never saw.
 
-    .venv/bin/auto3r uq-data --out data/uq_diag --objects 12 --start 3000 --mode active
+    .venv/bin/python -m auto3r.research uq-data --out data/uq_diag --objects 12 --start 3000 --mode active
     .venv/bin/python bench/uq_variants.py --data data/uq_diag --json out/bench/uq_variants.json
 
 Per snapshot (one reconstruction state, its held-out views), the Spearman correlation between a
@@ -21,11 +21,11 @@ import numpy as np
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", required=True, help="folder(s) written by 'auto3r uq-data', comma-separated")
+    ap.add_argument("--data", required=True, help="folder(s) written by 'python -m auto3r.research uq-data', comma-separated")
     ap.add_argument("--weights", default=None, help="uncertainty-model weights (default: the shipped ones)")
     ap.add_argument("--json", default="out/bench/uq_variants.json")
     args = ap.parse_args()
-    from auto3r.core.uncertainty import training as T
+    from auto3r.research import training as T
     from auto3r.core.fileio import atomic_write_text
     from auto3r.core.uncertainty.network import DEFAULT_WEIGHTS, load_model
     from auto3r.core.uncertainty.score import VARIANTS, view_scores

@@ -31,19 +31,19 @@ SIGMAS = (10.0, 20.0, 30.0)
 
 
 class Probe:
-    """Picks like the `auto3r` policy; records the raw per-candidate signals of each step
+    """Picks like the `auto3r-paper` policy; records the raw per-candidate signals of each step
     (``unseen*`` as the `auto3r-seen` policy computes it, with ``unseen_deg`` 10, 20, 30)."""
-    name = "auto3r"
+    name = "auto3r-paper"
 
     def __init__(self, cands, radius: float, weights=None, full_res: bool = False):
-        from auto3r.core.scan.policies.auto3r import Auto3RPolicy
-        self.cands, self.radius, self.pol, self.rows = cands, radius, Auto3RPolicy(weights=weights), []
+        from auto3r.core.scan.policies.auto3r import Auto3RPaper
+        self.cands, self.radius, self.pol, self.rows = cands, radius, Auto3RPaper(weights=weights), []
         self.full_res = full_res
 
     @torch.no_grad()
     def score(self, ctx):
-        from auto3r.core.scan.policies.auto3r import cached_model
-        from auto3r.core.uncertainty.estimate import render_views
+        from auto3r.core.uncertainty.network import cached_model
+        from auto3r.core.uncertainty.renders import render_views
         from auto3r.core.uncertainty.score import view_scores
         from auto3r.core.uncertainty.visibility import observed_angle, unseen_fraction, unseen_weight
         pol, avail, tr = self.pol, list(ctx.available), ctx.trainer
@@ -85,7 +85,7 @@ def photo_rows(tr, cams, rgb, dep, alp, res, radius, U) -> dict:
     """Photo-consistency of each candidate's render with the captured images reprojected into it
     (core/uncertainty/visibility.reprojected), as image means (background and unseen pixels 0)."""
     from auto3r.core.training.losses import ssim_map
-    from auto3r.core.uncertainty.estimate import render_views
+    from auto3r.core.uncertainty.renders import render_views
     from auto3r.core.uncertainty.visibility import reprojected
     tcams, timg = tr.targets_at(res)
     _, tdep, talp = render_views(tr, tcams, 0)

@@ -49,7 +49,7 @@ class AUTO3R_OT_place_candidates(bpy.types.Operator):
         obj = scan_target(context)
         settings = context.scene.auto3r
         try:
-            config, _out, _note = config_from_settings(settings)
+            config, _out = config_from_settings(settings)
             objs = place_candidates(context.scene, obj, config, links_folder(settings))
         except jobs.USER_ERRORS as e:
             self.report({'ERROR'}, str(e))
@@ -97,9 +97,7 @@ class AUTO3R_OT_start_scan(bpy.types.Operator):
         try:
             s = context.scene.auto3r
             require_scan_dependencies()  # a clear line, not an ImportError, where torch is missing
-            config, out, note = config_from_settings(s)
-            if note:
-                self.report({'WARNING'}, note)
+            config, out = config_from_settings(s)
             job = jobs.start_scan(context.scene, obj, config, out, mode=self.mode.lower(), live_every=s.live_every,
                                   overwrite=s.overwrite, links_folder=links_folder(s))
         except jobs.USER_ERRORS as e:

@@ -74,8 +74,6 @@ def _draw_scan_settings(layout, s):
         col.label(text=f"{p.resolution} px, {p.iterations} iterations, {p.samples} samples")
     col = layout.column(align=True)
     col.prop(s, "method")
-    if s.method == 'AUTO3R' and s.bl_rna.properties["method"].default != 'AUTO3R':
-        col.label(text="Auto3R policy not installed: Coverage is used", icon='INFO')
     col.prop(s, "output_dir")
     col.prop(s, "overwrite")
     col = layout.column(align=True)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from auto3r.core.scan import layouts as VP
+from auto3r.core import viewpoints as VP
 from auto3r.core.scan import ConfigError, Pool, ScanConfig, ScanSetup, run_scan
 from auto3r.core.scan.schedule import PAPER_SCHEDULE, view_schedule
 from auto3r.core.cameras import Camera, look_at
@@ -225,15 +225,46 @@ def test_config_errors(replay):
     assert {"random", "coverage", "fisherrf"} <= set(available_policies())
 
 
-def test_the_builtin_table_names_what_the_modules_register():
+def test_five_shipped_policies_known_without_torch_and_old_names_for_one_release():
     import subprocess, sys
-    # without importing a policy module (no torch), then after importing them all
-    code = ("import sys; from auto3r.core.scan import policies as P; names = P.available_policies(); "
-            "assert 'torch' not in sys.modules, 'torch imported'; P._load_builtin(); "
-            "assert names == sorted(P._REGISTRY) == sorted(P.BUILTIN), (names, sorted(P._REGISTRY))")
+    from auto3r.core.scan.policies.registry import SHIPPED
+    # the names are known without importing a policy module (no torch: a bad --policy fails at once);
+    # making each registers exactly the shipped five
+    code = ("import sys, json; from auto3r.core.scan import policies as P; names = P.available_policies(); "
+            "assert 'torch' not in sys.modules, 'torch imported'; "
+            "[P.get_policy(n) for n in names]; print(json.dumps([names, sorted(P.registry._REGISTRY)]))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert type(get_policy("auto3r-spread")).name == "auto3r-spread"
+    names, registered = json.loads(r.stdout.strip().splitlines()[-1])
+    assert names == registered == sorted(SHIPPED) == ["auto3r", "auto3r-paper", "coverage", "fisherrf", "random"]
+    # an old name still makes its policy, with one FutureWarning (once per process)
+    from auto3r.core.scan.policies import registry
+    registry._WARNED.difference_update({"auto3r-photo", "auto3r-seen", "auto3r-no-spacing"})
+    with pytest.warns(FutureWarning, match="'auto3r-photo' is deprecated.*'auto3r'"):
+        assert type(get_policy("auto3r-photo")).name == "auto3r"
+    with pytest.warns(FutureWarning, match="'auto3r-seen' is deprecated"):
+        seen = get_policy("auto3r-seen")
+    assert seen.name == "auto3r" and seen.photo_power == 0 and seen.score_power == 1
+    with pytest.warns(FutureWarning, match="'auto3r-no-spacing' is deprecated.*'auto3r-paper'"):
+        plain = get_policy("auto3r-no-spacing")
+    assert plain.spacing_deg == 0 and plain.name == "auto3r-paper"
+    # a research variant is not in the product
+    with pytest.raises(ValueError, match="research variant.*bench/active.py"):
+        get_policy("auto3r-gain")
+
+
+def test_scan_help_lists_the_five_policies():
+    import subprocess, sys
+    r = subprocess.run([sys.executable, "-m", "auto3r.auto3r_addon.cli", "scan", "--help"], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "--policy {auto3r,auto3r-paper,coverage,fisherrf,random}" in r.stdout
+    text = " ".join(r.stdout.split())
+    policy = text[text.rindex("--policy {"):text.index("--uq-weights UQ_WEIGHTS ")]
+    assert "auto3r-photo" not in policy and "auto3r-seen" not in policy and "(default auto3r)" in policy
+    top = subprocess.run([sys.executable, "-m", "auto3r.auto3r_addon.cli", "--help"], capture_output=True,
+                         text=True, timeout=120).stdout
+    assert "{scan,batch}" in top and "uq-" not in top and "SUPPRESS" not in top and "batch-worker" not in top
 
 
 # --- policy contract ------------------------------------------------------------------------
@@ -248,8 +279,7 @@ def _context(replay, captured, seed=0):
                             np.random.default_rng(seed), np.array(meta["center"]))
 
 
-@pytest.mark.parametrize("policy", ["random", "coverage", "fisherrf", "auto3r", "auto3r-gain", "auto3r-seen",
-                                    "auto3r-photo"])
+@pytest.mark.parametrize("policy", ["random", "coverage", "fisherrf", "auto3r", "auto3r-paper"])
 def test_policy_contract(replay, policy):
     captured = [0, 5, 11]
     ctx = _context(replay, captured)
@@ -261,39 +291,44 @@ def test_policy_contract(replay, policy):
     np.testing.assert_array_equal(scores, again)
 
 
-def test_seen_scales_the_score_by_the_unseen_fraction(replay):
+def test_auto3r_with_its_terms_off_is_the_papers_score(replay):
     ctx = _context(replay, [0, 5, 11])
     ctx.trainer.train(120)
-    full = get_policy("auto3r").score(ctx)
-    seen = get_policy("auto3r-seen", unseen_power=1).score(ctx)
-    frac = seen / np.where(full > 0, full, 1.0)
-    assert np.all(full > 0) and np.all((frac >= 0) & (frac <= 1 + 1e-9))
-    assert frac.std() > 0.01                        # it tells the candidates apart
-    ctx.cache.clear()
-    np.testing.assert_allclose(get_policy("auto3r-seen", unseen_power=0).score(ctx), full)
-    half = get_policy("auto3r-seen").score(ctx)                # the default: the square root
-    np.testing.assert_allclose(half, full * np.sqrt(frac), rtol=1e-6)
-    # a view that shows what the captured ones do (a captured view, scored as if available) is
-    # seen; a narrower kernel counts more of every view as unseen
-    pol, renders = get_policy("auto3r-seen"), []
+    paper = get_policy("auto3r-paper").score(ctx)
+    assert np.all(np.isfinite(paper)) and paper.std() > 0
+    np.testing.assert_allclose(get_policy("auto3r", score_power=1, unseen_deg=0, photo_power=0).score(ctx), paper)
+    for bad in ("score_power", "unseen_deg", "unseen_power", "photo_power", "spacing_deg"):
+        with pytest.raises(ValueError, match=bad):
+            get_policy("auto3r", **{bad: -1})
+
+
+def test_a_view_like_a_captured_one_scores_low_without_the_spacing(replay):
+    # view 5 is captured; scored as if it were available, the unseen and photo terms (spacing
+    # off) rank it below nearly every other view: what it would show is seen, and agrees
+    ctx = _context(replay, [0, 5, 11])
+    ctx.trainer.train(120)
+    ctx.available = np.array([5] + list(ctx.available))
+    s = get_policy("auto3r", spacing_deg=0).score(ctx)
+    assert np.all(s >= 0) and s[0] < np.percentile(s[1:], 10)
+
+
+def test_unseen_fraction_sees_the_captured_views_and_narrows_with_the_kernel(replay):
+    ctx = _context(replay, [0, 5, 11])
+    ctx.trainer.train(120)
+    pol, renders = get_policy("auto3r"), []
     pol.maps(ctx, [5] + list(ctx.available), renders)
     wide = np.concatenate([pol.unseen(ctx, *r) for r in renders])
-    narrow = np.concatenate([get_policy("auto3r-seen", unseen_deg=10).unseen(ctx, *r) for r in renders])
-    assert wide[0] < 0.05 < wide[1:].mean()
+    narrow = np.concatenate([get_policy("auto3r", unseen_deg=10).unseen(ctx, *r) for r in renders])
+    assert np.all((wide >= 0) & (wide <= 1)) and wide[1:].std() > 0.01   # it tells the candidates apart
+    assert wide[0] < 0.05 < wide[1:].mean()                                # a captured view is seen
     assert np.all(narrow >= wide - 1e-9) and narrow.mean() > wide.mean()
-    with pytest.raises(ValueError, match="unseen_deg"):
-        get_policy("auto3r", unseen_deg=-1)
-    with pytest.raises(ValueError, match="unseen_power"):
-        get_policy("auto3r-seen", unseen_power=-1)
 
 
-def test_photo_scales_the_seen_score_by_the_captured_images_disagreement(replay):
-    from auto3r.core.uncertainty.estimate import render_views
+def test_photo_error_rises_where_the_reconstruction_disagrees_with_the_captures(replay):
+    from auto3r.core.uncertainty.renders import render_views
     ctx = _context(replay, [0, 5, 11])
     ctx.trainer.train(120)
-    seen = get_policy("auto3r-seen").score(ctx)
-    np.testing.assert_allclose(get_policy("auto3r-photo", photo_power=0, score_power=1).score(ctx), seen)
-    pol, renders = get_policy("auto3r-photo"), []
+    pol, renders = get_policy("auto3r"), []
     pol.maps(ctx, [5] + list(ctx.available), renders)
     small = np.concatenate([pol.photo(ctx, *r) for r in renders])          # at the networks' 64 px
     full = np.concatenate([pol.photo(ctx, r[0], *render_views(ctx.trainer, r[0], 0)) for r in renders])
@@ -301,20 +336,18 @@ def test_photo_scales_the_seen_score_by_the_captured_images_disagreement(replay)
         assert np.all(err > 0) and err.std() > 1e-3     # it tells the candidates apart
         assert err[0] < np.median(err[1:])              # a captured view agrees with its own image
     assert not np.allclose(small, full)
-    tempered = get_policy("auto3r-seen", score_power=0.25).score(ctx)
-    # the default measures the photo error at the capture size (up to 128 px); photo_resolution=-1
-    # at the networks'
-    assert max(renders[0][0][0].width, renders[0][0][0].height) <= 128
-    np.testing.assert_allclose(get_policy("auto3r-photo").score(ctx), tempered * full[1:], rtol=1e-6)
-    np.testing.assert_allclose(get_policy("auto3r-photo", photo_resolution=-1).score(ctx), tempered * small[1:],
-                               rtol=1e-6)
-    with pytest.raises(ValueError, match="photo_power"):
-        get_policy("auto3r", photo_power=-1)
+    # wrong colours in the Gaussians: every view that sees captured surface disagrees more
+    with torch.no_grad():
+        ctx.trainer.gaussians.params["sh_dc"] += 0.8
+    ctx.cache.clear()
+    wrong = np.concatenate([pol.photo(ctx, r[0], *render_views(ctx.trainer, r[0], 0)) for r in renders])
+    assert np.all(wrong > full) and wrong.mean() > 1.2 * full.mean()
+    # the default measures it at the capture size up to 128 px; -1: at the networks' size
     cam = renders[0][0][0]
     assert pol.photo_side(cam.scaled_long_side(512)) == 128 and pol.photo_side(cam.scaled_long_side(96)) == 96
-    assert get_policy("auto3r-photo", photo_resolution=-1).photo_side(cam.scaled_long_side(512)) == 64
+    assert get_policy("auto3r", photo_resolution=-1).photo_side(cam.scaled_long_side(512)) == 64
     with pytest.raises(ValueError, match="photo_resolution"):
-        get_policy("auto3r-photo", photo_resolution=-2)
+        get_policy("auto3r", photo_resolution=-2)
 
 
 def test_coverage_picks_the_farthest_direction(replay):

@@ -130,7 +130,7 @@ def test_bad_input_fails_cleanly(tmp_path, case):
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "scan") == before
 
 
-@pytest.mark.parametrize("policy", ["default", "auto3r", "fisherrf", "fixed"])
+@pytest.mark.parametrize("policy", ["default", "auto3r-paper", "fisherrf", "fixed"])
 def test_active_and_fixed_scans(tmp_path, policy):
     out = tmp_path / "scan"
     mode = {"fixed": ["--mode", "fixed"], "default": []}.get(policy, ["--policy", policy])
@@ -142,7 +142,7 @@ def test_active_and_fixed_scans(tmp_path, policy):
     if policy == "fixed":
         assert m["steps"] == [] and m["captured"] == list(range(6)) and m["config"]["mode"] == "fixed"
         return
-    assert m["config"]["policy"] == ("auto3r-photo" if policy == "default" else policy)
+    assert m["config"]["policy"] == ("auto3r" if policy == "default" else policy)
     assert len(m["steps"]) == 2 and len(m["captured"]) == 6 == len(set(m["captured"]))
     for s in m["steps"]:
         assert s["selected"] in m["captured"] and s["selection_ms"] > 0
@@ -162,6 +162,20 @@ def test_bad_uq_weights_are_a_clear_error_before_any_work(tmp_path, content):
     assert len(lines) == 1 and lines[0].startswith("auto3r: error:") and "weights" in lines[0]
     assert "uq-train" in lines[0]
     assert not (tmp_path / "scan" / "metrics.json").exists()
+
+
+def test_old_policy_names_warn_in_one_line_and_research_variants_are_refused(tmp_path):
+    # an old name is accepted with one warning line; the scan goes on (here to a missing mesh's error)
+    r = auto3r("scan", "--out", tmp_path / "scan", "--policy", "auto3r-photo", "--object", tmp_path / "no.obj",
+               *TINY, cwd=tmp_path)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 2, r.stderr
+    assert lines[0].startswith("auto3r: warning: policy 'auto3r-photo' is deprecated") and "--policy auto3r" in lines[0]
+    assert lines[1].startswith("auto3r: error:") and "no.obj" in lines[1]
+    r = auto3r("scan", "--out", tmp_path / "scan", "--policy", "auto3r-gain", *TINY, cwd=tmp_path)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "research variant" in lines[0] and "auto3r-paper" in lines[0]
+    assert not (tmp_path / "scan").exists()
 
 
 def test_unknown_policy_is_a_clear_error(tmp_path):

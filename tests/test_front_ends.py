@@ -39,7 +39,7 @@ def test_operator_and_api_give_the_same_scan(blender, tmp_path):
         s.quality, s.resolution, s.iterations, s.samples = 'CUSTOM', 32, 80, 4
         s.views, s.candidates, s.eval_views, s.method = 6, 10, 3, 'AUTO3R'
         s.output_dir = str(tmp_path / "operator")
-        config, out, _ = config_from_settings(s)
+        config, out = config_from_settings(s)
         # the Python API first: it resets the scene and builds its own Suzanne
         metrics = api.scan(config, str(tmp_path / "api"), "suzanne", progress=None)
         build_default_object()
@@ -83,9 +83,12 @@ def _imports(path: Path) -> list[str]:
 
 
 def test_layers_import_one_way():
-    """auto3r_addon/ and core/ never import the UI layers; core/ never imports auto3r_addon/."""
-    rules = {"auto3r_addon": ("auto3r.operators", "auto3r.panels"),
-             "core": ("auto3r.operators", "auto3r.panels", "auto3r.auto3r_addon")}
+    """auto3r_addon/ and core/ never import the UI layers; core/ never imports auto3r_addon/; no
+    product module imports the research pipeline or the benchmarks (they stay out of the zip)."""
+    research = ("auto3r.research", "research_policies", "common")
+    rules = {"auto3r_addon": ("auto3r.operators", "auto3r.panels") + research,
+             "core": ("auto3r.operators", "auto3r.panels", "auto3r.auto3r_addon") + research,
+             "operators": research, "panels": research}
     offenders = []
     for folder, banned in rules.items():
         for path in sorted((ROOT / folder).rglob("*.py")):
@@ -98,16 +101,15 @@ def test_layers_import_one_way():
 def test_import_walker_resolves_relative_imports(tmp_path):
     """The walker is real: it sees a relative import of the UI from auto3r_addon/."""
     assert "auto3r.operators.scan" in _imports(ROOT / "__init__.py")
+    assert "auto3r.auto3r_addon.scene" in _imports(ROOT / "research" / "procedural.py")   # research -> product
     assert any(n.startswith("auto3r.core.scan") for n in _imports(ROOT / "auto3r_addon" / "api.py"))
 
 
-def test_readme_architecture_names_every_module():
-    """The README's architecture section matches the folders: every package and module is named."""
-    text = (ROOT / "README.md").read_text(encoding="utf-8")
-    arch = text[text.index("## Architecture"):]
-    arch = arch[:arch.index("\n## ", 4)] if "\n## " in arch[4:] else arch
+def test_architecture_page_names_every_module():
+    """docs/architecture.md matches the folders: every package and module is named."""
+    arch = (ROOT / "docs" / "architecture.md").read_text(encoding="utf-8")
     missing = []
-    for folder in ("core", "auto3r_addon", "operators", "panels"):
+    for folder in ("core", "auto3r_addon", "operators", "panels", "research"):
         for path in sorted((ROOT / folder).rglob("*.py")):
             rel = path.relative_to(ROOT)
             if path.name == "__init__.py":
@@ -115,7 +117,7 @@ def test_readme_architecture_names_every_module():
                     missing.append(str(rel.parent))
             elif path.stem not in arch:
                 missing.append(str(rel))
-    assert not missing, f"README architecture does not mention: {missing}"
+    assert not missing, f"docs/architecture.md does not mention: {missing}"
 
 
 _POOLED = """

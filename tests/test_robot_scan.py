@@ -235,7 +235,7 @@ def test_path_mode_selection_counts_the_frames_already_taken(tmp_path):
         m = _scan(tmp_path / "scan", policy="test-recording", path_frames=2, path_candidates=3, views=5,
                   iterations=120, warmup=20)
     finally:
-        P._REGISTRY.pop("test-recording", None)
+        P.registry._REGISTRY.pop("test-recording", None)
     assert m["views"] == 5 and [len(s) for s in seen] == [3, 5]    # then 4 views and the first path's frame
     last = np.array(seen[1])
     assert np.linalg.norm(last[:, None] - last[None], axis=-1)[np.triu_indices(5, 1)].min() > 1e-6

@@ -74,14 +74,14 @@ def test_settings_convert_and_draw(addon, tmp_path):
     d = ScanConfig()
     # defaults are ScanConfig's, and a sphere scan never sees the (hidden) robot settings
     s.robot_speed, s.travel = 0.0, 5.0
-    config, _, _ = config_from_settings(s)
+    config, _ = config_from_settings(s)
     assert (config.robot_speed, config.travel) == (d.robot_speed, d.travel)
     s.robot_speed, s.travel = d.robot_speed, d.travel
     log = draw_panel(bpy)
     assert ("prop", "robot_distance") not in log
     robot_settings(bpy, tmp_path, robot_distance=0.3, robot_height=0.05, robot_mount="0 0 20 0 0 0",
                    travel=4.0, robot_budget=60.0, path_frames=3, path_candidates=5)
-    config, _, _ = config_from_settings(s)
+    config, _ = config_from_settings(s)
     assert config.layout is Layout.ROBOT
     assert (config.robot_distance, config.robot_height, config.robot_mount, config.robot_roll, config.robot_speed,
             config.travel, config.robot_budget, config.path_frames, config.path_candidates) \

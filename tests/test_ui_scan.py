@@ -201,7 +201,7 @@ def test_inline_mode_runs_the_same_worker_on_the_main_thread(addon, tmp_path):
     obj = suzanne(bpy)
     from auto3r.auto3r_addon import jobs
     from auto3r.auto3r_addon.settings import config_from_settings
-    config, out, _ = config_from_settings(small(bpy, tmp_path / "scan", views=5, eval_views=0, iterations=20))
+    config, out = config_from_settings(small(bpy, tmp_path / "scan", views=5, eval_views=0, iterations=20))
     job = jobs.start_scan(bpy.context.scene, obj, config, out, mode="inline")
     assert job.state == "DONE" and job.thread is None and len(job.captured) == 5
     assert (tmp_path / "scan" / "asset.splat").is_file()
@@ -466,7 +466,7 @@ def _run_guarded_scan(bpy, tmp_path, monkeypatch, tamper=None):
     suzanne(bpy)
     from auto3r.auto3r_addon.settings import config_from_settings
     s = small(bpy, tmp_path / "scan", iterations=40, views=5, candidates=6, eval_views=1)
-    config, out, _ = config_from_settings(s)
+    config, out = config_from_settings(s)
     job = jobs.ScanJob(bpy.context.scene, bpy.data.objects["Suzanne"], config, out, s.live_every)
     if tamper is not None:
         tamper(job)
@@ -713,14 +713,21 @@ def test_export_imported_gaussians_to_unwritable_path(addon, tmp_path):
         bpy.ops.auto3r.export_gaussians(filepath=str(tmp_path / "blocker" / "x.ply"))
 
 
-def test_policy_fallback_when_missing(addon, tmp_path):
+def test_the_method_menu_offers_the_five_shipped_policies(addon, tmp_path):
     bpy = addon
-    from auto3r.auto3r_addon.settings import resolve_policy
-    from auto3r.core.scan.policies import available_policies
-    name, note = resolve_policy("AUTO3R")
-    if "auto3r-photo" in available_policies():
-        assert name == "auto3r-photo" and note is None
-    else:
-        assert name == "coverage" and "not available" in note
-    assert resolve_policy("FISHERRF") == ("fisherrf", None)
-    assert bpy.context.scene.auto3r.method in ("AUTO3R", "COVERAGE")
+    from auto3r.auto3r_addon.settings import config_from_settings
+    from auto3r.core.scan.policies import get_policy
+    from auto3r.core.scan.policies.registry import SHIPPED
+    s = bpy.context.scene.auto3r
+    items = s.bl_rna.properties["method"].enum_items
+    assert s.method == "AUTO3R"                               # the default is the CLI's and the API's
+    policies = {}
+    for item in items:
+        s.method = item.identifier
+        config, _ = config_from_settings(s)
+        policies[item.identifier] = config.policy
+        assert type(get_policy(config.policy)).name == config.policy   # a real policy, no fallback
+    assert sorted(policies.values()) == sorted(SHIPPED)
+    assert [i.name for i in items] == ["Auto3R", "Auto3R (paper)", "Coverage", "FisherRF", "Random"]
+    assert items["AUTO3R"].value == 0 and items["COVERAGE"].value == 3   # stable numbers: .blend files keep them
+    s.method = "AUTO3R"

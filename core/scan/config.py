@@ -11,6 +11,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from enum import Enum
 import math
 
+from .policies.registry import SHIPPED
+
 
 class ScanMode(str, Enum):
     ACTIVE = "active"    # start from a few views, add the policy's choices on a schedule
@@ -46,7 +48,7 @@ QUALITY_PRESETS = {
     # 512 px on a CPU: views chosen while training at 128 px, then 256 px, 512 px for the last
     # eighth (11-12 min measured; 450 fewer 512 px iterations than a fifth cost 0.05-0.07 dB);
     # densification ends at half the budget, as INRIA's
-    # (into the fine stages it grew opaque clusters the views could not remove: docs/results.md)
+    # (into the fine stages it grew opaque clusters the views could not remove: docs/history.md)
     Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.875"),
 }
 
@@ -115,15 +117,11 @@ class ScanConfig:
     # what the scan does
     mode: ScanMode = _opt(ScanMode.ACTIVE, "active: the policy chooses each next view; fixed: train on "
                           "the views of the layout with no selection")
-    policy: str = _opt("auto3r-photo", "next-best-view policy: auto3r-photo (the default: the data-driven "
-                       "uncertainty model, where no captured view saw the surface, times how much the captured "
-                       "images disagree with the render where they did), auto3r (the paper's score), "
-                       "auto3r-cover (the uncertainty chooses among the views that keep the coverage), "
-                       "auto3r-spread (the uncertainty summed around each view), "
-                       "auto3r-gain (the new coverage a view adds, weighted by the uncertainty there), "
-                       "auto3r-seen (the score times how much of the view no captured view saw, per surface point), "
-                       "auto3r-no-spacing (the paper's plain argmax), the ablations auto3r-no-depth-uq / "
-                       "auto3r-no-depth-blend / auto3r-depth2, fisherrf, coverage, random")
+    policy: str = _opt("auto3r", "next-best-view policy: auto3r (the default: the data-driven uncertainty "
+                       "model where no captured view saw the surface, times how much the captured images disagree "
+                       "with the render where they did), auto3r-paper (the paper's score alone), coverage (the "
+                       "view farthest from the captured ones), fisherrf (Fisher information), random",
+                       metavar="{" + ",".join(SHIPPED) + "}")
     uq_weights: str = _opt("", "Auto3R uncertainty-model weights (empty: the shipped ones)")
     views: int = _opt(20, "views to capture and train on")
     initial_views: int = _opt(4, "views before the first selection: the first view (first_view), then farthest points")
@@ -267,10 +265,14 @@ class ScanConfig:
         if c.hdri not in HDRI_NAMES:
             raise ConfigError(f"{{hdri}} must be one of {', '.join(HDRI_NAMES)}, not {c.hdri!r}", ("hdri",))
         if active:
-            from .policies import available_policies
-            if c.policy not in available_policies():
+            from .policies import available_policies, check_name
+            from .policies.registry import MOVED
+            try:
+                check_name(c.policy)        # a deprecated name warns once, in one line
+            except ValueError:
+                moved = " (a research variant, run only by the benchmarks: bench/active.py)" if c.policy in MOVED else ""
                 raise ConfigError(f"{{policy}} must be one of {', '.join(available_policies())}, "
-                                  f"not {c.policy!r}", ("policy",))
+                                  f"not {c.policy!r}{moved}", ("policy",)) from None
             from .schedule import view_schedule
             try:
                 view_schedule(c.iterations, c.initial_views, c.views, warmup=c.warmup)

@@ -19,10 +19,10 @@ from ..assets.captures import View
 from ..cameras import Camera
 from ..training.densify import DefaultStrategy
 from ..training.trainer import Trainer, TrainConfig
+from ..viewpoints import farthest_point_order
 from .checkpoint import ScanStore
 from .config import ScanConfig, ScanMode
 from .evaluation import evaluate
-from .layouts import farthest_point_order
 from .protocol import FG_MIN, CaptureCancelled, CaptureFailed, Pool, view_name
 from .policies import Policy, SelectionCancelled, SelectionContext, get_policy, select
 from .schedule import view_schedule
@@ -138,7 +138,7 @@ def make_estimator(config: ScanConfig):
     if est.calibration is None and stop:
         raise ValueError(f"the stop rule needs a PSNR calibration of the uncertainty model, and "
                          f"{calibration_path(config.uq_weights or None)} is missing or belongs to other weights: "
-                         f"fit one with bench/uq_calibration.py, or scan without --stop-at / --stop-gain")
+                         f"fit one with 'python -m auto3r.research calibrate', or scan without --stop-at / --stop-gain")
     return est
 
 
@@ -186,7 +186,7 @@ class _ScanLoop:
         self.notes: list[str] = []
         self.robot = None
         if setup.robot is not None:
-            from .robot import RobotScan
+            from .robot_scan import RobotScan
             self.robot = RobotScan(config, setup)
         self.estimator = make_estimator(config)
         self.probes = []

@@ -12,7 +12,7 @@ on scans of the development objects combines these features linearly:
 (log10 U: the mean over views of each view's mean U; PSNR_train: the mean over up to 8 training
 views). ``predicted_psnr_mean`` estimates ``psnr_mean``; ``predicted_ssim_mean`` is 1 - mean U of
 the probes (the network's own scale, uncalibrated). The calibration (``auto3r_uq_calibration.json``
-beside the weights, written by bench/uq_calibration.py) belongs to one weights file, named by its
+beside the weights, written by research/calibration.py) belongs to one weights file, named by its
 SHA-256; other weights get no PSNR estimate until calibrated.
 """
 from __future__ import annotations
@@ -28,7 +28,8 @@ import numpy as np
 import torch
 
 from ..cameras import Camera
-from .network import DEFAULT_WEIGHTS
+from .network import DEFAULT_WEIGHTS, cached_model
+from .renders import render_views
 
 PROBE_TURN = math.pi * (3 - math.sqrt(5)) / 2   # half the golden angle: off every lattice point
 U_FLOOR = 1e-4
@@ -128,33 +129,16 @@ def probe_cameras(candidates: list[Camera], center, n: int = 32) -> list[Camera]
     return [turned(candidates[i], center, PROBE_TURN) for i in idx]
 
 
-@torch.no_grad()
-def render_views(trainer, cams: list[Camera], resolution: int = 64):
-    """(rgb (B,H,W,3), depth (B,H,W), alpha (B,H,W)) of the trainer's renders, long side ``resolution``
-    (0: as the cameras are), on the CPU: the uncertainty networks' input."""
-    rgb, dep, alp = [], [], []
-    for cam in cams:
-        if resolution:
-            cam = cam.scaled_long_side(resolution)
-        r = trainer.render(cam)
-        rgb.append(r.color.clamp(0, 1).float().cpu())
-        dep.append(r.depth.float().cpu())
-        alp.append(r.alpha.clamp(0, 1).float().cpu())
-    return torch.stack(rgb), torch.stack(dep), torch.stack(alp)
-
-
 class QualityEstimator:
     """Predicted held-out quality of a trainer's current Gaussians (see the module docstring)."""
 
     def __init__(self, weights=None, resolution: int = 64, probes: int = 32, batch: int = 32):
-        from ..scan.policies.auto3r import cached_model
         self.weights, self.resolution, self.n_probes, self.batch = weights, resolution, probes, batch
         cached_model(weights)   # bad weights fail here, with the policy's message
         self.calibration = Calibration.load(weights)
 
     def view_u(self, trainer, cams: list[Camera]) -> np.ndarray:
         """Mean predicted U of each camera's render."""
-        from ..scan.policies.auto3r import cached_model
         model = cached_model(self.weights, trainer.device)
         out = []
         for i in range(0, len(cams), self.batch):

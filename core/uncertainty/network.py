@@ -7,13 +7,14 @@ Backbones: ``light`` (default, a small U-Net, about 0.5M parameters per network,
 and ``resnet50`` (the paper's design: a ResNet-50 encoder without pool/fc, 1x1 conv 2048 -> 512,
 five stride-2 transposed convolutions 512 -> 256 -> 128 -> 64 -> 32 -> 1 with BatchNorm + ReLU,
 resized to the input). Outputs pass through a sigmoid, so they lie in [0, 1]. No pretrained
-weights: everything is trained from scratch by core/uncertainty/training.py.
+weights: everything is trained from scratch by the research pipeline (research/training.py).
 
 Weight files hold both networks, their architecture and how they were trained; ``load_model``
 gives a clear error for a missing, truncated or foreign file.
 """
 from __future__ import annotations
 
+import functools
 import io
 import os
 from pathlib import Path
@@ -219,12 +220,12 @@ def load_model(path: str | os.PathLike | None = None, device: str | torch.device
     path = Path(path) if path else DEFAULT_WEIGHTS
     if not path.is_file():
         raise WeightsError(f"uncertainty model weights not found at {path}; train them with "
-                           f"'auto3r uq-train --data DIR --out {path}' or reinstall Auto3R")
+                           f"'python -m auto3r.research uq-train --data DIR --out {path}' or reinstall Auto3R")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated zip, pickle garbage, wrong file type ...
         raise WeightsError(f"uncertainty model weights at {path} are corrupt or unreadable "
-                           f"({type(e).__name__}); retrain with 'auto3r uq-train' or reinstall Auto3R") from None
+                           f"({type(e).__name__}); retrain them ('python -m auto3r.research uq-train') or reinstall Auto3R") from None
     if not isinstance(blob, dict) or blob.get("format") != WEIGHTS_FORMAT:
         raise WeightsError(f"{path} is not an Auto3R uncertainty model (expected format {WEIGHTS_FORMAT})")
     try:
@@ -234,3 +235,15 @@ def load_model(path: str | os.PathLike | None = None, device: str | torch.device
     except (KeyError, RuntimeError, ValueError) as e:
         raise WeightsError(f"{path} does not match the {blob.get('backbone')!r} architecture: {e}") from None
     return model.to(device).eval()
+
+
+@functools.lru_cache(maxsize=4)
+def _cached(path: str, mtime: float, device: str) -> UQModel:
+    return load_model(path, device)
+
+
+def cached_model(weights=None, device="cpu") -> UQModel:
+    """``load_model``, kept while the file is unchanged (policies and the estimate share one copy)."""
+    path = os.fspath(weights or DEFAULT_WEIGHTS)
+    mtime = os.path.getmtime(path) if os.path.exists(path) else 0.0
+    return _cached(path, mtime, str(device))

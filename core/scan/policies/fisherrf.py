@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ...render.fisher import fisher_diag
-from . import register
+from .registry import register
 
 
 @register("fisherrf")

@@ -1,7 +1,7 @@
 """Random next view (the lower baseline)."""
 from __future__ import annotations
 
-from . import register
+from .registry import register
 
 
 @register("random")
