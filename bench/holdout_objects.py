@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/holdout_objects.py --out out/holdout     (writes out/holdout/NAME.blend)
 
-The uncertainty networks are trained on auto3r_addon/procedural.py's random objects: joined
+The uncertainty networks are trained on research/procedural.py's random objects: joined
 primitives with noise / Voronoi / wave / checker / magic colour ramps. These objects are built
 differently (lathed profiles, swept tubes, boolean cuts, assembled furniture) and most carry a
 texture the generator never makes (brick, fine high-detail noise, thin stripes, a painted
@@ -85,17 +85,10 @@ def _box(name, size, loc):
 
 
 def _join(objs, name):
-    import bpy
-    for o in bpy.context.view_layer.objects:
-        o.select_set(False)
-    for o in objs:
-        o.select_set(True)
-    bpy.context.view_layer.objects.active = objs[0]
-    if len(objs) > 1:
-        with bpy.context.temp_override(active_object=objs[0], selected_editable_objects=objs, selected_objects=objs):
-            bpy.ops.object.join()
-    objs[0].name = name
-    return objs[0]
+    from auto3r.research.procedural import join_parts
+    o = join_parts(objs)
+    o.name = name
+    return o
 
 
 def _smooth(obj):

@@ -44,7 +44,7 @@ def _scan(replay, store=None, resume=None, should_stop=None, **kw):
 
 def test_shipped_weights_have_their_calibration():
     cal = Calibration.load()
-    assert cal is not None, f"{calibration_path()} is missing: run bench/uq_calibration.py --write"
+    assert cal is not None, f"{calibration_path()} is missing: run python -m auto3r.research calibrate --write"
     assert cal.weights_sha256 == weights_sha(DEFAULT_WEIGHTS)
     assert cal.coef["log10_u"] < 0           # more predicted error on the probes, lower PSNR
     # other weights (a copy of the file, changed) get no calibration, not the shipped one

@@ -117,10 +117,13 @@ def test_zip_contents(built_zip, other_line_zip):
                      "auto3r_addon/candidates.py", "auto3r_addon/target.py"):
         assert required in names, required
     unwanted = [n for n in names if n.startswith(("tests/", "bench/", ".venv/", ".git", "wheels/", ".ci/",
-                                                  "out/", "dist/", "docs/", "tools/"))
+                                                  "out/", "dist/", "docs/", "tools/", "research/"))
                 or "__pycache__" in n or n.endswith((".pyc", ".egg-info")) or "/" not in n and n in
                 ("Makefile", "pyproject.toml", "requirements.txt", "requirements-dev.txt")]
     assert not unwanted, unwanted
+    # the research pipeline stays out: the add-on only loads the weights and the calibration
+    assert {"core/weights/auto3r_uq.pt", "core/weights/auto3r_uq_calibration.json"} <= names
+    assert not [n for n in names if "procedural" in n or "uqdata" in n or n.endswith(("/data.py", "/training.py"))]
     manifest = _manifest(built_zip)
     assert manifest["id"] == "auto3r" and manifest["version"] == "0.1.0"
     assert "wheels" not in manifest and "platforms" not in manifest  # --wheels none

@@ -1,10 +1,10 @@
 """Generate the uncertainty model's training data (Blender side; main thread).
 
-    auto3r uq-data --out DIR --objects N
+    python -m auto3r.research uq-data --out DIR --objects N
 
 For object i (seeded by (seed, i)): a random procedural object (procedural.py) under a random
 bundled world HDRI (random rotation and strength), ``views`` random viewpoints on a sphere
-around it rendered with Cycles, then core.uqdata.object_samples trains 3DGS on random subsets
+around it rendered with Cycles, then data.object_samples trains 3DGS on random subsets
 and stores render/target pairs. One file per object, written atomically: rerunning the command
 resumes where it stopped. The benchmark objects (suzanne, duck, bunny) are never generated.
 """
@@ -18,14 +18,14 @@ from typing import Callable
 import bpy
 import numpy as np
 
-from ..core.uncertainty import data as U
-from ..core.scan import layouts as VP
+from . import data as U
+from ..core import viewpoints as VP
 from ..core.cameras import look_at
 from ..core.fileio import ensure_writable_dir
 from ..core.scan.setup import EXTENT_FACTOR, padded_box
-from . import scene as S
+from ..auto3r_addon import scene as S
 from ..core.scan.config import HDRI_NAMES
-from .capture import BlenderCapturer, RenderSettings
+from ..auto3r_addon.capture import BlenderCapturer, RenderSettings
 from .procedural import build_random_object
 
 

@@ -1,6 +1,6 @@
 """Calibrate the scan's quality estimate: predicted against true held-out PSNR.
 
-    .venv/bin/python bench/uq_calibration.py --runs out/bench/cal_quick,out/bench/cal_standard \
+    .venv/bin/python -m auto3r.research calibrate --runs out/bench/cal_quick,out/bench/cal_standard \
         --write core/weights/auto3r_uq_calibration.json --json out/bench/uq_calibration.json
 
 Reads bench/active.py's cached runs (every selection step records the estimate's features,
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import write_json
+from ..core.fileio import atomic_write_text
 
 DEV_OBJECTS = ("suzanne", "duck", "bunny")
 SETS = {"probes": ("log10_u", "log2_res"), "full": ("log10_u", "log2_res", "train_psnr", "train_log10_u")}
@@ -140,8 +140,13 @@ def stop_table(stop_dir: Path, budget_dir: Path) -> dict:
     return out
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def write_json(path, obj) -> Path:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    return atomic_write_text(path, json.dumps(obj, indent=1))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m auto3r.research calibrate", description=__doc__.split("\n")[0])
     ap.add_argument("--runs", required=True, help="comma-separated bench/active.py --out folders")
     ap.add_argument("--objects", default=",".join(DEV_OBJECTS), help="the objects the fit uses")
     ap.add_argument("--write", default=None, help="write the calibration file here")
@@ -149,8 +154,8 @@ def main():
     ap.add_argument("--json", default="out/bench/uq_calibration.json")
     ap.add_argument("--stop", action="append", default=[], metavar="DIR:BUDGET_DIR",
                     help="also compare a stop-rule benchmark's runs with the full-budget runs")
-    args = ap.parse_args()
-    from auto3r.core.uncertainty.estimate import Calibration, weights_sha
+    args = ap.parse_args(argv)
+    from ..core.uncertainty.estimate import Calibration, weights_sha
     objects = [o for o in args.objects.split(",") if o]
     rows = [r for r in states(args.runs.split(",")) if r["object"] in objects]
     if not rows:
@@ -181,10 +186,6 @@ def main():
     if args.write:
         cal = Calibration(coef["intercept"], {k: w for k, w in coef.items() if k != "intercept"},
                           weights_sha(args.weights),
-                          f"bench/uq_calibration.py: {len(rows)} scan states of {', '.join(objects)} ({args.runs})")
+                          f"research/calibration.py: {len(rows)} scan states of {', '.join(objects)} ({args.runs})")
         print(f"wrote {cal.save(args.write)}")
     print(f"wrote {write_json(args.json, report)}")
-
-
-if __name__ == "__main__":
-    main()

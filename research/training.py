@@ -1,6 +1,6 @@
-"""Train the two uncertainty networks on data from ``auto3r uq-data`` (no bpy).
+"""Train the two uncertainty networks on data from ``uq-data`` (no bpy).
 
-    auto3r uq-train --data DIR --out WEIGHTS.pt [--epochs E] [--minutes M]
+    python -m auto3r.research uq-train --data DIR --out WEIGHTS.pt [--epochs E] [--minutes M]
 
 L1 loss on both maps (as the paper); optionally (``--rank-weight``) a ranking term: batches are
 then whole snapshots (every held-out view rendered from one reconstruction state), and a pairwise
@@ -29,9 +29,9 @@ import torch
 import torch.nn.functional as F
 
 from . import data as UD
-from ..fileio import atomic_write_bytes, atomic_write_text
-from .network import UQModel, color_input, depth_input, load_model, n_params, normalize_depth, save_model
-from .score import LAM2_DIVISOR, view_scores
+from ..core.fileio import atomic_write_bytes, atomic_write_text
+from ..core.uncertainty.network import UQModel, color_input, depth_input, load_model, n_params, normalize_depth, save_model
+from ..core.uncertainty.score import LAM2_DIVISOR, view_scores
 
 
 def _roots(data) -> list[Path]:

@@ -1,6 +1,6 @@
 """Training data for the Auto3R uncertainty networks (no bpy).
 
-For one object with ground-truth views (rendered by Blender, see auto3r_addon/uqdata.py):
+For one object with ground-truth views (rendered by Blender, see research/generate.py):
 train 3DGS on random subsets of 2-25 views, snapshot it at several training stages (so every
 quality level of a real scan is seen), render views it was NOT trained on and pair each render
 with its targets:
@@ -30,17 +30,17 @@ import time
 import numpy as np
 import torch
 
-from ..fileio import atomic_write_bytes, atomic_write_text
-from ..metrics import ssim_map
-from ..training.trainer import Trainer, TrainConfig
-from ..scan.layouts import farthest_point_order
-from ..assets.captures import View
+from ..core.fileio import atomic_write_bytes, atomic_write_text
+from ..core.metrics import ssim_map
+from ..core.training.trainer import Trainer, TrainConfig
+from ..core.viewpoints import farthest_point_order
+from ..core.assets.captures import View
 
 FORMAT_VERSION = 1
 DEPTH_TAU = 0.4     # depth error normaliser, in object radii (3DGS expected depth is biased ~0.1 r)
 FG = 0.5            # alpha threshold for "sees the object"
 MODES = ("subsets", "active")
-PART_SETS = ("base", "thin")  # as auto3r_addon/procedural.py
+PART_SETS = ("base", "thin")  # as research/procedural.py
 
 
 @dataclass
@@ -139,7 +139,7 @@ def _snapshot(tr: Trainer, views: list[View], eval_idx, radius: float, rows: dic
 
 def _active_run(views, box_min, box_max, extent, radius, cfg, rng, rows, meta, sub, should_stop) -> bool:
     """One replay of the active loop with random additions; False if stopped."""
-    from ..scan.schedule import view_schedule
+    from ..core.scan.schedule import view_schedule
     pos = np.stack([v.camera.center for v in views])
     first = int(rng.integers(len(views)))
     taken = farthest_point_order(pos, first=first, k=cfg.initial_views)
@@ -224,7 +224,7 @@ def write_manifest(root: Path, cfg: UQDataConfig, extra: dict | None = None) -> 
 def list_objects(root: Path) -> list[Path]:
     files = sorted((Path(root) / "objects").glob("obj_*.npz"))
     if not files:
-        raise FileNotFoundError(f"no training data in {root}; generate it with 'auto3r uq-data --out {root}'")
+        raise FileNotFoundError(f"no training data in {root}; generate it with 'python -m auto3r.research uq-data --out {root}'")
     return files
 
 

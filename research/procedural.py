@@ -17,8 +17,8 @@ import math
 import bpy
 import numpy as np
 
-from ..core.uncertainty.data import PART_SETS
-from .scene import principled_material
+from .data import PART_SETS
+from ..auto3r_addon.scene import principled_material
 
 PRIMITIVES = ("cube", "uv_sphere", "ico_sphere", "cylinder", "cone", "torus", "blob")
 # parts a few pixels wide or see-through (``parts="thin"``): where error hides from a score that
@@ -82,7 +82,8 @@ def _z_to(d) -> tuple:
     return tuple(float(x) for x in q)
 
 
-def _join_selected(parts):
+def join_parts(parts):
+    """Join ``parts`` into the first one (made active); the joined object."""
     for o in bpy.context.view_layer.objects:
         o.select_set(False)
     for o in parts:
@@ -101,7 +102,7 @@ def _add_thin_part(kind: str, rng: np.random.Generator):
         r = float(rng.uniform(0.012, 0.04))
         rods = [_rod(rng.uniform(-0.5, 0.5, 3), rng.uniform(-0.5, 0.5, 3), r)
                 for _ in range(int(rng.integers(3, 8)))]
-        obj = _join_selected(rods)
+        obj = join_parts(rods)
     elif kind == "legs":    # a table/chair frame: 3-4 legs, rails between them, sometimes a top
         r = float(rng.uniform(0.015, 0.045))
         w, d, h = rng.uniform(0.3, 0.5), rng.uniform(0.3, 0.5), rng.uniform(0.35, 0.5)
@@ -120,7 +121,7 @@ def _add_thin_part(kind: str, rng: np.random.Generator):
             top.scale = (2.2 * w, 2.2 * d, float(rng.uniform(0.02, 0.06)))
             bpy.ops.object.transform_apply(location=False, rotation=False, scale=True)
             parts.append(top)
-        obj = _join_selected(parts)
+        obj = join_parts(parts)
     elif kind == "lattice":  # the edges of a cube, cylinder or sphere as bars: see-through
         base = str(rng.choice(["cube", "cylinder", "ico_sphere"]))
         if base == "cube":
@@ -279,7 +280,7 @@ def build_random_object(rng: np.random.Generator, name: str = "UQObject",
         with bpy.context.temp_override(object=o, active_object=o, selected_objects=[o]):
             for m in list(o.modifiers):
                 bpy.ops.object.modifier_apply(modifier=m.name)
-    obj = _join_selected(parts)
+    obj = join_parts(parts)
     obj.name = name
     if len(obj.data.vertices) == 0:
         raise RuntimeError("procedural object has no vertices")

@@ -12,13 +12,13 @@ pytestmark = pytest.mark.blender
 
 
 def _tiny_cfg():
-    from auto3r.core.uncertainty.data import UQDataConfig
+    from auto3r.research.data import UQDataConfig
     return UQDataConfig(resolution=24, samples=2, views=8, subsets=1, min_train=2, max_train=3,
                         iterations=30, snapshots=[10, 30], eval_per_snapshot=2, init_points=300)
 
 
 def test_procedural_objects_vary_and_are_deterministic(blender):
-    from auto3r.auto3r_addon.procedural import build_random_object
+    from auto3r.research.procedural import build_random_object
     from auto3r.auto3r_addon.scene import object_bounds
     sigs = []
     for seed in (3, 3, 4):
@@ -32,7 +32,7 @@ def test_procedural_objects_vary_and_are_deterministic(blender):
 
 
 def test_blob_is_organic_and_no_benchmark_shape_is_a_primitive(blender):
-    from auto3r.auto3r_addon import procedural as P
+    from auto3r.research import procedural as P
     assert "monkey" not in P.PRIMITIVES  # Blender's monkey is the benchmark's suzanne
     blender.ops.wm.read_factory_settings(use_empty=True)
     obj = P._add_primitive("blob", np.random.default_rng(0))
@@ -45,7 +45,7 @@ def test_blob_is_organic_and_no_benchmark_shape_is_a_primitive(blender):
 
 def test_thin_parts_are_thin_and_only_the_thin_set_draws_them(blender):
     import bmesh
-    from auto3r.auto3r_addon import procedural as P
+    from auto3r.research import procedural as P
     for i, kind in enumerate(P.THIN_PRIMITIVES + ("cube",)):
         for seed in range(3):
             blender.ops.wm.read_factory_settings(use_empty=True)
@@ -76,9 +76,9 @@ def test_thin_parts_are_thin_and_only_the_thin_set_draws_them(blender):
 
 
 def test_generator_tiny_end_to_end_resume_and_train(blender, tmp_path):
-    from auto3r.auto3r_addon import uqdata
-    from auto3r.core.uncertainty import data as U
-    from auto3r.core.uncertainty import training as uqtrain
+    from auto3r.research import generate as uqdata
+    from auto3r.research import data as U
+    from auto3r.research import training as uqtrain
     from auto3r.core.uncertainty.network import load_model
     cfg = _tiny_cfg()
     root = tmp_path / "uq"
@@ -124,7 +124,7 @@ def test_generator_tiny_end_to_end_resume_and_train(blender, tmp_path):
     from auto3r.core.training.trainer import Trainer, TrainConfig
     from auto3r.core.assets.captures import View
     from auto3r.core.cameras import Camera, look_at
-    # a small reconstruction of the stored ground truth, scored by every variant
+    # a small reconstruction of the stored ground truth, scored by both Auto3R policies
     cams = [Camera.from_fov(look_at(np.array([3.0 * np.cos(a), 3.0 * np.sin(a), 0.5]), np.zeros(3)), 24, 24, 40)
             for a in np.linspace(0, 2 * np.pi, 6, endpoint=False)]
     views = [View(c, z["gt_rgb"][k] / 255.0, z["gt_alpha"][k] / 255.0, z["gt_depth"][k].astype(np.float32))
@@ -132,7 +132,7 @@ def test_generator_tiny_end_to_end_resume_and_train(blender, tmp_path):
     tr = Trainer(TrainConfig(iterations=20, init_points=200), -np.ones(3), np.ones(3), 4.0, views)
     tr.train(20)
     avail = np.array([2, 3, 4, 5])
-    for name in ("auto3r", "auto3r-no-depth-uq", "auto3r-no-depth-blend", "auto3r-depth2"):
+    for name in ("auto3r", "auto3r-paper"):
         pol = get_policy(name, weights=str(w), resolution=16)
         ctx = SelectionContext(tr, cams, avail, [0, 1], 20, 0, np.random.default_rng(0), np.zeros(3))
         s = pol.score(ctx)
@@ -143,10 +143,10 @@ def test_generator_tiny_end_to_end_resume_and_train(blender, tmp_path):
 
 
 def test_generator_active_mode_replays_the_scan_schedule(blender, tmp_path):
-    from auto3r.auto3r_addon import uqdata
-    from auto3r.core.uncertainty import data as U
+    from auto3r.research import generate as uqdata
+    from auto3r.research import data as U
     from auto3r.core.scan.schedule import view_schedule
-    from auto3r.core.uncertainty import training as uqtrain
+    from auto3r.research import training as uqtrain
     cfg = U.UQDataConfig(resolution=24, samples=2, views=10, subsets=1, iterations=60, eval_per_snapshot=3,
                          init_points=300, mode="active", initial_views=2, final_views=6, warmup=10)
     root = tmp_path / "uqa"

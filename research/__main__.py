@@ -1,0 +1,120 @@
+"""python -m auto3r.research uq-data | uq-train | calibrate (see research/__init__.py).
+
+    uq-data --out DIR --objects N [--start I] [--mode subsets|active] [--resolution PX] ...
+    uq-train --data DIR[,DIR2] --out WEIGHTS.pt [--epochs E] [--minutes M]
+             [--backbone light|resnet50] [--rank-weight W] [--init WEIGHTS.pt]
+    calibrate --runs DIR[,DIR2] [--write FILE] [--json FILE] [--stop DIR:BUDGET_DIR]
+
+Errors print one readable line and exit with status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m auto3r.research",
+                                description="Auto3R research pipeline: the uncertainty model's data, training "
+                                            "and the quality estimate's calibration")
+    p.add_argument("--debug", action="store_true", help="print full tracebacks")
+    sub = p.add_subparsers(dest="command", required=True)
+    d = sub.add_parser("uq-data", help="generate training data for the uncertainty networks (resumable)")
+    d.add_argument("--out", required=True, help="data folder (outside git); rerun to resume")
+    d.add_argument("--objects", type=int, required=True, help="procedural objects to generate")
+    d.add_argument("--start", type=int, default=0, help="index of the first object")
+    d.add_argument("--resolution", type=int, default=64)
+    d.add_argument("--views", type=int, default=60, help="random views per object (default 60)")
+    d.add_argument("--subsets", type=int, default=2, help="3DGS runs per object on random 2-25 view subsets")
+    d.add_argument("--iterations", type=int, default=None,
+                   help="3DGS iterations per run (default 1500; 2000 in active mode, the quick benchmark's budget)")
+    d.add_argument("--mode", default="subsets", choices=["subsets", "active"],
+                   help="subsets: 3DGS on random 2-25 view subsets; active: replay the active loop's schedule "
+                        "with random additions (states a policy really scores)")
+    d.add_argument("--eval-per-snapshot", type=int, default=8, help="held-out views rendered per snapshot")
+    d.add_argument("--parts", default="base", choices=["base", "thin"],
+                   help="procedural parts: base (primitives, blobs), or thin (half of the parts rods, "
+                        "leg frames, lattices and grilles: thin and see-through geometry)")
+    d.add_argument("--seed", type=int, default=0)
+    t = sub.add_parser("uq-train", help="train the uncertainty networks on generated data (resumable)")
+    t.add_argument("--data", required=True, help="folder written by uq-data (or several, comma-separated)")
+    t.add_argument("--rank-weight", type=float, default=0.0,
+                   help="weight of a within-snapshot ranking term (default 0: the paper's L1 loss only)")
+    t.add_argument("--init", default=None, help="start from these weights (fine-tune) instead of from scratch")
+    t.add_argument("--out", required=True, help="weights file to write (.pt)")
+    t.add_argument("--backbone", default="light", choices=["light", "resnet50"])
+    t.add_argument("--widths", default=None, metavar="W0,W1,...",
+                   help="the light U-Net's channel widths per level (default 8,16,32,64,128)")
+    t.add_argument("--epochs", type=int, default=30)
+    t.add_argument("--batch", type=int, default=32)
+    t.add_argument("--lr", type=float, default=1e-3)
+    t.add_argument("--minutes", type=float, default=0.0, help="stop (resumably) after this many minutes")
+    t.add_argument("--seed", type=int, default=0)
+    c = sub.add_parser("calibrate", help="fit the quality estimate's calibration on bench/active.py runs",
+                       add_help=False)
+    c.add_argument("rest", nargs=argparse.REMAINDER)
+    return p
+
+
+def _uq_data(args) -> int:
+    from . import generate
+    from .data import UQDataConfig
+    its = args.iterations or (2000 if args.mode == "active" else 1500)
+    cfg = UQDataConfig(resolution=args.resolution, views=args.views, subsets=args.subsets,
+                       iterations=its, seed=args.seed, mode=args.mode, eval_per_snapshot=args.eval_per_snapshot,
+                       parts=args.parts, snapshots=[max(1, its // 10), max(1, its // 3), its])
+    n = generate.generate(args.out, args.objects, cfg, start=args.start)
+    print(f"[auto3r] uq-data: {n} new objects in {args.out}", flush=True)
+    return 0
+
+
+def parse_widths(text: str | None, backbone: str) -> tuple[int, ...] | None:
+    if not text:
+        return None
+    try:
+        widths = tuple(int(w) for w in text.split(","))
+    except ValueError:
+        raise ValueError(f"--widths {text!r}: expected comma-separated integers, e.g. 8,16,32,64,128") from None
+    if len(widths) < 2 or min(widths) < 1 or backbone != "light":
+        raise ValueError(f"--widths {text!r}: the light backbone's widths, at least two levels, each >= 1")
+    return widths
+
+
+def _uq_train(args) -> int:
+    from . import training
+    cfg = training.UQTrainConfig(backbone=args.backbone, epochs=args.epochs, batch=args.batch, lr=args.lr,
+                                 minutes=args.minutes, seed=args.seed, rank_weight=args.rank_weight, init=args.init,
+                                 widths=parse_widths(args.widths, args.backbone))
+    training.train(args.data, args.out, cfg)
+    return 0
+
+
+def _calibrate(args) -> int:
+    from . import calibration
+    calibration.main(args.rest)
+    return 0
+
+
+def run(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return {"uq-data": _uq_data, "uq-train": _uq_train, "calibrate": _calibrate}[args.command](args)
+    except (ValueError, OSError) as e:
+        if args.debug:
+            raise
+        print(f"auto3r.research: error: {e}", file=sys.stderr)
+        return 2
+
+
+def main(argv=None):
+    from ..core import threads
+    threads.configure()      # before torch / numba load (core/threads.py)
+    code = run(argv)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)           # the bpy module can crash during interpreter shutdown
+
+
+if __name__ == "__main__":
+    main()
