@@ -8,7 +8,7 @@ the working pool needs, and a scan slows many times over. :func:`configure` make
 sleep (``OMP_WAIT_POLICY=PASSIVE``, read when a runtime loads, so it must run before torch or
 numba is imported) and sizes both pools. Every front end calls :func:`configure` first: the CLI
 (and so the batch children and ``blender --python blender_cli.py``), the add-on's register(),
-and the benchmarks. Measured in bench/contention.py (docs/results.md, "Under contention").
+and the benchmarks. Measured in bench/contention.py (docs/results.md).
 """
 from __future__ import annotations
 

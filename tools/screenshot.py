@@ -1,13 +1,13 @@
 #!/usr/bin/env python3
-"""Regenerate the README screenshot: a scan in the bpy module, then a Workbench (Solid) render.
+"""Regenerate the README screenshot: a scan in the bpy module, then a Cycles render of the scene.
 
     .venv/bin/python tools/screenshot.py [--out docs/screenshot.png] [--quick]
 
 Runs the add-on's own operators (Place Candidates, Start Scan) on the built-in Suzanne, then
-renders the scene with Workbench, the engine of the Solid viewport, in its default Material
-colour: candidate cones coloured by the last selection step's score (blue = low, red = high),
-captured views green with their capture number, and the live Gaussian object. The target mesh is
-hidden in the render so the Gaussians show.
+renders the scene with Cycles (the splats drawn as splats, as the add-on's Gaussian object renders
+for an artist): candidate cones coloured by the last selection step's score (blue = low, red =
+high), captured views green with their capture number, and the Gaussian asset. The target mesh
+is hidden in the render so the Gaussians show.
 """
 from __future__ import annotations
 
@@ -69,14 +69,12 @@ def main(argv=None) -> int:
     scene.camera = cam
     target.hide_render = True
     r = scene.render
-    r.engine = 'BLENDER_WORKBENCH'
+    r.engine = 'CYCLES'
+    scene.cycles.samples, scene.cycles.device = 32, 'CPU'
+    from auto3r.auto3r_addon import splat_display
+    splat_display.configure_cycles(scene)     # enough transparent bounces for the splats
     r.resolution_x, r.resolution_y, r.resolution_percentage = args.width, args.height, 100
     r.film_transparent = False
-    sh = scene.display.shading
-    sh.light = 'STUDIO'
-    sh.color_type = 'MATERIAL'   # the Solid viewport's default
-    sh.show_cavity = False
-    scene.display.render_aa = '8'
     world = bpy.data.worlds.get("Screenshot World") or bpy.data.worlds.new("Screenshot World")
     world.color = (0.05, 0.05, 0.055)
     scene.world = world
