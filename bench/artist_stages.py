@@ -1,4 +1,4 @@
-"""Coarse-to-fine training settings, replayed on a finished scan (issue 17's artist preset).
+"""Coarse-to-fine training settings, replayed on a finished scan (the artist preset).
 
     .venv/bin/python bench/artist_stages.py --scan out/bench/presets/duck_artist \
         --variants shipped,flat,no-densify,stay-256 --json out/bench/artist_stages_duck.json

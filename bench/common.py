@@ -26,7 +26,7 @@ PRESETS = {
     # CPU, minutes: 64 px, 64 candidates, 32 test views
     "quick": dict(resolution=64, candidates=64, test_views=32, iterations=2000, samples=16,
                   initial_views=4, final_views=20),
-    # between the two (issue 17): the default scan's 128 px, twice the candidates, 1.5x the training
+    # between the two: the default scan's 128 px, twice the candidates, 1.5x the training
     "standard": dict(resolution=128, candidates=128, test_views=32, iterations=3000, samples=32,
                      initial_views=4, final_views=20),
     # the paper's protocol (a bigger machine): 256 candidates, 256 test views, 30k iterations

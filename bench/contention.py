@@ -14,7 +14,7 @@ looks like to the scheduler). Thread settings compared, in the same run:
 * ``auto3r``: what the product does (core/threads.py: passive waits, thread counts that follow the
   cores actually free).
 
-The target (issue 17): beside one and two busy processes, within 2x of the quiet time.
+The target: beside one and two busy processes, within 2x of the quiet time.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Our own held-out objects for judging the uncertainty model on shapes it has never seen (issue 17).
+"""Our own held-out objects for judging the uncertainty model on shapes it has never seen.
 
     .venv/bin/python bench/holdout_objects.py --out out/holdout     (writes out/holdout/NAME.blend)
 
