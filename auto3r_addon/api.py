@@ -24,6 +24,7 @@ from ..core.scan.config import DEFAULT_OBJECT, ConfigError
 from ..core.scan.setup import SetupError
 from ..core.deps import require_scan_dependencies
 from ..core.scan.folder import prepare_output
+from ..core.fileio import ensure_writable_dir
 from . import scene as S
 from .capture import CaptureStage, render_settings
 
@@ -142,11 +143,23 @@ def scan(config: ScanConfig, out, object=DEFAULT_OBJECT,
     config = config.validate().resolved()
     if not isinstance(object, bpy.types.Object):
         load_target_check(object)
-    out = prepare_output(out, overwrite)     # fail before any expensive work
-    policy = make_policy(config)             # bad weights fail here too
-    store = store or ScanStore(out)
-    return _run(config, out, object, progress, should_stop, policy, store, None,
-                {"object": object_spec(object)})
+    store = store or ScanStore(ensure_writable_dir(out))
+    with _holding(store, "an Auto3R scan (Python API)"):   # one writer: before --overwrite removes anything
+        out = prepare_output(store.out, overwrite)     # fail before any expensive work
+        policy = make_policy(config)             # bad weights fail here too
+        return _run(config, out, object, progress, should_stop, policy, store, None,
+                    {"object": object_spec(object)})
+
+
+@contextlib.contextmanager
+def _holding(store: ScanStore, what: str):
+    """The folder's lock for the scan's whole life (already held: by the caller, who releases it)."""
+    took = store.hold(what)
+    try:
+        yield store
+    finally:
+        if took:
+            store.release()
 
 
 def resume(out, progress: Callable[[dict], None] | None = log_progress,
@@ -156,6 +169,13 @@ def resume(out, progress: Callable[[dict], None] | None = log_progress,
     require_scan_dependencies()
     _check_out(out)
     store = store or ScanStore(os.fspath(out))
+    if not store.out.is_dir():
+        check_resumable(store.out)        # "holds no scan checkpoint", and no folder made by the lock
+    with _holding(store, "an Auto3R scan (Python API)"):
+        return _resume(store, progress, should_stop, object)
+
+
+def _resume(store: ScanStore, progress, should_stop, object) -> dict:
     st = check_resumable(store.out)
     try:
         config = ScanConfig.from_dict(st["config"]).validate().resolved()
@@ -184,6 +204,7 @@ def _run(config, out, object, progress, should_stop, policy, store, resume_state
                           resume=resume_state, extra=extra)
     if result.error and result.trainer is None:
         raise ScanFailed(result.error)
+    store.lock.check()            # never write, nor report, into a folder another process took over
     metrics = write_outputs(result, out, {**extra, "total_seconds": time.perf_counter() - t0})
     for note in result.notes:
         say(note)

@@ -95,6 +95,22 @@ def config_from_args(args) -> ScanConfig:
 
 
 def _scan(args) -> int:
+    from ..core.fileio import NoSpace
+    from ..core.scan.folder import CHECKPOINT
+    held: list = []                       # the folder's ScanStore once its lock is taken
+    try:
+        return _scan_holding(args, held)
+    except NoSpace as e:                  # the last complete checkpoint is intact (atomic writes)
+        if held and (held[0].out / CHECKPOINT).is_file():
+            raise NoSpace(f"{e}; the scan so far is kept: then continue it with auto3r scan --resume "
+                          f"{held[0].out}", e.path, e.needed, e.free) from None
+        raise
+    finally:
+        for store in held:
+            store.release()
+
+
+def _scan_holding(args, held: list) -> int:
     if args.resume is not None:
         defaults = ScanConfig().to_dict()   # what each flag holds when not given
         given = [cli_flag(name) for name, v in defaults.items() if getattr(args, name) != v]
@@ -102,9 +118,12 @@ def _scan(args) -> int:
                                         ("--object", args.object != DEFAULT_OBJECT), ("--overwrite", args.overwrite)) if on]
         if given:
             raise ValueError(f"--resume continues a scan with its own settings; drop {', '.join(given)}")
-        out = args.resume
-        from ..core.scan.checkpoint import check_resumable
+        out = os.path.expanduser(args.resume)
+        from ..core.scan.checkpoint import ScanStore, check_resumable
         check_resumable(out)              # before bpy is imported
+        store = ScanStore(out)
+        store.hold("auto3r scan --resume")   # one writer per folder, for the scan's whole life
+        held.append(store)
     else:
         if not args.out:
             raise ValueError("--out is required (or --resume DIR)")
@@ -112,13 +131,16 @@ def _scan(args) -> int:
         if args.object.lower() != DEFAULT_OBJECT:
             from ..core.assets.meshfiles import check_mesh_path, split_blend_object
             check_mesh_path(split_blend_object(args.object)[0])
+        from ..core.fileio import ensure_writable_dir
+        from ..core.scan.checkpoint import ScanStore
         from ..core.scan.folder import prepare_output
-        out = str(prepare_output(args.out, args.overwrite))
+        store = ScanStore(ensure_writable_dir(args.out))
+        store.hold("auto3r scan")         # before --overwrite removes anything; for the scan's whole life
+        held.append(store)
+        out = str(prepare_output(store.out, args.overwrite))
     from . import api
     from .capture import remove_temp_files
-    from ..core.scan.checkpoint import ScanStore
     from ..core.stopsignals import StopSignals
-    store = ScanStore(os.path.expanduser(out))
 
     def on_stuck(signum):  # a render holds the main thread: keep the Gaussians, clean up, go
         from ..core.assets.formats import write_ply, write_splat
@@ -203,6 +225,11 @@ def run(argv=None) -> int:
     except Exception as e:  # unexpected: still one line unless --debug
         if args.debug:
             raise
+        from ..core.fileio import NO_SPACE
+        if isinstance(e, OSError) and e.errno in NO_SPACE:   # a write outside core.fileio's
+            print(f"auto3r: error: no space left on the disk of {e.filename or 'an output folder'}; free some "
+                  f"space and run the command again", file=sys.stderr)
+            return 2
         print(f"auto3r: unexpected error: {type(e).__name__}: {e} (rerun with --debug for the traceback)",
               file=sys.stderr)
         return 1

@@ -37,7 +37,7 @@ import bpy
 from bpy.app.handlers import persistent
 
 from ..core.deps import require_scan_dependencies
-from ..core.fileio import OutputError
+from ..core.fileio import OutputError, ensure_writable_dir
 from ..core.scan.folder import prepare_output
 from ..core.scan.config import ConfigError, ScanConfig
 from ..core.scan.protocol import FG_MIN, CaptureCancelled, CaptureFailed, Pool, view_name
@@ -110,8 +110,15 @@ class ScanJob:
         self.config = config.validate().resolved()
         self.links_folder = links_folder
         check_target(obj)
+        from ..core.scan.checkpoint import ScanStore
         try:
-            prepare_output(out, overwrite)
+            self.store = ScanStore(ensure_writable_dir(out))
+            self.store.hold(f"a scan from Blender's Auto3R panel ({obj.name!r})")   # one writer, until _finish
+            try:
+                prepare_output(out, overwrite)
+            except BaseException:
+                self.store.release()
+                raise
         except OutputError as e:
             raise ScanError(_panel_words(str(e))) from None
         self.out, self.live_every = out, max(1, int(live_every))
@@ -143,7 +150,11 @@ class ScanJob:
         self._last_live = 0
         self.live_updates = 0
         self.files: list[str] = []
-        self._prepare(scene, obj)
+        try:
+            self._prepare(scene, obj)
+        except BaseException:
+            self.store.release()
+            raise
 
     # === main thread ===========================================================================
     def _prepare(self, scene, obj):
@@ -214,7 +225,7 @@ class ScanJob:
             self.path_views.append(view)
             self.train_views.append(view)
             self.train_indices.append(-1)
-        elif view.alpha.max() >= FG_MIN:  # else the scan stops: the view does not see the object
+        elif view.alpha.max() >= FG_MIN:  # else the loop skips it: the view sees nothing of the object
             self.captured.append(index)
             self.views.append(view)
             self.train_views.append(view)
@@ -319,6 +330,7 @@ class ScanJob:
         for note in self.notes:
             print(f"[auto3r] {note}", flush=True)
         self.running = False
+        self.store.release()
         _last[self.scene_name] = self
         self._write_props()
         self._push_undo()
@@ -411,12 +423,13 @@ class ScanJob:
         Blocking uses the worker thread too: torch runs several times slower on Blender's main
         thread (intra-op threads contend with Blender's own), and it keeps one code path."""
         global _current
-        if current() is not None:
-            raise ScanError(f"a scan of {current().target_name!r} is already running; cancel it first")
+        if current() is not None or mode not in ("auto", "background", "blocking", "inline"):
+            self.store.release()
+            if current() is not None:
+                raise ScanError(f"a scan of {current().target_name!r} is already running; cancel it first")
+            raise ValueError(f"unknown mode {mode!r}")
         if mode == "auto":
             mode = "blocking" if bpy.app.background else "background"
-        if mode not in ("background", "blocking", "inline"):
-            raise ValueError(f"unknown mode {mode!r}")
         self.mode = mode
         self.threaded = mode != "inline"
         self.running = True
@@ -519,12 +532,11 @@ class ScanJob:
 
     def _worker_main(self):
         from ..core.scan.loop import run_scan  # torch loads when a scan starts, not with the add-on
-        from ..core.scan.checkpoint import ScanStore
         from ..core.scan.outputs import write_outputs
         result, err = None, None
         try:
             result = run_scan(self.config, self.setup, self._capture, self._on_progress, self._stop.is_set,
-                              store=ScanStore(self.out), extra={"object": f"blend:{self.target_name}"})
+                              store=self.store, extra={"object": f"blend:{self.target_name}"})
         except Exception as e:  # noqa: BLE001 - reported in the panel; partial work is kept
             traceback.print_exc()
             err = f"{type(e).__name__}: {e}"
@@ -534,6 +546,7 @@ class ScanJob:
                          if result is not None and result.trajectory is not None else None)}
         if result is not None and result.trainer is not None and result.trainer.step > 0:
             try:
+                self.store.lock.check()    # never write, nor report, into a folder another process took over
                 res["metrics"] = write_outputs(result, self.out, {"object": self.target_name})
                 res["asset"] = result.asset
                 res["files"] = [str(Path(self.out) / f) for f in res["metrics"]["files"]]

@@ -5,9 +5,11 @@ folder, flushed, then renamed over the target, so a crash never leaves a half-wr
 """
 from __future__ import annotations
 
+import errno
 import math
 import os
 from pathlib import Path
+import shutil
 import tempfile
 
 import numpy as np
@@ -15,6 +17,33 @@ import numpy as np
 
 class OutputError(RuntimeError):
     """An output location cannot be used; the message says what to do."""
+
+
+class NoSpace(OutputError):
+    """The disk of an output folder is full (or over quota); ``needed`` bytes (None: unknown)."""
+
+    def __init__(self, message: str, path: Path, needed: int | None, free: int):
+        super().__init__(message)
+        self.path, self.needed, self.free = path, needed, free
+
+
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+
+
+def _mb(n: int) -> str:
+    return f"{n / 2**20:.1f} MB" if n >= 2**20 / 10 else f"{max(n, 0) / 1024:.0f} KB"
+
+
+def no_space(path: str | os.PathLike, needed: int | None) -> NoSpace:
+    """The one-line error for a write of ``needed`` bytes to ``path`` that ran out of space."""
+    path = Path(path)
+    try:
+        free = shutil.disk_usage(path.parent).free
+    except OSError:
+        free = 0
+    need = f"needs {_mb(needed)}" if needed else "needs more room"
+    return NoSpace(f"no space left on the disk of {path.parent}: writing {path.name} {need}, {_mb(free)} free; "
+                   f"free some space or choose another folder", path, needed, free)
 
 
 def _umask_mode() -> int:
@@ -25,7 +54,12 @@ def _umask_mode() -> int:
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as e:
+        if e.errno in NO_SPACE:
+            raise no_space(path, len(data)) from None
+        raise
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -33,11 +67,13 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
             os.fsync(f.fileno())
         os.chmod(tmp, _umask_mode())  # mkstemp makes 0600; use the normal file mode
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(e, OSError) and e.errno in NO_SPACE:   # the old file at ``path`` is intact
+            raise no_space(path, len(data)) from None
         raise
     return path
 
@@ -57,8 +93,13 @@ class atomic_path:
         self.suffix = suffix or self.path.suffix
 
     def __enter__(self) -> Path:
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.stem}.", suffix=".tmp" + self.suffix,
-                                   dir=self.path.parent)
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.stem}.", suffix=".tmp" + self.suffix,
+                                       dir=self.path.parent)
+        except OSError as e:
+            if e.errno in NO_SPACE:
+                raise no_space(self.path, None) from None
+            raise
         os.close(fd)
         self.tmp = Path(tmp)
         return self.tmp
@@ -70,6 +111,8 @@ class atomic_path:
                 os.replace(self.tmp, self.path)
         finally:
             self.tmp.unlink(missing_ok=True)  # no-op after a successful rename
+        if isinstance(exc, OSError) and exc.errno in NO_SPACE:   # the writer ran out of room
+            raise no_space(self.path, None) from None
         return False
 
 

@@ -22,6 +22,7 @@ import numpy as np
 from ..assets.captures import View
 from ..cameras import Camera
 from ..fileio import atomic_write_bytes
+from ..folderlock import FolderLock
 
 from .folder import CHECKPOINT, VIEWS_DIR
 
@@ -34,13 +35,27 @@ class ResumeError(ValueError):
 
 
 class ScanStore:
-    """The checkpoint files of one output folder."""
+    """The checkpoint files of one output folder, and the folder's lock while a scan holds it."""
 
     def __init__(self, out: str | os.PathLike):
         self.out = Path(out)
         self.path = self.out / CHECKPOINT
         self.views = self.out / VIEWS_DIR
         self.waiting = None      # the scan loop while its trainer waits on a capture (see emergency_asset)
+        self.lock = FolderLock(self.out)
+
+    # --- the folder's one writer (core/folderlock.py) ----------------------------------------
+    def hold(self, what: str = "an Auto3R scan") -> bool:
+        """Take the folder's lock for this scan (FolderBusy names the holder if another has it).
+        True when this call took it (the caller releases it); False when this store held it already."""
+        if self.lock.held:
+            return False
+        self.lock.what = what
+        self.lock.acquire()
+        return True
+
+    def release(self) -> None:
+        self.lock.release()
 
     # --- views ------------------------------------------------------------------------------
     def _view_path(self, name: str) -> Path:
@@ -103,6 +118,6 @@ class ScanStore:
 def check_resumable(out) -> dict:
     """The state of the scan in ``out``, or ResumeError if there is none to continue."""
     st = ScanStore(out).load()
-    if st.get("completed"):
+    if st.get("completed") and (Path(out) / "metrics.json").exists():   # done, outputs written (metrics.json last)
         raise ResumeError(f"the scan in {out} is complete; nothing to resume (pass --overwrite to scan again)")
     return st
