@@ -102,12 +102,13 @@ def _inputs(root: Path) -> list[str]:
             str(root / "shelf.blend") + ":Bottle"]
 
 
-def _batch(inputs, out, *extra, faults=FAULTS, timeout=600, wait=True):
+def _batch(inputs, out, *extra, faults=FAULTS, timeout=600, wait=True, cwd=None):
     env = {**os.environ, "AUTO3R_BATCH_FAULT": faults, "PYTHONNOUSERSITE": "1"}
     cmd = AUTO3R + ["batch", *inputs, "--out", str(out), "--timeout", TIMEOUT, "--max-memory", "2500", *TINY, *extra]
     if not wait:
-        return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
-    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+        return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
+                                cwd=cwd)
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, cwd=cwd)
 
 
 def _rows(out: Path) -> dict:
@@ -226,6 +227,49 @@ def test_batch_bad_input_is_one_line_and_exit_2(tmp_path, fixtures):
     r = subprocess.run([sys.executable, str(REPO / "blender_cli.py"), "--", "batch", str(tmp_path / "none.glb"),
                         "--out", str(tmp_path / "o3")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and r.stderr.startswith("auto3r: error: input") and "not found" in r.stderr
+
+
+@needs_bpy
+def test_two_batches_into_one_folder_one_waits_for_the_other(fixtures, tmp_path):
+    from auto3r.core.folderlock import LOCK_NAME, read_holder
+    out, inputs, longer = tmp_path / "out", [str(fixtures / "props" / "crate.obj")], ["--iterations", "200"]
+    a = _batch(inputs, out, *longer, wait=False)
+    deadline = time.monotonic() + 120
+    while read_holder(out).get("pid") != a.pid:      # A holds its folder before it scans anything
+        assert a.poll() is None and time.monotonic() < deadline, a.stdout.read().decode()
+        time.sleep(0.05)
+    b = _batch(inputs, out, *longer, timeout=120)
+    assert a.poll() is None, "batch A ended before B was refused: give A more iterations"
+    assert b.returncode == 2 and b.stderr.count("\n") == 1, b.stdout + b.stderr
+    assert b.stderr.startswith(f"auto3r: error: {out} is in use by auto3r batch (pid {a.pid} on "), b.stderr
+    assert a.wait(timeout=300) == 0, a.stdout.read().decode()
+    assert not (out / LOCK_NAME).exists()
+    b = _batch(inputs, out, *longer, timeout=120)    # A is gone: B runs, and finds A's object finished
+    assert b.returncode == 0 and "1 objects in" in b.stderr and "0 to do, 1 already finished" in b.stderr, b.stderr
+    assert json.loads((out / "objects" / "crate" / "done.json").read_text())["attempts"] == 1
+
+
+@needs_bpy
+def test_a_batch_inside_its_input_folder_has_only_the_user_s_objects(fixtures, tmp_path):
+    """``auto3r batch props --out props/out`` twice, props holding a link back to itself."""
+    props = tmp_path / "props"
+    props.mkdir()
+    for f in ("crate.obj", "crate.mtl", "crate_checker.png", "cone.stl"):
+        shutil.copy(fixtures / "props" / f, props / f)
+    (props / "again").symlink_to(".")
+    runs = []
+    for _ in range(2):
+        r = _batch(["props"], "props/out", cwd=tmp_path, timeout=300)
+        assert r.returncode == 0, r.stdout + r.stderr
+        runs.append((r.stderr, _rows(props / "out")))
+    assert list(runs[0][1]) == list(runs[1][1]) == ["cone", "crate"]
+    assert {n: r["source"] for n, r in runs[1][1].items()} == {"cone": str(props / "cone.stl"),
+                                                                "crate": str(props / "crate.obj")}
+    assert "0 to do, 2 already finished" in runs[1][0]
+    assert [line for line in runs[1][0].splitlines() if "skipped" in line] == [
+        "[auto3r] skipped props/again (the same folder as props, searched already)",
+        "[auto3r] skipped props/out (this batch's output)"]
+    assert len(json.loads((props / "out" / "batch.json").read_text())["objects"]) == 2
 
 
 def test_progress_line_counts_failures_and_eta():

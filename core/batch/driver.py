@@ -21,7 +21,8 @@ import signal
 import sys
 import time
 
-from ..fileio import atomic_write_text
+from ..fileio import atomic_write_text, ensure_writable_dir
+from ..folderlock import FolderLock
 from .inputs import BatchInputError, Item, OBJECTS_DIR, expand_inputs, open_manifest
 from .report import read_json, write_report
 from .runner import FAILED, JOB, MARKER, OK, RESULT, ObjectRun, Outcome
@@ -181,8 +182,9 @@ class LocalPool:
 
 
 def run_batch(inputs: list[str], out, config, opts: BatchOptions, say=None, progress_stream=None) -> int:
-    """Scan every input into ``out``; returns the exit status (0: every object ok,
-    EXIT_FAILED_OBJECTS: some failed, 128 + signal: interrupted). BatchInputError for bad input."""
+    """Scan every input into ``out``, holding its lock; returns the exit status (0: every object
+    ok, EXIT_FAILED_OBJECTS: some failed, 128 + signal: interrupted). BatchInputError for bad
+    input, FolderBusy (an OutputError) when another batch holds ``out``."""
     say = say or (lambda m: print(f"[auto3r] {m}", file=sys.stderr, flush=True))
     if opts.timeout < 0 or opts.workers < 0 or opts.max_memory_mb < 0 or opts.threads < 0:
         raise BatchInputError("--workers, --threads, --timeout and --max-memory must be 0 (auto or none) or positive")
@@ -193,10 +195,15 @@ def run_batch(inputs: list[str], out, config, opts: BatchOptions, say=None, prog
         from .ray_pool import check_address
         check_address(opts.ray)
     out = Path(os.path.abspath(os.path.expanduser(os.fspath(out))))
-    items = expand_inputs(inputs)
-    manifest = open_manifest(out, config.to_dict(), items, write=not opts.dry_run)
-    if opts.dry_run:
-        return _dry_run(items, manifest, out, opts)
+    items = expand_inputs(inputs, out, on_skip=lambda folder, why: say(f"skipped {folder} ({why})"))
+    if opts.dry_run:      # writes nothing: neither takes the folder's lock nor minds who holds it
+        return _dry_run(items, open_manifest(out, config.to_dict(), items, write=False), out, opts)
+    with FolderLock(ensure_writable_dir(out), "auto3r batch"):    # one batch per folder, for its whole run
+        return _run_locked(items, out, config, opts, say, progress_stream)
+
+
+def _run_locked(items: list[Item], out: Path, config, opts: BatchOptions, say, progress_stream) -> int:
+    manifest = open_manifest(out, config.to_dict(), items)
     todo, skipped, skipped_failed, unreadable = _jobs(items, manifest, out, config, opts)
     say(f"batch of {len(items)} objects in {out}: {len(todo) + unreadable} to do, {skipped} already finished"
         + (f" ({skipped_failed} failed: --retry-failed retries them)" if skipped_failed else ""))

@@ -3,6 +3,10 @@
 Inputs are files, folders (searched recursively for supported mesh files), glob patterns and
 list files (``@list.txt``, or any ``.txt`` / ``.lst`` input: one input per line, relative to the
 list's folder, lines starting with ``#`` are comments). A ``.blend`` input may name its object (``shelf.blend:Chair``).
+Outputs are not inputs: a folder search leaves out the batch's own folder and any folder holding a
+batch (``batch.json``) or a scan (``metrics.json``); a link to a folder is followed once (a link
+back up, ``props/again -> props``, is not followed at all), and a file reached by two paths is
+one object, named by the first.
 
 Each object gets a folder name once, recorded in ``OUT/batch.json``; names stay the same on every
 rerun, and identical file names in different folders get their parent folders' names in front.
@@ -10,18 +14,22 @@ rerun, and identical file names in different folders get their parent folders' n
 from __future__ import annotations
 
 from dataclasses import dataclass
+import fnmatch
 import glob
 import json
 import os
 from pathlib import Path
 import re
 import secrets
+from typing import Callable
 
 from ..assets.meshfiles import SUPPORTED_MESH_EXTENSIONS, split_blend_object
 from ..fileio import atomic_write_text
+from ..folderlock import LOCK_NAME
 
 LIST_SUFFIXES = (".txt", ".lst")
 MANIFEST = "batch.json"
+SCAN_METRICS = "metrics.json"          # a folder holding it holds a scan: an output, not an input
 OBJECTS_DIR = "objects"
 FORMAT_VERSION = 1
 
@@ -65,16 +73,106 @@ def _item(spec: str, base: Path | None = None) -> Item:
     return Item(str(path), obj, _problem(path))
 
 
-def _folder_items(folder: Path) -> list[Item]:
-    found = []
-    for root, dirs, files in os.walk(folder, followlinks=True):
-        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
-        found += [Path(root) / f for f in sorted(files)
-                  if not f.startswith(".") and Path(f).suffix.lower() in SUPPORTED_MESH_EXTENSIONS]
-    return [_item(str(p)) for p in found]
+def _inside(path: str, folder: str) -> bool:
+    try:
+        return os.path.commonpath([path, folder]) == folder
+    except ValueError:          # (Windows) on another drive
+        return False
 
 
-def _list_items(listfile: Path, seen: set) -> list[Item]:
+class _Search:
+    """One expansion's folder rules: the batch's own folder (``out``) and folders holding a batch
+    or a scan are outputs, not inputs; a folder reached again (a link back up, two links to one
+    folder) is searched once. ``on_skip(path, why)`` hears of each skipped folder once."""
+
+    def __init__(self, out=None, on_skip: Callable[[Path, str], None] | None = None):
+        self.out = os.path.realpath(os.path.expanduser(os.fspath(out))) if out is not None else None
+        self.on_skip = on_skip
+        self.told: set[str] = set()
+
+    def skip_reason(self, folder: Path) -> str | None:
+        if self.out is not None and _inside(os.path.realpath(folder), self.out):
+            return "this batch's output"
+        if (folder / MANIFEST).is_file():
+            return "holds a batch"
+        if (folder / SCAN_METRICS).is_file():
+            return "holds a scan"
+        return None
+
+    def skip(self, folder: Path, why: str) -> None:
+        if self.on_skip is not None and str(folder) not in self.told:
+            self.told.add(str(folder))
+            self.on_skip(folder, why)
+
+    def walk(self, folder: Path, seen: dict | None = None):
+        """(folder, its file names) for ``folder`` and its subfolders, depth first in name order,
+        leaving out hidden names, skipped folders and folders searched already (by real path)."""
+        seen = {} if seen is None else seen
+        real = os.path.realpath(folder)
+        why = f"the same folder as {seen[real]}, searched already" if real in seen else self.skip_reason(folder)
+        if why:
+            self.skip(folder, why)
+            return
+        seen[real] = folder
+        try:
+            entries = sorted((e.name, e.is_dir()) for e in os.scandir(folder) if not e.name.startswith("."))
+        except OSError:                 # unreadable: as os.walk, nothing from it
+            return
+        yield folder, [n for n, is_dir in entries if not is_dir]
+        for n, is_dir in entries:
+            if is_dir:
+                yield from self.walk(folder / n, seen)
+
+
+def _magic(text: str) -> bool:
+    return any(c in text for c in "*?[")
+
+
+def _is_mesh(name: str) -> bool:
+    return Path(name).suffix.lower() in SUPPORTED_MESH_EXTENSIONS
+
+
+def _folder_items(folder: Path, search: _Search) -> list[Item]:
+    return [_item(str(root / f)) for root, files in search.walk(folder) for f in files if _is_mesh(f)]
+
+
+def _match(pattern: tuple, parts: tuple) -> bool:
+    """Path components ``parts`` against glob components (``**``: any number of folders)."""
+    if not pattern:
+        return not parts
+    if pattern[0] == "**":
+        return _match(pattern[1:], parts) or (bool(parts) and _match(pattern, parts[1:]))
+    return bool(parts) and fnmatch.fnmatch(parts[0], pattern[0]) and _match(pattern[1:], parts[1:])
+
+
+def _glob_items(path: Path, search: _Search) -> list[Item]:
+    """The mesh files a pattern matches (a matched folder: the mesh files in it); ``**`` searches
+    the folders below with the folder rules (links followed once), not glob's."""
+    parts = path.parts
+    if "**" in parts:
+        k = next(i for i, p in enumerate(parts) if _magic(p))
+        base, pattern = Path(*parts[:k]) if k else Path("."), parts[k:]
+        files = []
+        for root, names in search.walk(base):
+            rel = Path(os.path.relpath(root, base)).parts
+            files += [root / f for f in names if _is_mesh(f)
+                      and any(_match(pattern, (rel + (f,))[:j]) for j in range(len(rel) + 2))]
+        return [_item(str(p)) for p in sorted(files, key=str)]
+    items = []
+    for m in sorted(glob.glob(str(path))):
+        mp = Path(m)
+        if mp.is_dir():
+            items += _folder_items(mp, search)
+        elif _is_mesh(m):
+            why = search.skip_reason(mp.parent)
+            if why:
+                search.skip(mp.parent, why)
+            else:
+                items.append(_item(m))
+    return items
+
+
+def _list_items(listfile: Path, seen: set, search: _Search) -> list[Item]:
     if listfile in seen:
         raise BatchInputError(f"list file {listfile} includes itself")
     seen = seen | {listfile}
@@ -82,11 +180,11 @@ def _list_items(listfile: Path, seen: set) -> list[Item]:
     for line in listfile.read_text(encoding="utf-8").splitlines():
         line = line.strip()
         if line and not line.startswith("#"):
-            items += _expand_one(line, listfile.parent, seen, from_list=True)
+            items += _expand_one(line, listfile.parent, seen, search, from_list=True)
     return items
 
 
-def _expand_one(spec: str, base: Path | None, seen: set, from_list: bool = False) -> list[Item]:
+def _expand_one(spec: str, base: Path | None, seen: set, search: _Search, from_list: bool = False) -> list[Item]:
     raw = spec[1:] if spec.startswith("@") else spec
     path_s, _ = split_blend_object(raw)
     path = Path(os.path.expanduser(path_s))
@@ -95,18 +193,11 @@ def _expand_one(spec: str, base: Path | None, seen: set, from_list: bool = False
     if spec.startswith("@") or (path.suffix.lower() in LIST_SUFFIXES and path.is_file()):
         if not path.is_file():
             raise BatchInputError(f"list file {path} not found")
-        return _list_items(path.resolve(), seen)
+        return _list_items(path.resolve(), seen, search)
     if path.is_dir():
-        return _folder_items(path)
-    if any(c in path_s for c in "*?["):
-        matches = sorted(glob.glob(str(path), recursive=True))
-        items = []
-        for m in matches:
-            mp = Path(m)
-            if mp.is_dir():
-                items += _folder_items(mp)
-            elif mp.suffix.lower() in SUPPORTED_MESH_EXTENSIONS:
-                items.append(_item(m))
+        return _folder_items(path, search)
+    if _magic(path_s):
+        items = _glob_items(path, search)
         if not items and not from_list:
             raise BatchInputError(f"no mesh files match {spec!r} (supported: {', '.join(SUPPORTED_MESH_EXTENSIONS)})")
         return items
@@ -115,16 +206,20 @@ def _expand_one(spec: str, base: Path | None, seen: set, from_list: bool = False
     return [_item(raw, base)]
 
 
-def expand_inputs(specs: list[str]) -> list[Item]:
-    """The batch's objects in input order, each once. A missing path on the command line or a
-    pattern matching nothing raises BatchInputError; a bad entry of a list file, an unsupported
-    or empty file becomes an Item with a ``problem`` (an error row; the batch goes on)."""
+def expand_inputs(specs: list[str], out=None, on_skip: Callable[[Path, str], None] | None = None) -> list[Item]:
+    """The batch's objects in input order, each once (by the file's real path; the first path
+    seen names it). Folders are searched without ``out`` (the batch's folder), folders holding
+    a batch or a scan, and any folder twice; ``on_skip(folder, why)`` hears of each of those
+    once. A missing path on the command line or a pattern matching nothing raises
+    BatchInputError; a bad entry of a list file, an unsupported or empty file becomes an Item
+    with a ``problem`` (an error row; the batch goes on)."""
     if not specs:
         raise BatchInputError("no inputs: give mesh files, folders, glob patterns or list files")
-    items: dict[str, Item] = {}
+    search = _Search(out, on_skip)
+    items: dict[tuple, Item] = {}
     for spec in specs:
-        for it in _expand_one(os.fspath(spec), None, set()):
-            items.setdefault(it.key, it)
+        for it in _expand_one(os.fspath(spec), None, set(), search):
+            items.setdefault((os.path.realpath(it.source), it.blend_object), it)
     if not items:
         raise BatchInputError(f"no mesh files found in {', '.join(map(str, specs))} (supported: "
                               f"{', '.join(SUPPORTED_MESH_EXTENSIONS)})")
@@ -183,7 +278,7 @@ def open_manifest(out: Path, config: dict, items: list[Item], write: bool = True
     the same checks and names, nothing written)."""
     m = read_manifest(out)
     if m is None:
-        if out.exists() and any(out.iterdir()):
+        if out.exists() and any(p.name != LOCK_NAME for p in out.iterdir()):   # the batch's lock comes first
             raise BatchInputError(f"{out} is not empty and holds no batch; choose an empty or new --out")
         m = {"format_version": FORMAT_VERSION, "id": secrets.token_hex(8), "config": config, "objects": {}}
     elif m["config"] != config:
