@@ -1,21 +1,30 @@
 """Held-out evaluation of a reconstruction and the comparison grid (no bpy)."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .. import metrics as M
 from ..assets.captures import View
 from ..training.trainer import Trainer
 
+# A render equal to its ground truth has an infinite PSNR (a held-out view of the background
+# alone that no Gaussian reaches: an object edge-on or outside the frame); it counts as the PSNR of
+# 8-bit quantisation noise, the finest difference the captures (PNG) can tell apart, so every mean
+# stays finite.
+PSNR_CEILING = 20.0 * math.log10(255.0) + 10.0 * math.log10(12.0)   # 58.9 dB
+
 
 def evaluate(trainer: Trainer, eval_views: list[View]) -> tuple[dict, list[np.ndarray]]:
-    """PSNR / SSIM of renders against the held-out ground truth (never trained on)."""
+    """PSNR / SSIM of renders against the held-out ground truth (never trained on); each view's
+    PSNR at most PSNR_CEILING."""
     ps, ss, imgs = [], [], []
     bg = trainer.config.background
     for v in eval_views:
         img = trainer.render_image(v.camera)
         gt = v.composite(bg)
-        ps.append(M.psnr(img, gt))
+        ps.append(min(M.psnr(img, gt), PSNR_CEILING))
         ss.append(M.ssim(img, gt))
         imgs.append(img)
     out = M.summarize(ps, ss)

@@ -89,6 +89,8 @@ def run_scan(config: ScanConfig, setup: ScanSetup, capture: Capture, progress: P
     is the live model) and "select" (each selection: the step record with every score).
     ``should_stop()`` ends the scan early (``cancelled``), as does :class:`CaptureCancelled`; a
     :class:`CaptureFailed` ends it with ``error``. Either way the result keeps the work so far.
+    A candidate whose view sees nothing of the object (a flat object edge-on) is skipped, named in
+    ``notes`` and metrics ``blind``; an object no candidate sees ends the scan with ``error``.
     ``policy`` overrides the configured one (benchmark oracles). ``store``: each captured view
     is saved at once and the scan state every ``config.checkpoint_every`` iterations, on a stop
     and at the end (with ``extra``, the front end's notes); ``resume``: a state
@@ -120,6 +122,18 @@ class _NoMove(Exception):
 
 class _StopRule(Exception):
     """The quality estimate says the scan has enough views (config.stop_at / stop_gain)."""
+
+
+class _NoneLeft(Exception):
+    """Every candidate not yet captured sees nothing of the object (a flat object edge-on)."""
+
+
+MAX_NAMED = 8   # a note names at most this many views
+
+
+def _named(names: list[str]) -> str:
+    more = len(names) - MAX_NAMED
+    return ", ".join(names[:MAX_NAMED]) + (f", ... ({more} more)" if more > 0 else "")
 
 
 def make_estimator(config: ScanConfig):
@@ -173,6 +187,7 @@ class _ScanLoop:
         self.trainer: Trainer | None = None
         self.test_views: list[View] = []
         self.captured: list[int] = []
+        self.blind: list[tuple[int, int]] = []   # (candidate, selection step or -1: the first views) that saw nothing
         self.steps: list[dict] = []
         self.curve: list[dict] = []
         self.next_add = 0
@@ -198,10 +213,12 @@ class _ScanLoop:
         self.stop_record: dict | None = None    # the step record at which it stopped
 
     def initial_indices(self) -> list[int]:
+        """The order the first views are taken in: fixed mode every view; active mode the whole
+        farthest-point order from first_view, walked until initial_views of them see the object."""
         if not self.active:
             return list(range(len(self.setup.candidates)))
         pos = np.stack([c.center for c in self.setup.candidates])
-        return farthest_point_order(pos, first=self.first_view(), k=self.config.initial_views)
+        return farthest_point_order(pos, first=self.first_view())
 
     def first_view(self) -> int:
         """The candidate the first views spread from: config.first_view, or -1 drawn from the seed
@@ -225,13 +242,16 @@ class _ScanLoop:
             self.store.save_view(view, name)
         return view
 
-    def _capture(self, idx: int, robot_move: bool = True) -> View:
-        if idx in self.captured:
+    def _capture(self, idx: int, robot_move: bool = True, step: int = -1) -> View | None:
+        """Candidate ``idx``'s view, or None when it sees nothing of the object (a flat object
+        edge-on, or outside the frame): then it is recorded in ``blind`` (selection ``step``,
+        -1 for the first views) and never offered again."""
+        if idx in self.captured or idx in self._blind_set():
             raise RuntimeError(f"candidate {idx} was already captured")
         view = self._view(Pool.CANDIDATE, idx)
         if view.alpha.max() < FG_MIN:
-            raise CaptureFailed(f"candidate {idx} ({view_name(Pool.CANDIDATE, idx)}) does not see the "
-                                f"object; check the object and the camera distance")
+            self.blind.append((int(idx), int(step)))
+            return None
         if self.robot is not None and robot_move:   # the arm's move there (after the capture succeeded)
             self.robot.go(idx, view_name(Pool.CANDIDATE, idx))
             self.robot_log.append(["go", idx])
@@ -239,10 +259,53 @@ class _ScanLoop:
         self.view_names.append(view_name(Pool.CANDIDATE, idx))
         return view
 
+    def _blind_set(self) -> set[int]:
+        return {i for i, _ in self.blind}
+
+    def _available(self) -> np.ndarray:
+        """The candidates a selection may offer: neither captured nor seen to be blind."""
+        taken = set(self.captured) | self._blind_set()
+        return np.array([i for i in range(len(self.setup.candidates)) if i not in taken], dtype=np.int64)
+
+    def _few_seeing(self) -> None:
+        """The note for a pool with fewer candidates that see the object than the view budget."""
+        n, k = len(self.setup.candidates), len(self.captured)
+        note = (f"only {k} of the {n} candidates see the object: the scan takes those {k} views instead of "
+                f"{self.config.views}")
+        if note not in self.notes:
+            self.notes.append(note)
+
+    def _nothing_seen(self) -> str:
+        """Why an object no candidate sees is refused, and what to change (one line)."""
+        n = len(self.setup.candidates)
+        what = f"candidate sees the object: the views from all {n} candidates" if self.active else \
+            f"view sees the object: all {n} views"
+        return (f"no {what} are empty (camera distance {self.setup.world_distance:.4g}, object radius "
+                f"{self.setup.world_radius:.4g}); check that the object renders (not hidden, not transparent) "
+                f"and set a camera distance that frames it (0: fit)")
+
+    def _blind_notes(self) -> list[str]:
+        """One line naming the candidates that saw nothing, and one for such held-out views."""
+        notes = []
+        names = [view_name(Pool.CANDIDATE, i) for i in sorted(self._blind_set())]
+        if names:
+            one = len(names) == 1
+            what = ("candidate" if self.active else "view") + ("" if one else "s")
+            notes.append(f"{len(names)} {what} {'sees' if one else 'see'} nothing of the object (edge-on or "
+                         f"outside the frame) and {'was' if one else 'were'} skipped: {_named(names)}")
+        empty = [v.name or view_name(Pool.TEST, i) for i, v in enumerate(self.test_views) if v.alpha.max() < FG_MIN]
+        if empty:
+            one = len(empty) == 1
+            notes.append(f"{len(empty)} held-out view{'' if one else 's'} {'sees' if one else 'see'} nothing of the "
+                         f"object (edge-on or outside the frame): {_named(empty)}; {'it is' if one else 'they are'} "
+                         f"scored on the background alone (stray Gaussians)")
+        return notes
+
     # --- the state (checkpoint.pt) -------------------------------------------------------------
     def _loop_state(self) -> dict:
         return {"config": self.config.to_dict(), "setup": self._setup_state, "extra": self.extra,
                 "captured": list(self.captured), "view_names": list(self.view_names),
+                "blind": [list(b) for b in self.blind],
                 "robot_log": list(self.robot_log), "notes": list(self.notes),
                 "path_cameras": [c.to_dict() for c in self.setup.path_cameras],
                 "steps": list(self.steps), "curve": list(self.curve), "next_add": self.next_add,
@@ -271,6 +334,7 @@ class _ScanLoop:
         if ts is None:
             return False
         self.captured = [int(i) for i in st["captured"]]
+        self.blind = [(int(i), int(s)) for i, s in st.get("blind", [])]
         self.view_names = list(st.get("view_names") or [view_name(Pool.CANDIDATE, i) for i in self.captured])
         self.setup.path_cameras[:] = [Camera.from_dict(c) for c in st.get("path_cameras", [])]
         if self.robot is not None:   # plans are deterministic: the trajectory so far, again
@@ -329,32 +393,42 @@ class _ScanLoop:
                 self.stop_record = {**rec, "stopped": why}
                 self.progress({"stage": "stop", **self.stop_record})
                 raise _StopRule(why)
-            taken = set(self.captured)
-            available = np.array([i for i in range(len(self.setup.candidates)) if i not in taken])
-            ctx = SelectionContext(tr, self.setup.candidates, available, list(self.captured), tr.step, step,
-                                   self.rng, self.setup.center, self.should_stop, self.setup.radius)
-            if self.robot is not None and self.robot.path_frames:
-                self._take_path(ctx, rec, before)
-                return
-            idx, scores, dt = select(self.policy, ctx)
-            if self.robot is not None:
-                adjusted = self.robot.adjust(available, scores, rec)
-                if not np.isfinite(adjusted).any():
-                    raise _NoMove()
-                idx = int(available[int(np.argmax(adjusted))])
-            t0 = time.perf_counter()
-            if self.store is not None:  # a render may take long: nothing trained is lost meanwhile
-                self.store.save({**before, "trainer": tr.state()})
-            self._waiting(True)
-            try:
-                view = self._capture(idx)
-            finally:
-                self._waiting(False)
+            dt_all, cache = 0.0, {}   # the captured views' renders, once per step (see SelectionContext)
+            while True:   # a pick that sees nothing is left out and the step selects again
+                available = self._available()
+                if not len(available):
+                    raise _NoneLeft()
+                ctx = SelectionContext(tr, self.setup.candidates, available, list(self.captured), tr.step, step,
+                                       self.rng, self.setup.center, self.should_stop, self.setup.radius, cache)
+                if self.robot is not None and self.robot.path_frames:
+                    self._take_path(ctx, rec, before)
+                    return
+                idx, scores, dt = select(self.policy, ctx)
+                dt_all += dt
+                if self.robot is not None:
+                    adjusted = self.robot.adjust(available, scores, rec)
+                    if not np.isfinite(adjusted).any():
+                        raise _NoMove()
+                    idx = int(available[int(np.argmax(adjusted))])
+                t0 = time.perf_counter()
+                if self.store is not None:  # a render may take long: nothing trained is lost meanwhile
+                    self.store.save({**before, "trainer": tr.state()})
+                self._waiting(True)
+                try:
+                    view = self._capture(idx, step=step)
+                finally:
+                    self._waiting(False)
+                if view is not None:
+                    break
+                before = self._loop_state()   # a stop from here on resumes with this pick left out
         except BaseException:
             self.rng.bit_generator.state = before["rng"]   # a resumed scan selects again, identically
             raise
         tr.add_view(view)
-        rec.update(selected=idx, selection_ms=dt * 1e3, ms_per_candidate=dt * 1e3 / len(available),
+        blind = [i for i, s in self.blind if s == step]
+        if blind:
+            rec["blind"] = blind
+        rec.update(selected=idx, selection_ms=dt_all * 1e3, ms_per_candidate=dt * 1e3 / len(available),
                    capture_ms=(time.perf_counter() - t0) * 1e3,
                    scores={int(i): float(s) for i, s in zip(available, scores)})
         self.steps.append(rec)
@@ -384,11 +458,14 @@ class _ScanLoop:
             self.store.save({**before, "trainer": tr.state()})
         names, views = [], []
         n_names, n_paths, n_captured = len(self.view_names), len(setup.path_cameras), len(self.captured)
+        n_blind = len(self.blind)
         self._waiting(True)
         try:
             for k, cam in enumerate(best["cameras"]):
-                if k == n_frames - 1:           # the last frame is the candidate itself
-                    views.append(self._capture(idx, robot_move=False))
+                if k == n_frames - 1:           # the last frame is the candidate itself (None: it sees nothing,
+                    v = self._capture(idx, robot_move=False, step=ctx.step)   # the frames on the way are kept)
+                    if v is not None:
+                        views.append(v)
                     names.append(view_name(Pool.CANDIDATE, idx))
                     continue
                 j = len(setup.path_cameras)
@@ -399,6 +476,7 @@ class _ScanLoop:
                 self.view_names.append(names[-1])
         except BaseException:   # the path is taken whole or not at all
             del self.view_names[n_names:], setup.path_cameras[n_paths:], self.captured[n_captured:]
+            del self.blind[n_blind:]
             raise
         finally:
             self._waiting(False)
@@ -406,6 +484,8 @@ class _ScanLoop:
         self.robot_log.append(["path", idx, names])
         for v in views:
             tr.add_view(v)
+        if len(self.blind) > n_blind:
+            rec["blind"] = [idx]
         rec.update(selected=idx, path_frames=names, selection_ms=dt * 1e3,
                    ms_per_candidate=dt * 1e3 / max(1, len(frames)), capture_ms=(time.perf_counter() - t0) * 1e3,
                    path_scores={int(o["index"]): float(s) for o, s in zip(options, path_scores)},
@@ -445,6 +525,10 @@ class _ScanLoop:
                     self.notes.append(f"no view was added after {len(self.captured)}: {e}")
                     self.next_add = len(self.schedule)
                     continue
+                except _NoneLeft:           # no candidate left that sees the object
+                    self._few_seeing()
+                    self.next_add = len(self.schedule)
+                    continue
                 except _NoMove:             # the robot budget is spent, or nothing is reachable
                     self.notes.append(f"no view was added after {len(self.captured)}: "
                                       + ("the robot-seconds budget is spent" if self.robot.budget
@@ -460,17 +544,25 @@ class _ScanLoop:
 
     def _start(self) -> None:
         """A fresh scan: the held-out views, the first views, a new trainer."""
-        self.test_views, self.captured = [], []
+        self.test_views, self.captured, self.blind = [], [], []
         self._save()                    # a scan killed from here on can be resumed
         for i in range(len(self.setup.test_cameras)):
             if self.should_stop():
                 raise CaptureCancelled()
             self.test_views.append(self._view(Pool.TEST, i))
-        views = []
-        for i in self.initial_indices():
+        views, want = [], self.config.initial_views if self.active else len(self.setup.candidates)
+        for i in self.initial_indices():   # views that see nothing are skipped (a flat object edge-on)
+            if len(views) >= want:
+                break
             if self.should_stop():
                 raise CaptureCancelled()
-            views.append(self._capture(i))
+            view = self._capture(i)
+            if view is not None:
+                views.append(view)
+        if not views:
+            raise CaptureFailed(self._nothing_seen())
+        if self.active and len(views) < want:
+            self._few_seeing()
         if self.should_stop():
             raise CaptureCancelled()
         self.trainer = Trainer(train_config(self.config), self.setup.box_min, self.setup.box_max,
@@ -500,15 +592,16 @@ class _ScanLoop:
                        nan_recoveries=tr.recoveries if tr else 0, device=str(tr.device) if tr else None,
                        policy=self.policy.name if self.policy is not None else None,
                        mode=c.mode.value, schedule=self.schedule, stopped_early=self.stopped_early,
-                       stop_record=self.stop_record)
+                       stop_record=self.stop_record, blind=sorted(self._blind_set()))
         if tr is not None and self.estimator is not None and not cancelled:   # a cancel returns at once
             metrics.update(self._estimate(), estimate_seconds=self.estimate_seconds)
         trajectory = None
         if self.robot is not None:
             trajectory = self.robot.trajectory()
             metrics.update(self.robot.metrics(), frames=len(self.view_names))
-        if self.notes:
-            metrics["notes"] = list(self.notes)
+        notes = self.notes + self._blind_notes()
+        if notes:
+            metrics["notes"] = notes
         keys = ("iteration", "views", "psnr_mean", "psnr_worst5", "predicted_psnr_mean")
         stops = [self.stop_record] if self.stop_record else []
         curve = sorted([{k: s.get(k) for k in keys} for s in self.steps + stops] + self.curve,
@@ -519,4 +612,4 @@ class _ScanLoop:
                           "predicted_psnr_mean": metrics.get("predicted_psnr_mean"),
                           "gaussians": len(tr.gaussians)})
         return ScanResult(c, self.setup, tr, self.test_views, metrics, renders, curve, list(self.captured),
-                          self.steps, cancelled, error, list(self.view_names), trajectory, list(self.notes))
+                          self.steps, cancelled, error, list(self.view_names), trajectory, notes)
