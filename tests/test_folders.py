@@ -24,6 +24,8 @@ from test_robustness import SMALL, Run
 # a whole scan in a few seconds, with checkpoints along the way
 TINY = ["--views", "5", "--initial-views", "3", "--candidates", "10", "--eval-views", "2", "--resolution", "32",
         "--iterations", "150", "--samples", "4", "--warmup", "30", "--init-points", "1000", "--checkpoint-every", "50"]
+# a scan that runs long enough to be met by another (it is killed)
+LONG = [*SMALL, "--iterations", "8000"]   # a progress line every 400 iterations
 needs_bpy = pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs the bpy module")
 
 
@@ -81,8 +83,8 @@ def test_a_holder_knows_when_its_folder_was_taken_from_it(tmp_path):
 @needs_bpy
 def test_overwrite_and_resume_are_refused_while_a_scan_runs_and_allowed_once_it_is_gone(tmp_path):
     out, tmp = tmp_path / "s", tmp_path / "tmp"
-    a = Run("scan", "--out", out, *SMALL, tmp=tmp)
-    a.wait_for("train 120/")                       # running, its checkpoint and views on disk
+    a = Run("scan", "--out", out, *LONG, tmp=tmp)
+    a.wait_for("train 400/")                       # running, its checkpoint and views on disk
     held = read_holder(out)
     assert held["pid"] == a.p.pid and held["what"] == "auto3r scan"
     before = sorted(p.name for p in (out / "checkpoint_views").iterdir())
@@ -107,9 +109,9 @@ def test_the_panel_is_refused_a_folder_a_cli_scan_holds(tmp_path):
     import auto3r
     from auto3r.auto3r_addon.scene import build_default_object
     out, tmp = tmp_path / "s", tmp_path / "tmp"
-    a = Run("scan", "--out", out, *SMALL, tmp=tmp)
+    a = Run("scan", "--out", out, *LONG, tmp=tmp)
     try:
-        a.wait_for("train 20/")
+        a.wait_for("train 400/")
         bpy.ops.wm.read_factory_settings(use_empty=True)
         auto3r.register()
         try:

@@ -303,7 +303,7 @@ def test_checkpoint_save_is_atomic(data, tmp_path, monkeypatch):
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(fileio.os, "replace", broken_replace)
-    with pytest.raises(OSError):
+    with pytest.raises(fileio.NoSpace, match="no space left on the disk of .*writing a.ckpt needs"):
         t.save_checkpoint(path)
     monkeypatch.undo()
     # the old checkpoint is intact and no temporary file was left behind
