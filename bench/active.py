@@ -21,8 +21,9 @@ import time
 
 import numpy as np
 
-from common import (ORACLES, PRESETS, ROBOT, ROBOT_VARIANTS, capture_pools, expand_objects, finish, make_policy,
-                    object_tag, parse_auto3r_opts, parse_seeds, resolve_object, run_pooled)
+from common import (FIXED, ORACLES, PRESETS, ROBOT, ROBOT_VARIANTS, capture_pools, expand_objects, finish, make_policy,
+                    object_tag, parse_auto3r_opts, parse_seeds, resolve_object, run_fixed,
+                    run_pooled)
 
 UQ_WEIGHTS = None  # --uq-weights: other uncertainty-model weights for the auto3r policies
 AUTO3R_OPTS: dict = {}  # --auto3r-opt KEY=VALUE: options of the auto3r policies (e.g. spacing_deg=30)
@@ -64,7 +65,10 @@ def run_one(obj, policy, seed, preset, pools, settings=None) -> dict:
             except ValueError:
                 views -= 1
         preset = {**preset, "final_views": views}
-    res = run_pooled(pools, preset, seed, make_policy(base, pools.cands, UQ_WEIGHTS, **AUTO3R_OPTS), **settings)
+    if base == FIXED:
+        res = run_fixed(pools, preset, seed, **settings)
+    else:
+        res = run_pooled(pools, preset, seed, make_policy(base, pools.cands, UQ_WEIGHTS, **AUTO3R_OPTS), **settings)
     m = res.metrics
     robot = {k: m[k] for k in ("robot_seconds", "moves", "frames") if k in m}
     est = {k: m.get(k) for k in ("predicted_psnr_mean", "predicted_ssim_mean", "predicted_log10_u", "train_psnr",
@@ -260,8 +264,9 @@ def main():
     for p in policies:
         if "+" in p and args.layout != "robot":
             raise SystemExit(f"{p}: the +travel / +path / +time rows need --layout robot")
-        if p.partition("+")[0] not in available_policies() + list(ORACLES):
-            raise SystemExit(f"unknown policy {p!r}; available: {', '.join(available_policies() + list(ORACLES))}")
+        if p.partition("+")[0] not in available_policies() + list(ORACLES) + [FIXED]:
+            raise SystemExit(f"unknown policy {p!r}; available: {', '.join(available_policies() + list(ORACLES))}, "
+                             f"or {FIXED} (no selection: well-spread views from the start)")
     for o in objects:
         resolve_object(o)
     preset = {"sphere": PRESETS[args.preset], "hemisphere": {**PRESETS[args.preset], "layout": "hemisphere"},

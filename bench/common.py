@@ -175,6 +175,30 @@ def run_pooled(pools: Pools, preset: dict, seed: int, policy, **settings):
         return run_scan(config, setup, capture, policy=policy)
 
 
+FIXED = "fixed"   # the planned scan a selection must beat: no policy, the views from the start
+
+
+def run_fixed(pools: Pools, preset: dict, seed: int, **settings):
+    """Fixed mode on the pools (the baseline every active scan must beat): the preset's
+    ``final_views`` candidates in farthest-point order from the scan's first view (a well-spread
+    set, as the product's fixed mode takes), trained from the start for the same iterations."""
+    import copy
+    from dataclasses import replace
+    from auto3r.core.scan import Pool, run_scan
+    from auto3r.core.scan.config import ScanMode
+    from auto3r.core.viewpoints import farthest_point_order
+    config = replace(preset_config(preset, seed, **settings), mode=ScanMode.FIXED)
+    n = len(pools.cands)
+    first = config.first_view if config.first_view >= 0 else \
+        int(np.random.default_rng([seed, 104729]).integers(n))          # as the loop draws it (loop.first_view)
+    order = farthest_point_order(np.stack([v.camera.center for v in pools.cands]), first=first, k=config.views)
+    setup = copy.copy(pools.setup)
+    setup.candidates, setup.path_cameras = [pools.setup.candidates[i] for i in order], []
+    res = run_scan(config, setup, lambda pool, i: pools.capture(pool, order[i] if pool is Pool.CANDIDATE else i))
+    res.captured[:] = [order[i] for i in res.captured]       # pool indices, as an active run records them
+    return res
+
+
 def view_errors(trainer, views, indices) -> np.ndarray:
     """True error (1 - SSIM) of the trainer's render of each ``views[i]``."""
     from auto3r.core.metrics import view_error
