@@ -127,7 +127,10 @@ def _scan_holding(args, held: list) -> int:
     else:
         if not args.out:
             raise ValueError("--out is required (or --resume DIR)")
-        config_from_args(args).validate()   # a bad flag, file or folder fails before bpy is even imported
+        config = config_from_args(args).validate()   # a bad flag, file or folder fails before bpy is even imported
+        if config.stop_at or config.stop_gain:          # a stop rule the estimate cannot serve, too
+            from ..core.scan.loop import make_estimator
+            make_estimator(config.resolved())
         if args.object.lower() != DEFAULT_OBJECT:
             from ..core.assets.meshfiles import check_mesh_path, split_blend_object
             check_mesh_path(split_blend_object(args.object)[0])

@@ -519,7 +519,8 @@ class ScanJob:
             self._post("scores", (int(info["step"]), dict(scores)))
             self._post("progress", {"step": int(info["step"]) + 1, "iteration": int(info["iteration"]),
                                     "views": int(info["views"]) + 1, "psnr": info.get("psnr_mean"),
-                                    "predicted_psnr": info.get("predicted_psnr_mean")})
+                                    "predicted_psnr": info.get("predicted_psnr_mean"),
+                                    "estimate_rough": info.get("estimate_rough")})
         elif stage == "stop":   # the stop rule: no more views, the rest of the budget trains
             self._post("progress", {"psnr": info.get("psnr_mean"), "predicted_psnr": info.get("predicted_psnr_mean"),
                                     "stopped": info["stopped"]})

@@ -92,7 +92,8 @@ def _draw_progress(layout, job):
     if p.get("psnr") is not None:
         col.label(text=f"Held-out PSNR {p['psnr']:.2f} dB")
     if p.get("predicted_psnr") is not None:
-        col.label(text=f"Predicted PSNR {p['predicted_psnr']:.2f} dB")
+        rough = " (rough: not calibrated for this layout or size)" if p.get("estimate_rough") else ""
+        col.label(text=f"Predicted PSNR {p['predicted_psnr']:.2f} dB{rough}")
     if p.get("stopped"):
         col.label(text=f"Views stopped: {p['stopped']}", icon='INFO')
     if job.message:

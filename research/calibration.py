@@ -39,7 +39,7 @@ def scan_states(d: Path) -> list[dict]:
         if s.get("predicted_log10_u") is None or s.get("psnr_mean") is None:
             continue
         rows.append({"object": obj, "policy": c.get("policy"), "seed": c.get("seed"), "resolution": c["resolution"],
-                     "views": s["views"], **_feats(s, c["resolution"]), "psnr": s["psnr_mean"], "final": final,
+                     "layout": c.get("layout", "sphere"), "views": s["views"], **_feats(s, c["resolution"]), "psnr": s["psnr_mean"], "final": final,
                      "run": str(d)})
     return rows
 
@@ -58,6 +58,7 @@ def states(run_dirs) -> list[dict]:
         for f in sorted((d / "runs").glob("*.json")):
             r = json.loads(f.read_text())
             res = r.get("resolution") or meta.get("settings", {}).get("resolution") or _preset_res(f.stem)
+            layout = meta.get("settings", {}).get("layout", "sphere")
             pts = [(s, False) for s in r["steps"]] + [({**r, "views": r["final"]["views"]}, True)]
             for s, final in pts:
                 if s.get("predicted_log10_u") is None or s.get("psnr_mean") is None:
@@ -65,7 +66,7 @@ def states(run_dirs) -> list[dict]:
                 if s.get("train_psnr") is None:
                     continue
                 rows.append({"object": r["object"], "policy": r["policy"], "seed": r["seed"], "resolution": res,
-                             "views": s["views"], **_feats(s, res), "psnr": s["psnr_mean"],
+                             "layout": layout, "views": s["views"], **_feats(s, res), "psnr": s["psnr_mean"],
                              "final": final, "run": str(f)})
     return rows
 
@@ -140,6 +141,12 @@ def stop_table(stop_dir: Path, budget_dir: Path) -> dict:
     return out
 
 
+def domain(rows) -> dict:
+    """The cases a fit on ``rows`` saw: the stop rule trusts the estimate only there."""
+    res = [r["resolution"] for r in rows]
+    return {"layouts": sorted({r.get("layout", "sphere") for r in rows}), "resolutions": [min(res), max(res)]}
+
+
 def write_json(path, obj) -> Path:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     return atomic_write_text(path, json.dumps(obj, indent=1))
@@ -186,6 +193,7 @@ def main(argv=None):
     if args.write:
         cal = Calibration(coef["intercept"], {k: w for k, w in coef.items() if k != "intercept"},
                           weights_sha(args.weights),
-                          f"research/calibration.py: {len(rows)} scan states of {', '.join(objects)} ({args.runs})")
+                          f"research/calibration.py: {len(rows)} scan states of {', '.join(objects)} ({args.runs})",
+                          domain(rows))
         print(f"wrote {cal.save(args.write)}")
     print(f"wrote {write_json(args.json, report)}")

@@ -414,3 +414,58 @@ def test_coverage_with_nothing_captured(replay):
                            np.random.default_rng(0), np.array(meta["center"]))
     s = get_policy("coverage").score(ctx)
     assert s.shape == (len(cands),) and np.all(s == 0)
+
+
+# --- two phases: choose on a provisional reconstruction, then train a fresh one ---------------
+
+def _two_phase(replay, **kw):
+    cands, tests, meta = replay
+    base = dict(candidates=len(cands), eval_views=len(tests), initial_views=3, views=8, iterations=240,
+                init_points=800, policy="coverage", resolution=len(cands[0].rgb), first_view=0)
+    config = ScanConfig(**{**base, **kw})
+    return config, lambda pool, i: (cands if pool is Pool.CANDIDATE else tests)[i]
+
+
+def test_a_two_phase_scan_is_a_fixed_scan_of_the_views_it_chose(replay):
+    config, capture = _two_phase(replay, select_iterations=120)
+    two = run_scan(config, _setup(replay), capture)
+    m = two.metrics
+    assert m["views"] == 8 and m["iterations"] == 240 and m["completed"] and len(two.steps) == 5
+    assert max(s["iteration"] for s in two.steps) <= 120 == config.select_iterations   # chosen early
+    assert two.trainer.step == 240 and two.trainer.config.iterations == 240
+    # the final reconstruction is a fixed scan of the chosen views, bit for bit
+    setup = _setup(replay)
+    setup.candidates = [setup.candidates[i] for i in two.captured]
+    fixed_config, _ = _two_phase(replay, mode="fixed", candidates=8)
+    fixed = run_scan(fixed_config, setup, lambda pool, i: capture(pool, two.captured[i] if pool is Pool.CANDIDATE else i))
+    for k, v in two.trainer.gaussians.params.items():
+        assert torch.equal(v, fixed.trainer.gaussians.params[k]), k
+    assert fixed.metrics["psnr_mean"] == m["psnr_mean"]
+    # chosen earlier than a one-phase scan chooses them: on the shorter provisional budget's schedule
+    one = run_scan(_two_phase(replay)[0], _setup(replay), capture)
+    assert max(s["iteration"] for s in one.steps) > max(s["iteration"] for s in two.steps)
+    with pytest.raises(ConfigError, match="select_iterations"):
+        _two_phase(replay, select_iterations=120, mode="fixed")[0].validate()
+    with pytest.raises(ConfigError, match="select_iterations.*too few"):
+        _two_phase(replay, select_iterations=5)[0].validate()
+
+
+@pytest.mark.parametrize("stop_at", [20, 200])    # in the provisional phase; in the final one
+def test_a_two_phase_scan_stopped_in_either_phase_resumes_to_the_same_scan(replay, tmp_path, stop_at):
+    from auto3r.core.scan.checkpoint import ScanStore
+    config, capture = _two_phase(replay, select_iterations=120, checkpoint_every=40)
+    whole = run_scan(config, _setup(replay), capture)
+    store = ScanStore(tmp_path)
+    steps = {"n": 0}
+
+    def stop():
+        steps["n"] += 1
+        return steps["n"] > stop_at
+    first = run_scan(config, _setup(replay), capture, store=store, should_stop=stop)
+    assert first.cancelled
+    state = store.load()
+    assert state["phase"] == ("select" if stop_at == 20 else "final")
+    res = run_scan(config, _setup(replay), capture, store=store, resume=state)
+    assert res.metrics["completed"] and res.captured == whole.captured
+    for k, v in whole.trainer.gaussians.params.items():
+        assert torch.equal(v, res.trainer.gaussians.params[k]), k

@@ -178,6 +178,13 @@ def test_old_policy_names_warn_in_one_line_and_research_variants_are_refused(tmp
     assert not (tmp_path / "scan").exists()
 
 
+def test_a_stop_rule_off_the_calibration_is_refused_before_any_work(tmp_path):
+    r = auto3r("scan", "--out", tmp_path / "scan", "--stop-at", "30", *TINY, cwd=tmp_path)     # 32 px
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "calibrated for 64-128 px views only, not 32 px" in lines[0]
+    assert "[auto3r] object" not in r.stdout and not (tmp_path / "scan").exists()
+
+
 def test_unknown_policy_is_a_clear_error(tmp_path):
     r = auto3r("scan", "--out", tmp_path / "scan", "--policy", "oracle", *TINY, cwd=tmp_path)
     assert r.returncode == 2

@@ -32,6 +32,19 @@ def replay():
 pytestmark = pytest.mark.usefixtures("one_torch_thread")   # conftest.py
 
 
+@pytest.fixture(scope="module")
+def wide(tmp_path_factory):
+    """The shipped weights with the shipped calibration declared for 16-512 px (the replayed pools
+    are 32 px, which the shipped calibration does not cover): the stop rule's mechanics."""
+    d = tmp_path_factory.mktemp("wide")
+    w = d / "auto3r_uq.pt"
+    shutil.copy(DEFAULT_WEIGHTS, w)
+    cal = Calibration.load()
+    Calibration(cal.intercept, cal.coef, cal.weights_sha256, "test: the shipped fit, any size",
+                {"layouts": ["sphere"], "resolutions": [16, 512]}).save(calibration_path(w))
+    return str(w)
+
+
 def _scan(replay, store=None, resume=None, should_stop=None, **kw):
     cands, tests, meta = replay
     setup = ScanSetup.from_summary(meta, [v.camera for v in cands], [v.camera for v in tests])
@@ -129,8 +142,8 @@ def test_estimate_in_steps_and_metrics(replay, tmp_path):
     assert "predicted_psnr_mean" not in off.metrics and "predicted_psnr_mean" not in off.steps[0]
 
 
-def test_stop_at_a_reached_target(replay):
-    res = _scan(replay, stop_at=1.0)      # any estimate is above 1 dB: no view after the initial ones
+def test_stop_at_a_reached_target(replay, wide):
+    res = _scan(replay, stop_at=1.0, uq_weights=wide)      # any estimate is above 1 dB: no view after the initial ones
     m = res.metrics
     assert m["views"] == 3 and len(res.steps) == 0
     assert m["iterations"] == 240 and m["completed"]          # the rest of the budget still trains
@@ -139,12 +152,12 @@ def test_stop_at_a_reached_target(replay):
     assert any("no view was added after 3" in n for n in m["notes"])
 
 
-def test_stop_gain_and_never_beyond_the_budget(replay):
-    res = _scan(replay, stop_gain=50.0)    # no view adds 50 dB: stops once two gains are known
+def test_stop_gain_and_never_beyond_the_budget(replay, wide):
+    res = _scan(replay, stop_gain=50.0, uq_weights=wide)    # no view adds 50 dB: stops once two gains are known
     assert res.metrics["views"] == 5 and "below the 50 dB threshold" in res.metrics["stopped_early"]
-    half = _scan(replay, stop_gain=50.0, views=12, iterations=300)   # ... and half of 12 views are taken
+    half = _scan(replay, stop_gain=50.0, views=12, iterations=300, uq_weights=wide)   # half of 12 views are taken
     assert half.metrics["views"] == 6
-    full = _scan(replay, stop_at=99.0, stop_gain=0.0)   # an unreachable target: the whole budget
+    full = _scan(replay, stop_at=99.0, stop_gain=0.0, uq_weights=wide)   # an unreachable target: the whole budget
     assert full.metrics["views"] == 8 and full.metrics["stopped_early"] is None
 
 
@@ -157,7 +170,28 @@ def test_stop_rule_needs_a_calibration(replay, tmp_path):
     assert res.metrics["predicted_psnr_mean"] is None and res.metrics["predicted_ssim_mean"] > 0
 
 
-def test_a_scan_the_rule_stopped_resumes_stopped(replay, tmp_path):
+def test_the_stop_rule_refuses_a_case_the_calibration_did_not_see(replay, wide):
+    from auto3r.core.scan.loop import make_estimator
+    cal = Calibration.load()
+    assert cal.domain == {"layouts": ["sphere"], "resolutions": [64, 128]}
+    assert cal.covers("sphere", 128) is None and "robot" in cal.covers("robot", 128)
+    assert "512 px" in cal.covers("sphere", 512) and "hemisphere" in cal.covers("hemisphere", 64)
+    # the shipped calibration saw 64-128 px sphere scans: a 32 px stop rule is refused, in one line
+    with pytest.raises(ValueError, match=r"calibrated for 64-128 px views only, not 32 px, so --stop-at / "
+                                         r"--stop-gain would end the views at the wrong time") as e:
+        _scan(replay, stop_at=20.0)
+    assert "\n" not in str(e.value)
+    for layout in ("robot", "hemisphere"):
+        with pytest.raises(ValueError, match=f"calibrated for the sphere layout only, not {layout}"):
+            make_estimator(ScanConfig(layout=layout, stop_gain=0.3))
+    assert make_estimator(ScanConfig(resolution=128, stop_gain=0.3)) is not None
+    # without a stop rule the scan goes on and says the estimate is rough
+    res = _scan(replay, views=4)
+    assert "not 32 px" in res.metrics["estimate_rough"] and "not 32 px" in res.steps[0]["estimate_rough"]
+    assert "estimate_rough" not in _scan(replay, views=4, uq_weights=wide).metrics
+
+
+def test_a_scan_the_rule_stopped_resumes_stopped(replay, tmp_path, wide):
     (tmp_path / "scan").mkdir()
     store = ScanStore(tmp_path / "scan")
     calls = {"n": 0}
@@ -165,10 +199,10 @@ def test_a_scan_the_rule_stopped_resumes_stopped(replay, tmp_path):
     def interrupt():          # cancel well after the rule stopped the views
         calls["n"] += 1
         return calls["n"] > 200
-    first = _scan(replay, store=store, stop_at=1.0, should_stop=interrupt)
+    first = _scan(replay, store=store, stop_at=1.0, should_stop=interrupt, uq_weights=wide)
     assert first.cancelled and first.metrics["views"] == 3
     state = store.load()
     assert "reached the target" in state["stopped_early"] and state["stop_record"]["views"] == 3
-    res = _scan(replay, store=store, resume=state, stop_at=1.0)
+    res = _scan(replay, store=store, resume=state, stop_at=1.0, uq_weights=wide)
     assert res.metrics["completed"] and res.metrics["views"] == 3
     assert res.metrics["stopped_early"] == first.metrics["stopped_early"]

@@ -337,7 +337,8 @@ def test_panel_shows_the_estimate_and_why_the_views_stopped(addon, tmp_path):
     bpy = addon
     suzanne(bpy)
     out = tmp_path / "scan"
-    small(bpy, out, iterations=200, method='COVERAGE', stop_at=1.0)   # any estimate is above 1 dB
+    # any estimate is above 1 dB; 64 px: a size the shipped calibration covers
+    small(bpy, out, iterations=200, method='COVERAGE', stop_at=1.0, resolution=64)
     for name in ("stop_at", "stop_gain"):
         assert ("prop", name) in draw_panel(bpy)
     from auto3r.auto3r_addon import jobs
@@ -355,6 +356,20 @@ def test_panel_shows_the_estimate_and_why_the_views_stopped(addon, tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["views"] == 4 and m["iterations"] == 200 and "reached the target 1 dB" in m["stopped_early"]
     assert m["predicted_psnr_mean"] > 1.0
+    # at 32 px the estimate is rough: the stop rule is refused with one line, and without it the
+    # panel says so beside the number
+    small(bpy, tmp_path / "rough", iterations=200, method='COVERAGE', stop_at=1.0)
+    with pytest.raises(RuntimeError, match="calibrated for 64-128 px views only, not 32 px"):
+        bpy.ops.auto3r.start_scan(mode='BLOCKING')
+    small(bpy, tmp_path / "rough", iterations=200, method='COVERAGE', stop_at=0.0, views=5, overwrite=True)
+    bpy.ops.auto3r.start_scan(mode='BACKGROUND')
+    job = jobs.current()
+    pump_until(job, lambda: job.progress.get("predicted_psnr") is not None or not job.running)
+    assert any(k == "label" and t.startswith("Predicted PSNR") and t.endswith("(rough: not calibrated for this "
+                                                                                 "layout or size)")
+               for k, t in draw_panel(bpy)), draw_panel(bpy)
+    pump_until(job, lambda: not job.running)
+    assert job.state == "DONE", job.message
 
 
 def test_cancel_mid_scan_keeps_partial_asset(addon, tmp_path):

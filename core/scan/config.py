@@ -176,6 +176,9 @@ class ScanConfig:
     init_points: int = _opt(5000, "random initial Gaussians inside the object's bounds")
     max_gaussians: int = _opt(200_000, "densification stops at this many Gaussians")
     warmup: int = _opt(300, "no view is added before this iteration (capped at a quarter of the budget)")
+    select_iterations: int = _opt(0, "active: choose the views on a provisional reconstruction of this many "
+                                  "iterations, then train a fresh one for --iterations on all of them (0: one "
+                                  "reconstruction, the views added while it trains)")
     seed: int = _opt(0, "random seed (initialisation, the random policy)")
     # bookkeeping
     eval_each_step: bool = _opt(True, "evaluate the held-out views at every selection step (the curve)")
@@ -241,6 +244,8 @@ class ScanConfig:
                   (c.warmup >= 0 and c.eval_every >= 0 and c.checkpoint_every >= 0,
                    "{warmup}, {eval_every} and {checkpoint_every} must be at least 0",
                    ("warmup", "eval_every", "checkpoint_every")),
+                  (c.select_iterations >= 0 and (active or not c.select_iterations),
+                   "{select_iterations} must be at least 0, and is for {mode} active only", ("select_iterations", "mode")),
                   (not active or 1 <= c.initial_views <= c.views,
                    "{initial_views} must be between 1 and {views}", ("initial_views", "views")),
                   (not active or -1 <= c.first_view < c.candidates,
@@ -274,12 +279,12 @@ class ScanConfig:
                 raise ConfigError(f"{{policy}} must be one of {', '.join(available_policies())}, "
                                   f"not {c.policy!r}{moved}", ("policy",)) from None
             from .schedule import view_schedule
+            name = "select_iterations" if c.select_iterations else "iterations"
             try:
-                view_schedule(c.iterations, c.initial_views, c.views, warmup=c.warmup)
+                view_schedule(c.select_iterations or c.iterations, c.initial_views, c.views, warmup=c.warmup)
             except ValueError:
-                raise ConfigError(f"{c.iterations} {{iterations}} are too few to add "
-                                  f"{c.views - c.initial_views} views; raise {{iterations}}",
-                                  ("iterations",)) from None
+                raise ConfigError(f"{c.select_iterations or c.iterations} {{{name}}} are too few to add "
+                                  f"{c.views - c.initial_views} views; raise {{{name}}}", (name,)) from None
         return self
 
     @staticmethod

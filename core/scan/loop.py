@@ -70,10 +70,11 @@ def make_policy(config: ScanConfig) -> Policy | None:
     return get_policy(config.policy, **kw)
 
 
-def train_config(config: ScanConfig) -> TrainConfig:
+def train_config(config: ScanConfig, iterations: int | None = None) -> TrainConfig:
+    """The trainer's settings (``iterations``: another budget, a two-phase scan's provisional one)."""
     from .config import parse_stages
     until = config.preset.densify_until   # a fraction of the budget (0.5: INRIA)
-    return TrainConfig(iterations=config.iterations, seed=config.seed, init_points=config.init_points,
+    return TrainConfig(iterations=iterations or config.iterations, seed=config.seed, init_points=config.init_points,
                        strategy=DefaultStrategy(max_gaussians=config.max_gaussians,
                                                 densify_until=int(round(until * 30000))),
                        stages=parse_stages(config.stages))
@@ -153,7 +154,19 @@ def make_estimator(config: ScanConfig):
         raise ValueError(f"the stop rule needs a PSNR calibration of the uncertainty model, and "
                          f"{calibration_path(config.uq_weights or None)} is missing or belongs to other weights: "
                          f"fit one with 'python -m auto3r.research calibrate', or scan without --stop-at / --stop-gain")
+    rough = estimate_rough(est, config)
+    if rough and stop:   # off its calibration the estimate is too far off to stop on (docs/results.md)
+        raise ValueError(f"{rough}, so --stop-at / --stop-gain would end the views at the wrong time: scan "
+                         f"without them, or fit a calibration for this case ('python -m auto3r.research calibrate')")
     return est
+
+
+def estimate_rough(est, config: ScanConfig) -> str | None:
+    """Why the estimate is only rough for this scan (no calibration, or one fitted on other
+    cases), or None."""
+    if est is None or est.calibration is None:
+        return "the quality estimate has no calibration" if est is not None else None
+    return est.calibration.covers(config.layout.value, config.resolution)
 
 
 def stop_reason(config: ScanConfig, steps: list[dict]) -> str | None:
@@ -181,8 +194,11 @@ class _ScanLoop:
         self.active = config.mode is ScanMode.ACTIVE
         if len(setup.candidates) < (config.views if self.active else 1):
             raise ValueError(f"{len(setup.candidates)} candidates cannot provide {config.views} views")
-        self.schedule = (view_schedule(config.iterations, config.initial_views, config.views, warmup=config.warmup)
-                         if self.active else [])
+        # a two-phase scan (select_iterations): the views are chosen on a provisional reconstruction,
+        # then a fresh one trains the whole budget on all of them ("select", then "final")
+        self.phase = "select" if self.active and config.select_iterations else "final"
+        self.schedule = (view_schedule(config.select_iterations or config.iterations, config.initial_views,
+                                       config.views, warmup=config.warmup) if self.active else [])
         self.rng = np.random.default_rng(config.seed + 7919)
         self.trainer: Trainer | None = None
         self.test_views: list[View] = []
@@ -204,6 +220,7 @@ class _ScanLoop:
             from .robot_scan import RobotScan
             self.robot = RobotScan(config, setup)
         self.estimator = make_estimator(config)
+        self.estimate_rough = estimate_rough(self.estimator, config)   # the panel says so beside the number
         self.probes = []
         if self.estimator is not None:
             from ..uncertainty.estimate import probe_cameras
@@ -312,7 +329,7 @@ class _ScanLoop:
                 "rng": self.rng.bit_generator.state, "select_seconds": self.select_seconds,
                 "eval_seconds": self.eval_seconds, "estimate_seconds": self.estimate_seconds,
                 "stopped_early": self.stopped_early, "stop_record": self.stop_record, "seconds": self.seconds(),
-                "completed": False}
+                "phase": self.phase, "completed": False}
 
     def _state(self) -> dict:
         return {**self._loop_state(), "trainer": self.trainer.state() if self.trainer is not None else None}
@@ -340,7 +357,8 @@ class _ScanLoop:
         if self.robot is not None:   # plans are deterministic: the trajectory so far, again
             self._replay_robot(st.get("robot_log", []))
         views = [self.store.load_view(n) for n in self.view_names]  # the trainer's order
-        self.trainer = Trainer(train_config(self.config), self.setup.box_min, self.setup.box_max,
+        self.phase = st.get("phase", "final")
+        self.trainer = Trainer(train_config(self.config, self.budget), self.setup.box_min, self.setup.box_max,
                                self.setup.extent, views)
         self.trainer.load_state(ts)
         self.steps, self.curve, self.next_add = list(st["steps"]), list(st["curve"]), int(st["next_add"])
@@ -378,7 +396,7 @@ class _ScanLoop:
         t0 = time.perf_counter()
         est = self.estimator.estimate(self.trainer, self.probes, self.config.resolution)
         self.estimate_seconds += time.perf_counter() - t0
-        return est
+        return {**est, "estimate_rough": self.estimate_rough} if self.estimate_rough else est
 
     def _select_and_add(self, step: int) -> None:
         tr = self.trainer
@@ -493,9 +511,14 @@ class _ScanLoop:
         self.steps.append(rec)
         self.progress({"stage": "select", **rec})
 
+    @property
+    def budget(self) -> int:
+        """The current reconstruction's iterations (the provisional one's while views are chosen)."""
+        return self.config.select_iterations if self.phase == "select" else self.config.iterations
+
     def _after_step(self, info: dict) -> None:
         tr, c = self.trainer, self.config
-        iters = c.iterations
+        iters = self.budget
         if tr.step % max(1, iters // 20) == 0 or tr.step == iters:
             self.progress({"stage": "train", "step": tr.step, "iterations": iters, "loss": info.get("loss"),
                            "gaussians": len(tr.gaussians), "views": len(tr.views),
@@ -509,9 +532,33 @@ class _ScanLoop:
             self._save()
 
     def _train(self) -> bool:
-        """Train to the budget, adding views on the schedule; False when cancelled."""
+        """Train to the budget, adding views on the schedule; False when cancelled. A two-phase
+        scan then trains a fresh reconstruction on every view, for the whole budget."""
+        if not self._train_phase():
+            return False
+        if self.phase == "select":
+            self._final_phase()
+            return self._train_phase()
+        return True
+
+    def _final_phase(self) -> None:
+        """The views are chosen: a fresh reconstruction of all of them (the provisional one's
+        views, in its order) trains the whole budget, as a fixed scan of those views would."""
+        self.next_add = len(self.schedule)
+        views = list(self.trainer.views)
+        self.phase = "final"
+        self.trainer = Trainer(train_config(self.config), self.setup.box_min, self.setup.box_max,
+                               self.setup.extent, views)
+        self.progress({"stage": "info", "message": f"{len(views)} views chosen on a provisional reconstruction; "
+                                                   f"training a fresh one on them for {self.config.iterations} "
+                                                   f"iterations"})
+        self._save()
+
+    def _train_phase(self) -> bool:
         tr = self.trainer
-        while tr.step < self.config.iterations:
+        while tr.step < self.budget:
+            if self.phase == "select" and self.next_add >= len(self.schedule):
+                break                   # every view is chosen: the provisional reconstruction has done its part
             if self.should_stop():
                 return False
             if self.next_add < len(self.schedule) and tr.step >= self.schedule[self.next_add]:
@@ -565,7 +612,7 @@ class _ScanLoop:
             self._few_seeing()
         if self.should_stop():
             raise CaptureCancelled()
-        self.trainer = Trainer(train_config(self.config), self.setup.box_min, self.setup.box_max,
+        self.trainer = Trainer(train_config(self.config, self.budget), self.setup.box_min, self.setup.box_max,
                                self.setup.extent, views)
 
     def run(self, resume: dict | None = None) -> ScanResult:

@@ -17,7 +17,7 @@ SHA-256; other weights get no PSNR estimate until calibrated.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 import hashlib
 import json
 import math
@@ -63,6 +63,19 @@ class Calibration:
     coef: dict                 # FEATURES name -> weight (absent: 0)
     weights_sha256: str = ""
     fitted_on: str = ""
+    # the cases the fit saw: {"layouts": [...], "resolutions": [min, max]} (empty: unknown, none trusted)
+    domain: dict = field(default_factory=dict)
+
+    def covers(self, layout: str, resolution: int) -> str | None:
+        """None where the fit saw scans like this one; else why its estimate is only rough."""
+        layouts = self.domain.get("layouts") or []
+        lo, hi = (self.domain.get("resolutions") or [0, 0])[:2]
+        if layout not in layouts:
+            seen = ", ".join(layouts) or "no known"
+            return f"the quality estimate is calibrated for the {seen} layout only, not {layout}"
+        if not lo <= resolution <= hi:
+            return f"the quality estimate is calibrated for {lo}-{hi} px views only, not {resolution} px"
+        return None
 
     def psnr(self, feats: dict) -> float | None:
         """The predicted PSNR from :func:`features` (None where a used feature is missing)."""
@@ -88,7 +101,7 @@ class Calibration:
             return None
         try:
             d = json.loads(path.read_text())
-            cal = cls(**{k: d[k] for k in ("intercept", "coef", "weights_sha256", "fitted_on") if k in d})
+            cal = cls(**{k: d[k] for k in ("intercept", "coef", "weights_sha256", "fitted_on", "domain") if k in d})
             if not set(cal.coef) <= set(FEATURES):
                 return None
         except (OSError, ValueError, TypeError, AttributeError):   # unreadable or another format: no estimate
