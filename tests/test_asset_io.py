@@ -6,6 +6,8 @@ import struct
 import numpy as np
 import pytest
 
+from auto3r.core.fileio import NoSpace
+
 from auto3r.core.assets import formats as asset_io
 from auto3r.core.assets.formats import SH_C0, SH_REST_COUNT, GaussianAsset, ply_property_names, read_gaussians, read_ply, read_splat, sh_dc_from_rgb, write_gaussians, write_ply, write_splat
 
@@ -307,12 +309,12 @@ def test_failing_write_leaves_nothing_behind(tmp_path, monkeypatch, writer):
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(asset_io, "_write_array", disk_full)
-    with pytest.raises(OSError, match="No space"):
+    with pytest.raises(NoSpace, match="no space left on the disk of"):   # one line, the old file kept
         writer(target, make_asset(10, 1))
     assert list(tmp_path.iterdir()) == []
 
     target.write_bytes(b"old contents")
-    with pytest.raises(OSError):
+    with pytest.raises(NoSpace):
         writer(target, make_asset(10, 1))
     assert target.read_bytes() == b"old contents"
     assert list(tmp_path.iterdir()) == [target]

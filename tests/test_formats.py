@@ -14,6 +14,8 @@ import zipfile
 import numpy as np
 import pytest
 
+from auto3r.core.fileio import NoSpace
+
 from auto3r.core.assets import formats as F
 from auto3r.core.assets.formats import (GAUSSIAN_SUFFIXES, SH_C0, SH_REST_COUNT, GaussianAsset, gaussian_suffix,
                                         read_gaussians, read_ply, sh_dc_from_rgb, write_gaussians, write_ply)
@@ -367,11 +369,11 @@ def test_failing_write_leaves_nothing_behind(tmp_path, monkeypatch, suffix):
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr("os.fsync", disk_full)
-    with pytest.raises(OSError, match="No space"):
+    with pytest.raises(NoSpace, match="no space left on the disk of"):   # one line, the old file kept
         write_gaussians(target, make_asset(50, 1))
     assert list(tmp_path.iterdir()) == []
     target.write_bytes(b"old contents")
-    with pytest.raises(OSError):
+    with pytest.raises(NoSpace):
         write_gaussians(target, make_asset(50, 1))
     assert target.read_bytes() == b"old contents" and list(tmp_path.iterdir()) == [target]
     monkeypatch.undo()
