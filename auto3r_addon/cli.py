@@ -127,10 +127,7 @@ def _scan_holding(args, held: list) -> int:
     else:
         if not args.out:
             raise ValueError("--out is required (or --resume DIR)")
-        config = config_from_args(args).validate()   # a bad flag, file or folder fails before bpy is even imported
-        if config.stop_at or config.stop_gain:          # a stop rule the estimate cannot serve, too
-            from ..core.scan.loop import make_estimator
-            make_estimator(config.resolved())
+        _check_stop_rule(config_from_args(args).validate())   # bad input fails before bpy is even imported
         if args.object.lower() != DEFAULT_OBJECT:
             from ..core.assets.meshfiles import check_mesh_path, split_blend_object
             check_mesh_path(split_blend_object(args.object)[0])
@@ -166,8 +163,16 @@ def _scan_holding(args, held: list) -> int:
     return 0
 
 
+def _check_stop_rule(config: ScanConfig) -> None:
+    """A stop rule the quality estimate cannot serve (no calibration for this case) is bad input."""
+    if config.stop_at or config.stop_gain:
+        from ..core.scan.loop import make_estimator
+        make_estimator(config.resolved())
+
+
 def _batch(args) -> int:
     from ..core.batch.driver import BatchOptions, run_batch
+    _check_stop_rule(config_from_args(args).validate())
     blender = args.blender
     if blender is None and "bpy" in sys.modules:   # inside a Blender binary: scan in the same Blender
         blender = getattr(sys.modules["bpy"].app, "binary_path", "") or None
