@@ -272,6 +272,22 @@ def _asset_from_mesh(obj) -> GaussianAsset:
     )
 
 
+def gaussian_asset_in_world(obj) -> GaussianAsset:
+    """The Gaussians of ``obj`` where the scene shows them: its world transform (location,
+    rotation, uniform scale, parents) baked into means, scales, rotations and SH. Non-uniform
+    scale, shear and mirroring raise ValueError (core.assets.transform.TransformError) saying
+    what to do."""
+    asset = gaussian_asset_from_object(obj)
+    m = np.array(obj.matrix_world, dtype=np.float64)
+    if np.array_equal(m, np.eye(4)):
+        return asset                      # as stored, bit for bit
+    from ..core.assets.transform import TransformError, transform_asset
+    try:
+        return transform_asset(asset, m)
+    except TransformError as e:
+        raise ValueError(f"{obj.name!r}: {e}") from None
+
+
 def gaussian_asset_from_object(obj) -> GaussianAsset:
     """Gather a Gaussian object of either kind (a native one may come from 5.3's own PLY importer)
     back into an asset. Positions are read in object space; edits to the points and attributes

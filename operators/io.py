@@ -7,7 +7,7 @@ from bpy.props import StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..auto3r_addon import jobs
-from ..auto3r_addon.gaussians_bpy import create_gaussian_object, gaussian_asset_from_object, is_gaussian_object
+from ..auto3r_addon.gaussians_bpy import create_gaussian_object, gaussian_asset_in_world, is_gaussian_object
 from ..core.assets.captures import write_captures
 from ..core.assets.formats import GAUSSIAN_SUFFIXES, finite_part, gaussian_suffix, read_gaussians, write_gaussians
 from ..core.fileio import OutputError
@@ -109,7 +109,7 @@ class AUTO3R_OT_export_gaussians(bpy.types.Operator, ExportHelper):
                                    f"exist; choose an existing folder")
             return {'CANCELLED'}
         try:
-            asset = gaussian_asset_from_object(obj)
+            asset = gaussian_asset_in_world(obj)    # where the object is: its transform baked in
             write_gaussians(path, asset)
         except (ValueError, OSError, OutputError) as e:
             self.report({'ERROR'}, f"could not export {obj.name!r} to {path}: {e}")

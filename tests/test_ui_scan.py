@@ -728,6 +728,41 @@ def test_export_imported_gaussians_to_unwritable_path(addon, tmp_path):
         bpy.ops.auto3r.export_gaussians(filepath=str(tmp_path / "blocker" / "x.ply"))
 
 
+def test_export_writes_the_gaussians_where_the_object_is(addon, tmp_path):
+    bpy = addon
+    from mathutils import Euler, Matrix
+    from auto3r.core.assets.formats import read_ply, write_ply
+    from auto3r.core.assets.transform import transform_asset
+    from test_registration import make_asset
+    a = make_asset(40, degree=3)
+    bpy.ops.auto3r.import_gaussians(filepath=str(write_ply(tmp_path / "in.ply", a)))
+    obj = bpy.context.view_layer.objects.active
+    parent = bpy.data.objects.new("parent", None)
+    bpy.context.scene.collection.objects.link(parent)
+    parent.location = (0.0, 0.0, 1.0)
+    obj.parent = parent
+    obj.location, obj.rotation_euler, obj.scale = (10.0, 0.0, 0.0), Euler((0.0, 0.0, 1.5707963)), (2.0, 2.0, 2.0)
+    bpy.context.view_layer.update()
+    assert bpy.ops.auto3r.export_gaussians(filepath=str(tmp_path / "moved.ply")) == {'FINISHED'}
+    b = read_ply(tmp_path / "moved.ply")
+    want = transform_asset(a, np.array(obj.matrix_world))
+    np.testing.assert_allclose(b.means, want.means, atol=1e-4)
+    np.testing.assert_allclose(b.means[:, 2], 2.0 * a.means[:, 2] + 1.0, atol=1e-4)   # scaled, on its parent
+    np.testing.assert_allclose(b.scales_log, a.scales_log + np.log(2.0), atol=1e-5)
+    np.testing.assert_allclose(b.sh_rest, want.sh_rest, atol=1e-5)
+    assert not np.allclose(b.sh_rest, a.sh_rest, atol=1e-3)                            # the SH turned too
+    # a stretched object cannot be exported exactly: refused in one line, nothing written
+    obj.scale = (1.0, 3.0, 1.0)
+    bpy.context.view_layer.update()
+    with pytest.raises(RuntimeError, match="scale is not uniform.*apply the scale"):
+        bpy.ops.auto3r.export_gaussians(filepath=str(tmp_path / "stretched.ply"))
+    assert not (tmp_path / "stretched.ply").exists()
+    obj.parent, obj.matrix_world = None, Matrix.Identity(4)
+    bpy.context.view_layer.update()
+    assert bpy.ops.auto3r.export_gaussians(filepath=str(tmp_path / "back.ply")) == {'FINISHED'}
+    np.testing.assert_array_equal(read_ply(tmp_path / "back.ply").means, a.means)   # in place: bit for bit
+
+
 def test_the_method_menu_offers_the_five_shipped_policies(addon, tmp_path):
     bpy = addon
     from auto3r.auto3r_addon.settings import config_from_settings
