@@ -423,10 +423,11 @@ class ScanJob:
         Blocking uses the worker thread too: torch runs several times slower on Blender's main
         thread (intra-op threads contend with Blender's own), and it keeps one code path."""
         global _current
-        if current() is not None or mode not in ("auto", "background", "blocking", "inline"):
+        if current() is not None:
+            self.store.release()             # this job never runs: its folder is free again
+            raise ScanError(f"a scan of {current().target_name!r} is already running; cancel it first")
+        if mode not in ("auto", "background", "blocking", "inline"):
             self.store.release()
-            if current() is not None:
-                raise ScanError(f"a scan of {current().target_name!r} is already running; cancel it first")
             raise ValueError(f"unknown mode {mode!r}")
         if mode == "auto":
             mode = "blocking" if bpy.app.background else "background"

@@ -186,11 +186,10 @@ def run_fixed(pools: Pools, preset: dict, seed: int, **settings):
     from dataclasses import replace
     from auto3r.core.scan import Pool, run_scan
     from auto3r.core.scan.config import ScanMode
+    from auto3r.core.scan.loop import first_view
     from auto3r.core.viewpoints import farthest_point_order
     config = replace(preset_config(preset, seed, **settings), mode=ScanMode.FIXED)
-    n = len(pools.cands)
-    first = config.first_view if config.first_view >= 0 else \
-        int(np.random.default_rng([seed, 104729]).integers(n))          # as the loop draws it (loop.first_view)
+    first = first_view(config, len(pools.cands))           # the active scan's first view, same seed
     order = farthest_point_order(np.stack([v.camera.center for v in pools.cands]), first=first, k=config.views)
     setup = copy.copy(pools.setup)
     setup.candidates, setup.path_cameras = [pools.setup.candidates[i] for i in order], []

@@ -70,6 +70,17 @@ def make_policy(config: ScanConfig) -> Policy | None:
     return get_policy(config.policy, **kw)
 
 
+def first_view(config: ScanConfig, n: int) -> int:
+    """The candidate (of ``n``) the first views spread from: config.first_view, or -1 drawn from
+    the seed (its own stream, so nothing else a seed draws changes)."""
+    if config.first_view < 0:
+        return int(np.random.default_rng([config.seed, 104729]).integers(n))
+    if config.first_view >= n:
+        raise ValueError(f"first_view {config.first_view}: this scan has only {n} candidates "
+                         f"(use 0 to {n - 1}, or -1)")
+    return config.first_view
+
+
 def train_config(config: ScanConfig, iterations: int | None = None) -> TrainConfig:
     """The trainer's settings (``iterations``: another budget, a two-phase scan's provisional one)."""
     from .config import parse_stages
@@ -238,15 +249,7 @@ class _ScanLoop:
         return farthest_point_order(pos, first=self.first_view())
 
     def first_view(self) -> int:
-        """The candidate the first views spread from: config.first_view, or -1 drawn from the seed
-        (its own stream, so nothing else a seed draws changes)."""
-        n = len(self.setup.candidates)
-        if self.config.first_view < 0:
-            return int(np.random.default_rng([self.config.seed, 104729]).integers(n))
-        if self.config.first_view >= n:
-            raise ValueError(f"first_view {self.config.first_view}: this scan has only {n} candidates "
-                             f"(use 0 to {n - 1}, or -1)")
-        return self.config.first_view
+        return first_view(self.config, len(self.setup.candidates))
 
     # --- views: from the store when a resumed scan has them, else captured (and stored) -------
     def _view(self, pool: Pool, idx: int) -> View:
