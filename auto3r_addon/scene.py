@@ -38,7 +38,8 @@ def _scene():
 
 def _deselect_all(scene) -> None:
     for o in scene.objects:
-        o.select_set(False)
+        if o is not None:          # a view layer lists removed objects as None until it updates
+            o.select_set(False)
 
 
 def _make_active(obj) -> None:
@@ -214,6 +215,7 @@ def import_mesh(path: str | os.PathLike) -> "bpy.types.Object":
         o.parent = None
         o.matrix_world = mw
     _remove_objects(others)
+    bpy.context.view_layer.update()
     if len(meshes) > 1:
         active = max(meshes, key=lambda o: len(o.data.vertices))
         view_layer = bpy.context.view_layer

@@ -1,9 +1,9 @@
-"""File operators: import / export a Gaussian asset (.ply, .compressed.ply, .splat, .spz, .sog), export the
+"""File operators: import / export a Gaussian asset (.ply, .compressed.ply, .splat, .spz, .sog, .glb), export the
 scan's captures."""
 from pathlib import Path
 
 import bpy
-from bpy.props import StringProperty
+from bpy.props import EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..auto3r_addon import jobs
@@ -14,10 +14,24 @@ from ..core.fileio import OutputError
 
 GAUSSIAN_GLOB = ";".join(f"*{suffix}" for suffix in GAUSSIAN_SUFFIXES)
 SUFFIX_LIST = ", ".join(GAUSSIAN_SUFFIXES)
+# the axis policy (core.assets.formats.FILE_AXES), like the Forward / Up options of Blender's exporters
+IMPORT_AXES = [
+    ('auto', "From the File", "The format's axes: an .spz or a .glb in RUB (their specs); a PLY as its header says, else "
+                              "the 3DGS convention (y down), as training code and web viewers write"),
+    ('3dgs', "3DGS (Y Down)", "The file is in the 3DGS convention: x right, y down, z forward"),
+    ('blender', "Blender (Z Up)", "The file is in Blender's axes, as Blender's own PLY importer reads it "
+                                  "(not for .spz or .glb)"),
+]
+EXPORT_AXES = [
+    ('auto', "Format Default", "An .spz and a .glb in RUB (their specs); .ply, .compressed.ply, .splat and .sog in the 3DGS "
+                               "convention (y down): upright in SuperSplat, Spark and other web viewers"),
+    ('blender', "Blender (Z Up)", "Blender's axes as they are, as Blender's own PLY importer reads them "
+                                  "(not for .spz or .glb)"),
+]
 
 
 class AUTO3R_OT_import_gaussians(bpy.types.Operator, ImportHelper):
-    """Import 3D Gaussians (INRIA or compressed .ply, a point-cloud .ply, .splat, .spz, .sog) as a point mesh"""
+    """Import 3D Gaussians (INRIA or compressed .ply, a point-cloud .ply, .splat, .spz, .sog, .glb) as a Gaussian object"""
 
     bl_idname = "auto3r.import_gaussians"
     bl_label = "Import Gaussians"
@@ -25,6 +39,8 @@ class AUTO3R_OT_import_gaussians(bpy.types.Operator, ImportHelper):
 
     filename_ext = ".ply"
     filter_glob: StringProperty(default=GAUSSIAN_GLOB, options={'HIDDEN'})
+    axes: EnumProperty(name="Axes", items=IMPORT_AXES, default='auto',
+                       description="The axes the file is in; the object is made in Blender's, at the world origin")
 
     def execute(self, context):
         if not self.filepath:
@@ -35,7 +51,7 @@ class AUTO3R_OT_import_gaussians(bpy.types.Operator, ImportHelper):
             self.report({'ERROR'}, f"{path} is a folder: choose a Gaussian file ({SUFFIX_LIST}) in it")
             return {'CANCELLED'}
         try:
-            asset = read_gaussians(path)  # reads and checks everything before touching bpy.data
+            asset = read_gaussians(path, self.axes)  # reads and checks everything before touching bpy.data
         except ValueError as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
@@ -81,7 +97,7 @@ def export_path(filepath: str, name: str) -> Path:
 
 
 class AUTO3R_OT_export_gaussians(bpy.types.Operator, ExportHelper):
-    """Export a Gaussian object (the active one, else the last scan's) as .ply, .compressed.ply, .splat, .spz or .sog"""
+    """Export a Gaussian object (the active one, else the last scan's) as .ply, .compressed.ply, .splat, .spz, .sog or .glb"""
 
     bl_idname = "auto3r.export_gaussians"
     bl_label = "Export Gaussians"
@@ -90,6 +106,8 @@ class AUTO3R_OT_export_gaussians(bpy.types.Operator, ExportHelper):
     filename_ext = ".ply"
     check_extension = None  # any of GAUSSIAN_SUFFIXES, chosen by the name
     filter_glob: StringProperty(default=GAUSSIAN_GLOB, options={'HIDDEN'})
+    axes: EnumProperty(name="Axes", items=EXPORT_AXES, default='auto',
+                       description="The axes the file is written in (the object's placement is baked in)")
 
     @classmethod
     def poll(cls, context):
@@ -110,7 +128,7 @@ class AUTO3R_OT_export_gaussians(bpy.types.Operator, ExportHelper):
             return {'CANCELLED'}
         try:
             asset = gaussian_asset_in_world(obj)    # where the object is: its transform baked in
-            write_gaussians(path, asset)
+            write_gaussians(path, asset, self.axes)
         except (ValueError, OSError, OutputError) as e:
             self.report({'ERROR'}, f"could not export {obj.name!r} to {path}: {e}")
             return {'CANCELLED'}

@@ -10,6 +10,7 @@ from auto3r.core.fileio import NoSpace
 
 from auto3r.core.assets import formats as asset_io
 from auto3r.core.assets.formats import SH_C0, SH_REST_COUNT, GaussianAsset, ply_property_names, read_gaussians, read_ply, read_splat, sh_dc_from_rgb, write_gaussians, write_ply, write_splat
+from auto3r.core.assets.transform import PLY_AXES_COMMENT, to_axes
 
 FIELDS = ("means", "scales_log", "quats", "opacity_logit", "sh_dc", "sh_rest")
 
@@ -74,23 +75,26 @@ def test_asset_validation(field, value, needle):
 @pytest.mark.parametrize("degree", [0, 1, 2, 3])
 def test_ply_round_trip_exact(tmp_path, degree):
     a = make_asset(64, degree)
-    path = write_ply(tmp_path / "a.ply", a)
-    b = read_ply(path)
+    path = write_ply(tmp_path / "a.ply", a, axes="blender")   # Z-up as given: bit for bit
+    b = read_ply(path)                                         # its header comment says so
     assert b.sh_degree == degree
     assert_assets_equal(a, b)
 
 
 def test_ply_header_is_inria_layout(tmp_path):
+    """The default file: the INRIA layout in the 3DGS axes (file = (-x, -z, -y) of Blender's),
+    which a header comment names."""
     a = make_asset(7, 3)
     lines, body = parse_header(write_ply(tmp_path / "a.ply", a))
-    expected = (["ply", "format binary_little_endian 1.0", "element vertex 7"]
+    a = to_axes(a, "3dgs")
+    expected = (["ply", "format binary_little_endian 1.0", PLY_AXES_COMMENT.format("3dgs"), "element vertex 7"]
                 + [f"property float {n}" for n in
                    ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
                    + [f"f_rest_{i}" for i in range(45)]
                    + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]]
                 + ["end_header"])
     assert lines == expected
-    assert ply_property_names(3) == [l.split()[-1] for l in expected[3:-1]]
+    assert ply_property_names(3) == [l.split()[-1] for l in expected[4:-1]]
     assert len(body) == 7 * 62 * 4
     table = np.frombuffer(body, "<f4").reshape(7, 62)
     np.testing.assert_array_equal(table[:, 0:3], a.means)
@@ -107,7 +111,7 @@ def test_ply_header_is_inria_layout(tmp_path):
 def test_ply_degree0_has_no_f_rest(tmp_path):
     lines, _ = parse_header(write_ply(tmp_path / "a.ply", make_asset(3, 0)))
     assert not any("f_rest" in l for l in lines)
-    assert len(lines) == 3 + 17 + 1
+    assert len(lines) == 4 + 17 + 1
 
 
 def write_foreign_ply(path, a: GaussianAsset, fmt="binary_little_endian", dtype="f4", shuffle=True,
@@ -158,14 +162,14 @@ def write_foreign_ply(path, a: GaussianAsset, fmt="binary_little_endian", dtype=
                                         ("binary_little_endian", "f8"), ("ascii", "f8")])
 def test_ply_from_other_tools(tmp_path, degree, fmt, dtype):
     a = make_asset(20, degree)
-    b = read_ply(write_foreign_ply(tmp_path / "o.ply", a, fmt=fmt, dtype=dtype))
+    b = read_ply(write_foreign_ply(tmp_path / "o.ply", a, fmt=fmt, dtype=dtype), axes="blender")  # as it is
     assert b.sh_degree == degree
     assert_assets_equal(a, b)  # float32 -> double -> float32 is exact
 
 
 def test_read_write_gaussians_dispatch(tmp_path):
     a = make_asset(5, 1)
-    assert_assets_equal(a, read_gaussians(write_gaussians(tmp_path / "a.PLY", a)))
+    assert_assets_equal(a, read_gaussians(write_gaussians(tmp_path / "a.PLY", a, axes="blender")))
     assert read_gaussians(write_gaussians(tmp_path / "a.splat", a)).sh_degree == 0
     with pytest.raises(ValueError, match="expected .ply or .splat"):
         write_gaussians(tmp_path / "a.obj", a)
@@ -189,9 +193,9 @@ def test_empty_asset_round_trip(tmp_path):
 @pytest.mark.parametrize("degree", [0, 3])
 def test_splat_round_trip_within_quantisation(tmp_path, degree):
     a = make_asset(200, degree)
-    path = write_splat(tmp_path / "a.splat", a)
+    path = write_splat(tmp_path / "a.splat", a, axes="blender")   # as given: compared value for value
     assert path.stat().st_size == 200 * 32
-    b = read_splat(path)
+    b = read_splat(path, axes="blender")
     assert b.sh_degree == 0 and len(b) == 200
     order = asset_io.splat_order(a)
     np.testing.assert_array_equal(b.means, a.means[order])
@@ -201,7 +205,7 @@ def test_splat_round_trip_within_quantisation(tmp_path, degree):
     # uint8 quaternions: each component within 0.5/128 of the normalised one (sign kept)
     np.testing.assert_allclose(b.quats, a.quats_normalized[order], atol=0.5 / 128 + 1e-6)
     # a read splat writes again with the same positions and colours (re-sorting may reorder ties)
-    c = read_splat(write_splat(tmp_path / "b.splat", b))
+    c = read_splat(write_splat(tmp_path / "b.splat", b, axes="blender"), axes="blender")
     def colours(x):
         return {tuple(m): tuple(rgb) for m, rgb in zip(x.means.tolist(), np.round(x.rgb * 255).tolist())}
     assert colours(c) == colours(b)
@@ -210,6 +214,7 @@ def test_splat_round_trip_within_quantisation(tmp_path, degree):
 def test_splat_record_layout_and_sort_order(tmp_path):
     a = make_asset(100, 0)
     data = write_splat(tmp_path / "a.splat", a).read_bytes()
+    a = to_axes(a, "3dgs")    # the file's axes (the 3DGS convention by default)
     rec = np.frombuffer(data, asset_io.SPLAT_RECORD)
     pos = np.frombuffer(data, "<f4").reshape(100, 8)[:, :3]
     np.testing.assert_array_equal(pos, rec["position"])

@@ -1,7 +1,7 @@
 """Blender's own PLY importer reads the 3DGS PLY that core.assets.formats writes.
 
-What Blender 5.0's ``wm.ply_import`` keeps (checked with bpy 5.0.1): one vertex per Gaussian, no
-edges or faces, positions unchanged (default axes), every non-standard float property as a FLOAT
+What Blender 5.0's ``wm.ply_import`` keeps (checked with bpy 5.0.1), for a PLY written in Blender's
+axes (``axes="blender"``): one vertex per Gaussian, no edges or faces, positions unchanged, every non-standard float property as a FLOAT
 attribute on the POINT domain under its own name (f_dc_0.., f_rest_0.., opacity, scale_0..,
 rot_0..), and nx ny nz as a FLOAT_VECTOR POINT attribute named ``normal``. The same holds in 4.2
 and 4.5. From 5.3 the importer makes native Gaussian splats instead (tests/test_gaussian_display.py).
@@ -43,7 +43,7 @@ def test_blender_ply_importer_keeps_gaussian_attributes(blender, tmp_path, degre
     bpy = blender
     n = 37
     a = make_asset(n, degree)
-    path = write_ply(tmp_path / "splat.ply", a)
+    path = write_ply(tmp_path / "splat.ply", a, axes="blender")   # Z up: as Blender's importer keeps it
 
     assert bpy.ops.wm.ply_import(filepath=str(path)) == {"FINISHED"}
     objects = list(bpy.context.selected_objects)
@@ -87,7 +87,7 @@ def test_add_on_reads_and_exports_what_blenders_importer_made(blender, tmp_path,
     from auto3r.core.assets.formats import read_ply
     bpy = blender
     a = make_asset(23, degree)
-    assert bpy.ops.wm.ply_import(filepath=str(write_ply(tmp_path / "in.ply", a))) == {"FINISHED"}
+    assert bpy.ops.wm.ply_import(filepath=str(write_ply(tmp_path / "in.ply", a, axes="blender"))) == {"FINISHED"}
     obj = bpy.context.selected_objects[0]
     assert is_gaussian_object(obj)
     b = gaussian_asset_from_object(obj)
@@ -96,7 +96,7 @@ def test_add_on_reads_and_exports_what_blenders_importer_made(blender, tmp_path,
     auto3r.register()
     try:
         bpy.context.view_layer.objects.active = obj
-        assert bpy.ops.auto3r.export_gaussians(filepath=str(tmp_path / "out.ply")) == {"FINISHED"}
+        assert bpy.ops.auto3r.export_gaussians(filepath=str(tmp_path / "out.ply"), axes='blender') == {"FINISHED"}
     finally:
         auto3r.unregister()
     c = read_ply(tmp_path / "out.ply")

@@ -21,9 +21,10 @@ from auto3r.core.assets.formats import (GAUSSIAN_SUFFIXES, SH_C0, SH_REST_COUNT,
                                         read_gaussians, read_ply, sh_dc_from_rgb, write_gaussians, write_ply)
 from auto3r.core.assets.playcanvas import CHUNK, morton_order
 from auto3r.core.assets.spz import read_spz, write_spz
+from auto3r.core.assets.transform import from_axes, to_axes, transform_asset
 
 ROOT = Path(__file__).resolve().parents[1]
-SPLAT_TRANSFORM_VERSION = "3.7.0"
+SPLAT_TRANSFORM_VERSION = "3.13.1"
 NODE_DIR = ROOT / "out" / "node"  # git-ignored (/out/); the npm install is cached there
 
 
@@ -43,6 +44,11 @@ def make_asset(n=600, degree=3, seed=0, sh_scale=0.3) -> GaussianAsset:
 def permuted(a: GaussianAsset, order) -> GaussianAsset:
     return GaussianAsset(a.means[order], a.scales_log[order], a.quats[order], a.opacity_logit[order],
                          a.sh_dc[order], a.sh_rest[order])
+
+
+def in_file(a: GaussianAsset, suffix: str) -> GaussianAsset:
+    """``a`` (Blender's axes) in the axes a ``suffix`` file holds it: quantisation is compared there."""
+    return to_axes(a, F.FILE_AXES[suffix])
 
 
 def rot_err(a, b) -> float:
@@ -65,7 +71,7 @@ def one_line_error(fn, *args) -> str:
 # --- dispatch -------------------------------------------------------------------------------
 
 def test_suffixes_and_dispatch(tmp_path):
-    assert GAUSSIAN_SUFFIXES == (".ply", ".compressed.ply", ".splat", ".spz", ".sog")
+    assert GAUSSIAN_SUFFIXES == (".ply", ".compressed.ply", ".splat", ".spz", ".sog", ".glb")
     assert gaussian_suffix("a/B.Compressed.PLY") == ".compressed.ply"
     assert gaussian_suffix("x.ply") == ".ply" and gaussian_suffix("x.SOG") == ".sog"
     assert gaussian_suffix("x.obj") is None and gaussian_suffix("ply") is None
@@ -90,11 +96,11 @@ def test_spz_round_trip(tmp_path, version, degree):
     """SPZ steps: position 1/4096 (12 fractional bits), log scale 1/16, opacity 1/255,
     f_dc 1/(0.15 * 255), rotation 10 bits smallest-three (8 bits xyz in v2),
     SH 8 bits rounded to 5 bits (degree 1: error <= 4.5/128) or 4 bits (degree 2+: <= 8.5/128)."""
-    a = make_asset(500, degree)
+    a = from_axes(make_asset(500, degree), "rub")   # its SH in range in the file's axes
     p = write_spz(tmp_path / "a.spz", a, version=version)
     raw = p.read_bytes()
     assert raw[:2] == b"\x1f\x8b" if version < 4 else raw[:4] == b"NGSP"
-    b = read_spz(p)
+    a, b = in_file(a, ".spz"), in_file(read_spz(p), ".spz")
     assert len(b) == len(a) and b.sh_degree == degree
     assert maxerr(b.means, a.means) <= 0.5 / 4096 + 1e-6
     assert maxerr(b.scales_log, a.scales_log) <= 0.5 / 16 + 1e-5
@@ -120,8 +126,9 @@ def test_compressed_ply_round_trip(tmp_path, degree):
     """Compressed PLY, in Morton order: position and log scale 11/10/11 bits of their chunk's range
     (error <= range / (2^bits - 1) / 2), colour 8 bits of the chunk's range, opacity 1/255,
     rotation smallest-three 10 bits, SH [-4, 4] in steps of 1/32 (error <= 1/64)."""
-    a = make_asset(1000, degree)
-    b = read_gaussians(write_gaussians(tmp_path / "a.compressed.ply", a))
+    a = from_axes(make_asset(1000, degree), "3dgs")
+    b = in_file(read_gaussians(write_gaussians(tmp_path / "a.compressed.ply", a)), ".ply")
+    a = in_file(a, ".ply")
     a = permuted(a, morton_order(a.means))
     steps = np.array([2047, 1023, 2047], np.float64)
     assert np.all(np.abs(b.means - a.means) <= _chunk_spans(a.means) / steps / 2 + 1e-6)
@@ -154,12 +161,12 @@ def test_sog_round_trip(tmp_path, degree):
         levels = np.linspace(-0.9, 0.9, 200).astype(np.float32)
         palette = rng.choice(levels, size=(40, a.sh_rest.shape[1], 3))
         a.sh_rest = palette[rng.integers(0, 40, len(a))]
-    p = write_gaussians(tmp_path / "a.sog", a)
+    p = write_gaussians(tmp_path / "a.sog", a, axes="blender")  # as given: the palette stays exact
     meta, names = _sog_meta(p)
     assert meta["version"] == 2 and meta["count"] == 700
     assert names == sorted(["meta.json", "means_l.webp", "means_u.webp", "quats.webp", "scales.webp", "sh0.webp"]
                            + (["shN_centroids.webp", "shN_labels.webp"] if degree else []))
-    b = read_gaussians(p)
+    b = read_gaussians(p, axes="blender")
     a = permuted(a, morton_order(a.means))
     lt = np.sign(a.means) * np.log1p(np.abs(a.means))
     bound = (lt.max(0) - lt.min(0)) / 65535 / 2 * (1 + np.abs(a.means)) * 1.01 + 1e-6
@@ -177,7 +184,7 @@ def test_sog_round_trip(tmp_path, degree):
 
 def test_sog_sh_palette_on_continuous_data(tmp_path):
     a = make_asset(1500, 2, sh_scale=0.2)
-    b = read_gaussians(write_gaussians(tmp_path / "a.sog", a))
+    a, b = in_file(a, ".sog"), in_file(read_gaussians(write_gaussians(tmp_path / "a.sog", a)), ".sog")
     a = permuted(a, morton_order(a.means))
     err = np.abs(b.sh_rest - a.sh_rest)
     assert err.mean() < 0.6 * np.abs(a.sh_rest).mean()  # a lossy palette, but it keeps most of the SH
@@ -185,10 +192,10 @@ def test_sog_sh_palette_on_continuous_data(tmp_path):
 
 def test_ply_and_splat_round_trip(tmp_path):
     a = make_asset(300, 3)
-    b = read_gaussians(write_gaussians(tmp_path / "a.ply", a))  # INRIA: exact
+    b = read_gaussians(write_gaussians(tmp_path / "a.ply", a, axes="blender"))  # INRIA, Z-up: exact
     for f in ("means", "scales_log", "quats", "opacity_logit", "sh_dc", "sh_rest"):
         np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
-    c = read_gaussians(write_gaussians(tmp_path / "a.splat", a))  # .splat: sorted, 8-bit colour, no SH
+    c = read_gaussians(write_gaussians(tmp_path / "a.splat", a, axes="blender"), axes="blender")  # sorted, 8-bit colour, no SH
     c = permuted(c, np.argsort(F.splat_order(a)))
     assert maxerr(c.means, a.means) == 0 and maxerr(c.rgb, a.rgb) <= 0.5 / 255 + 1e-6 and c.sh_degree == 0
 
@@ -204,7 +211,8 @@ def test_empty_and_single(tmp_path):
 def test_spz_large_positions(tmp_path):
     a = make_asset(30, 0)
     a.means[0, 0] = 3000.0  # past 12 fractional bits' 2048: the header's fractional bits go down to 11
-    b = read_spz(write_spz(tmp_path / "mm.spz", a))
+    b = in_file(read_spz(write_spz(tmp_path / "mm.spz", a)), ".spz")
+    a = in_file(a, ".spz")
     assert struct.unpack_from("<B", __import__("gzip").decompress((tmp_path / "mm.spz").read_bytes()), 13)[0] == 11
     assert maxerr(b.means, a.means) <= 0.5 / 2048 + 1e-4
     a.means[0, 0] = 5e6  # past 24 bits
@@ -216,7 +224,7 @@ def test_spz_small_object_keeps_its_detail(tmp_path):
     """An object 1e-4 units across gets more fractional bits (12 would round it to one point)."""
     a = make_asset(50, 0)
     a.means[:] = a.means / np.abs(a.means).max() * 1e-4
-    b = read_spz(write_spz(tmp_path / "tiny.spz", a))
+    b, a = in_file(read_spz(write_spz(tmp_path / "tiny.spz", a)), ".spz"), in_file(a, ".spz")
     frac = struct.unpack_from("<B", __import__("gzip").decompress((tmp_path / "tiny.spz").read_bytes()), 13)[0]
     assert frac == 12 + 14
     assert maxerr(b.means, a.means) <= 0.5 / (1 << frac) + 1e-12
@@ -287,7 +295,7 @@ def test_inria_ply_with_extra_properties_and_any_degree(tmp_path):
         table = np.concatenate([F.ply_records(a).view("<f4").reshape(20, -1), np.ones((20, 2), "<f4")], axis=1)
         spec = [(n, "float") for n in names] + [("custom", "float"), ("seg", "float")]
         p = _ply(tmp_path / f"x{degree}.ply", spec, [tuple(r) for r in table])
-        b = read_gaussians(p)
+        b = read_gaussians(p, axes="blender")    # the file's values as they are
         assert b.sh_degree == degree
         np.testing.assert_array_equal(b.sh_rest, a.sh_rest)
         np.testing.assert_array_equal(b.means, a.means)
@@ -414,11 +422,14 @@ def splat_transform():
 def test_splat_transform_reads_our_files(tmp_path, splat_transform, suffix):
     """Our file -> splat-transform -> INRIA PLY: the values are those our reader decodes (to float
     rounding; opacity compared after the sigmoid, as the readers clamp the logit differently) and
-    within the format's quantisation of the asset written."""
+    within the format's quantisation of the asset written. Compared in the file's axes:
+    splat-transform 3.13 carries coordinates through as they are, an .spz's RUB too (it does not
+    turn them into the PLY's RDF, as SPZ's own library does: docs/formats.md)."""
     a = make_asset(900, 3 if suffix != ".sog" else 1)
     ours = write_gaussians(tmp_path / f"a{suffix}", a)
     splat_transform(ours, tmp_path / "back.ply")
-    theirs, mine = read_ply(tmp_path / "back.ply"), read_gaussians(ours)
+    theirs, mine = read_ply(tmp_path / "back.ply", axes="blender"), in_file(read_gaussians(ours), suffix)
+    a = in_file(a, suffix)
     assert len(theirs) == len(a) and theirs.sh_degree == a.sh_degree
     for f in ("means", "scales_log", "sh_dc", "sh_rest"):
         assert maxerr(getattr(theirs, f), getattr(mine, f)) <= 1e-5, f
@@ -443,8 +454,9 @@ def test_we_read_splat_transform_files(tmp_path, splat_transform, suffix):
     a = make_asset(300, 1)
     src = write_ply(tmp_path / "a.ply", a)
     out = tmp_path / f"st{suffix}"
-    splat_transform(src, out, *(["-g", "cpu", "-i", "1"] if suffix == ".sog" else []))
-    b = read_gaussians(out)
+    # SOG version 2: splat-transform 3.13 writes version 3 by default, which we do not read yet
+    splat_transform(src, out, *(["-g", "cpu", "-i", "1", "--sog-version", "2"] if suffix == ".sog" else []))
+    b, a = in_file(read_gaussians(out), suffix), in_file(a, ".ply")   # coordinates carried through as they are
     assert len(b) == len(a) and b.sh_degree == 1
     dist, idx = cKDTree(a.means).query(b.means)
     assert len(np.unique(idx)) == len(a) and dist.max() <= 0.02  # a one-to-one match
@@ -456,3 +468,51 @@ def test_we_read_splat_transform_files(tmp_path, splat_transform, suffix):
     assert maxerr(b.scales_log, ref.scales_log) <= 0.04
     if suffix != ".sog":
         assert maxerr(b.sh_rest, ref.sh_rest) <= 4.5 / 128 + 1e-6
+
+
+# --- glTF (.glb, KHR_gaussian_splatting) ------------------------------------------------------
+
+def test_glb_round_trip_and_layout(tmp_path):
+    """Float accessors: positions and SH exact; scale and opacity through exp/log and the sigmoid;
+    the file in glTF's axes (file = (x, z, -y) of Blender's, as its glTF exporter writes)."""
+    from auto3r.core.assets.gltf import EXT, decode_glb
+    a = make_asset(120, 3)
+    p = write_gaussians(tmp_path / "a.glb", a)
+    data = p.read_bytes()
+    assert data[:4] == b"glTF" and len(data) % 4 == 0
+    gltf = json.loads(data[20:20 + struct.unpack_from("<I", data, 12)[0]])
+    prim = gltf["meshes"][0]["primitives"][0]
+    assert gltf["extensionsUsed"] == [EXT] and prim["mode"] == 0 and prim["extensions"][EXT]["kernel"] == "ellipse"
+    assert len([n for n in prim["attributes"] if "SH_DEGREE" in n]) == 16
+    raw = decode_glb(data)
+    np.testing.assert_array_equal(raw.means, to_axes(a, "rub").means)
+    b = read_gaussians(p)
+    np.testing.assert_array_equal(b.means, a.means)
+    assert maxerr(b.sh_rest, a.sh_rest) <= 1e-6 and maxerr(b.scales_log, a.scales_log) <= 1e-5
+    assert maxerr(b.opacity, a.opacity) <= 1e-6 and rot_err(a, b) <= 1e-6
+    assert "at least one" in one_line_error(write_gaussians, tmp_path / "e.glb", make_asset(0, 1))
+    assert "always in RUB" in one_line_error(write_gaussians, tmp_path / "z.glb", a, "blender")
+    (tmp_path / "bad.glb").write_bytes(data[:40])
+    assert "not a Gaussian .glb" in one_line_error(read_gaussians, tmp_path / "bad.glb")
+    (tmp_path / "short.glb").write_bytes(data[:-100])
+    assert "truncated" in one_line_error(read_gaussians, tmp_path / "short.glb")
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["a.glb", "bad.glb", "short.glb"]
+
+
+def test_splat_transform_and_our_glb(tmp_path, splat_transform):
+    """splat-transform 3.13 reads our .glb and we read its: glTF's axes agree, and it relates its
+    PLYs to glTF by a half turn about z (PlayCanvas's PLY convention; docs/formats.md)."""
+    from auto3r.core.assets.gltf import decode_glb
+    half_z = np.diag([-1.0, -1.0, 1.0, 1.0])
+    a = make_asset(200, 2)
+    ours = write_gaussians(tmp_path / "a.glb", a)
+    splat_transform(ours, tmp_path / "back.ply")
+    theirs = read_ply(tmp_path / "back.ply", axes="blender")
+    want = transform_asset(decode_glb(ours.read_bytes()), half_z)
+    assert maxerr(theirs.means, want.means) <= 1e-6 and maxerr(theirs.sh_rest, want.sh_rest) <= 1e-5
+    assert rot_err(theirs, want) <= 1e-6 and maxerr(theirs.opacity, want.opacity) <= 1e-5
+    src = write_ply(tmp_path / "b.ply", a)
+    splat_transform(src, tmp_path / "st.glb")
+    b = transform_asset(decode_glb((tmp_path / "st.glb").read_bytes()), half_z)
+    ref = read_ply(src, axes="blender")
+    assert maxerr(b.means, ref.means) <= 1e-6 and maxerr(b.sh_rest, ref.sh_rest) <= 1e-5 and rot_err(b, ref) <= 1e-6

@@ -1,6 +1,6 @@
 """Gaussian objects that look like the asset: native splats on Blender 5.3+, the fallback before.
 
-What Blender 5.3's ``wm.ply_import`` makes of our INRIA ``asset.ply`` (checked with bpy 5.3.1):
+What Blender 5.3's ``wm.ply_import`` makes of our INRIA PLY in Blender's axes (checked with bpy 5.3.1):
 a POINTCLOUD object, ``data.type == 'GAUSSIAN_SPLAT'``, no material or modifier, POINT attributes
 ``position`` (FLOAT_VECTOR), ``radiance:base`` (FLOAT4: f_dc_0..2, sigmoid(opacity)), ``scale``
 (FLOAT_VECTOR, exp), ``rotation`` (QUATERNION, normalised, sign kept), ``radiance:sh_0..K-1``
@@ -174,7 +174,7 @@ def test_blender_importer_reads_our_ply(blender, tmp_path, degree):
     bpy = blender
     native_only(bpy)
     a = make_asset(degree=degree)
-    obj = import_with_blender(bpy, write_ply(tmp_path / "asset.ply", a))
+    obj = import_with_blender(bpy, write_ply(tmp_path / "asset.ply", a, axes="blender"))  # Z up: read as it is
     pc = obj.data
     assert obj.type == 'POINTCLOUD' and pc.type == 'GAUSSIAN_SPLAT' and len(pc.points) == len(a)
     k = SH_REST_COUNT[degree]
@@ -202,7 +202,7 @@ def test_native_object_is_what_blender_imports(blender, tmp_path):
     native_only(bpy)
     a = make_asset(degree=2)
     ours = create_gaussian_object(a, "ours")
-    theirs = import_with_blender(bpy, write_ply(tmp_path / "asset.ply", a))
+    theirs = import_with_blender(bpy, write_ply(tmp_path / "asset.ply", a, axes="blender"))
     assert ours.type == 'POINTCLOUD' and ours.data.type == 'GAUSSIAN_SPLAT'
     assert len(ours.modifiers) == 0 and len(ours.data.materials) == len(theirs.data.materials) == 0
     assert attributes(ours.data) == attributes(theirs.data)
@@ -229,7 +229,7 @@ def test_blender_exporter_output_reads_back(blender, tmp_path):
     if f"element vertex {len(a)}" not in header:
         pytest.xfail(f"Blender {bpy.app.version_string}'s wm.ply_export writes no Gaussians for a "
                      f"GAUSSIAN_SPLAT point cloud; its header: {header!r}")
-    b = read_ply(path)
+    b = read_ply(path, axes="blender")     # Blender writes its own axes
     assert_same_asset(b, a)
 
 

@@ -96,7 +96,8 @@ def test_axis_conventions_are_rotations_and_round_trip(axes):
 
 def test_the_3dgs_and_spz_axes_are_the_documented_maps():
     p = np.array([[1.0, 2.0, 3.0]])
-    assert np.allclose(p @ AXES["3dgs"].T, [[-1.0, -3.0, -2.0]])    # file = (-x, -z, -y): y down
+    assert np.allclose(p @ AXES["3dgs"].T, [[1.0, -3.0, 2.0]])      # file = (x, -z, y): RDF, y down
+    assert np.allclose(AXES["3dgs"] @ AXES["rub"].T, np.diag([1.0, -1.0, -1.0]))  # RDF = RUB, y and z flipped
     assert np.allclose(p @ AXES["rub"].T, [[1.0, 3.0, -2.0]])       # file = (x, z, -y): RUB, y up
     assert np.allclose(quat_of(np.eye(3)), [1, 0, 0, 0])
     R = _rotation(3)

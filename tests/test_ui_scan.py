@@ -722,7 +722,7 @@ def test_export_imported_gaussians_to_unwritable_path(addon, tmp_path):
     assert bpy.ops.auto3r.export_gaussians(filepath=str(tmp_path / "out")) == {'FINISHED'}  # .ply added
     b = read_ply(tmp_path / "out.ply")
     np.testing.assert_array_equal(b.means, a.means)
-    np.testing.assert_allclose(b.sh_rest, a.sh_rest)
+    np.testing.assert_allclose(b.sh_rest, a.sh_rest, atol=1e-6)   # turned to the file's axes and back
     (tmp_path / "blocker").write_text("x")
     with pytest.raises(RuntimeError, match="could not export"):
         bpy.ops.auto3r.export_gaussians(filepath=str(tmp_path / "blocker" / "x.ply"))

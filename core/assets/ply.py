@@ -22,9 +22,9 @@ def ply_property_names(sh_degree: int) -> list[str]:
             + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"])
 
 
-def ply_header(n: int, names: list[str]) -> bytes:
+def ply_header(n: int, names: list[str], comments=()) -> bytes:
     """A binary little-endian header for ``n`` vertices of float properties ``names``."""
-    lines = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    lines = ["ply", "format binary_little_endian 1.0", *comments, f"element vertex {n}"]
     lines += [f"property float {name}" for name in names]
     lines.append("end_header")
     return ("\n".join(lines) + "\n").encode("ascii")

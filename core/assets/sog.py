@@ -29,6 +29,7 @@ import numpy as np
 from ..fileio import atomic_write_bytes
 from .asset import GaussianAsset, read_bytes
 from .playcanvas import morton_order
+from .transform import from_axes, to_axes
 
 MAX_PALETTE = 4096
 _SH_COEFFS = {0: 0, 1: 3, 2: 8, 3: 15}
@@ -171,11 +172,12 @@ def encode_sog(asset) -> bytes:
     return buf.getvalue()
 
 
-def write_sog(path: str | os.PathLike, asset) -> Path:
-    """Write ``asset`` as a bundled PlayCanvas SOG (``.sog`` zip), atomically."""
+def write_sog(path: str | os.PathLike, asset, axes: str = "3dgs") -> Path:
+    """Write ``asset`` (Blender's axes) as a bundled PlayCanvas SOG (``.sog`` zip), atomically, in
+    ``axes`` (core.assets.transform.AXES; SOG has no field for it: the 3DGS convention by default)."""
     if not isinstance(asset, GaussianAsset):
         raise TypeError(f"write_sog expects a GaussianAsset, got {type(asset).__name__}")
-    return atomic_write_bytes(path, encode_sog(asset))
+    return atomic_write_bytes(path, encode_sog(to_axes(asset, axes)))
 
 
 def _image(path, z: zipfile.ZipFile, name, count: int, what: str) -> np.ndarray:
@@ -264,8 +266,9 @@ def decode_sog(z: zipfile.ZipFile, path):
                          sh_dc=c_code[c0[:, :3]], sh_rest=rest)
 
 
-def read_sog(path: str | os.PathLike):
-    """Read a bundled SOG (a ``.sog`` zip holding meta.json and the WebP images)."""
+def read_sog(path: str | os.PathLike, axes: str = "3dgs"):
+    """Read a bundled SOG (a ``.sog`` zip holding meta.json and the WebP images) written in
+    ``axes``, into Blender's."""
     path = Path(path)
     data = read_bytes(path)
     try:
@@ -274,6 +277,6 @@ def read_sog(path: str | os.PathLike):
         raise ValueError(f"{path}: not a .sog file (not a zip archive, or truncated)") from None
     try:
         with z:
-            return decode_sog(z, path)
+            return from_axes(decode_sog(z, path), axes)
     except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, zlib.error) as e:
         raise ValueError(f"{path}: not a valid .sog (corrupt zip member: {e})") from None

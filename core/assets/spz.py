@@ -23,6 +23,7 @@ import numpy as np
 
 from ..fileio import atomic_write_bytes
 from .asset import GaussianAsset, read_bytes
+from .transform import from_axes, to_axes
 
 MAGIC = 0x5053474E  # "NGSP"
 COLOR_SCALE = 0.15
@@ -141,10 +142,11 @@ def encode_spz(asset, version: int = 3) -> bytes:
 
 
 def write_spz(path: str | os.PathLike, asset, version: int = 3) -> Path:
-    """Write ``asset`` as a Niantic ``.spz`` (SH up to degree 3 kept), atomically."""
+    """Write ``asset`` (Blender's axes) as a Niantic ``.spz`` (SH up to degree 3 kept), atomically,
+    in SPZ's RUB axes as its spec defines them (file = (x, z, -y); core.assets.transform.AXES)."""
     if not isinstance(asset, GaussianAsset):
         raise TypeError(f"write_spz expects a GaussianAsset, got {type(asset).__name__}")
-    return atomic_write_bytes(path, encode_spz(asset, version))
+    return atomic_write_bytes(path, encode_spz(to_axes(asset, "rub"), version))
 
 
 def _bad(path, what: str) -> ValueError:
@@ -225,6 +227,6 @@ def decode_spz(data: bytes, path="<bytes>"):
 
 
 def read_spz(path: str | os.PathLike):
-    """Read a Niantic ``.spz`` (versions 2-4, SH degree 0-3)."""
+    """Read a Niantic ``.spz`` (versions 2-4, SH degree 0-3), from its RUB axes into Blender's."""
     path = Path(path)
-    return decode_spz(read_bytes(path), path)
+    return from_axes(decode_spz(read_bytes(path), path), "rub")

@@ -17,12 +17,16 @@ import numpy as np
 
 from .asset import SH_REST_COUNT, GaussianAsset
 
-# file axes from Blender's (x right, y forward, z up): the 3DGS convention (y down, z forward,
-# as the INRIA training code, SuperSplat and most web viewers: file = (-x, -z, -y), PlayCanvas's
-# Blender extension), and SPZ's RUB (x right, y up, z back: file = (x, z, -y))
+# File axes from Blender's (x right, y forward, z up), as Niantic's SPZ library names them: the 3DGS
+# convention RDF (x right, y down, z forward: file = (x, -z, y); the INRIA training code's camera
+# frame, which PLY files use and splat-transform converts SPZ to), and SPZ's RUB (x right, y up, z
+# back: file = (x, z, -y), as Blender 5.3's SPZ importer reads it). RDF and RUB differ by a half
+# turn about x, so an .spz and a .ply of the same asset agree in every reader that follows SPZ's
+# spec. (PlayCanvas's Blender extension writes (-x, -z, -y) instead: RDF turned half a turn about
+# the vertical, so SuperSplat opens it facing its camera; upright either way.)
 AXES = {
     "blender": np.eye(3),
-    "3dgs": np.array([[-1.0, 0, 0], [0, 0, -1.0], [0, -1.0, 0]]),
+    "3dgs": np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]]),
     "rub": np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]]),
 }
 
@@ -69,13 +73,25 @@ def sh_rotation(R, degree: int) -> np.ndarray:
 
 
 def quat_of(R: np.ndarray) -> np.ndarray:
-    """The unit quaternion (w, x, y, z) of rotation ``R``."""
+    """The unit quaternion (w, x, y, z) of rotation ``R`` (Shepperd's method: exact for
+    half-turns too, where w = 0)."""
     m = np.asarray(R, np.float64)
-    w = np.sqrt(max(0.0, 1 + m[0, 0] + m[1, 1] + m[2, 2])) / 2
-    x = np.copysign(np.sqrt(max(0.0, 1 + m[0, 0] - m[1, 1] - m[2, 2])) / 2, m[2, 1] - m[1, 2])
-    y = np.copysign(np.sqrt(max(0.0, 1 - m[0, 0] + m[1, 1] - m[2, 2])) / 2, m[0, 2] - m[2, 0])
-    z = np.copysign(np.sqrt(max(0.0, 1 - m[0, 0] - m[1, 1] + m[2, 2])) / 2, m[1, 0] - m[0, 1])
-    return np.array([w, x, y, z])
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    i = int(np.argmax([tr, m[0, 0], m[1, 1], m[2, 2]]))
+    if i == 0:
+        r = np.sqrt(1 + tr)
+        q = [r / 2, (m[2, 1] - m[1, 2]) / (2 * r), (m[0, 2] - m[2, 0]) / (2 * r), (m[1, 0] - m[0, 1]) / (2 * r)]
+    else:
+        a = i - 1
+        b, c = (a + 1) % 3, (a + 2) % 3
+        r = np.sqrt(1 + m[a, a] - m[b, b] - m[c, c])
+        q = [0.0] * 4
+        q[0] = (m[c, b] - m[b, c]) / (2 * r)
+        q[1 + a] = r / 2
+        q[1 + b] = (m[a, b] + m[b, a]) / (2 * r)
+        q[1 + c] = (m[a, c] + m[c, a]) / (2 * r)
+    q = np.array(q)
+    return q if q[0] >= 0 else -q
 
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -109,32 +125,51 @@ def similarity(matrix) -> tuple[float, np.ndarray, np.ndarray]:
     return s, u @ vt, t
 
 
-def transform_asset(asset: GaussianAsset, matrix) -> GaussianAsset:
-    """``asset`` moved by the similarity ``matrix`` (4x4): means, scales, rotations and SH."""
-    s, R, t = similarity(matrix)
+def _moved(asset: GaussianAsset, s: float, R: np.ndarray, t) -> GaussianAsset:
     q = quat_mul(quat_of(R)[None], asset.quats.astype(np.float64))
     rest = asset.sh_rest
     if rest.shape[1]:
         degree = {v: k for k, v in SH_REST_COUNT.items()}[rest.shape[1]]
         rest = np.einsum("jk,nkc->njc", sh_rotation(R, degree), rest.astype(np.float64))
-    return GaussianAsset(means=asset.means.astype(np.float64) @ (s * R).T + t,
-                         scales_log=asset.scales_log + np.float32(np.log(s)), quats=q,
+    scales = asset.scales_log if s == 1.0 else asset.scales_log + np.float32(np.log(s))
+    return GaussianAsset(means=asset.means.astype(np.float64) @ (s * R).T + t, scales_log=scales, quats=q,
                          opacity_logit=asset.opacity_logit, sh_dc=asset.sh_dc, sh_rest=rest)
 
 
+def transform_asset(asset: GaussianAsset, matrix) -> GaussianAsset:
+    """``asset`` moved by the similarity ``matrix`` (4x4): means, scales, rotations and SH."""
+    return _moved(asset, *similarity(matrix))
+
+
+def check_axes(axes: str) -> str:
+    if axes not in AXES:
+        raise ValueError(f"unknown axes {axes!r}; expected one of {', '.join(AXES)}")
+    return axes
+
+
 def to_axes(asset: GaussianAsset, axes: str) -> GaussianAsset:
-    """``asset`` (Blender's axes) in a file convention of :data:`AXES`."""
-    if axes == "blender":
+    """``asset`` (Blender's axes) in a file convention of :data:`AXES` (exact: a signed permutation)."""
+    if check_axes(axes) == "blender":
         return asset
-    m = np.eye(4)
-    m[:3, :3] = AXES[axes]
-    return transform_asset(asset, m)
+    return _moved(asset, 1.0, AXES[axes], 0.0)
 
 
 def from_axes(asset: GaussianAsset, axes: str) -> GaussianAsset:
     """``asset`` read in the file convention ``axes``, back in Blender's axes."""
-    if axes == "blender":
+    if check_axes(axes) == "blender":
         return asset
-    m = np.eye(4)
-    m[:3, :3] = AXES[axes].T
-    return transform_asset(asset, m)
+    return _moved(asset, 1.0, AXES[axes].T, 0.0)
+
+
+# A PLY says which axes it was written in with this header comment (other writers do not; their
+# files are taken to be in the 3DGS convention, the one nearly every Gaussian PLY uses).
+PLY_AXES_COMMENT = "comment axes={} (Auto3R; blender: x right, y forward, z up; 3dgs: file = (x, -z, y) of that)"
+
+
+def ply_header_axes(header: str) -> str | None:
+    """The axes a PLY header's :data:`PLY_AXES_COMMENT` names, or None."""
+    for line in header.splitlines():
+        words = line.split()
+        if len(words) >= 2 and words[0] == "comment" and words[1].startswith("axes="):
+            return check_axes(words[1][5:])
+    return None

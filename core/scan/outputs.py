@@ -2,9 +2,9 @@
 
 ::
 
-    OUT/asset.ply                INRIA 3DGS PLY (SH degree 3)
-    OUT/asset.splat              antimatter15 .splat
-    OUT/asset.spz                Niantic .spz (SH kept, about 8x smaller than the PLY)
+    OUT/asset.ply                INRIA 3DGS PLY (SH degree 3), 3DGS axes (y down)
+    OUT/asset.splat              antimatter15 .splat, 3DGS axes
+    OUT/asset.spz                Niantic .spz (SH kept, about 8x smaller than the PLY), RUB (y up)
     OUT/captures/train/          NAME.png (RGBA), NAME_depth.npy (planar z), cameras.json
     OUT/captures/eval/           the held-out views, same files
     OUT/captures/transforms.json nerfstudio, over captures/train
@@ -15,7 +15,9 @@
     OUT/checkpoint_views/        the captured views, lossless, in the scan frame
 
 Everything is in the object's own units and place (world); the scan's normalised frame
-(``metrics.json`` setup.frame) never shows in the outputs.
+(``metrics.json`` setup.frame) never shows in the outputs. The assets are in their formats' axes
+(core.assets.formats.FILE_AXES; ``metrics.json`` asset_axes), so each opens upright where it is
+taken; the captures' cameras are in Blender's world axes (Z up), as Blender placed them.
 """
 from __future__ import annotations
 
@@ -25,14 +27,16 @@ import platform
 import torch
 
 from ..assets.captures import write_captures
-from ..assets.formats import write_ply, write_splat
-from ..assets.spz import write_spz
+from ..assets.formats import FILE_AXES, gaussian_suffix, write_gaussians
 from ..fileio import atomic_path, atomic_write_text, ensure_writable_dir, to_jsonable
 from .folder import CHECKPOINT, VIEWS_DIR
 from .evaluation import compare_image
 from .loop import ScanResult
 
 FORMAT_VERSION = 1
+ASSET_FILES = ("asset.ply", "asset.splat", "asset.spz")
+AXES_NAMES = {"3dgs": "3dgs: x right, y down, z forward (file = (x, -z, y) of Blender's)",
+              "rub": "rub: x right, y up, z back (file = (x, z, -y) of Blender's)"}
 def write_outputs(result: ScanResult, out, extra: dict | None = None) -> dict:
     """Write ``result`` to ``out`` (layout above); returns the metrics.json content. A scan
     stopped before training writes only what it has (captures, metrics.json)."""
@@ -40,10 +44,9 @@ def write_outputs(result: ScanResult, out, extra: dict | None = None) -> dict:
     tr, files, frame = result.trainer, [], result.setup.frame
     if result.asset is not None:
         asset = result.asset
-        write_ply(out / "asset.ply", asset)
-        write_splat(out / "asset.splat", asset)
-        write_spz(out / "asset.spz", asset)
-        files += ["asset.ply", "asset.splat", "asset.spz"]
+        for name in ASSET_FILES:        # each in its format's axes (FILE_AXES)
+            write_gaussians(out / name, asset)
+        files += list(ASSET_FILES)
     if result.train_views or result.test_views:
         write_captures([frame.view_to_world(v) for v in result.train_views],
                        [frame.view_to_world(v) for v in result.test_views], out / "captures",
@@ -64,6 +67,8 @@ def write_outputs(result: ScanResult, out, extra: dict | None = None) -> dict:
     metrics = report(result, extra)
     files += [f for f in (CHECKPOINT, VIEWS_DIR) if (out / f).exists()]
     metrics["files"] = files + ["metrics.json"]
+    if result.asset is not None:
+        metrics["asset_axes"] = {name: AXES_NAMES[FILE_AXES[gaussian_suffix(name)]] for name in ASSET_FILES}
     atomic_write_text(out / "metrics.json", json.dumps(to_jsonable(metrics), indent=1))
     return metrics
 
