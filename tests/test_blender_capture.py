@@ -259,6 +259,23 @@ def test_import_joins_meshes_and_drops_helpers(blender, tmp_path):
     assert [o for o in bpy.context.scene.objects if o.type == "MESH"] == [obj, joined]
 
 
+def test_import_joins_meshes_under_an_empty(blender, tmp_path):
+    """A glTF whose meshes hang under a transform node (an empty in Blender, as CAD exports have):
+    one joined mesh, the empty gone, the parent's offset kept (it crashed before)."""
+    bpy = blender
+    scene_mod, _ = _modules()
+    import trimesh
+    sc = trimesh.Scene()
+    sc.graph.update(frame_from="world", frame_to="group", matrix=trimesh.transformations.translation_matrix([0, 1, 0]))
+    sc.add_geometry(_box((0, 0, 0), (1, 1, 1)), node_name="a", parent_node_name="group")
+    sc.add_geometry(_box((3, 0, 0), (1, 1, 1)), node_name="b", parent_node_name="group")
+    sc.export(tmp_path / "nested.glb")
+    obj = scene_mod.import_mesh(tmp_path / "nested.glb")
+    assert list(bpy.context.scene.objects) == [obj] and obj.type == "MESH" and len(obj.data.vertices) >= 16
+    center, _ = scene_mod.object_bounds(obj)
+    np.testing.assert_allclose(center, [1.5, 0.0, 1.0], atol=1e-5)   # glTF's +y up is Blender's +z
+
+
 def test_import_errors(blender, tmp_path):
     bpy = blender
     scene_mod, _ = _modules()
