@@ -59,12 +59,14 @@ def preset_config(preset: dict, seed: int = 0, policy: str = "auto3r", **setting
 CORRELATION_STAGES = [(4, 300), (4, 1000), (8, 1000), (12, 1000)]
 HOLDOUT_DIR = Path("out/holdout")  # bench/holdout_objects.py's objects (never trained on)
 HOLDOUT_OBJECTS = ("mug", "bowl", "vase", "chair", "knot", "crate", "gear", "globe")
+HELDOUT2_DIR = Path("out/heldout2")  # bench/heldout_meshes.py's real meshes (final tables; never tuned on)
+HELDOUT2_OBJECTS = ("armadillo", "engine", "camel", "spider", "airplane")
 # --objects groups
-OBJECT_GROUPS = {"dev": ("suzanne", "duck", "bunny"), "holdout": HOLDOUT_OBJECTS}
+OBJECT_GROUPS = {"dev": ("suzanne", "duck", "bunny"), "holdout": HOLDOUT_OBJECTS, "heldout2": HELDOUT2_OBJECTS}
 
 
 def expand_objects(spec: str) -> list[str]:
-    """'suzanne,holdout' -> ['suzanne', 'mug', 'bowl', ...] (groups: dev, holdout)."""
+    """'suzanne,holdout' -> ['suzanne', 'mug', 'bowl', ...] (groups: dev, holdout, heldout2)."""
     out = []
     for o in (x for x in spec.split(",") if x):
         out += list(OBJECT_GROUPS.get(o, (o,)))
@@ -93,6 +95,12 @@ def resolve_object(name: str) -> str:
         if not path.exists():
             raise SystemExit(f"held-out object {name!r} is not built: run "
                              f"'.venv/bin/python bench/holdout_objects.py --out {HOLDOUT_DIR}' first")
+        return str(path)
+    if name in HELDOUT2_OBJECTS:
+        path = HELDOUT2_DIR / f"{name}.blend"
+        if not path.exists():
+            raise SystemExit(f"heldout2 object {name!r} is not built: run "
+                             f"'.venv/bin/python bench/heldout_meshes.py --out {HELDOUT2_DIR}' first")
         return str(path)
     if name in PYBULLET_OBJECTS:
         try:
