@@ -90,7 +90,7 @@ NOT_NEEDED_AT_RUN_TIME = {"setuptools", "pip", "wheel", "bpy"}
 
 # Staged copy skips these top-level entries (the manifest's [build] excludes do the rest).
 STAGE_SKIP_TOP = {".venv", "venv", ".git", "out", "dist", "build", "runs", "data", "wheels",
-                  ".pytest_cache", ".ci", "bench", "tests", "research"}
+                  ".pytest_cache", ".ci", "bench", "tests", "research", "tools", "docs"}
 
 
 class BuildError(RuntimeError):
