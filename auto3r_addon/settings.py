@@ -44,6 +44,11 @@ METHODS = [("AUTO3R", "Auto3R", "The data-driven Auto3R next-best-view policy, c
            ("COVERAGE", "Coverage", "The candidate farthest from the captured views (heuristic)", 3),
            ("FISHERRF", "FisherRF", "Fisher information of the current reconstruction", 1),
            ("RANDOM", "Random", "A random candidate each step (baseline)", 2)]
+SELECTIONS = [("AUTO", "Automatic", "Well-spread views where a capture is a cheap render (as good as chosen ones "
+                                    "in half the time, measured); the Method chooses them on the robot, with a "
+                                    "stop target, or when another Method is picked", 0),
+              ("ACTIVE", "Chosen by Method", "The Method chooses each next view from the reconstruction so far", 1),
+              ("FIXED", "Well Spread", "The views spread evenly over the layout, no selection", 2)]
 METHOD_POLICIES = {"AUTO3R": "auto3r", "AUTO3R_PAPER": "auto3r-paper", "COVERAGE": "coverage",
                    "FISHERRF": "fisherrf", "RANDOM": "random"}
 
@@ -55,7 +60,7 @@ SETTING_LABELS = {"views": "View Budget", "candidates": "Candidates", "layout": 
                   "robot_mount": "Camera Mount", "robot_roll": "Roll Limit", "robot_speed": "Arm Speed",
                   "travel": "Travel Weight", "robot_budget": "Robot Budget", "path_frames": "Path Frames",
                   "path_candidates": "Path Candidates", "stop_at": "Stop at PSNR", "stop_gain": "Stop Below Gain",
-                  "estimate": "quality estimate", "mode": "mode"}
+                  "estimate": "quality estimate", "mode": "Views"}
 
 
 # the panel's default method is the ScanConfig default policy (the CLI's and the API's)
@@ -95,8 +100,10 @@ class AUTO3R_PG_settings(bpy.types.PropertyGroup):
                                                       "is taken (0: never)")
     quality: EnumProperty(name="Quality", items=QUALITY, default=DEFAULTS.quality.name,
                           description="Resolution, iterations and render samples")
+    selection: EnumProperty(name="Views", items=SELECTIONS, default='AUTO',
+                            description="How the views are picked")
     method: EnumProperty(name="Method", items=METHODS, default=DEFAULT_METHOD,
-                         description="Next-best-view policy")
+                         description="Next-best-view policy (views chosen by Method)")
     resolution: IntProperty(name="Resolution", default=STANDARD.resolution, min=16, soft_max=1024,
                             description="Width and height of each captured view in pixels (Custom quality)")
     iterations: IntProperty(name="Iterations", default=STANDARD.iterations, min=1, soft_max=30000,
@@ -194,7 +201,7 @@ def config_from_settings(s) -> tuple[ScanConfig, str]:
     custom = s.quality == 'CUSTOM'
     config = ScanConfig(views=s.views, candidates=s.candidates, layout=Layout[s.layout],
                         distance=0.0 if s.auto_radius else s.radius, eval_views=s.eval_views, seed=s.seed,
-                        policy=policy, quality=Quality.STANDARD if custom else Quality[s.quality],
+                        policy=policy, mode=s.selection.lower(), quality=Quality.STANDARD if custom else Quality[s.quality],
                         resolution=s.resolution if custom else None, iterations=s.iterations if custom else None,
                         samples=s.samples if custom else None, stop_at=_decimal(s.stop_at),
                         stop_gain=_decimal(s.stop_gain), **robot_settings(s))

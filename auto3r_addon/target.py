@@ -63,7 +63,8 @@ def place_candidates(scene, obj, config: ScanConfig, links_folder: str | None = 
     if distance <= geom.radius:
         raise TargetError(f"candidate radius {distance:.3g} is inside the object (bounding radius "
                           f"{geom.radius:.3g}); use a larger radius or Auto")
-    objs = C.place(scene, geom.center, distance, config.candidates, config.layout, object_radius=geom.radius)
+    # the layout's cameras: the candidates, or in fixed mode the views themselves (as the API's scan)
+    objs = C.place(scene, geom.center, distance, config.pool_size, config.layout, object_radius=geom.radius)
     bpy.data.collections[C.COLLECTION]["auto3r_target"] = obj.name
     C.clear_robot(keep_animated=True)     # a rest-pose rig belonged to robot candidates
     _set_report(scene, "")
@@ -182,7 +183,7 @@ def needs_placing(objs, obj, config: ScanConfig) -> bool:
     if config.layout is Layout.ROBOT:
         return (not objs or coll is None or coll.get("auto3r_layout") != Layout.ROBOT.value
                 or coll.get(ROBOT_KEY) != robot_key(obj, config))
-    if not objs or coll is None or len(objs) != config.candidates:
+    if not objs or coll is None or len(objs) != config.pool_size:
         return True
     if coll.get("auto3r_target") != obj.name or coll.get("auto3r_layout") != config.layout.value:
         return True

@@ -49,6 +49,7 @@ def preset_config(preset: dict, seed: int = 0, policy: str = "auto3r", **setting
     """The benchmark preset as the library's ScanConfig (``settings``: more ScanConfig fields)."""
     from auto3r.core.scan import ScanConfig
     extra = {k: preset[k] for k in ("layout", "object_size") if k in preset}
+    settings.setdefault("mode", "active")   # the policies' runs select (the product's auto would not here)
     return ScanConfig(resolution=preset["resolution"], candidates=preset["candidates"],
                       eval_views=preset["test_views"], iterations=preset["iterations"], samples=preset["samples"],
                       initial_views=preset["initial_views"], views=preset["final_views"], seed=seed, policy=policy,
@@ -201,6 +202,9 @@ def run_fixed(pools: Pools, preset: dict, seed: int, **settings):
     order = farthest_point_order(np.stack([v.camera.center for v in pools.cands]), first=first, k=config.views)
     setup = copy.copy(pools.setup)
     setup.candidates, setup.path_cameras = [pools.setup.candidates[i] for i in order], []
+    if setup.robot is not None:     # the arm's pose of each kept view (the scan tours them itself)
+        from dataclasses import replace as dc_replace
+        setup.robot = dc_replace(setup.robot, joints=setup.robot.joints[order])
     res = run_scan(config, setup, lambda pool, i: pools.capture(pool, order[i] if pool is Pool.CANDIDATE else i))
     res.captured[:] = [order[i] for i in res.captured]       # pool indices, as an active run records them
     return res

@@ -73,7 +73,10 @@ def _draw_scan_settings(layout, s):
         p = QUALITY_PRESETS[Quality[s.quality]]
         col.label(text=f"{p.resolution} px, {p.iterations} iterations, {p.samples} samples")
     col = layout.column(align=True)
-    col.prop(s, "method")
+    col.prop(s, "selection")
+    row = col.row()
+    row.active = s.selection != 'FIXED'
+    row.prop(s, "method")
     col.prop(s, "output_dir")
     col.prop(s, "overwrite")
     col = layout.column(align=True)

@@ -58,7 +58,7 @@ def _scan(replay, policy, seed=0, iterations=240, final=8, calls=None, should_st
         return (cands if pool is Pool.CANDIDATE else tests)[i]
 
     name = policy if isinstance(policy, str) else policy.name
-    config = ScanConfig(candidates=len(cands), eval_views=len(tests), initial_views=3, views=final,
+    config = ScanConfig(mode="active", candidates=len(cands), eval_views=len(tests), initial_views=3, views=final,
                         iterations=iterations, seed=seed, init_points=800, policy=name, resolution=len(cands[0].rgb),
                         first_view=first_view)
     return run_scan(config, _setup(replay), capture, should_stop=should_stop,
@@ -420,7 +420,7 @@ def test_coverage_with_nothing_captured(replay):
 
 def _two_phase(replay, **kw):
     cands, tests, meta = replay
-    base = dict(candidates=len(cands), eval_views=len(tests), initial_views=3, views=8, iterations=240,
+    base = dict(mode="active", candidates=len(cands), eval_views=len(tests), initial_views=3, views=8, iterations=240,
                 init_points=800, policy="coverage", resolution=len(cands[0].rgb), first_view=0)
     config = ScanConfig(**{**base, **kw})
     return config, lambda pool, i: (cands if pool is Pool.CANDIDATE else tests)[i]
@@ -469,3 +469,21 @@ def test_a_two_phase_scan_stopped_in_either_phase_resumes_to_the_same_scan(repla
     assert res.metrics["completed"] and res.captured == whole.captured
     for k, v in whole.trainer.gaussians.params.items():
         assert torch.equal(v, res.trainer.gaussians.params[k]), k
+
+
+def test_auto_mode_selects_only_where_it_was_measured_to_pay():
+    """The default mode: fixed well-spread views for a Blender scan of the sphere or hemisphere;
+    active for the robot, a stop target, a named policy or the two-phase selection; an explicit
+    mode is kept."""
+    from auto3r.core.scan.config import ScanMode
+    assert ScanConfig().mode is ScanMode.AUTO
+    for kw in ({}, {"layout": "hemisphere"}, {"policy": "auto3r", "views": 32}):
+        c = ScanConfig(**kw).validate().resolved()
+        assert c.mode is ScanMode.FIXED and ScanConfig(**kw).pool_size == c.views, kw
+    for kw in ({"layout": "robot"}, {"stop_at": 30.0}, {"stop_gain": 0.2}, {"policy": "coverage"},
+               {"select_iterations": 1500}, {"uq_weights": "w.pt"}):
+        assert ScanConfig(**kw).validate().resolved().mode is ScanMode.ACTIVE, kw
+    assert ScanConfig(mode="active").resolved().mode is ScanMode.ACTIVE
+    assert ScanConfig(mode="fixed", policy="coverage").resolved().mode is ScanMode.FIXED
+    with pytest.raises(ConfigError, match="select_iterations"):
+        ScanConfig(mode="fixed", select_iterations=1500).validate()

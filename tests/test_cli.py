@@ -130,19 +130,23 @@ def test_bad_input_fails_cleanly(tmp_path, case):
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "scan") == before
 
 
-@pytest.mark.parametrize("policy", ["default", "auto3r-paper", "fisherrf", "fixed"])
+@pytest.mark.parametrize("policy", ["default", "active", "auto3r-paper", "fisherrf", "fixed"])
 def test_active_and_fixed_scans(tmp_path, policy):
+    """The default (auto) is fixed views on the sphere; --mode active selects with auto3r; naming
+    a policy selects with it."""
     out = tmp_path / "scan"
-    mode = {"fixed": ["--mode", "fixed"], "default": []}.get(policy, ["--policy", policy])
+    mode = {"fixed": ["--mode", "fixed"], "default": [], "active": ["--mode", "active"]}.get(policy, ["--policy", policy])
     r = auto3r("scan", "--out", out, *mode, "--views", "6", "--candidates", "10",
                "--eval-views", "2", "--resolution", "32", "--iterations", "200", "--samples", "4",
                "--init-points", "800", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     m = _check_scan(out, views=6, eval_views=2, iterations=200)
-    if policy == "fixed":
+    if policy in ("fixed", "default"):
         assert m["steps"] == [] and m["captured"] == list(range(6)) and m["config"]["mode"] == "fixed"
+        assert "well-spread views (fixed mode)" in r.stdout
         return
-    assert m["config"]["policy"] == ("auto3r" if policy == "default" else policy)
+    assert m["config"]["mode"] == "active"
+    assert m["config"]["policy"] == ("auto3r" if policy == "active" else policy)
     assert len(m["steps"]) == 2 and len(m["captured"]) == 6 == len(set(m["captured"]))
     for s in m["steps"]:
         assert s["selected"] in m["captured"] and s["selection_ms"] > 0

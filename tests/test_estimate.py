@@ -48,7 +48,7 @@ def wide(tmp_path_factory):
 def _scan(replay, store=None, resume=None, should_stop=None, **kw):
     cands, tests, meta = replay
     setup = ScanSetup.from_summary(meta, [v.camera for v in cands], [v.camera for v in tests])
-    config = ScanConfig(**{**dict(candidates=len(cands), eval_views=len(tests), initial_views=3, views=8,
+    config = ScanConfig(**{**dict(mode="active", candidates=len(cands), eval_views=len(tests), initial_views=3, views=8,
                                   iterations=240, init_points=800, policy="coverage", resolution=len(cands[0].rgb)),
                            **kw})
     return run_scan(config, setup, lambda pool, i: (cands if pool is Pool.CANDIDATE else tests)[i],

@@ -26,7 +26,7 @@ pytestmark = [pytest.mark.blender,
               pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs the bpy module")]
 
 # the in-process scans: small and quick (16 candidates, 32 px, 60 iterations)
-SMALL = dict(candidates=16, views=6, initial_views=2, eval_views=2, resolution=32, iterations=60, samples=4,
+SMALL = dict(mode="active", candidates=16, views=6, initial_views=2, eval_views=2, resolution=32, iterations=60, samples=4,
              warmup=0, estimate=False, init_points=800)
 
 
@@ -65,7 +65,7 @@ def test_a_card_that_candidate_0_sees_edge_on_scans_from_the_command_line(tmp_pa
     d0 = VP.candidate_directions(64)[0]
     card = write_card(tmp_path / "card", *_plane(d0, [0.0, 1.0, 0.0]))
     out = tmp_path / "scan"
-    r = auto3r("scan", "--out", out, "--object", card, *TINY, cwd=tmp_path)
+    r = auto3r("scan", "--out", out, "--object", card, "--mode", "active", *TINY, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "error" not in r.stderr.lower() and "does not see" not in r.stdout + r.stderr, r.stderr
     m = json.loads((out / "metrics.json").read_text())

@@ -95,3 +95,32 @@ def test_a_stopped_robot_scan_resumes_to_the_same_trajectory(tmp_path, source, r
     assert done.metrics["robot_seconds"] == pytest.approx(whole.metrics["robot_seconds"], abs=1e-9)
     if path_frames:
         assert any(n.startswith("path_") for n in done.view_names)
+
+
+def test_the_planned_tour_is_the_fastest_order_found(robot_setup):
+    """Fixed mode on the robot visits its views in a planned tour: no 2-opt reversal or swap of
+    two views shortens it, it is no slower than the index order, and it visits every view once."""
+    from auto3r.core.scan.robot_scan import RobotScan
+    rs = RobotScan(ScanConfig(**CONFIG), robot_setup)
+    views = list(range(len(robot_setup.candidates)))
+    order = rs.tour(views)
+    assert sorted(order) == views
+
+    def seconds(o):
+        path = [rs.robot.home] + [rs.robot.joints[i] for i in o]
+        return sum(rs.planner.move_time(a, b) for a, b in zip(path[:-1], path[1:]))
+    best = seconds(order)
+    assert best <= seconds(views) + 1e-9
+    for i in range(len(order)):
+        for j in range(i + 1, len(order)):
+            assert seconds(order[:i] + order[i:j + 1][::-1] + order[j + 1:]) >= best - 1e-9
+
+
+def test_a_fixed_robot_scan_takes_the_tour(source, robot_setup):
+    g, _ = source
+    config = ScanConfig(**{**CONFIG, "mode": "fixed", "policy": "auto3r", "travel": 0.0})
+    setup = copy.deepcopy(robot_setup)
+    from auto3r.core.scan.robot_scan import RobotScan
+    want = RobotScan(config, setup).tour(list(range(len(setup.candidates))))
+    res = run_scan(config, setup, _capture(g, setup))
+    assert res.captured == want and res.metrics["moves"] == len(want)

@@ -14,7 +14,11 @@ import math
 from .policies.registry import SHIPPED
 
 
+DEFAULT_POLICY = "auto3r"
+
+
 class ScanMode(str, Enum):
+    AUTO = "auto"        # the measured default: ScanConfig.auto_mode (fixed unless a choice can pay)
     ACTIVE = "active"    # start from a few views, add the policy's choices on a schedule
     FIXED = "fixed"      # train on ``views`` well-spread views, no selection
 
@@ -112,12 +116,16 @@ def _opt(default, help: str, **kw):
 @dataclass
 class ScanConfig:
     """Every setting of a scan. ``resolution``, ``iterations`` and ``samples`` left at None take
-    the ``quality`` preset's values (:meth:`resolved` fills them in)."""
+    the ``quality`` preset's values, and ``mode`` auto its measured choice (:meth:`resolved` fills
+    them in)."""
 
     # what the scan does
-    mode: ScanMode = _opt(ScanMode.ACTIVE, "active: the policy chooses each next view; fixed: train on "
-                          "the views of the layout with no selection")
-    policy: str = _opt("auto3r", "next-best-view policy: auto3r (the default: the data-driven uncertainty "
+    mode: ScanMode = _opt(ScanMode.AUTO, "auto (the default): fixed where a capture is a cheap Blender render "
+                          "(the sphere and hemisphere layouts: well-spread views measured as good as chosen ones "
+                          "in half the time), active for the robot layout, a stop target, a policy other than "
+                          "the default or --uq-weights; active: the policy chooses each next view; fixed: train on the views of "
+                          "the layout with no selection")
+    policy: str = _opt(DEFAULT_POLICY, "next-best-view policy: auto3r (the default: the data-driven uncertainty "
                        "model where no captured view saw the surface, times how much the captured images disagree "
                        "with the render where they did), auto3r-paper (the paper's score alone), coverage (the "
                        "view farthest from the captured ones), fisherrf (Fisher information), random",
@@ -203,13 +211,26 @@ class ScanConfig:
     def resolved(self) -> "ScanConfig":
         """A copy with resolution, iterations and samples taken from the preset where unset."""
         p = self.preset
-        return replace(self, **{k: getattr(p, k) if getattr(self, k) is None else getattr(self, k)
-                                for k in ("resolution", "iterations", "samples", "stages")})
+        return replace(self, mode=self.auto_mode() if self.mode is ScanMode.AUTO else self.mode,
+                       **{k: getattr(p, k) if getattr(self, k) is None else getattr(self, k)
+                          for k in ("resolution", "iterations", "samples", "stages")})
+
+    def auto_mode(self) -> ScanMode:
+        """What ``mode`` auto means for these settings. Measured (docs/results.md, planned or active):
+        20 well-spread views trained from the start match the best active scan on the development
+        objects (+0.09 dB for it, 18 pairs) and beat the one-phase default by 0.29 dB, at 8 views
+        too (level), in about half the time; so selection is used only where it is asked for or
+        where captures are costly: the robot's moves, an early stop from the estimate, a named
+        policy or uncertainty model, or the two-phase selection."""
+        if (self.layout is Layout.ROBOT or self.stop_at or self.stop_gain or self.select_iterations
+                or self.policy != DEFAULT_POLICY or self.uq_weights):
+            return ScanMode.ACTIVE
+        return ScanMode.FIXED
 
     @property
     def pool_size(self) -> int:
         """Cameras of the layout: the candidates, or in fixed mode the training views themselves."""
-        return self.views if self.mode is ScanMode.FIXED else self.candidates
+        return self.views if self.resolved().mode is ScanMode.FIXED else self.candidates
 
     def validate(self) -> "ScanConfig":
         """Raise :class:`ConfigError` naming the first invalid setting; returns self."""

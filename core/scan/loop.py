@@ -241,10 +241,12 @@ class _ScanLoop:
         self.stop_record: dict | None = None    # the step record at which it stopped
 
     def initial_indices(self) -> list[int]:
-        """The order the first views are taken in: fixed mode every view; active mode the whole
-        farthest-point order from first_view, walked until initial_views of them see the object."""
+        """The order the first views are taken in: fixed mode every view (on the robot, the
+        planned tour: the order the arm visits them fastest); active mode the whole farthest-point
+        order from first_view, walked until initial_views of them see the object."""
         if not self.active:
-            return list(range(len(self.setup.candidates)))
+            every = list(range(len(self.setup.candidates)))
+            return self.robot.tour(every) if self.robot is not None else every
         pos = np.stack([c.center for c in self.setup.candidates])
         return farthest_point_order(pos, first=self.first_view())
 

@@ -51,6 +51,34 @@ class RobotScan:
         self.builder.add_move(move, name)
         self.builder.capture_here(name)
 
+    def tour(self, indices) -> list[int]:
+        """``indices`` in the order the arm visits them fastest from home (a planned tour, the
+        fixed-mode baseline of the robot layout): nearest neighbour by planned move time, then
+        2-opt until no reversal shortens it. Unreachable views go last, in their order."""
+        idx = [int(i) for i in indices]
+        q = np.concatenate([self.robot.home[None], self.robot.joints[idx]])
+        n = len(idx) + 1
+        t = np.array([[0.0 if a == b else self.planner.move_time(q[a], q[b]) for b in range(n)] for a in range(n)])
+        order, left = [0], set(range(1, n))
+        while left:
+            nxt = min(left, key=lambda b: (t[order[-1], b], b))
+            if not math.isfinite(t[order[-1], nxt]):
+                break
+            order.append(nxt)
+            left.discard(nxt)
+        def cost(o):
+            return sum(t[a, b] for a, b in zip(o[:-1], o[1:]))
+        best, improved = cost(order), True
+        while improved:                                 # 2-opt on the open path from home
+            improved = False
+            for i in range(1, len(order) - 1):
+                for j in range(i + 1, len(order)):
+                    trial = order[:i] + order[i:j + 1][::-1] + order[j + 1:]
+                    c = cost(trial)
+                    if c < best - 1e-9:                 # strictly shorter: it ends
+                        order, best, improved = trial, c, True
+        return [idx[k - 1] for k in order[1:]] + [idx[k - 1] for k in sorted(left)]
+
     # --- selection ------------------------------------------------------------------------------
     def adjust(self, available, scores, rec: dict) -> np.ndarray:
         """The scores selection takes the argmax of (see the module's docstring); ``rec`` gets
