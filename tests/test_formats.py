@@ -346,7 +346,7 @@ def test_foreign_and_truncated_files(tmp_path):
         "png.sog": (PNG, "not a zip"),
         "nometa.sog": (_zip(**{"means_l.webp": b"x"}), "no meta.json"),
         "badmeta.sog": (_zip(**{"meta.json": b"{not json"}), "not JSON"),
-        "v1.sog": (_zip(**{"meta.json": json.dumps({"version": 1})}), "only version 2"),
+        "v1.sog": (_zip(**{"meta.json": json.dumps({"version": 1})}), "versions 2 and 3 are supported"),
         "cut.sog": (good[".sog"][: len(good[".sog"]) // 2], ".sog"),
         "noimg.sog": (_zip(**{"meta.json": zipfile.ZipFile(io.BytesIO(good[".sog"])).read("meta.json")}),
                       "missing from the zip"),
@@ -444,25 +444,28 @@ def test_splat_transform_reads_our_files(tmp_path, splat_transform, suffix):
         assert maxerr(theirs.means, ref.means) <= {".spz": 0.5 / 4096 + 1e-6, ".sog": 2e-4}[suffix]
 
 
-@pytest.mark.parametrize("suffix", [".spz", ".compressed.ply", ".sog"])
-def test_we_read_splat_transform_files(tmp_path, splat_transform, suffix):
+@pytest.mark.parametrize("suffix, sog", [(".spz", None), (".compressed.ply", None), (".sog", 2), (".sog", 3)])
+def test_we_read_splat_transform_files(tmp_path, splat_transform, suffix, sog):
     """INRIA PLY -> splat-transform -> our reader: the same Gaussians (matched by position, since
     the compressed formats reorder) within quantisation. splat-transform's SOG truncates opacity
-    (1/255) and drops the colour of fully transparent splats (WebP without 'exact'): compared where
-    opacity > 0."""
+    (1/255; version 3 (its default): (byte / 204)^2) and drops the colour of fully transparent
+    splats (WebP without 'exact'): compared where opacity > 0. Version 3 turns splats by an 8-bit
+    exponential map."""
     from scipy.spatial import cKDTree
     a = make_asset(300, 1)
     src = write_ply(tmp_path / "a.ply", a)
     out = tmp_path / f"st{suffix}"
-    # SOG version 2: splat-transform 3.13 writes version 3 by default, which we do not read yet
-    splat_transform(src, out, *(["-g", "cpu", "-i", "1", "--sog-version", "2"] if suffix == ".sog" else []))
+    splat_transform(src, out, *(["-g", "cpu", "-i", "1", "--sog-version", str(sog)] if sog else []))
+    if sog:
+        with zipfile.ZipFile(out) as z:
+            assert json.loads(z.read("meta.json"))["version"] == sog
     b, a = in_file(read_gaussians(out), suffix), in_file(a, ".ply")   # coordinates carried through as they are
     assert len(b) == len(a) and b.sh_degree == 1
     dist, idx = cKDTree(a.means).query(b.means)
     assert len(np.unique(idx)) == len(a) and dist.max() <= 0.02  # a one-to-one match
     ref = permuted(a, idx)
-    assert maxerr(b.opacity, ref.opacity) <= 1 / 255 + 1e-5
-    assert rot_err(b, ref) <= 1e-4
+    assert maxerr(b.opacity, ref.opacity) <= (1 / 204 if sog == 3 else 1 / 255) + 1e-5
+    assert rot_err(b, ref) <= (1e-3 if sog == 3 else 1e-4)
     visible = b.opacity > 0.5 / 255
     assert maxerr(b.rgb[visible], ref.rgb[visible]) <= 0.01
     assert maxerr(b.scales_log, ref.scales_log) <= 0.04

@@ -1,4 +1,8 @@
-"""PlayCanvas SOG (no bpy), version 2, written from splat-transform's reader and writer.
+"""PlayCanvas SOG (no bpy): version 2 written, versions 2 and 3 read, from splat-transform's
+reader and writer. Version 3 (splat-transform 3.13's default) differs in ``quats.webp`` (a 24-bit
+exponential map in RGB, ``p = (rgb - 128) / 127``, ``|p| = 1`` a half turn), the opacity byte
+(``(b / 204)^2``, which may exceed 1) and 24-bit SH palette labels; its blind-data textures are
+ignored.
 
 A ``.sog`` is a zip of ``meta.json`` and lossless WebP images, one texel per Gaussian
 (Morton order, image width ``ceil(sqrt(N) / 4) * 4``):
@@ -199,6 +203,31 @@ def _image(path, z: zipfile.ZipFile, name, count: int, what: str) -> np.ndarray:
     return flat
 
 
+def _smallest_three_quats(qt: np.ndarray) -> np.ndarray:
+    """Version 2: three components in RGB, the largest one's index + 252 in A."""
+    n = len(qt)
+    tag = qt[:, 3].astype(np.int64)
+    ok = (tag >= 252) & (tag <= 255)
+    largest = np.where(ok, tag - 252, 0)
+    abc = (qt[:, :3].astype(np.float64) / 255 * 2 - 1) / np.sqrt(2)
+    quats = np.zeros((n, 4))
+    for w in range(4):
+        sel = largest == w
+        quats[np.ix_(sel, _QUAT_IDX[w])] = abc[sel]
+        quats[sel, w] = np.sqrt(np.maximum(0, 1 - (abc[sel] ** 2).sum(1)))
+    quats[~ok] = [1, 0, 0, 0]
+    return quats
+
+
+def _exp_map_quats(qt: np.ndarray) -> np.ndarray:
+    """Version 3: a 24-bit exponential map in RGB, p = (rgb - 128) / 127, |p| = 1 a half turn."""
+    p = (qt[:, :3].astype(np.float64) - 128) / 127
+    r = np.linalg.norm(p, axis=1)
+    t = np.pi / 2 * r
+    k = np.where(r > 1e-12, np.sin(t) / np.maximum(r, 1e-12), np.pi / 2)
+    return np.concatenate([np.cos(t)[:, None], p * k[:, None]], 1)
+
+
 def decode_sog(z: zipfile.ZipFile, path):
     def bad(what):
         return ValueError(f"{path}: not a valid .sog ({what})")
@@ -211,8 +240,9 @@ def decode_sog(z: zipfile.ZipFile, path):
         raise bad("meta.json is not JSON") from None
     if not isinstance(meta, dict):
         raise bad("meta.json is not an object")
-    if meta.get("version") != 2:
-        raise bad(f"meta.json version {meta.get('version')!r}; only version 2 is supported")
+    version = meta.get("version")
+    if version not in (2, 3):
+        raise bad(f"meta.json version {version!r}; versions 2 and 3 are supported")
     try:
         n = int(meta["count"])
         mins = np.asarray(meta["means"]["mins"], np.float64).reshape(3)
@@ -236,25 +266,19 @@ def decode_sog(z: zipfile.ZipFile, path):
     lt = mins + span * ((lo | (hi << 8)) / 65535.0)
     means = np.sign(lt) * np.expm1(np.abs(lt))
     qt = _image(path, z, qfile, n, "quats")[:n]
-    tag = qt[:, 3].astype(np.int64)
-    ok = (tag >= 252) & (tag <= 255)
-    largest = np.where(ok, tag - 252, 0)
-    abc = (qt[:, :3].astype(np.float64) / 255 * 2 - 1) / np.sqrt(2)
-    quats = np.zeros((n, 4))
-    for w in range(4):
-        sel = largest == w
-        quats[np.ix_(sel, _QUAT_IDX[w])] = abc[sel]
-        quats[sel, w] = np.sqrt(np.maximum(0, 1 - (abc[sel] ** 2).sum(1)))
-    quats[~ok] = [1, 0, 0, 0]
+    quats = _exp_map_quats(qt) if version == 3 else _smallest_three_quats(qt)
     scales = s_code[_image(path, z, sfile, n, "scales")[:n, :3]]
     c0 = _image(path, z, cfile, n, "sh0")[:n]
-    alpha = np.clip(c0[:, 3] / 255.0, 1e-6, 1 - 1e-6)
+    # opacity byte: linear in version 2; (b / 204)^2 in version 3, which may exceed 1 (clamped here)
+    alpha = np.clip((c0[:, 3] / 204.0) ** 2 if version == 3 else c0[:, 3] / 255.0, 1e-6, 1 - 1e-6)
     rest = None
     if bands:
         k = _SH_COEFFS[bands]
         pal = _image(path, z, pfile, 0, "shN centroids")
         labels = _image(path, z, lfile, n, "shN labels")[:n]
         lab = labels[:, 0].astype(np.int64) | (labels[:, 1].astype(np.int64) << 8)
+        if version == 3:                                     # 24-bit palette labels
+            lab |= labels[:, 2].astype(np.int64) << 16
         if len(pal) < palette * k or len(sh_code) < 256:
             raise bad(f"shN palette image holds {len(pal) // k} entries, meta.json says {palette}")
         pal = pal[:palette * k].reshape(palette, k, 4)
