@@ -219,7 +219,8 @@ def _run(config, out, object, progress, should_stop, policy, store, resume_state
     if result.cancelled:
         say(f"stopped at iteration {metrics['iterations']} with {metrics['views']} views; wrote {out}")
         return metrics
-    pred = (f" (predicted {metrics['predicted_psnr_mean']:.2f})" if metrics.get("predicted_psnr_mean") is not None
+    rough = ", rough: " + metrics["estimate_rough"] if metrics.get("estimate_rough") else ""
+    pred = (f" (predicted {metrics['predicted_psnr_mean']:.2f}{rough})" if metrics.get("predicted_psnr_mean") is not None
             else "")
     say(f"PSNR {metrics['psnr_mean']:.2f} dB{pred} (worst 5% {metrics['psnr_worst5']:.2f}), SSIM "
         f"{metrics['ssim_mean']:.4f}; {metrics['gaussians']} Gaussians; {metrics['views']} views; wrote {out}"

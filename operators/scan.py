@@ -60,9 +60,10 @@ class AUTO3R_OT_place_candidates(bpy.types.Operator):
         if settings.layout == 'ROBOT':
             self.report({'INFO'}, f"Placed {len(objs)} robot candidate cameras around {obj.name!r} "
                                   f"({settings.robot_report}) and the arm at its rest pose")
-            if len(objs) < config.views:
+            views = config.resolved().views
+            if len(objs) < views:
                 self.report({'WARNING'}, f"the arm reaches {len(objs)} candidates, fewer than the View Budget "
-                                         f"({config.views}): the scan takes those {len(objs)} views")
+                                         f"({views}): the scan takes those {len(objs)} views")
         else:
             self.report({'INFO'}, f"Placed {len(objs)} candidate cameras around {obj.name!r} "
                                   f"(radius {coll['auto3r_distance']:.3g})")

@@ -2,7 +2,8 @@
 import bpy
 
 from ..auto3r_addon import jobs
-from ..core.scan.config import QUALITY_PRESETS, Quality
+from ..auto3r_addon.settings import config_from_settings
+from ..core.scan.config import QUALITY_PRESETS, ConfigError, Quality
 
 
 def _fmt_seconds(s):
@@ -59,9 +60,21 @@ def _draw_robot(layout, s):
         layout.label(text="Place Candidates to find the poses the arm reaches", icon='INFO')
 
 
+def _auto_views_label(s) -> str:
+    """What Automatic / a View Budget of 0 comes to with these settings (ScanConfig.resolved)."""
+    try:
+        c = config_from_settings(s)[0].resolved()
+    except (ConfigError, ValueError):
+        return "Auto: fix the settings below"
+    return (f"Auto: {c.views} views, chosen by {c.policy}" if c.mode.value == "active"
+            else f"Auto: {c.views} well-spread views")
+
+
 def _draw_scan_settings(layout, s):
     col = layout.column(align=True)
     col.prop(s, "views")
+    if s.views == 0 or s.selection == 'AUTO':
+        col.label(text=_auto_views_label(s), icon='INFO')
     col.prop(s, "stop_at")
     col.prop(s, "stop_gain")
     col.prop(s, "quality")
@@ -95,7 +108,7 @@ def _draw_progress(layout, job):
     if p.get("psnr") is not None:
         col.label(text=f"Held-out PSNR {p['psnr']:.2f} dB")
     if p.get("predicted_psnr") is not None:
-        rough = " (rough: not calibrated for this layout or size)" if p.get("estimate_rough") else ""
+        rough = " (rough: not calibrated for this layout, size or view count)" if p.get("estimate_rough") else ""
         col.label(text=f"Predicted PSNR {p['predicted_psnr']:.2f} dB{rough}")
     if p.get("stopped"):
         col.label(text=f"Views stopped: {p['stopped']}", icon='INFO')

@@ -144,7 +144,9 @@ def stop_table(stop_dir: Path, budget_dir: Path) -> dict:
 def domain(rows) -> dict:
     """The cases a fit on ``rows`` saw: the stop rule trusts the estimate only there."""
     res = [r["resolution"] for r in rows]
-    return {"layouts": sorted({r.get("layout", "sphere") for r in rows}), "resolutions": [min(res), max(res)]}
+    out = {"layouts": sorted({r.get("layout", "sphere") for r in rows}), "resolutions": [min(res), max(res)]}
+    views = [r["views"] for r in rows if "views" in r]
+    return {**out, "views": [min(views), max(views)]} if views else out
 
 
 def write_json(path, obj) -> Path:

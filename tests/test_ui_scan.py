@@ -326,8 +326,11 @@ def test_panel_draws_settings_progress_and_legend(addon, tmp_path):
     job.cancel()
     log = draw_panel(bpy)
     assert ("operator", "auto3r.start_scan") in log and ("operator", "auto3r.cancel_scan") not in log
-    for name in ("target", "layout", "candidates", "radius", "views", "quality", "method", "output_dir"):
+    for name in ("target", "layout", "candidates", "radius", "views", "quality", "selection", "method", "output_dir"):
         assert ("prop", name) in log
+    assert ("label", "Auto: 6 views, chosen by random") in log      # what Automatic comes to, said
+    bpy.context.scene.auto3r.method, bpy.context.scene.auto3r.views = 'AUTO3R', 0
+    assert ("label", "Auto: 40 well-spread views") in draw_panel(bpy)
     for op in ("place_candidates", "export_gaussians", "export_captures", "import_gaussians", "clear"):
         assert ("operator", "auto3r." + op) in log
     assert any(k == "label" and t.startswith("Cancelled") for k, t in log)
@@ -366,7 +369,7 @@ def test_panel_shows_the_estimate_and_why_the_views_stopped(addon, tmp_path):
     job = jobs.current()
     pump_until(job, lambda: job.progress.get("predicted_psnr") is not None or not job.running)
     assert any(k == "label" and t.startswith("Predicted PSNR") and t.endswith("(rough: not calibrated for this "
-                                                                                 "layout or size)")
+                                                                                 "layout, size or view count)")
                for k, t in draw_panel(bpy)), draw_panel(bpy)
     pump_until(job, lambda: not job.running)
     assert job.state == "DONE", job.message

@@ -177,7 +177,8 @@ def estimate_rough(est, config: ScanConfig) -> str | None:
     cases), or None."""
     if est is None or est.calibration is None:
         return "the quality estimate has no calibration" if est is not None else None
-    return est.calibration.covers(config.layout.value, config.resolution)
+    c = config.resolved()
+    return est.calibration.covers(c.layout.value, c.resolution, c.views)
 
 
 def stop_reason(config: ScanConfig, steps: list[dict]) -> str | None:

@@ -66,7 +66,7 @@ class Calibration:
     # the cases the fit saw: {"layouts": [...], "resolutions": [min, max]} (empty: unknown, none trusted)
     domain: dict = field(default_factory=dict)
 
-    def covers(self, layout: str, resolution: int) -> str | None:
+    def covers(self, layout: str, resolution: int, views: int | None = None) -> str | None:
         """None where the fit saw scans like this one; else why its estimate is only rough."""
         layouts = self.domain.get("layouts") or []
         lo, hi = (self.domain.get("resolutions") or [0, 0])[:2]
@@ -75,6 +75,9 @@ class Calibration:
             return f"the quality estimate is calibrated for the {seen} layout only, not {layout}"
         if not lo <= resolution <= hi:
             return f"the quality estimate is calibrated for {lo}-{hi} px views only, not {resolution} px"
+        vlo, vhi = (self.domain.get("views") or [0, 10 ** 9])[:2]
+        if views is not None and not vlo <= views <= vhi:
+            return f"the quality estimate is calibrated for scans of {vlo}-{vhi} views only, not {views}"
         return None
 
     def psnr(self, feats: dict) -> float | None:
