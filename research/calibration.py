@@ -39,7 +39,8 @@ def scan_states(d: Path) -> list[dict]:
         if s.get("predicted_log10_u") is None or s.get("psnr_mean") is None:
             continue
         rows.append({"object": obj, "policy": c.get("policy"), "seed": c.get("seed"), "resolution": c["resolution"],
-                     "layout": c.get("layout", "sphere"), "views": s["views"], **_feats(s, c["resolution"]), "psnr": s["psnr_mean"], "final": final,
+                     "layout": c.get("layout", "sphere"), "views": s["views"], "budget": m["views"],
+                     **_feats(s, c["resolution"]), "psnr": s["psnr_mean"], "final": final,
                      "run": str(d)})
     return rows
 
@@ -66,8 +67,8 @@ def states(run_dirs) -> list[dict]:
                 if s.get("train_psnr") is None:
                     continue
                 rows.append({"object": r["object"], "policy": r["policy"], "seed": r["seed"], "resolution": res,
-                             "layout": layout, "views": s["views"], **_feats(s, res), "psnr": s["psnr_mean"],
-                             "final": final, "run": str(f)})
+                             "layout": layout, "views": s["views"], "budget": r["final"]["views"], **_feats(s, res),
+                             "psnr": s["psnr_mean"], "final": final, "run": str(f)})
     return rows
 
 
@@ -145,8 +146,8 @@ def domain(rows) -> dict:
     """The cases a fit on ``rows`` saw: the stop rule trusts the estimate only there."""
     res = [r["resolution"] for r in rows]
     out = {"layouts": sorted({r.get("layout", "sphere") for r in rows}), "resolutions": [min(res), max(res)]}
-    views = [r["views"] for r in rows if "views" in r]
-    return {**out, "views": [min(views), max(views)]} if views else out
+    budgets = [r["budget"] for r in rows if "budget" in r]     # the scans' view budgets, not their states'
+    return {**out, "views": [min(budgets), max(budgets)]} if budgets else out
 
 
 def write_json(path, obj) -> Path:

@@ -173,10 +173,10 @@ def test_stop_rule_needs_a_calibration(replay, tmp_path):
 def test_the_stop_rule_refuses_a_case_the_calibration_did_not_see(replay, wide):
     from auto3r.core.scan.loop import make_estimator
     cal = Calibration.load()
-    assert cal.domain == {"layouts": ["sphere"], "resolutions": [64, 128], "views": [4, 20]}
+    assert cal.domain == {"layouts": ["sphere"], "resolutions": [64, 128], "views": [20, 20]}
     assert cal.covers("sphere", 128) is None and "robot" in cal.covers("robot", 128)
     assert cal.covers("sphere", 128, 20) is None and "not 40" in cal.covers("sphere", 128, 40)
-    with pytest.raises(ValueError, match="calibrated for scans of 4-20 views only, not 30"):
+    with pytest.raises(ValueError, match="calibrated for scans of 20 views only, not 30"):
         make_estimator(ScanConfig(resolution=128, views=30, stop_gain=0.3))
     assert "512 px" in cal.covers("sphere", 512) and "hemisphere" in cal.covers("hemisphere", 64)
     # the shipped calibration saw 64-128 px sphere scans: a 32 px stop rule is refused, in one line

@@ -340,8 +340,8 @@ def test_panel_shows_the_estimate_and_why_the_views_stopped(addon, tmp_path):
     bpy = addon
     suzanne(bpy)
     out = tmp_path / "scan"
-    # any estimate is above 1 dB; 64 px: a size the shipped calibration covers
-    small(bpy, out, iterations=200, method='COVERAGE', stop_at=1.0, resolution=64)
+    # any estimate is above 1 dB; 64 px and 20 views: what the shipped calibration covers
+    small(bpy, out, iterations=400, method='COVERAGE', stop_at=1.0, resolution=64, views=20, candidates=24)
     for name in ("stop_at", "stop_gain"):
         assert ("prop", name) in draw_panel(bpy)
     from auto3r.auto3r_addon import jobs
@@ -357,7 +357,7 @@ def test_panel_shows_the_estimate_and_why_the_views_stopped(addon, tmp_path):
     status = bpy.context.scene.auto3r.status
     assert status.startswith("Done: 4 views") and "predicted" in status and "views stopped early" in status
     m = json.loads((out / "metrics.json").read_text())
-    assert m["views"] == 4 and m["iterations"] == 200 and "reached the target 1 dB" in m["stopped_early"]
+    assert m["views"] == 4 and m["iterations"] == 400 and "reached the target 1 dB" in m["stopped_early"]
     assert m["predicted_psnr_mean"] > 1.0
     # at 32 px the estimate is rough: the stop rule is refused with one line, and without it the
     # panel says so beside the number

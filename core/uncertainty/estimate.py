@@ -77,7 +77,8 @@ class Calibration:
             return f"the quality estimate is calibrated for {lo}-{hi} px views only, not {resolution} px"
         vlo, vhi = (self.domain.get("views") or [0, 10 ** 9])[:2]
         if views is not None and not vlo <= views <= vhi:
-            return f"the quality estimate is calibrated for scans of {vlo}-{vhi} views only, not {views}"
+            span = f"{vlo}" if vlo == vhi else f"{vlo}-{vhi}"
+            return f"the quality estimate is calibrated for scans of {span} views only, not {views}"
         return None
 
     def psnr(self, feats: dict) -> float | None:
