@@ -51,7 +51,7 @@ def main(argv=None):
     ap.add_argument("--refit", default=None, metavar="NAME,NAME", help="fit on these groups' states too")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    groups = {}
+    groups, dirs_of = {}, {}
     for g in args.group:
         name, sep, dirs = g.partition("=")
         if not sep or not dirs:
@@ -59,10 +59,10 @@ def main(argv=None):
         missing = [d for d in dirs.split(",") if not (Path(d) / "runs").is_dir()]
         if missing:
             raise SystemExit(f"--group {name}: {', '.join(missing)} holds no bench/active.py runs")
-        groups[name] = states(dirs.split(","))
+        groups[name], dirs_of[name] = states(dirs.split(",")), dirs
     cal = Calibration.load()
     shipped = {"intercept": cal.intercept, **cal.coef}
-    report = {"shipped": _table(shipped, groups, cal)}
+    report = {"groups": dirs_of, "shipped": _table(shipped, groups, cal)}
     _print("The shipped calibration (final states)", report["shipped"])
     if args.refit:
         names = args.refit.split(",")
