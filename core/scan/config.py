@@ -124,8 +124,8 @@ class ScanConfig:
     mode: ScanMode = _opt(ScanMode.AUTO, "auto (the default): fixed where a capture is a cheap Blender render "
                           "(the sphere and hemisphere layouts: well-spread views measured as good as chosen ones "
                           "in half the time), active for the robot layout, a stop target, a policy other than "
-                          "the default or --uq-weights; active: the policy chooses each next view; fixed: train on the views of "
-                          "the layout with no selection")
+                          "the default or --uq-weights; active: the policy chooses each next view; fixed: train "
+                          "on the views of the layout with no selection")
     policy: str = _opt(DEFAULT_POLICY, "next-best-view policy: auto3r (the default: the data-driven uncertainty "
                        "model where no captured view saw the surface, times how much the captured images disagree "
                        "with the render where they did), auto3r-paper (the paper's score alone), coverage (the "
@@ -211,7 +211,8 @@ class ScanConfig:
         return QUALITY_PRESETS[self.quality]
 
     def resolved(self) -> "ScanConfig":
-        """A copy with resolution, iterations and samples taken from the preset where unset."""
+        """A copy with resolution, iterations and samples taken from the preset where unset, and
+        mode auto and views 0 made concrete (:meth:`auto_mode`, :data:`AUTO_VIEWS`)."""
         p = self.preset
         mode = self.auto_mode() if self.mode is ScanMode.AUTO else self.mode
         return replace(self, mode=mode, views=self.views or AUTO_VIEWS[mode.value],
@@ -221,10 +222,11 @@ class ScanConfig:
     def auto_mode(self) -> ScanMode:
         """What ``mode`` auto means for these settings. Measured (docs/results.md, planned or active):
         20 well-spread views trained from the start match the best active scan on the development
-        objects (+0.09 dB for it, 18 pairs) and beat the one-phase default by 0.29 dB, at 8 views
-        too (level), in about half the time; so selection is used only where it is asked for or
-        where captures are costly: the robot's moves, an early stop from the estimate, a named
-        policy or uncertainty model, or the two-phase selection."""
+        objects (+0.09 dB for it, 18 pairs) and beat the one-phase scan by 0.29 dB, are ahead at 8
+        views and on five held-out real meshes (+1.42 dB), in about half the time; on the robot
+        selection leads at equal views. So selection is used where captures are costly (the
+        robot's moves) or it is asked for: an early stop from the estimate, a named policy or
+        uncertainty model, the two-phase selection."""
         if (self.layout is Layout.ROBOT or self.stop_at or self.stop_gain or self.select_iterations
                 or self.policy != DEFAULT_POLICY or self.uq_weights):
             return ScanMode.ACTIVE
