@@ -40,7 +40,7 @@ def main(argv=None) -> int:
     target = build_default_object()
     s = bpy.context.scene.auto3r
     s.output_dir = tempfile.mkdtemp(prefix="auto3r_screenshot_")
-    s.method = 'AUTO3R'
+    s.method, s.selection = 'AUTO3R', 'ACTIVE'   # the active scan: cones coloured by score
     s.quality = 'CUSTOM'
     if args.quick:
         s.resolution, s.iterations, s.samples, s.views, s.candidates, s.eval_views = 32, 60, 4, 6, 16, 0
