@@ -89,8 +89,8 @@ class AUTO3R_PG_settings(bpy.types.PropertyGroup):
     overwrite: BoolProperty(name="Overwrite", default=False,
                             description="Replace a previous scan in the Output Folder (only its files; nothing "
                                         "else there is touched)")
-    views: IntProperty(name="View Budget", default=DEFAULTS.views, min=0, soft_max=200,
-                       description="Number of views to capture (0: Auto, 40 well-spread views or 20 chosen ones)")
+    views: IntProperty(name="View Budget", default=DEFAULTS.views, min=1, soft_max=200,
+                       description="Number of views to capture")
     stop_at: FloatProperty(name="Stop at PSNR", default=DEFAULTS.stop_at, min=0.0, max=100.0, soft_max=40.0,
                            description="Add no more views once the predicted held-out PSNR reaches this many dB "
                                        "(0: use the whole view budget)")

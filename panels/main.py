@@ -73,7 +73,7 @@ def _auto_views_label(s) -> str:
 def _draw_scan_settings(layout, s):
     col = layout.column(align=True)
     col.prop(s, "views")
-    if s.views == 0 or s.selection == 'AUTO':
+    if s.selection == 'AUTO':
         col.label(text=_auto_views_label(s), icon='INFO')
     col.prop(s, "stop_at")
     col.prop(s, "stop_gain")

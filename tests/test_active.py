@@ -476,11 +476,10 @@ def test_auto_mode_selects_only_where_it_was_measured_to_pay():
     active for the robot, a stop target, a named policy or the two-phase selection; an explicit
     mode is kept."""
     from auto3r.core.scan.config import ScanMode
-    assert ScanConfig().mode is ScanMode.AUTO and ScanConfig().views == 0
-    for kw, views in (({}, 40), ({"layout": "hemisphere"}, 40), ({"policy": "auto3r", "views": 32}, 32)):
+    assert ScanConfig().mode is ScanMode.AUTO
+    for kw, views in (({}, 20), ({"layout": "hemisphere"}, 20), ({"policy": "auto3r", "views": 32}, 32)):
         c = ScanConfig(**kw).validate().resolved()
         assert c.mode is ScanMode.FIXED and c.views == views and ScanConfig(**kw).pool_size == views, kw
-    assert ScanConfig(policy="coverage").resolved().views == 20          # 20 chosen views by default
     for kw in ({"layout": "robot"}, {"stop_at": 30.0}, {"stop_gain": 0.2}, {"policy": "coverage"},
                {"select_iterations": 1500}, {"uq_weights": "w.pt"}):
         assert ScanConfig(**kw).validate().resolved().mode is ScanMode.ACTIVE, kw

@@ -218,8 +218,8 @@ def test_retry_failed_rescans_only_the_failures(local_batch, fixtures, tmp_path)
 def test_batch_bad_input_is_one_line_and_exit_2(tmp_path, fixtures):
     r = _batch([str(tmp_path / "nothing_here.obj")], tmp_path / "o", timeout=120)
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "not found" in r.stderr
-    r = _batch([str(fixtures / "gem.glb")], tmp_path / "o2", "--views", "-2", timeout=120)
-    assert r.returncode == 2 and "--views must be 0 (auto) or at least 1" in r.stderr
+    r = _batch([str(fixtures / "gem.glb")], tmp_path / "o2", "--views", "0", timeout=120)
+    assert r.returncode == 2 and "--views must be at least 1" in r.stderr
     assert not (tmp_path / "o2" / "batch.json").exists()
     r = _batch([str(fixtures / "gem.glb")], tmp_path / "o4", "--ray", f"127.0.0.1:{_free_port()}", timeout=120)
     assert r.returncode == 2 and "cannot reach the Ray cluster" in r.stderr and not (tmp_path / "o4").exists()

@@ -103,12 +103,12 @@ def _bad_cases(tmp: Path) -> dict:
         "out under a file": (["--out", tmp / "a_file" / "scan"], "output folder"),
         "out under /proc": (["--out", "/proc/auto3r-no-such-dir/scan"], "output folder"),
         "camera inside the object": (["--distance", "0.5"], "inside the object"),
-        "negative views": (["--views", "-3"], "--views must be 0 (auto) or at least 1"),
+        "zero views": (["--views", "0"], "--views"),
     }
 
 
 CASE_IDS = ["missing mesh", "unsupported extension", "mesh without faces", "empty obj file",
-            "out under a file", "out under /proc", "camera inside the object", "negative views"]
+            "out under a file", "out under /proc", "camera inside the object", "zero views"]
 
 
 @pytest.mark.parametrize("case", CASE_IDS)

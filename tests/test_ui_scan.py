@@ -329,8 +329,8 @@ def test_panel_draws_settings_progress_and_legend(addon, tmp_path):
     for name in ("target", "layout", "candidates", "radius", "views", "quality", "selection", "method", "output_dir"):
         assert ("prop", name) in log
     assert ("label", "Auto: 6 views, chosen by random") in log      # what Automatic comes to, said
-    bpy.context.scene.auto3r.method, bpy.context.scene.auto3r.views = 'AUTO3R', 0
-    assert ("label", "Auto: 40 well-spread views") in draw_panel(bpy)
+    bpy.context.scene.auto3r.method, bpy.context.scene.auto3r.views = 'AUTO3R', 20
+    assert ("label", "Auto: 20 well-spread views") in draw_panel(bpy)
     for op in ("place_candidates", "export_gaussians", "export_captures", "import_gaussians", "clear"):
         assert ("operator", "auto3r." + op) in log
     assert any(k == "label" and t.startswith("Cancelled") for k, t in log)

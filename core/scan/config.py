@@ -15,7 +15,6 @@ from .policies.registry import SHIPPED
 
 
 DEFAULT_POLICY = "auto3r"
-AUTO_VIEWS = {"fixed": 40, "active": 20}   # views=0 (auto), by mode: docs/results.md, planned or active
 
 
 class ScanMode(str, Enum):
@@ -117,8 +116,8 @@ def _opt(default, help: str, **kw):
 @dataclass
 class ScanConfig:
     """Every setting of a scan. ``resolution``, ``iterations`` and ``samples`` left at None take
-    the ``quality`` preset's values, ``mode`` auto and ``views`` 0 their measured choices
-    (:meth:`resolved` fills them in)."""
+    the ``quality`` preset's values, and ``mode`` auto its measured choice (:meth:`resolved`
+    fills them in)."""
 
     # what the scan does
     mode: ScanMode = _opt(ScanMode.AUTO, "auto (the default): fixed where a capture is a cheap Blender render "
@@ -132,8 +131,7 @@ class ScanConfig:
                        "view farthest from the captured ones), fisherrf (Fisher information), random",
                        metavar="{" + ",".join(SHIPPED) + "}")
     uq_weights: str = _opt("", "Auto3R uncertainty-model weights (empty: the shipped ones)")
-    views: int = _opt(0, "views to capture and train on (0: auto, 40 in fixed mode: cheap well-spread Blender "
-                      "renders, 40 measured 1.6 dB above 20 for the same training; 20 in active mode)")
+    views: int = _opt(20, "views to capture and train on")
     initial_views: int = _opt(4, "views before the first selection: the first view (first_view), then farthest points")
     first_view: int = _opt(0, "the candidate the first views spread from (-1: one drawn from the seed, so every "
                            "seed, also of a policy without randomness, starts elsewhere)")
@@ -212,10 +210,10 @@ class ScanConfig:
 
     def resolved(self) -> "ScanConfig":
         """A copy with resolution, iterations and samples taken from the preset where unset, and
-        mode auto and views 0 made concrete (:meth:`auto_mode`, :data:`AUTO_VIEWS`)."""
+        mode auto made concrete (:meth:`auto_mode`)."""
         p = self.preset
         mode = self.auto_mode() if self.mode is ScanMode.AUTO else self.mode
-        return replace(self, mode=mode, views=self.views or AUTO_VIEWS[mode.value],
+        return replace(self, mode=mode,
                        **{k: getattr(p, k) if getattr(self, k) is None else getattr(self, k)
                           for k in ("resolution", "iterations", "samples", "stages")})
 
@@ -243,7 +241,7 @@ class ScanConfig:
         self._check_types()
         c = self.resolved()
         active = c.mode is ScanMode.ACTIVE
-        checks = [(c.views >= 1, "{views} must be 0 (auto) or at least 1", ("views",)),
+        checks = [(c.views >= 1, "{views} must be at least 1", ("views",)),
                   (c.eval_views >= 0, "{eval_views} must be at least 0", ("eval_views",)),
                   (c.resolution >= 16, "{resolution} must be at least 16 px", ("resolution",)),
                   (c.resolution <= MAX_RESOLUTION, f"{{resolution}} must be at most {MAX_RESOLUTION} px (every "
