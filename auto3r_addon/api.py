@@ -101,10 +101,10 @@ def open_target(config: ScanConfig, object=DEFAULT_OBJECT, say: Callable[[str], 
             return stage.capture(setup.world_camera(pool, i), view_name(pool, i))
         capture.stage = stage   # for renders of other cameras (the benchmarks' robot path frames)
 
+        views = (f"candidates, {config.views} views chosen by {config.policy}" if config.mode.value == "active"
+                 else "well-spread views (fixed mode)")
         say(f"object {obj.name!r}: radius {setup.world_radius:.4g}, camera distance {setup.world_distance:.4g}; "
-            f"{len(setup.candidates)} "
-            f"{f'candidates, {config.views} views chosen by {config.policy}' if config.mode.value == 'active' else 'well-spread views (fixed mode)'}, "
-            f"{config.eval_views} held-out views, {config.resolution}px")
+            f"{len(setup.candidates)} {views}, {config.eval_views} held-out views, {config.resolution}px")
         if setup.robot is not None:
             r = setup.robot
             say(f"robot: {r.reachable} of {r.lattice} lattice poses reachable without collisions; "

@@ -61,7 +61,7 @@ def _draw_robot(layout, s):
 
 
 def _auto_views_label(s) -> str:
-    """What Automatic / a View Budget of 0 comes to with these settings (ScanConfig.resolved)."""
+    """What Views: Automatic comes to with these settings (ScanConfig.resolved)."""
     try:
         c = config_from_settings(s)[0].resolved()
     except (ConfigError, ValueError):
