@@ -91,18 +91,14 @@ def parse_seeds(text: str) -> list[int]:
 def resolve_object(name: str) -> str:
     if name == "suzanne" or os.path.exists(name):
         return name
-    if name in HOLDOUT_OBJECTS:
-        path = HOLDOUT_DIR / f"{name}.blend"
-        if not path.exists():
-            raise SystemExit(f"held-out object {name!r} is not built: run "
-                             f"'.venv/bin/python bench/holdout_objects.py --out {HOLDOUT_DIR}' first")
-        return str(path)
-    if name in HELDOUT2_OBJECTS:
-        path = HELDOUT2_DIR / f"{name}.blend"
-        if not path.exists():
-            raise SystemExit(f"heldout2 object {name!r} is not built: run "
-                             f"'.venv/bin/python bench/heldout_meshes.py --out {HELDOUT2_DIR}' first")
-        return str(path)
+    for label, names, folder, script in (("held-out", HOLDOUT_OBJECTS, HOLDOUT_DIR, "holdout_objects.py"),
+                                         ("heldout2", HELDOUT2_OBJECTS, HELDOUT2_DIR, "heldout_meshes.py")):
+        if name in names:
+            path = folder / f"{name}.blend"
+            if not path.exists():
+                raise SystemExit(f"{label} object {name!r} is not built: run "
+                                 f"'.venv/bin/python bench/{script} --out {folder}' first")
+            return str(path)
     if name in PYBULLET_OBJECTS:
         try:
             import pybullet_data
@@ -203,8 +199,7 @@ def run_fixed(pools: Pools, preset: dict, seed: int, **settings):
     setup = copy.copy(pools.setup)
     setup.candidates, setup.path_cameras = [pools.setup.candidates[i] for i in order], []
     if setup.robot is not None:     # the arm's pose of each kept view (the scan tours them itself)
-        from dataclasses import replace as dc_replace
-        setup.robot = dc_replace(setup.robot, joints=setup.robot.joints[order])
+        setup.robot = replace(setup.robot, joints=setup.robot.joints[order])
     res = run_scan(config, setup, lambda pool, i: pools.capture(pool, order[i] if pool is Pool.CANDIDATE else i))
     res.captured[:] = [order[i] for i in res.captured]       # pool indices, as an active run records them
     return res

@@ -15,9 +15,9 @@ import time
 import numpy as np
 
 from ..fileio import atomic_path, atomic_write_text
+from ..scan.folder import ASSET_FILES
 
 THUMB_GT, THUMB_RECON = "thumb_gt.png", "thumb_recon.png"
-ASSET_FILES = ("asset.ply", "asset.splat", "asset.spz")
 COLUMNS = ("name", "source", "status", "error", "psnr_mean", "psnr_worst5", "ssim_mean", "gaussians", "views",
            "iterations", "seconds", "peak_memory_mb", "asset_ply_bytes", "asset_splat_bytes", "asset_spz_bytes",
            "attempts", "folder")

@@ -11,8 +11,9 @@ from ..fileio import OutputError, ensure_writable_dir
 
 CHECKPOINT = "checkpoint.pt"        # the scan state (checkpoint.py)
 VIEWS_DIR = "checkpoint_views"      # the captured views, lossless
+ASSET_FILES = ("asset.ply", "asset.splat", "asset.spz")   # the Gaussians, each in its format's axes
 # what a scan writes into its folder; --overwrite removes these and nothing else
-SCAN_FILES = ("asset.ply", "asset.splat", "asset.spz", "metrics.json", "compare.png", CHECKPOINT)
+SCAN_FILES = (*ASSET_FILES, "metrics.json", "compare.png", CHECKPOINT)
 SCAN_FOLDERS = (VIEWS_DIR, "captures/train", "captures/eval", "robot")
 CAPTURE_FILES = ("captures/transforms.json",)
 

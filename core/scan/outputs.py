@@ -29,12 +29,11 @@ import torch
 from ..assets.captures import write_captures
 from ..assets.formats import FILE_AXES, gaussian_suffix, write_gaussians
 from ..fileio import atomic_path, atomic_write_text, ensure_writable_dir, to_jsonable
-from .folder import CHECKPOINT, VIEWS_DIR
+from .folder import ASSET_FILES, CHECKPOINT, VIEWS_DIR
 from .evaluation import compare_image
 from .loop import ScanResult
 
 FORMAT_VERSION = 1
-ASSET_FILES = ("asset.ply", "asset.splat", "asset.spz")
 AXES_NAMES = {"3dgs": "3dgs: x right, y down, z forward (file = (x, -z, y) of Blender's)",
               "rub": "rub: x right, y up, z back (file = (x, z, -y) of Blender's)"}
 def write_outputs(result: ScanResult, out, extra: dict | None = None) -> dict:

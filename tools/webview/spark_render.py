@@ -69,10 +69,6 @@ MODULES = HERE / "node_modules"
 MATCH_3DGS = {"preBlurAmount": 0.3, "blurAmount": 0.0, "maxStdDev": 3.0, "minAlpha": 1.0 / 255.0,
               "sortRadial": False}
 
-# each format's axes as Auto3R writes it (issue 39: .spz in SPZ's RUB, the rest in the 3DGS
-# convention); core.assets.formats.FILE_AXES is the authority where it exists
-_FALLBACK_AXES = {".spz": "rub"}
-
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
 CHROMIUM_FLAGS = ("--headless=new", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
                   "--ignore-gpu-blocklist", "--no-first-run", "--no-default-browser-check", "--disable-extensions",
@@ -130,25 +126,17 @@ def ensure_modules() -> Path:
 def axes_of(path) -> str:
     """The axes ``path`` is written in: a PLY's ``comment axes=NAME`` header line where it has one,
     else the format's convention as Auto3R writes it (core.assets.formats.FILE_AXES)."""
+    from auto3r.core.assets.formats import file_axes
+    from auto3r.core.assets.transform import ply_header_axes
     path = Path(path)
-    name = path.name.lower()
-    if name.endswith(".ply"):
+    if path.name.lower().endswith(".ply"):
         with open(path, "rb") as f:
             head = f.read(4096)
         end = head.find(b"end_header")
-        for line in head[:end if end >= 0 else len(head)].decode("ascii", "replace").splitlines():
-            words = line.split()
-            if len(words) >= 2 and words[0] == "comment" and words[1].startswith("axes="):
-                return words[1][5:]
-    try:
-        from auto3r.core.assets.formats import FILE_AXES
-    except ImportError:
-        FILE_AXES = None
-    if FILE_AXES:
-        for suffix in sorted(FILE_AXES, key=len, reverse=True):
-            if name.endswith(suffix):
-                return FILE_AXES[suffix]
-    return _FALLBACK_AXES.get(path.suffix.lower(), "3dgs")
+        named = ply_header_axes(head[:end if end >= 0 else len(head)].decode("ascii", "replace"))
+        if named:
+            return named
+    return file_axes(path)
 
 
 def _axes_matrix(axes) -> np.ndarray:
