@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from auto3r.core.fileio import atomic_write_text  # noqa: E402
 from auto3r.core.uncertainty.estimate import Calibration  # noqa: E402
-from auto3r.research.calibration import SETS, fit, predict, states  # noqa: E402
+from auto3r.research.calibration import SETS, WRITTEN, fit, predict, states  # noqa: E402
 
 
 def _table(coef: dict, groups: dict, cal: Calibration) -> list[dict]:
@@ -69,7 +69,7 @@ def main(argv=None):
         unknown = [n for n in names if n not in groups]
         if unknown:
             raise SystemExit(f"--refit: unknown group(s) {', '.join(unknown)}")
-        coef = fit([r for n in names for r in groups[n]], SETS["full"])
+        coef = fit([r for n in names for r in groups[n]], SETS[WRITTEN])
         report["refit"] = {"on": names, "coef": coef, "table": _table(coef, groups, cal)}
         _print(f"Refitted on {', '.join(names)}", report["refit"]["table"])
     if args.json:

@@ -62,7 +62,7 @@ def predicted(rec: dict, resolution: int) -> list[tuple[int, float, float]]:
     for s in rec["steps"]:
         if s.get("predicted_log10_u") is None:
             continue
-        out.append((s["views"], s["iteration"], cal.psnr(features(s, resolution))))
+        out.append((s["views"], s["iteration"], cal.psnr(features(s, resolution, s["views"]))))
     return out
 
 

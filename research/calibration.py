@@ -9,7 +9,7 @@ predicted log10 U, and the true held-out PSNR of the same state; the final state
 the linear calibration by least squares on the development objects' runs. Reports, per object,
 the mean absolute error and the Pearson correlation of predicted against true PSNR over all
 states, in-sample and leave-one-object-out (the fit without that object: how the estimate does
-on an object it was not fitted on), for each feature set (``SETS``); writes the ``full`` one.
+on an object it was not fitted on), for each feature set (``SETS``); writes the ``views`` one.
 
 ``--stop DIR:BUDGET_DIR`` pairs the runs of a stop-rule benchmark (bench/active.py --scan-opt
 stop_gain=G --out DIR) with the same object, policy and seed's full-budget runs: views used and
@@ -26,7 +26,11 @@ import numpy as np
 from ..core.fileio import atomic_write_text
 
 DEV_OBJECTS = ("suzanne", "duck", "bunny")
-SETS = {"probes": ("log10_u", "log2_res"), "full": ("log10_u", "log2_res", "train_psnr", "train_log10_u")}
+SETS = {"probes": ("log10_u", "log2_res"), "full": ("log10_u", "log2_res", "train_psnr", "train_log10_u"),
+        # + the view count and the layout (fitted on scans of 8-40 views, sphere and robot): the shipped set
+        "views": ("log10_u", "log2_res", "train_psnr", "train_log10_u", "log2_views", "train_psnr_log2_views",
+                  "robot", "hemisphere")}
+WRITTEN = "views"
 
 
 def scan_states(d: Path) -> list[dict]:
@@ -40,7 +44,7 @@ def scan_states(d: Path) -> list[dict]:
             continue
         rows.append({"object": obj, "policy": c.get("policy"), "seed": c.get("seed"), "resolution": c["resolution"],
                      "layout": c.get("layout", "sphere"), "views": s["views"], "budget": m["views"],
-                     **_feats(s, c["resolution"]), "psnr": s["psnr_mean"], "final": final,
+                     **_feats(s, c["resolution"], s["views"], c.get("layout", "sphere")), "psnr": s["psnr_mean"], "final": final,
                      "run": str(d)})
     return rows
 
@@ -67,14 +71,14 @@ def states(run_dirs) -> list[dict]:
                 if s.get("train_psnr") is None:
                     continue
                 rows.append({"object": r["object"], "policy": r["policy"], "seed": r["seed"], "resolution": res,
-                             "layout": layout, "views": s["views"], "budget": r["final"]["views"], **_feats(s, res),
+                             "layout": layout, "views": s["views"], "budget": r["final"]["views"], **_feats(s, res, s["views"], layout),
                              "psnr": s["psnr_mean"], "final": final, "run": str(f)})
     return rows
 
 
-def _feats(s: dict, resolution: int) -> dict:
+def _feats(s: dict, resolution: int, views: int, layout: str) -> dict:
     from auto3r.core.uncertainty.estimate import features
-    return features(s, resolution)
+    return features(s, resolution, views, layout)
 
 
 def _preset_res(stem: str) -> int:
@@ -87,8 +91,9 @@ def _X(rows, names) -> np.ndarray:
 
 
 def fit(rows, names) -> np.ndarray:
-    """Least-squares coefficients (intercept first); a resolution term only with two resolutions."""
-    names = [k for k in names if k != "log2_res" or len({r["resolution"] for r in rows}) > 1]
+    """Least-squares coefficients (intercept first); a term only where the rows vary in it (a
+    resolution term only with two resolutions, a layout's only with scans of it)."""
+    names = [k for k in names if len({r[k] for r in rows}) > 1]
     coef, *_ = np.linalg.lstsq(_X(rows, names), np.array([r["psnr"] for r in rows]), rcond=None)
     return dict(zip(["intercept", *names], coef.tolist()))
 
@@ -189,7 +194,7 @@ def main(argv=None):
                 print(f"| {o} | {res} | {ins['states']} | {ins['mae_db']:.2f} | {ins['bias_db']:+.2f} | {f(ins['pearson'])} | "
                       f"{f(ins['final_mae_db'])} | {f(lo.get('mae_db'))} | {f(lo.get('pearson'))} | {f(lo.get('final_mae_db'))} |")
         report["sets"][set_name] = rep
-    coef = report["sets"]["full"]["coef"]
+    coef = report["sets"][WRITTEN]["coef"]
     for spec in args.stop:
         s, _, b = spec.partition(":")
         report.setdefault("stop", {})[s] = stop_table(Path(s), Path(b or args.runs.split(",")[0]))

@@ -8,9 +8,11 @@ their own captures is measured, and the network's U on them predicted too. A cal
 on scans of the development objects combines these features linearly:
 
     PSNR = a + b log10 U_probes + c log2(resolution / 64) + d PSNR_train + e log10 U_train
+           + f log2(views / 20) + g PSNR_train log2(views / 20) + h [robot] + i [hemisphere]
 
 (log10 U: the mean over views of each view's mean U; PSNR_train: the mean over up to 8 training
-views). ``predicted_psnr_mean`` estimates ``psnr_mean``; ``predicted_ssim_mean`` is 1 - mean U of
+views; views: the training views so far, whose product with PSNR_train lets few views that fit
+their own captures too well count for less; [robot], [hemisphere]: 1 on that layout, else 0). ``predicted_psnr_mean`` estimates ``psnr_mean``; ``predicted_ssim_mean`` is 1 - mean U of
 the probes (the network's own scale, uncalibrated). The calibration (``auto3r_uq_calibration.json``
 beside the weights, written by research/calibration.py) belongs to one weights file, named by its
 SHA-256; other weights get no PSNR estimate until calibrated.
@@ -48,13 +50,20 @@ def weights_sha(weights=None) -> str:
     return h.hexdigest()
 
 
-FEATURES = ("log10_u", "log2_res", "train_psnr", "train_log10_u")
+FEATURES = ("log10_u", "log2_res", "train_psnr", "train_log10_u", "log2_views", "train_psnr_log2_views",
+            "robot", "hemisphere")
 
 
-def features(est: dict, resolution: int) -> dict:
-    """The calibration's inputs from an estimate's ``predicted_*`` / ``train_*`` fields."""
+def features(est: dict, resolution: int, views: int | None = None, layout: str = "sphere") -> dict:
+    """The calibration's inputs from an estimate's ``predicted_*`` / ``train_*`` fields, the
+    number of training views (None: unknown, so a calibration that uses it gives no estimate)
+    and the layout."""
+    lv = math.log2(max(views, 1) / 20) if views is not None else None
+    tp = est.get("train_psnr")
     return {"log10_u": est["predicted_log10_u"], "log2_res": math.log2(max(resolution, 1) / 64),
-            "train_psnr": est.get("train_psnr"), "train_log10_u": est.get("train_log10_u")}
+            "train_psnr": tp, "train_log10_u": est.get("train_log10_u"), "log2_views": lv,
+            "train_psnr_log2_views": None if lv is None or tp is None else tp * lv,
+            "robot": float(layout == "robot"), "hemisphere": float(layout == "hemisphere")}
 
 
 @dataclass
@@ -175,15 +184,16 @@ class QualityEstimator:
         u = self.view_u(trainer, [views[i].camera for i in idx])
         return {"train_psnr": float(np.mean(ps)), "train_log10_u": float(np.log10(np.maximum(u, U_FLOOR)).mean())}
 
-    def estimate(self, trainer, probes: list[Camera], resolution: int) -> dict:
+    def estimate(self, trainer, probes: list[Camera], resolution: int, layout: str = "sphere") -> dict:
         """``predicted_psnr_mean`` (None without a calibration), ``predicted_ssim_mean``, and the
         features (the probes' mean log10 U, the training views' PSNR and log10 U), for test views
-        of ``resolution`` px."""
+        of ``resolution`` px on ``layout``."""
         u = self.view_u(trainer, probes)
         if not len(u):
             return {"predicted_psnr_mean": None, "predicted_ssim_mean": None, "predicted_log10_u": None}
         out = {"predicted_log10_u": float(np.log10(np.maximum(u, U_FLOOR)).mean()),
                "predicted_ssim_mean": float(1 - u.mean()), **self.train_features(trainer)}
         cal = self.calibration
-        out["predicted_psnr_mean"] = cal.psnr(features(out, resolution)) if cal is not None else None
+        out["predicted_psnr_mean"] = (cal.psnr(features(out, resolution, len(trainer.views), layout))
+                                      if cal is not None else None)
         return out
