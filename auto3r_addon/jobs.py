@@ -530,7 +530,7 @@ class ScanJob:
                                     "gaussians": int(info["gaussians"]), "loss": info.get("loss")})
             if info["step"] - self._last_live >= self.live_every:
                 self._last_live = info["step"]
-                self._post("gaussians", self.setup.frame.asset_to_world(info["trainer"].gaussians.to_asset(sh_degree=0)))
+                self._post("gaussians", self.setup.frame.asset_to_world(info["trainer"].to_asset(sh_degree=0)))
 
     def _worker_main(self):
         from ..core.scan.loop import run_scan  # torch loads when a scan starts, not with the add-on

@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 from common import (FIXED, ORACLES, PRESETS, ROBOT, ROBOT_VARIANTS, capture_pools, expand_objects, finish, make_policy,
-                    object_tag, parse_auto3r_opts, parse_seeds, resolve_object, run_fixed,
+                    object_tag, parse_auto3r_opts, parse_scan_opts, parse_seeds, resolve_object, run_fixed,
                     run_pooled)
 
 UQ_WEIGHTS = None  # --uq-weights: other uncertainty-model weights for the auto3r policies
@@ -241,20 +241,7 @@ def main():
     global UQ_WEIGHTS
     UQ_WEIGHTS = args.uq_weights
     AUTO3R_OPTS.update(parse_auto3r_opts(args.auto3r_opt))
-    for kv in args.scan_opt:
-        k, _, v = kv.partition("=")
-        SCAN_OPTS[k] = {"true": True, "false": False}.get(v.lower(), v)
-        if isinstance(SCAN_OPTS[k], str):
-            try:
-                SCAN_OPTS[k] = float(v) if "." in v else int(v)
-            except ValueError:
-                pass
-    if SCAN_OPTS:
-        from auto3r.core.scan import ScanConfig
-        try:
-            ScanConfig(**SCAN_OPTS).validate()
-        except ValueError as e:
-            raise SystemExit(f"--scan-opt: {e}")
+    SCAN_OPTS.update(parse_scan_opts(args.scan_opt))
     import torch
     from auto3r.core.fileio import atomic_write_text
     from auto3r.core.scan.policies import available_policies

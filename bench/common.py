@@ -304,6 +304,27 @@ class OracleErrorGain(OracleError):
 ORACLES = {c.name: c for c in (OracleError, OracleErrorSpaced, OracleErrorCover, OracleErrorSpread, OracleErrorGain)}
 
 
+def parse_scan_opts(pairs) -> dict:
+    """``--scan-opt KEY=VALUE`` ScanConfig settings (true/false, numbers, else strings), checked by
+    ScanConfig.validate (a bad one exits with its readable line)."""
+    opts = {}
+    for kv in pairs:
+        k, _, v = kv.partition("=")
+        opts[k] = {"true": True, "false": False}.get(v.lower(), v)
+        if isinstance(opts[k], str):
+            try:
+                opts[k] = float(v) if "." in v else int(v)
+            except ValueError:
+                pass
+    if opts:
+        from auto3r.core.scan import ScanConfig
+        try:
+            ScanConfig(**opts).validate()
+        except (TypeError, ValueError) as e:
+            raise SystemExit(f"--scan-opt: {e}")
+    return opts
+
+
 def parse_auto3r_opts(pairs) -> dict:
     """``--auto3r-opt KEY=NUMBER`` values as a dict (a bad one exits with a readable line)."""
     opts = {}

@@ -21,20 +21,21 @@ import time
 
 import numpy as np
 
-from common import finish, resolve_object, write_json
+from common import finish, parse_scan_opts, resolve_object, write_json
 
 
-def scan(obj: str, quality: str, out: Path) -> dict:
+
+def scan(obj: str, quality: str, out: Path, opts: dict | None = None) -> dict:
     from auto3r.auto3r_addon import api
     from auto3r.core.scan import ScanConfig
     done = out / "bench_record.json"
     if done.exists():
         return json.loads(done.read_text())
     t0 = time.perf_counter()
-    m = api.scan(ScanConfig(quality=quality), object=resolve_object(obj), out=str(out), overwrite=True)
+    m = api.scan(ScanConfig(quality=quality, **(opts or {})), object=resolve_object(obj), out=str(out), overwrite=True)
     wall = time.perf_counter() - t0
     ply = out / "asset.ply"
-    rec = {"object": obj, "quality": quality, "wall_seconds": wall, "resolution": ScanConfig(quality=quality).resolved().resolution,
+    rec = {"object": obj, "quality": quality, "options": opts or {}, "wall_seconds": wall, "resolution": ScanConfig(quality=quality).resolved().resolution,
            **{k: m.get(k) for k in ("psnr_mean", "psnr_worst5", "ssim_mean", "ssim_worst5", "predicted_psnr_mean",
                                     "gaussians", "views", "iterations", "train_seconds", "selection_seconds",
                                     "estimate_seconds", "seconds")},
@@ -84,22 +85,27 @@ def main():
     ap.add_argument("--qualities", default="standard,high,artist")
     ap.add_argument("--out", default="out/bench/presets")
     ap.add_argument("--json", default="out/bench/presets.json")
+    ap.add_argument("--scan-opt", action="append", default=[], metavar="KEY=VALUE",
+                    help="a ScanConfig setting of every scan (e.g. densify=mcmc, antialias=true); the scans "
+                         "are then cached under OUT/OBJECT_QUALITY+KEY=VALUE")
     ap.add_argument("--compare", default=None, help="write the compare image of the first object here "
                     "(default: OUT/compare_OBJECT.png)")
     args = ap.parse_args()
     root = Path(args.out)
     objects = [o for o in args.objects.split(",") if o]
     qualities = [q for q in args.qualities.split(",") if q]
+    opts = parse_scan_opts(args.scan_opt)
+    tag = "".join(f"+{o}" for o in args.scan_opt)
     records = []
     for o in objects:
         for q in qualities:
-            rec = scan(o, q, root / f"{o}_{q}")
+            rec = scan(o, q, root / f"{o}_{q}{tag}", opts)
             records.append(rec)
             print(f"{o:8s} {q:9s}: {rec['wall_seconds'] / 60:5.1f} min  PSNR {rec['psnr_mean']:.2f}  SSIM "
                   f"{rec['ssim_mean']:.4f}  {rec['gaussians']} Gaussians  {rec['asset_mb']:.1f} MB", flush=True)
     images = {}
     for o in objects:
-        p = compare(o, qualities, root, Path(args.compare) if args.compare and o == objects[0] else root / f"compare_{o}.png")
+        p = compare(o, [q + tag for q in qualities], root, Path(args.compare) if args.compare and o == objects[0] else root / f"compare_{o}.png")
         if p:
             images[o] = str(p)
     print("\n| object | preset | px | wall min | PSNR | SSIM | predicted PSNR | Gaussians | asset MB | views |")

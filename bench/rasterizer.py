@@ -16,6 +16,13 @@ Where clear_refs is unavailable it falls back to ru_maxrss deltas; the method is
 The torch reference is skipped where one forward+backward is estimated (from the number of
 pixel-Gaussian pairs it evaluates and the rate measured on earlier configurations) to take
 longer than --ref-max-s (60 s) or to need more than --ref-max-gb of memory.
+
+The baseline (--baseline REV, default the rasterizer before issue 40's vector kernels) is
+core/render/raster_cpu.py at a git revision, loaded under another module name: the per-stage
+profile runs its rasterization stages interleaved with the current ones on the same inputs
+(time and peak memory per stage), and render() is timed once more with its CpuRasterizer. The
+scaling table divides each group of stages by the work driving it (pixel-Gaussian pairs tested,
+Gaussians, instances); --floor measures this machine's FMA rate and memory bandwidth.
 """
 from __future__ import annotations
 
@@ -31,8 +38,14 @@ import time
 from pathlib import Path
 
 HEADLINE = (128, 128, 20000)
-FULL = [(128, 128, 20000), (64, 64, 20000), (256, 256, 20000), (128, 128, 5000), (128, 128, 100000)]
+FULL = [(128, 128, 20000), (64, 64, 20000), (256, 256, 20000), (128, 128, 5000), (128, 128, 100000),
+        (128, 128, 500000), (512, 512, 100000), (1024, 1024, 100000), (1024, 1024, 500000)]
 QUICK = [(128, 128, 20000), (64, 64, 20000)]
+# the rasterizer before issue 40's vector kernels: measured in the same run, same inputs
+BASELINE_REV = "5b5ec5c56557bf1e6d84e2cc5b5634bbb225ad74"
+# per-Gaussian stages (cost ~ N) and per-instance ones (cost ~ instances), for the scaling table
+PER_GAUSSIAN = ("project_fwd", "sh_fwd", "rects", "project_bwd", "sh_bwd")
+PER_PAIR = ("raster_fwd", "raster_bwd")
 
 # Initial guesses for the reference cost model (refined from each reference run of this
 # invocation): seconds and bytes per evaluated pixel-Gaussian pair, forward+backward.
@@ -166,14 +179,68 @@ def _time_iters(fn, warmup: int, repeats: int, budget_s: float):
     return {"fwd_ms": ms(fw), "bwd_ms": ms(bw), "fwd_bwd_ms": ms(tot), "repeats": len(tot)}
 
 
-def _stage_profile(scene, cam, repeats: int) -> dict:
-    """Median ms per kernel stage of the CPU path, called directly (no torch glue)."""
+def load_baseline(rev: str):
+    """core/render/raster_cpu.py at git revision ``rev``, imported as module raster_cpu_baseline
+    (from a per-revision folder under the temp dir, where numba caches its kernels)."""
+    import importlib.util
+    import tempfile
+    name = "raster_cpu_baseline"
+    if name in sys.modules:
+        return sys.modules[name]
+    src = subprocess.run(["git", "-C", str(Path(__file__).resolve().parents[1]), "show",
+                          f"{rev}:core/render/raster_cpu.py"], capture_output=True, text=True, check=True).stdout
+    folder = Path(tempfile.gettempdir()) / f"auto3r-raster-baseline-{rev[:12]}"
+    folder.mkdir(exist_ok=True)
+    path = folder / f"{name}.py"
+    if not path.exists() or path.read_text() != src:
+        path.write_text(src)
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod  # numba's cache pickles refer to the module by name
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _raster_stages(R, tm, m2, con, op, col, dep, radii, W, H, tile, gc, gd, ga, n):
+    """The rasterization stages of raster_cpu module R: this tree's, or the baseline's (whose
+    rects and gather took the projected arrays apart)."""
+    if R._pixel_rects.py_func.__code__.co_argcount == 6:
+        rect = tm("rects", R._pixel_rects, m2, con, op, radii, W, H)
+        offsets, inst = tm("bin", R._bin, rect, dep, W, H, tile)
+        rec, irect = tm("gather", R._gather, inst, rect, m2, con, op, col, dep)
+    else:
+        rect, grec = tm("rects", R._pixel_rects, m2, con, op, col, dep, radii, W, H)
+        offsets, inst = tm("bin", R._bin, rect, dep, W, H, tile)
+        rec, irect = tm("gather", R._gather, inst, rect, grec)
+    color, depth, trans, last = tm("raster_fwd", R._forward, offsets, rec, irect, W, H, tile)
+    grad = tm("raster_bwd", R._backward, offsets, rec, irect, last, trans, gc, gd, ga, W, H, tile)
+    return tm("reduce", R._reduce, inst, grad, n), offsets, irect
+
+
+def _rect_pairs(offsets, irect, W, H, tile) -> int:
+    """Pixel-Gaussian pairs inside the instances' rectangles clipped to their tiles: the pairs
+    the kernels test."""
+    import numpy as np
+    ntx = -(-W // tile)
+    t = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+    ox, oy = (t % ntx) * tile, (t // ntx) * tile
+    w = np.minimum(irect[:, 1], np.minimum(ox + tile, W) - 1) - np.maximum(irect[:, 0], ox) + 1
+    h = np.minimum(irect[:, 3], np.minimum(oy + tile, H) - 1) - np.maximum(irect[:, 2], oy) + 1
+    return int((np.maximum(w, 0).astype(np.int64) * np.maximum(h, 0)).sum())
+
+
+def _stage_profile(scene, cam, repeats: int, baseline=None) -> dict:
+    """Median ms and peak memory per kernel stage of the CPU path, called directly (no torch
+    glue); with ``baseline`` (a raster_cpu module), its rasterization stages too, interleaved
+    on the same inputs."""
+    import gc as gc_
     import numpy as np
     from auto3r.core.render import project_cpu as P
     from auto3r.core.render import raster_cpu as R
 
     f = lambda t: np.ascontiguousarray(t.numpy(), dtype=np.float32)
     m, q, s, o, sh = (f(scene[k]) for k in ("means", "quats", "scales", "opacities", "sh"))
+    n = m.shape[0]
     w2c = np.ascontiguousarray(cam.w2c)
     intr = (float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy))
     W, H, tile = cam.width, cam.height, 16
@@ -183,32 +250,105 @@ def _stage_profile(scene, cam, repeats: int) -> dict:
     gd = rng.normal(size=(H, W)).astype(np.float32)
     ga = rng.normal(size=(H, W)).astype(np.float32)
     times: dict[str, list] = {}
+    mem: dict[str, int] = {}
+    measure_memory = False
 
     def tm(name, fn, *a):
+        if measure_memory:  # one extra pass: the resident memory each stage adds at its peak
+            gc_.collect()
+            _malloc_trim()
+            with open("/proc/self/clear_refs", "w") as fh:
+                fh.write("5")
+            base = _proc_status()["VmRSS"]
+            out = fn(*a)
+            mem[name] = _proc_status()["VmHWM"] - base
+            return out
         t0 = time.perf_counter()
         out = fn(*a)
         times.setdefault(name, []).append(1e3 * (time.perf_counter() - t0))
         return out
 
+    def tm_base(name, fn, *a):
+        return tm("baseline/" + name, fn, *a)
+
     info = {}
-    for it in range(repeats + 2):
-        m2, con, dep, radii = tm("project_fwd", P.project_fwd, m, q, s, o, w2c, *intr, W, H, cam.near)
+    for it in range(repeats + 3):
+        measure_memory = it == repeats + 2 and os.path.exists("/proc/self/clear_refs")
+        if it == repeats + 2 and not measure_memory:
+            break
+        m2, con, dep, radii, comps = tm("project_fwd", P.project_fwd, m, q, s, o, w2c, *intr, W, H, cam.near,
+                                        P.MIP_FILTER_2D, True)
+        op = o * comps  # what render() rasterizes
         col = tm("sh_fwd", P.sh_fwd, sh, m, campos, 3)
-        rect = tm("rects", R._pixel_rects, m2, con, o, radii, W, H)
-        offsets, inst = tm("bin", R._bin, rect, dep, W, H, tile)
-        rec, irect = tm("gather", R._gather, inst, rect, m2, con, o, col, dep)
-        color, depth, trans, last = tm("raster_fwd", R._forward, offsets, rec, irect, W, H, tile)
-        grad = tm("raster_bwd", R._backward, offsets, rec, irect, last, trans, gc, gd, ga, W, H, tile)
-        out = tm("reduce", R._reduce, inst, grad, m.shape[0])
-        tm("project_bwd", P.project_bwd, m, q, s, w2c, *intr, W, H, cam.near,
-           np.ascontiguousarray(out[:, 0:2]), np.ascontiguousarray(out[:, 2:5]), np.ascontiguousarray(out[:, 9]))
+        out, offsets, irect = _raster_stages(R, tm, m2, con, op, col, dep, radii, W, H, tile, gc, gd, ga, n)
+        if baseline is not None:
+            _raster_stages(baseline, tm_base, m2, con, op, col, dep, radii, W, H, tile, gc, gd, ga, n)
+        tm("project_bwd", P.project_bwd, m, q, s, w2c, *intr, W, H, cam.near, P.MIP_FILTER_2D, True,
+           np.ascontiguousarray(out[:, 0:2]), np.ascontiguousarray(out[:, 2:5]), np.ascontiguousarray(out[:, 9]),
+           np.ascontiguousarray(out[:, 5] * o))
         tm("sh_bwd", P.sh_bwd, sh, m, campos, 3, col, np.ascontiguousarray(out[:, 6:9]))
         if it < 2:  # warm-up (cache load / JIT)
             times.clear()
-        info = {"n_instances": int(offsets[-1]), "n_visible": int((radii > 0).sum())}
-    info["stages_ms"] = {k: statistics.median(v) for k, v in times.items()}
+        if it == 0:
+            info = {"n_instances": int(offsets[-1]), "n_visible": int((radii > 0).sum()),
+                    "n_pairs": _rect_pairs(offsets, irect, W, H, tile)}
+    split = lambda d, base: {k.removeprefix("baseline/"): v for k, v in d.items() if k.startswith("baseline/") == base}
+    med = {k: statistics.median(v) for k, v in times.items()}
+    info["stages_ms"] = split(med, False)
     info["stages_sum_ms"] = sum(info["stages_ms"].values())
+    if mem:
+        info["stages_peak_mb"] = {k: v / 2 ** 20 for k, v in split(mem, False).items()}
+    raster = ("rects", "bin", "gather", "raster_fwd", "raster_bwd", "reduce")
+    info["raster_sum_ms"] = sum(info["stages_ms"][k] for k in raster)
+    if baseline is not None:
+        info["baseline_stages_ms"] = split(med, True)
+        info["baseline_raster_sum_ms"] = sum(info["baseline_stages_ms"].values())
+        if mem:
+            info["baseline_stages_peak_mb"] = {k: v / 2 ** 20 for k, v in split(mem, True).items()}
     return info
+
+
+def machine_floor(nthreads: int) -> dict:
+    """This machine's peak rates for the floor in docs/rasterizer_profile.md: float32 FMA
+    throughput (8-lane vectors, 8 independent chains per thread) and memory bandwidth (a 256 MB
+    scale-copy, bytes read + written), with ``nthreads`` threads."""
+    import numba as nb
+    import numpy as np
+    from auto3r.core.render.raster_cpu import hsum, row_dx
+
+    @nb.njit(parallel=True, fastmath={"contract"})  # no reassociation: the chains stay chains
+    def fma(n, lanes_out):
+        for t in nb.prange(lanes_out.shape[0]):
+            x = row_dx() * np.float32(1e-3) + np.float32(0.999)
+            a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = x
+            for _ in range(n):
+                a0 = a0 * x + x; a1 = a1 * x + x; a2 = a2 * x + x; a3 = a3 * x + x
+                a4 = a4 * x + x; a5 = a5 * x + x; a6 = a6 * x + x; a7 = a7 * x + x
+            lanes_out[t] = hsum(a0 + a1 + a2 + a3 + a4 + a5 + a6 + a7)
+
+    @nb.njit(parallel=True)
+    def scale(a, b):
+        for i in nb.prange(a.shape[0]):
+            b[i] = a[i] * np.float32(1.5)
+
+    out = np.zeros(nthreads, np.float32)
+    n = 20_000_000
+    fma(10, out)
+    best = min(_timed(fma, n, out) for _ in range(3))
+    flops = nthreads * n * 8 * 8 * 2 / best
+    a = np.ones(64 * 2 ** 20, np.float32)
+    b = np.empty_like(a)
+    scale(a, b)
+    best = min(_timed(scale, a, b) for _ in range(5))
+    return {"threads": nthreads, "fma_gflops": flops / 1e9, "bandwidth_gbs": 2 * a.nbytes / best / 1e9,
+            "method": "numba: 8-lane float32 FMA chains (8 per thread, fastmath contract only); "
+                      "b = 1.5 a over 256 MB float32 (read + write bytes / time); best of 3 / 5"}
+
+
+def _timed(fn, *a):
+    t0 = time.perf_counter()
+    fn(*a)
+    return time.perf_counter() - t0
 
 
 def worker(cfg: dict) -> dict:
@@ -223,6 +363,8 @@ def worker(cfg: dict) -> dict:
     numba.set_num_threads(nthreads)
     from auto3r.core.render import Backend, render
 
+    if cfg["backend"] == "floor":
+        return machine_floor(nthreads)
     W, H, N, backend = cfg["width"], cfg["height"], cfg["n"], cfg["backend"]
     scene, spacing = make_scene(N)
     cam = make_camera(W, H)
@@ -230,8 +372,13 @@ def worker(cfg: dict) -> dict:
     wc = torch.tensor(rng.normal(size=(H, W, 3)), dtype=torch.float32)
     wd = torch.tensor(rng.normal(size=(H, W)) * 0.1, dtype=torch.float32)
     wa = torch.tensor(rng.normal(size=(H, W)), dtype=torch.float32)
-    bk = Backend.CPU if backend == "cpu" else Backend.TORCH
+    bk = Backend.TORCH if backend == "torch" else Backend.CPU
     rec = {"backend": backend, "nn_spacing": spacing}
+    baseline = load_baseline(cfg["baseline"]) if cfg.get("baseline") else None
+    if backend == "cpu-baseline":  # render() with the baseline's rasterizer, all else this tree's
+        import auto3r.core.render as render_mod
+        render_mod.CpuRasterizer = baseline.CpuRasterizer
+        rec["baseline"] = cfg["baseline"]
 
     params = {k: v.clone().requires_grad_() for k, v in scene.items()}
 
@@ -250,9 +397,9 @@ def worker(cfg: dict) -> dict:
     if backend == "torch":
         from auto3r.core.render import project_torch
         with torch.no_grad():
-            m2, _, _, radii = project_torch(scene["means"], scene["quats"], scene["scales"], scene["opacities"],
-                                            torch.as_tensor(cam.w2c, dtype=torch.float32),
-                                            cam.fx, cam.fy, cam.cx, cam.cy, W, H, cam.near)
+            m2, _, _, radii, _ = project_torch(scene["means"], scene["quats"], scene["scales"], scene["opacities"],
+                                               torch.as_tensor(cam.w2c, dtype=torch.float32),
+                                               cam.fx, cam.fy, cam.cx, cam.cy, W, H, cam.near)
         pairs, _ = _ref_pairs(m2, radii, W, H)
         est_s = pairs * cfg["ref_s_per_pair"]
         est_b = pairs * cfg["ref_bytes_per_pair"]
@@ -270,8 +417,8 @@ def worker(cfg: dict) -> dict:
         budget = cfg["ref_budget_s"]
     else:
         warmup, repeats, budget = 3, cfg["cpu_repeats"], cfg["cpu_budget_s"]
-        if cfg.get("profile", True):
-            rec.update(_stage_profile(scene, cam, max(5, repeats // 3)))
+        if backend == "cpu" and cfg.get("profile", True):
+            rec.update(_stage_profile(scene, cam, max(5, repeats // 3), baseline))
 
     pm = PeakMemory().start()
     rec.update(_time_iters(it, warmup, repeats, budget))
@@ -279,7 +426,7 @@ def worker(cfg: dict) -> dict:
     rec["peak_mem_method"] = pm.method
     rec["numba_threads"] = numba.get_num_threads()
     rec["torch_threads"] = torch.get_num_threads()
-    if backend == "cpu":
+    if backend != "torch":
         rec["numba_threading_layer"] = numba.threading_layer()
     return rec
 
@@ -333,6 +480,10 @@ def main(argv=None):
                     help="skip the reference above this memory estimate (default: half the available RAM, <= 8)")
     ap.add_argument("--no-ref", action="store_true", help="CPU path only")
     ap.add_argument("--no-profile", action="store_true", help="skip the per-stage profile")
+    ap.add_argument("--baseline", default=BASELINE_REV,
+                    help="git revision whose core/render/raster_cpu.py is the baseline (default: %(default).12s)")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the baseline rasterizer")
+    ap.add_argument("--floor", action="store_true", help="also measure this machine's FMA rate and memory bandwidth")
     ap.add_argument("--_worker", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
 
@@ -354,12 +505,19 @@ def main(argv=None):
     records = [None] * len(configs)
     print(f"threads={args.threads}  cpu={platform.processor() or platform.machine()}  "
           f"cores={os.cpu_count()}  loadavg={tuple(round(x, 2) for x in os.getloadavg())}", flush=True)
+    floor = None
+    if args.floor:
+        floor = run_worker({"backend": "floor", "threads": args.threads})
+        print(f"floor: {floor.get('fma_gflops', 0):.0f} GFLOP/s float32 FMA, "
+              f"{floor.get('bandwidth_gbs', 0):.1f} GB/s memory ({args.threads} threads)", flush=True)
     for i in order:
         w, h, n = configs[i]
         base = dict(width=w, height=h, n=n, threads=args.threads, cpu_repeats=cpu_repeats,
                     cpu_budget_s=20.0, ref_repeats=ref_repeats, ref_budget_s=90.0,
-                    ref_max_s=args.ref_max_s, ref_max_gb=ref_max_gb, profile=not args.no_profile)
+                    ref_max_s=args.ref_max_s, ref_max_gb=ref_max_gb, profile=not args.no_profile,
+                    baseline=None if args.no_baseline else args.baseline)
         cpu = run_worker(dict(base, backend="cpu"))
+        old = None if args.no_baseline else run_worker(dict(base, backend="cpu-baseline"))
         ref = None
         if not args.no_ref:
             ref = run_worker(dict(base, backend="torch", ref_s_per_pair=s_per_pair, ref_bytes_per_pair=b_per_pair))
@@ -372,7 +530,10 @@ def main(argv=None):
                     b_per_pair = bp if b_per_pair == REF_BYTES_PER_PAIR else max(b_per_pair, bp)
         rec = {"config": f"{w}x{h}@{n}", "width": w, "height": h, "n_gaussians": n,
                "headline": (w, h, n) == HEADLINE, "sh_degree": 3, "threads": args.threads,
-               "cpu": cpu, "reference": ref}
+               "cpu": cpu, "cpu_baseline": old, "reference": ref}
+        if old and "fwd_bwd_ms" in old and "fwd_bwd_ms" in cpu:
+            rec["new_over_baseline_median"] = cpu["fwd_bwd_ms"]["median"] / old["fwd_bwd_ms"]["median"]
+            rec["new_over_baseline_min"] = cpu["fwd_bwd_ms"]["min"] / old["fwd_bwd_ms"]["min"]
         if ref and "fwd_bwd_ms" in ref and "fwd_bwd_ms" in cpu:
             rec["speedup_fwd_bwd_median"] = ref["fwd_bwd_ms"]["median"] / cpu["fwd_bwd_ms"]["median"]
             rec["speedup_fwd_bwd_min"] = ref["fwd_bwd_ms"]["min"] / cpu["fwd_bwd_ms"]["min"]
@@ -386,7 +547,10 @@ def main(argv=None):
                 "threads": args.threads, "quick": args.quick, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
                 "scene": "unit sphere, Fibonacci lattice, tangent discs 0.7 x NN spacing (z 0.07 x), "
                          "opacity U(0.5,0.95), SH degree 3; camera distance 3.5, FOV 40 deg",
-                "loss": "sum(w_c * color) + sum(w_d * depth) + sum(w_a * alpha), fixed random weights"}
+                "loss": "sum(w_c * color) + sum(w_d * depth) + sum(w_a * alpha), fixed random weights",
+                "floor": floor,
+                "baseline": None if args.no_baseline else
+                f"core/render/raster_cpu.py at {args.baseline} (render() with its CpuRasterizer; stages on the same inputs)"}
         args.json.write_text(json.dumps({"meta": meta, "records": records}, indent=1))
         print(f"wrote {args.json}")
     return 0
@@ -403,29 +567,32 @@ def _meminfo_available():
 
 
 def _print_row(rec, header=False):
-    c, r = rec["cpu"], rec["reference"] or {}
+    c, r, b = rec["cpu"], rec["reference"] or {}, rec.get("cpu_baseline") or {}
     if "error" in c:
         print(f"{rec['config']}: CPU worker failed:\n{c['error']}", flush=True)
         return
     rs = (f"ref fwd+bwd {r['fwd_bwd_ms']['median']:.0f} ms ({r['repeats']}x)" if "fwd_bwd_ms" in r
           else f"ref skipped: {r.get('skipped') or r.get('error', 'not run')}")
+    bs = f"baseline {b['fwd_bwd_ms']['median']:.1f} ms  | " if "fwd_bwd_ms" in b else ""
     print(f"{rec['config']:>14}: cpu fwd+bwd median {c['fwd_bwd_ms']['median']:.1f} ms  min {c['fwd_bwd_ms']['min']:.1f}"
-          f"  | {rs}  | load {c['loadavg_before'][0]:.2f}", flush=True)
+          f"  | {bs}{rs}  | load {c['loadavg_before'][0]:.2f}", flush=True)
 
 
 def _print_table(records):
-    cols = ("config", "inst", "cpu fwd", "cpu bwd", "cpu f+b", "cpu f+b min", "cpu MB",
+    cols = ("config", "inst", "cpu fwd", "cpu bwd", "cpu f+b", "cpu f+b min", "cpu MB", "base f+b", "new/base",
             "ref fwd", "ref bwd", "ref f+b", "ref MB", "speedup", "load1")
-    print(("{:>14} {:>8} " + "{:>9} " * 4 + "{:>7} " + "{:>9} " * 3 + "{:>7} {:>8} {:>6}").format(*cols))
+    row = "{:>14} {:>8} " + "{:>9} " * 4 + "{:>7} {:>9} {:>8} " + "{:>9} " * 3 + "{:>7} {:>8} {:>6}"
+    print(row.format(*cols))
     for rec in records:
-        c, r = rec["cpu"], rec["reference"] or {}
+        c, r, b = rec["cpu"], rec["reference"] or {}, rec.get("cpu_baseline") or {}
         if "error" in c:
             print(f"{rec['config']:>14} CPU worker failed")
             continue
         g = lambda d, k, s="median": d[k][s] if k in d else None
-        print(("{:>14} {:>8} " + "{:>9} " * 4 + "{:>7} " + "{:>9} " * 3 + "{:>7} {:>8} {:>6}").format(
+        print(row.format(
             rec["config"], c.get("n_instances", "-"), fmt(g(c, "fwd_ms")), fmt(g(c, "bwd_ms")),
             fmt(g(c, "fwd_bwd_ms")), fmt(g(c, "fwd_bwd_ms", "min")), fmt(c.get("peak_mem_mb"), ".0f"),
+            fmt(g(b, "fwd_bwd_ms")), fmt(rec.get("new_over_baseline_median"), ".2f"),
             fmt(g(r, "fwd_ms"), ".0f"), fmt(g(r, "bwd_ms"), ".0f"), fmt(g(r, "fwd_bwd_ms"), ".0f"),
             fmt(r.get("peak_mem_mb"), ".0f"),
             fmt(rec.get("speedup_fwd_bwd_median"), ".0f") + ("x" if rec.get("speedup_fwd_bwd_median") else ""),
@@ -435,12 +602,58 @@ def _print_table(records):
     for cfg, why in skipped:
         print(f"  torch reference skipped for {cfg}: {why}")
     print("  times in ms (median over repeats after warm-up), speedup = ref / cpu median fwd+bwd; "
-          "MB = peak RSS increase during the timed runs; load1 = 1-min load average before the config")
+          "base = render() with the baseline rasterizer; MB = peak RSS increase during the timed runs; "
+          "load1 = 1-min load average before the config")
     for rec in records:
         c = rec["cpu"]
-        if "stages_ms" in c:
-            st = "  ".join(f"{k} {v:.2f}" for k, v in c["stages_ms"].items())
-            print(f"  {rec['config']} CPU stages (ms): {st}  | sum {c['stages_sum_ms']:.2f}")
+        if "stages_ms" not in c:
+            continue
+        print(f"\n  {rec['config']} CPU stages: ms (peak MB)" + ("  | baseline ms (peak MB)" if "baseline_stages_ms" in c else ""))
+        pk, bst, bpk = c.get("stages_peak_mb", {}), c.get("baseline_stages_ms", {}), c.get("baseline_stages_peak_mb", {})
+        for k, v in c["stages_ms"].items():
+            old = f"  | {bst[k]:8.2f} ({fmt(bpk.get(k), '.1f')})" if k in bst else ""
+            print(f"    {k:>12} {v:8.2f} ({fmt(pk.get(k), '.1f')}){old}")
+        old = f"  | {c['baseline_raster_sum_ms']:8.2f}" if bst else ""
+        print(f"    {'raster sum':>12} {c['raster_sum_ms']:8.2f}{old}")
+        print(f"    {'sum':>12} {c['stages_sum_ms']:8.2f}")
+    _print_scaling(records)
+
+
+def scaling_rows(records):
+    """Per configuration: the cost per unit of the work that drives it (pixel-Gaussian pairs for
+    the rasterization loops, Gaussians for the per-Gaussian stages, instances for the rest)."""
+    rows = []
+    for rec in records:
+        c = rec["cpu"]
+        st = c.get("stages_ms")
+        if not st or not c.get("n_pairs"):
+            continue
+        per_pair = sum(st[k] for k in PER_PAIR)
+        per_g = sum(st[k] for k in PER_GAUSSIAN)
+        rest = c["stages_sum_ms"] - per_pair - per_g
+        rows.append({"config": rec["config"], "pixels": rec["width"] * rec["height"], "gaussians": rec["n_gaussians"],
+                     "instances": c["n_instances"], "pairs": c["n_pairs"],
+                     "raster_ms": per_pair, "ns_per_pair": 1e6 * per_pair / c["n_pairs"],
+                     "per_gaussian_ms": per_g, "ns_per_gaussian": 1e6 * per_g / rec["n_gaussians"],
+                     "bin_gather_reduce_ms": rest, "ns_per_instance": 1e6 * rest / c["n_instances"],
+                     "stages_sum_ms": c["stages_sum_ms"]})
+    return rows
+
+
+def _print_scaling(records):
+    rows = scaling_rows(records)
+    if not rows:
+        return
+    print("\n  scaling: raster = raster_fwd + raster_bwd per pixel-Gaussian pair tested; per-Gaussian ="
+          " " + " + ".join(PER_GAUSSIAN) + " per Gaussian; rest = bin + gather + reduce per instance")
+    head = "{:>16} {:>9} {:>8} {:>9} {:>10} {:>10} {:>8} {:>10} {:>8} {:>9} {:>8} {:>9}"
+    print(head.format("config", "pixels", "N", "inst", "pairs", "raster ms", "ns/pair", "per-G ms", "ns/G",
+                      "rest ms", "ns/inst", "sum ms"))
+    for r in rows:
+        print(head.format(r["config"], r["pixels"], r["gaussians"], r["instances"], r["pairs"],
+                          f"{r['raster_ms']:.2f}", f"{r['ns_per_pair']:.2f}", f"{r['per_gaussian_ms']:.2f}",
+                          f"{r['ns_per_gaussian']:.1f}", f"{r['bin_gather_reduce_ms']:.2f}",
+                          f"{r['ns_per_instance']:.1f}", f"{r['stages_sum_ms']:.1f}"))
 
 
 if __name__ == "__main__":

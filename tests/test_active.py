@@ -381,7 +381,7 @@ def test_fisher_matches_bruteforce_autograd(degree):
     sh.requires_grad_()
     cam = Camera.from_fov(look_at([0, -3, 0.5], [0, 0, 0]), 12, 10, 40)
     img = render(means, quats, torch.exp(ls), torch.sigmoid(lo), cam, sh=sh, sh_degree=degree,
-                 backend=Backend.TORCH).color
+                 backend=Backend.TORCH, antialias=False).color  # Fisher's model: INRIA's dilation
     params = [means, ls, lo, sh]
     H = [torch.zeros_like(p) for p in params]
     for y in range(cam.height):

@@ -11,14 +11,16 @@ The render test compares a Cycles render (128 px, Standard view transform, trans
 white) of the add-on's Gaussian object with the core rasterizer's render of the same asset. The
 asset is real scan data: the surface points of four of the committed Suzanne captures
 (tests/data/replay_suzanne), one flat, camera-facing Gaussian per pixel with its colour.
-Measured (bpy 5.3.1 / 5.0.1 / 4.5.17 / 4.2.23): native 30.9 dB, fallback 30.2-30.4 dB. On a trained
-asset the gap is mostly the rasterizer's screen-space dilation (``COV2D_BLUR``, 0.3 px^2 added to
-every projected covariance, as in INRIA 3DGS), which a true 3D Gaussian in Cycles does not have:
-a 600-iteration Suzanne asset gave 24.9 dB with it and 32.4 dB without it, native and fallback alike.
-The second render test uses the demo scan's own asset (``make demo``: 2719 Gaussians, 3000
-iterations at 128 px, stored as tests/data/suzanne_demo_asset.spz): native 25.9 dB, fallback
-24.7 dB (5.3.1; 5.0.1 24.7); baking that dilation into the scales as 3D variance at the camera's
-depth raised native to 29.8-30.7 dB at two held-out cameras, so the rest of the gap is that blur.
+The rasterizer applies Mip-Splatting's 2D mip filter (0.1 px^2 added to every projected
+covariance, the opacity scaled by sqrt(det cov / det(cov + 0.1 I)), which keeps each Gaussian's
+integral), close to what a true 3D Gaussian in Cycles looks like; INRIA's screen-space dilation
+(``COV2D_BLUR``, 0.3 px^2, no compensation; ``render(antialias=False)``) made most of the gap.
+Measured with the mip filter (bpy 5.3.1 / 5.0.1): native 31.9 dB, fallback 31.1 / 30.9 dB (with the
+dilation: native 30.9, fallback 30.2-30.4 on 5.3.1 to 4.2.23). The second render test uses the demo
+scan's own asset (``make demo``: 2719 Gaussians, 3000 iterations at 128 px, trained with the dilation
+before the anti-aliasing filters, stored as tests/data/suzanne_demo_asset.spz): native 29.7 dB,
+fallback 27.2 / 27.1 dB (with the dilation: 25.9, 24.7 / 24.7). bench/antialias.py measures assets
+trained with and without the filters.
 """
 from __future__ import annotations
 
@@ -316,7 +318,7 @@ def test_cycles_render_matches_rasterizer(blender, tmp_path, native, record_prop
 
 
 DEMO_ASSET = DATA / "suzanne_demo_asset.spz"
-MIN_PSNR_TRAINED = {True: 25.0, False: 24.0}  # native; fallback (see the module doc: the 0.3 px^2 blur)
+MIN_PSNR_TRAINED = {True: 28.0, False: 26.0}  # native; fallback (see the module doc)
 
 
 @pytest.mark.parametrize("native", [True, False])

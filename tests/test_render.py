@@ -128,6 +128,7 @@ CASES = [
     (2000, 96, 40, None, 8, None),     # wide
     (2000, 32, 24, 2, 9, None),        # dense: many pixels reach the T < 1e-4 stop
     (2000, 64, 64, 1, 10, (0.03, 0.12)),  # dense and saturated
+    (400, 37, 29, 2, 12, (0.005, 0.5)),   # all vector shapes (4x2 blocks, rows, narrowed spans), ragged tiles
 ]
 CASE_IDS = [f"n{c[0]}-{c[1]}x{c[2]}-{'rgb' if c[3] is None else f'sh{c[3]}'}-s{c[4]}" for c in CASES]
 
@@ -265,19 +266,29 @@ def _projection_scene(cam: Camera, n: int, seed: int) -> dict:
                 opacities=_t(g.uniform(0.0, 1.0, n)))
 
 
+FILTERS = [(project_cpu.MIP_FILTER_2D, True), (project_cpu.COV2D_BLUR, False)]
+
+
+@pytest.mark.parametrize("filt", FILTERS, ids=["mip", "dilation"])
 @pytest.mark.parametrize("seed,w,h", [(0, 64, 64), (1, 48, 32), (2, 20, 50)])
-def test_project_kernels_match_torch(seed, w, h):
+def test_project_kernels_match_torch(seed, w, h, filt):
     cam = make_camera(w, h, eye=(0.3, -3.0, 1.0), fov=60.0)
     sc = _projection_scene(cam, 600, seed)
     intr = (float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy))
     w2c = np.ascontiguousarray(cam.w2c)
     m32, q32, s32, o32 = (_np32(sc[k]) for k in ("means", "quats", "scales", "opacities"))
-    m2, con, dep, radii = project_cpu.project_fwd(m32, q32, s32, o32, w2c, *intr, w, h, cam.near)
+    m2, con, dep, radii, comps = project_cpu.project_fwd(m32, q32, s32, o32, w2c, *intr, w, h, cam.near, *filt)
 
     p = {k: v.clone().requires_grad_() for k, v in sc.items()}
-    rm2, rcon, rdep, rradii = project_torch(p["means"], p["quats"], p["scales"], p["opacities"],
-                                            torch.tensor(w2c), *intr, w, h, cam.near)
+    rm2, rcon, rdep, rradii, rcomps = project_torch(p["means"], p["quats"], p["scales"], p["opacities"],
+                                                    torch.tensor(w2c), *intr, w, h, cam.near, *filt)
     assert np.array_equal(radii, rradii.numpy())
+    vis = radii > 0
+    np.testing.assert_allclose(comps, rcomps.detach().numpy(), rtol=1e-5, atol=1e-7)
+    if filt[1]:   # sub-pixel Gaussians are dimmed, wide ones barely
+        assert comps[vis].min() < 0.5 and comps[vis].max() > 0.95 and comps.max() <= 1
+    else:
+        assert np.all(comps == 1)
     assert (radii > 0).sum() > 50 and (radii == 0).sum() > 50
     np.testing.assert_allclose(m2, rm2.detach().numpy(), rtol=1e-6, atol=1e-4)
     np.testing.assert_allclose(dep, rdep.detach().numpy(), rtol=1e-6, atol=1e-6)
@@ -289,9 +300,11 @@ def test_project_kernels_match_torch(seed, w, h):
     g_m2 = g.normal(size=(600, 2)).astype(np.float32)
     g_con = g.normal(size=(600, 3)).astype(np.float32)
     g_dep = g.normal(size=600).astype(np.float32)
-    gm, gq, gs = project_cpu.project_bwd(m32, q32, s32, w2c, *intr, w, h, cam.near, g_m2, g_con, g_dep)
+    g_comp = g.normal(size=600).astype(np.float32)
+    gm, gq, gs = project_cpu.project_bwd(m32, q32, s32, w2c, *intr, w, h, cam.near, *filt,
+                                         g_m2, g_con, g_dep, g_comp)
     loss = ((rm2 * torch.from_numpy(g_m2).double()).sum() + (rcon * torch.from_numpy(g_con).double()).sum()
-            + (rdep * torch.from_numpy(g_dep).double()).sum())
+            + (rdep * torch.from_numpy(g_dep).double()).sum() + (rcomps * torch.from_numpy(g_comp).double()).sum())
     loss.backward()
     for name, got in (("means", gm), ("quats", gq), ("scales", gs)):
         want = p[name].grad
@@ -420,10 +433,10 @@ def test_nothing_visible(where):
     _assert_background_only(rt, cam)
 
 
-def _compare_cpu_torch(scene, cam, deg, weights=None):
+def _compare_cpu_torch(scene, cam, deg, weights=None, **kw):
     weights = weights or _weights_for(cam)
-    rc, gc = run(scene, cam, Backend.CPU, deg, weights)
-    rr, gr = run(scene, cam, Backend.TORCH, deg, weights)
+    rc, gc = run(scene, cam, Backend.CPU, deg, weights, **kw)
+    rr, gr = run(scene, cam, Backend.TORCH, deg, weights, **kw)
     assert torch.equal(rc.radii, rr.radii)
     assert_images_close(rc, rr, depth_scale=10.0)
     for k in scene:
@@ -443,16 +456,20 @@ def test_huge_gaussian_covers_image():
     assert (rc.alpha > 0.3).all()
 
 
+@pytest.mark.parametrize("antialias", [True, False])
 @pytest.mark.parametrize("axes", [(0,), (1,), (2,), (0, 1), (0, 1, 2)])
-def test_degenerate_scale(axes):
+def test_degenerate_scale(axes, antialias):
     cam = make_camera(32, 24)
     scene = make_scene(30, 5, 2, (0.05, 0.3))
     for a in axes:
         scene["scales"][:10, a] = _t(1e-8)
     scene["opacities"][:10] = _t(np.linspace(0.5, 0.99, 10))
-    rc, _ = _compare_cpu_torch(scene, cam, 2)
-    assert rc.visible[:10].any()  # the 0.3 px^2 screen blur keeps them visible
+    rc, _ = _compare_cpu_torch(scene, cam, 2, antialias=antialias)
     assert torch.isfinite(rc.conics).all()
+    if antialias and len(axes) > 1:   # a needle or a point has no area on screen: the compensation
+        assert rc.visible[:10].sum() <= 5   # all but hides it
+    else:                               # a disc stays; the 0.3 px^2 screen blur keeps even a point
+        assert rc.visible[:10].any()
 
 
 def test_opacity_zero_and_one():
@@ -564,6 +581,53 @@ def test_independent_of_tile_size(tile):
         assert rel_err(gb[k], ga[k]) < 1e-5, k
 
 
+def _raster_inputs(n=400, w=37, h=29, seed=12):
+    """2D Gaussians of all sizes (the rasterizer's inputs) over an image of ragged tiles."""
+    scene = make_scene(n, seed, None, (0.005, 0.5))
+    cam = make_camera(w, h)
+    intr = (float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy))
+    m2, con, dep, radii, comps = project_cpu.project_fwd(
+        *(_np32(scene[k]) for k in ("means", "quats", "scales", "opacities")), np.ascontiguousarray(cam.w2c),
+        *intr, w, h, cam.near, project_cpu.MIP_FILTER_2D, True)
+    op = np.ascontiguousarray(_np32(scene["opacities"]) * comps)
+    return m2, con, op, _np32(scene["colors"]), dep, radii, w, h
+
+
+def test_vector_lanes_add_nothing_outside_a_gaussian():
+    """The kernels work on 8 pixels at a time: the lanes outside a Gaussian add exactly nothing,
+    even where they hold NaN (a NaN colour, a NaN pixel gradient)."""
+    from auto3r.core.render.raster_cpu import CpuRasterizer, _pixel_rects
+    m2, con, op, col, dep, radii, w, h = _raster_inputs()
+    rect, _ = _pixel_rects(m2, con, op, col, dep, radii, w, h)
+    g = np.random.default_rng(5)
+    gc, gd, ga = (g.normal(size=s).astype(np.float32) for s in ((h, w, 3), (h, w), (h, w)))
+
+    def run_raster(colors, g_color):
+        r = CpuRasterizer()
+        out = r.forward(m2, con, op, colors, dep, radii, w, h)
+        return out, r.backward(g_color, gd, ga)
+
+    (color, _, _), grad = run_raster(col, gc)
+    # a NaN colour: the pixels outside that Gaussian's rectangle are untouched
+    k = int(np.argmax((rect[:, 1] - rect[:, 0] + 1) * (rect[:, 3] - rect[:, 2] + 1) * (rect[:, 0] <= rect[:, 1])))
+    bad = col.copy()
+    bad[k] = np.nan
+    (color2, _, _), _ = run_raster(bad, gc)
+    x0, x1, y0, y1 = rect[k]
+    inside = np.zeros((h, w), bool)
+    inside[y0:y1 + 1, x0:x1 + 1] = True
+    assert np.isnan(color2[inside]).any()
+    assert np.array_equal(color2[~inside], color[~inside])
+    # a NaN pixel gradient: the Gaussians whose rectangle misses that pixel are untouched
+    py, px = h // 2, w // 2
+    gc2 = gc.copy()
+    gc2[py, px, 1] = np.nan
+    _, grad2 = run_raster(col, gc2)
+    covers = (rect[:, 0] <= px) & (px <= rect[:, 1]) & (rect[:, 2] <= py) & (py <= rect[:, 3])
+    assert np.isnan(grad2[covers]).any() and covers.sum() < 0.5 * (rect[:, 0] <= rect[:, 1]).sum()
+    assert np.array_equal(grad2[~covers], grad[~covers])
+
+
 # ------------------------------------------------------------------------------------------
 # the screen-space gradient densification reads
 # ------------------------------------------------------------------------------------------
@@ -583,3 +647,51 @@ def test_means2d_grad_retained(deg):
     assert (gc[vis].abs().sum(1) > 0).float().mean() > 0.9
     assert not gc[~vis].any()
     assert rel_err(gc, gr) < 1e-3
+
+
+# ------------------------------------------------------------------------------------------
+# the 2D filter: Mip-Splatting's mip filter (antialias, the default) or INRIA's dilation
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("case", [CASES[4], CASES[7], CASES[9]], ids=[CASE_IDS[4], CASE_IDS[7], CASE_IDS[9]])
+def test_dilation_path_matches_reference(case):
+    n, w, h, deg, seed, srange = case
+    _compare_cpu_torch(make_scene(n, seed, deg, srange), make_camera(w, h), deg, loss_weights(h, w, seed),
+                       antialias=False)
+
+
+def test_torch_reference_gradcheck_compensation():
+    """Autograd through the compensation on sub-pixel to few-pixel Gaussians (factors 0.2 .. 1)."""
+    scene = make_scene(4, 13, None, (0.03, 0.3))
+    cam = make_camera(10, 8)
+    keys = ("means", "quats", "scales", "opacities", "colors")
+    inputs = tuple(scene[k].clone().requires_grad_() for k in keys)
+    w2c = torch.tensor(cam.w2c)
+    comps = project_torch(*inputs[:4], w2c, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, cam.near)[4]
+    assert comps.min() < 0.5
+
+    def f(m, q, s, o, c):
+        r = render(m, q, s, o, cam, colors=c, background=BG, backend=Backend.TORCH)
+        return r.color, r.alpha
+
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-3)
+
+
+@pytest.mark.parametrize("antialias", [True, False])
+def test_mip_filter_keeps_a_small_gaussians_energy(antialias):
+    """A small Gaussian's summed alpha times the pixel area is its opacity times 2 pi sqrt(det cov)
+    whatever the image size: the mip filter widens it and the compensation dims it by the same
+    factor. The dilation adds 0.3 px^2 without compensating: 0.5 px wide at 64 px (2 px at 256),
+    the Gaussian carries twice the energy."""
+    scene = dict(means=_t([[0.0, 0.0, 0.0]]), quats=_t([[1.0, 0.0, 0.0, 0.0]]), scales=_t([[0.03] * 3]),
+                 opacities=_t([0.9]), colors=_t([[1.0, 1.0, 1.0]]))
+    energy = {}
+    for px in (64, 256):
+        cam = make_camera(px, px)
+        r, _ = run(scene, cam, Backend.CPU, None, antialias=antialias)
+        energy[px] = r.alpha.sum().item() / cam.fx ** 2   # per unit of image plane at unit depth
+    ratio = energy[64] / energy[256]
+    if antialias:
+        assert abs(ratio - 1) < 0.03, ratio
+    else:
+        assert ratio > 1.8, ratio

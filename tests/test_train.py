@@ -91,11 +91,12 @@ def data():
 
 def _small_config(seed: int = 0, **kw) -> TrainConfig:
     """40 iterations whose schedule (unscaled: reference = budget) densifies at steps 10, 20, 30,
-    resets opacities at 25, prunes big Gaussians from 15 on and reaches SH degree 3 at 30."""
+    resets opacities at 25, prunes big Gaussians from 15 on and reaches SH degree 3 at 30; the
+    anti-aliasing filters on."""
     strategy = DefaultStrategy(densify_from=5, densify_until=35, densify_every=10, reset_every=25,
                                prune_big_after=15, grow_scale=0.05)
     c = dict(iterations=40, reference_iterations=40, min_densify_every=1, init_points=300, seed=seed,
-             sh_every=10, strategy=strategy)
+             sh_every=10, strategy=strategy, antialias=True)
     c.update(kw)
     return TrainConfig(**c)
 
@@ -139,8 +140,9 @@ def _mean_train_loss(trainer: Trainer) -> float:
 
 def _pipeline_config() -> TrainConfig:
     # the INRIA schedule scaled to 200 iterations (densify every 20 from 20 to 100, opacity
-    # resets every 20, SH degree +1 every 7); a Gaussian cap keeps the CPU time small
-    return TrainConfig(iterations=ITERS, init_points=300, seed=0,
+    # resets every 20, SH degree +1 every 7); a Gaussian cap keeps the CPU time small; the
+    # anti-aliasing filters on, so the written asset carries the baked 3D filter
+    return TrainConfig(iterations=ITERS, init_points=300, seed=0, antialias=True,
                        strategy=DefaultStrategy(max_gaussians=1000))
 
 
@@ -153,7 +155,7 @@ def reconstruction(data):
     setup = ScanSetup([v.camera for v in train], [v.camera for v in evals], np.zeros(3), 0.92,
                       np.array(BOX_MIN), np.array(BOX_MAX), DIST)
     config = ScanConfig(mode=ScanMode.FIXED, views=N_TRAIN, eval_views=N_EVAL, iterations=ITERS,
-                        init_points=300, seed=0, max_gaussians=1000, eval_every=100)
+                        init_points=300, seed=0, max_gaussians=1000, eval_every=100, antialias=True)
     result = run_scan(config, setup, lambda pool, i: (train if pool is Pool.CANDIDATE else evals)[i],
                       progress=lambda info: progress.append(info) if info["stage"] == "train" else None)
     # the scan's trainer is the pipeline configuration's: same schedule, same cap
@@ -530,6 +532,15 @@ def test_reconstruct_and_write_outputs(data, reconstruction, tmp_path):
     asset = read_ply(out / "asset.ply")
     assert asset.means.shape == (n, 3) and asset.sh_rest.shape == (n, 15, 3)
     np.testing.assert_array_equal(asset.means, res.trainer.gaussians.means.detach().numpy())
+    # the 3D filter is baked in: the asset renders as the trainer does
+    assert np.all(asset.scales > res.trainer.gaussians.scales.detach().numpy())
+    t = lambda x: torch.from_numpy(np.ascontiguousarray(x, np.float32))
+    sh = np.concatenate([asset.sh_dc[:, None], asset.sh_rest], 1)
+    with torch.no_grad():
+        got = render(t(asset.means), t(asset.quats), t(asset.scales), t(asset.opacity), evals[0].camera,
+                     sh=t(sh), sh_degree=3).color
+        want = res.trainer.render(evals[0].camera, sh_degree=3).color
+    assert (got - want).abs().max() < 1e-4
     assert (out / "asset.splat").stat().st_size == 32 * n
     from PIL import Image
     with Image.open(out / "compare.png") as im:
@@ -612,3 +623,85 @@ def test_coarse_to_fine_stages(data):
             for p in (1.0, 0.5, 0.0)] == pytest.approx([RES / 16, (RES / 16) ** 0.5, 1.0])
     assert _trainer(train[:1])._grad_scale(full) == 1.0
     assert ScanConfig(quality="artist", stages="none").validate().resolved().stages == "none"
+
+
+# --- anti-aliasing: Mip-Splatting's 3D filter (core/training/filters.py) ------------------------
+
+def test_filter3d_definitions():
+    from auto3r.core.training import filters
+    from auto3r.core.assets.asset import GaussianAsset
+    near, far = (Camera.from_fov(look_at((0.0, -d, 0.0), (0.0, 0.0, 0.0)), 64, 48, 50.0) for d in (2.0, 5.0))
+    pts = torch.tensor([[0.0, 0.0, 0.0],      # seen by both: the near camera's rate
+                        [0.0, -3.0, 0.0],     # behind the near camera: the far one's
+                        [2.0, -1.0, 0.0],     # outside the near image (beyond the 15% margin)
+                        [0.0, -9.0, 0.0]])    # behind both: the lowest rate of those seen
+    nu = filters.sampling_rate(pts, [near, far])
+    want = [near.fx / 2.0, far.fx / 2.0, far.fx / 4.0, far.fx / 4.0]
+    np.testing.assert_allclose(nu.numpy(), want, rtol=1e-12)
+    assert not filters.sampling_rate(pts, []).any() and not filters.variance(torch.zeros(2)).any()
+    var = filters.variance(nu)
+    np.testing.assert_allclose(var.numpy(), filters.FILTER_3D_VAR / np.array(want) ** 2, rtol=1e-6)
+    # Sigma + v I, its scales and the opacity factor sqrt(det Sigma / det(Sigma + v I))
+    g = torch.Generator().manual_seed(3)
+    q = torch.randn(4, 4, generator=g, dtype=torch.float64)
+    s = torch.rand(4, 3, generator=g, dtype=torch.float64) * 0.05 + 1e-3
+    o = torch.rand(4, generator=g, dtype=torch.float64)
+    v = var.double()
+    from auto3r.core.render import quat_to_rotmat
+    R = quat_to_rotmat(q)
+    cov = lambda sc: R @ torch.diag_embed(sc ** 2) @ R.transpose(1, 2)
+    eff, op = filters.apply(s, o, v)
+    torch.testing.assert_close(cov(eff), cov(s) + v[:, None, None] * torch.eye(3, dtype=torch.float64))
+    torch.testing.assert_close(op, o * torch.sqrt(torch.linalg.det(cov(s)) / torch.linalg.det(cov(eff))))
+    # baking writes the same numbers into an asset
+    a = GaussianAsset(np.zeros((4, 3)), np.log(s.numpy()), q.numpy(), logit(o.numpy()), np.zeros((4, 3)))
+    b = filters.bake(a, v.numpy())
+    np.testing.assert_allclose(b.scales, eff.numpy(), rtol=1e-5)
+    np.testing.assert_allclose(b.opacity, op.numpy(), rtol=1e-4, atol=1e-7)
+    np.testing.assert_array_equal(b.quats, a.quats)
+
+
+def test_antialias_off_is_the_old_renderer(data):
+    """antialias=False: no 3D filter, INRIA's dilation, the raw parameters in the asset."""
+    train, _ = data
+    t = _trainer(train[:3], antialias=False)
+    t.train(3)
+    assert t.filter3d is None and "filter3d" in t.state()
+    g = t.gaussians
+    with torch.no_grad():
+        want = render(g.means, g.quats, g.scales, g.opacities, train[0].camera, sh=g.sh, sh_degree=0,
+                      antialias=False).color
+        assert torch.equal(t.render(train[0].camera, sh_degree=0).color, want)
+    a, b = t.to_asset(), g.to_asset()
+    np.testing.assert_array_equal(a.scales_log, b.scales_log)
+    np.testing.assert_array_equal(a.opacity_logit, b.opacity_logit)
+
+
+def test_filter3d_follows_views_and_densification(data, reference_run, tmp_path):
+    from auto3r.core.training import filters
+    train, _ = data
+    t = _trainer(train[:2])
+
+    def assert_current():
+        cams = [v.camera for v in t.views]
+        assert torch.equal(t._filter_var(), filters.variance(filters.sampling_rate(t.gaussians.means, cams)))
+        assert t.filter3d.var.shape == (len(t.gaussians),)
+
+    assert_current()
+    t.train(1)             # fixed while the means move
+    assert t.filter3d.state(t.gaussians.means) is not None
+    t.add_view(train[2])   # another camera: recomputed with it
+    assert t.filter3d.state(t.gaussians.means) is None
+    assert_current()
+    t.train(10)            # densified at step 10: the Gaussians are new tensors
+    assert len(t.gaussians) != 300 and t.filter3d.state(t.gaussians.means) is None
+    assert_current()
+    # a checkpoint keeps the variances; one without them (older) loads and recomputes them
+    st = torch.load(reference_run["ckpt"], weights_only=False)
+    assert st["filter3d"] is not None and st["filter3d"].shape == (st["gaussians"]["means"].shape[0],)
+    del st["filter3d"]
+    t2 = _trainer(train[:6])
+    t2.load_state(st)
+    assert t2.filter3d.state(t2.gaussians.means) is None
+    t2.train(1)
+    assert t2.filter3d.var.shape == (len(t2.gaussians),)

@@ -1,8 +1,10 @@
 """The single rendering entry point for 3D Gaussians: :func:`render`.
 
-Stages: spherical harmonics -> colour (torch), EWA projection to 2D Gaussians (torch,
-differentiated by autograd), 2D rasterization (fast numba kernel on the CPU wrapped in a
-``torch.autograd.Function``, or the plain-torch reference, used on CUDA).
+Stages: spherical harmonics -> colour (torch), EWA projection to 2D Gaussians (numba kernel with
+a hand-written backward, or the torch reference; the 2D filter is Mip-Splatting's mip filter with
+opacity compensation, or INRIA's fixed dilation with ``antialias=False``), 2D rasterization (fast
+numba kernel on the CPU wrapped in a ``torch.autograd.Function``, or the plain-torch reference,
+used on CUDA).
 """
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ from ..cameras import Camera
 from . import kernel_cache
 kernel_cache.install()   # before the kernel modules: one compiled copy per user
 from . import project_cpu  # noqa: E402
-from .project_cpu import COV2D_BLUR, SH_C0, SH_C1, SH_C2, SH_C3
+from .project_cpu import COV2D_BLUR, MIP_FILTER_2D, MIP_RATIO_MIN, SH_C0, SH_C1, SH_C2, SH_C3
 from .raster_cpu import ALPHA_MIN, CpuRasterizer
 from .raster_torch import rasterize_torch
 
@@ -74,9 +76,11 @@ def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
 
 
 def project_torch(means, quats, scales, opacities, w2c: torch.Tensor, fx, fy, cx, cy, width, height,
-                  near: float = 0.01):
-    """EWA projection (torch reference). Returns means2d (N,2), conics (N,3), depths (N,),
-    radii (N,) int32 (0 = culled: behind the camera, degenerate, transparent or off-screen)."""
+                  near: float = 0.01, filter2d: float = MIP_FILTER_2D, compensate: bool = True):
+    """EWA projection (torch reference) of cov2d + filter2d * I. Returns means2d (N,2), conics (N,3),
+    depths (N,), radii (N,) int32 (0 = culled: behind the camera, degenerate, transparent or
+    off-screen) and comps (N,), the opacity factor sqrt(det(cov2d) / det(cov2d + filter2d I))
+    (floored at MIP_RATIO_MIN; 1 without ``compensate``), which the extent and culling include."""
     R, t = w2c[:3, :3], w2c[:3, 3]
     pc = means @ R.T + t
     z = pc[:, 2]
@@ -93,26 +97,31 @@ def project_torch(means, quats, scales, opacities, w2c: torch.Tensor, fx, fy, cx
     TW = J @ R  # (N, 2, 3)
     TM = TW @ M
     cov = TM @ TM.transpose(1, 2)
-    a = cov[:, 0, 0] + COV2D_BLUR
-    b = cov[:, 0, 1]
-    c = cov[:, 1, 1] + COV2D_BLUR
+    a0, b, c0 = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    a = a0 + filter2d
+    c = c0 + filter2d
     det = a * c - b * b
     det_ok = det > 1e-12
     det_s = torch.where(det_ok, det, torch.ones_like(det))
     conics = torch.stack([c / det_s, -b / det_s, a / det_s], -1)
+    if compensate:
+        comps = torch.where(det_ok, ((a0 * c0 - b * b) / det_s).clamp_min(MIP_RATIO_MIN).sqrt(), torch.ones_like(det))
+    else:
+        comps = torch.ones_like(det)
     means2d = torch.stack([fx * pc[:, 0] / zs + cx, fy * pc[:, 1] / zs + cy], -1)
     with torch.no_grad():
         mid = 0.5 * (a + c)
         lam = mid + torch.sqrt((mid * mid - det).clamp_min(0.1))
         # extent: 3 sigma, or less where low opacity makes alpha < 1/255 sooner
-        k = torch.sqrt(2 * torch.log((opacities / ALPHA_MIN).clamp_min(1.0))).clamp(max=3.0)
+        op = opacities * comps
+        k = torch.sqrt(2 * torch.log((op / ALPHA_MIN).clamp_min(1.0))).clamp(max=3.0)
         radii = torch.ceil(k * torch.sqrt(lam))
         m2 = means2d.detach()
         on_screen = ((m2[:, 0] + radii > 0) & (m2[:, 0] - radii < width)
                      & (m2[:, 1] + radii > 0) & (m2[:, 1] - radii < height))
-        ok = in_front & det_ok & (opacities > ALPHA_MIN) & on_screen & torch.isfinite(radii)
+        ok = in_front & det_ok & (op > ALPHA_MIN) & on_screen & torch.isfinite(radii)
         radii = torch.where(ok, radii, torch.zeros_like(radii)).to(torch.int32)
-    return means2d, conics, z, radii
+    return means2d, conics, z, radii, comps
 
 
 def _np32(x: torch.Tensor) -> np.ndarray:
@@ -121,29 +130,28 @@ def _np32(x: torch.Tensor) -> np.ndarray:
 
 class _ProjectCPU(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, means, quats, scales, opacities, w2c, intr, width, height, near):
+    def forward(ctx, means, quats, scales, opacities, w2c, intr, width, height, near, filter2d, compensate):
         args = (_np32(means), _np32(quats), _np32(scales))
         w2c_np = np.ascontiguousarray(w2c, dtype=np.float64)
-        m2, con, dep, radii = project_cpu.project_fwd(*args, _np32(opacities), w2c_np, *intr,
-                                                       width, height, near)
-        ctx.saved = (args, w2c_np, intr, width, height, near)
+        m2, con, dep, radii, comps = project_cpu.project_fwd(*args, _np32(opacities), w2c_np, *intr,
+                                                              width, height, near, filter2d, compensate)
+        ctx.saved = (args, w2c_np, intr, width, height, near, filter2d, compensate)
         ctx.dtype = means.dtype
         radii_t = torch.from_numpy(radii)
         ctx.mark_non_differentiable(radii_t)
-        dt = means.dtype
-        return torch.from_numpy(m2).to(dt), torch.from_numpy(con).to(dt), torch.from_numpy(dep).to(dt), radii_t
+        t = lambda x: torch.from_numpy(x).to(means.dtype)
+        return t(m2), t(con), t(dep), radii_t, t(comps)
 
     @staticmethod
-    def backward(ctx, g_m2, g_con, g_dep, _g_radii):
-        args, w2c_np, intr, width, height, near = ctx.saved
+    def backward(ctx, g_m2, g_con, g_dep, _g_radii, g_comps):
+        args, w2c_np, intr, width, height, near, filter2d, compensate = ctx.saved
         n = args[0].shape[0]
-        z2, z3 = np.zeros((n, 2), np.float32), np.zeros((n, 3), np.float32)
+        grad = lambda g, shape: np.zeros(shape, np.float32) if g is None else _np32(g)
         gm, gq, gs = project_cpu.project_bwd(
-            *args, w2c_np, *intr, width, height, near,
-            z2 if g_m2 is None else _np32(g_m2), z3 if g_con is None else _np32(g_con),
-            np.zeros(n, np.float32) if g_dep is None else _np32(g_dep))
+            *args, w2c_np, *intr, width, height, near, filter2d, compensate,
+            grad(g_m2, (n, 2)), grad(g_con, (n, 3)), grad(g_dep, n), grad(g_comps, n))
         t = lambda x: torch.from_numpy(x).to(ctx.dtype)
-        return t(gm), t(gq), t(gs), None, None, None, None, None, None
+        return t(gm), t(gq), t(gs), None, None, None, None, None, None, None, None
 
 
 class _SHCPU(torch.autograd.Function):
@@ -209,12 +217,14 @@ def render(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opaci
            camera: Camera, *, sh: torch.Tensor | None = None, sh_degree: int = 0,
            colors: torch.Tensor | None = None, background=(1.0, 1.0, 1.0),
            backend: Backend = Backend.AUTO, retain_means2d_grad: bool = False,
-           tile: int = 16) -> RenderResult:
+           tile: int = 16, antialias: bool = True) -> RenderResult:
     """Render Gaussians into ``camera``.
 
     means (N,3) world positions; quats (N,4) w,x,y,z; scales (N,3) activated (not log);
     opacities (N,) activated in [0,1]; either ``sh`` (N,K,3) SH coefficients evaluated up to
     ``sh_degree`` or ``colors`` (N,3) directly; background: RGB the image is composited over.
+    antialias: Mip-Splatting's 2D mip filter (cov2d + MIP_FILTER_2D I, opacity times
+    sqrt(det cov2d / det(cov2d + MIP_FILTER_2D I))); False: INRIA's dilation, cov2d + COV2D_BLUR I.
     """
     n = means.shape[0]
     _check("means", means, (None, 3))
@@ -240,15 +250,18 @@ def render(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opaci
     else:
         _check("colors", colors, (n, 3))
     intr = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy))
+    filt = (MIP_FILTER_2D, True) if antialias else (COV2D_BLUR, False)
     if backend is Backend.CPU:
-        means2d, conics, depths, radii = _ProjectCPU.apply(means, quats, scales, opacities, camera.w2c,
-                                                           intr, camera.width, camera.height, camera.near)
+        means2d, conics, depths, radii, comps = _ProjectCPU.apply(
+            means, quats, scales, opacities, camera.w2c, intr, camera.width, camera.height, camera.near, *filt)
     else:
         w2c = torch.as_tensor(camera.w2c, device=dev, dtype=dt)
-        means2d, conics, depths, radii = project_torch(means, quats, scales, opacities, w2c, *intr,
-                                                       camera.width, camera.height, camera.near)
+        means2d, conics, depths, radii, comps = project_torch(means, quats, scales, opacities, w2c, *intr,
+                                                              camera.width, camera.height, camera.near, *filt)
     if retain_means2d_grad and means2d.requires_grad:
         means2d.retain_grad()
+    if antialias:
+        opacities = opacities * comps
     color, depth, alpha = rasterize(means2d, conics, opacities, colors, depths, radii,
                                     camera.width, camera.height, backend, tile)
     bg = torch.as_tensor(background, device=dev, dtype=dt)

@@ -5,7 +5,9 @@ Exact for the optimised parameters (means, log-scales, logit-opacity, SH) except
 which FisherRF leaves out. The rasterizer accumulates, per Gaussian, the 2D outer products
 sum_p S2 * (dalpha/du)(dalpha/du)^T (``_fisher`` below, over the rasterizer's tile records); the per-Gaussian Jacobian
 of the 2D parameters u w.r.t. the 3D ones comes from the projection backward kernel applied to
-one-hot cotangents. Tested against per-pixel autograd in tests/test_fisher.py.
+one-hot cotangents. The projection is INRIA's (``render(antialias=False)``: the fixed dilation,
+no opacity compensation), whose opacity does not depend on the shape. Tested against per-pixel
+autograd in tests/test_active.py.
 """
 from __future__ import annotations
 
@@ -142,7 +144,8 @@ def fisher_diag(means, quats, log_scales, logit_opacity, sh, camera: Camera, sh_
     w2c = np.ascontiguousarray(camera.w2c)
     intr = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy))
     W, H = camera.width, camera.height
-    m2, con, dep, radii = P.project_fwd(means, quats, scales, opac, w2c, *intr, W, H, camera.near)
+    m2, con, dep, radii, _ = P.project_fwd(means, quats, scales, opac, w2c, *intr, W, H, camera.near,
+                                           P.COV2D_BLUR, False)
     colors = P.sh_fwd(sh, means, camera.center.astype(np.float64), sh_degree)
     A = fisher_2d(m2, con, opac, colors, dep, radii, W, H, background).astype(np.float64)
     out = np.zeros((n, N_PARAMS), np.float64)
@@ -159,7 +162,8 @@ def fisher_diag(means, quats, log_scales, logit_opacity, sh, camera: Camera, sh_
             g2[:, i] = 1
         else:
             g3[:, i - 2] = 1
-        gm, _gq, gs = P.project_bwd(means, quats, scales, w2c, *intr, W, H, camera.near, g2, g3, zero_d)
+        gm, _gq, gs = P.project_bwd(means, quats, scales, w2c, *intr, W, H, camera.near, P.COV2D_BLUR, False,
+                                    g2, g3, zero_d, zero_d)
         Jm[:, i], Js[:, i] = gm, gs
     S = np.zeros((n, 5, 5))
     for m, (r, c) in enumerate(_TRIU):

@@ -13,7 +13,9 @@ import numpy as np
 from ..mathutil import SH_C0
 from .raster_cpu import ALPHA_MIN
 
-COV2D_BLUR = 0.3
+COV2D_BLUR = 0.3        # px^2: INRIA 3DGS's screen-space dilation (antialias off)
+MIP_FILTER_2D = 0.1     # px^2: Mip-Splatting's 2D mip filter, with opacity compensation
+MIP_RATIO_MIN = 2.5e-5  # floor of det(cov2d) / det(cov2d + s I) in the compensation
 SH_C1 = 0.4886025119029199
 SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
          0.5462742152960396)
@@ -81,12 +83,15 @@ def _setup(means, quats, scales, V, t, g, fx, fy, limx, limy, near):
 # numba kernel, kept specialised: its prologue repeats in project_bwd (the math is shared in
 # _setup; numba cannot share the 41-value unpacking of its result)
 @nb.njit(parallel=True, **_jit)
-def project_fwd(means, quats, scales, opacities, w2c, fx, fy, cx, cy, width, height, near):
+def project_fwd(means, quats, scales, opacities, w2c, fx, fy, cx, cy, width, height, near, filter2d, compensate):
+    """cov2d + filter2d * I; ``compensate``: also the opacity factor comp = sqrt(max(det(cov2d) /
+    det(cov2d + filter2d I), MIP_RATIO_MIN)) (else 1), which the extent and culling use too."""
     n = means.shape[0]
     means2d = np.zeros((n, 2), np.float32)
     conics = np.zeros((n, 3), np.float32)
     depths = np.zeros(n, np.float32)
     radii = np.zeros(n, np.int32)
+    comps = np.ones(n, np.float32)
     limx = 1.3 * 0.5 * width / fx
     limy = 1.3 * 0.5 * height / fy
     V, t = _rigid(w2c)
@@ -99,14 +104,20 @@ def project_fwd(means, quats, scales, opacities, w2c, fx, fy, cx, cy, width, hei
         my = fy * y / zs + cy
         means2d[g, 0] = mx
         means2d[g, 1] = my
-        a = p00 * p00 + p01 * p01 + p02 * p02 + COV2D_BLUR
+        a0 = p00 * p00 + p01 * p01 + p02 * p02
         b = p00 * p10 + p01 * p11 + p02 * p12
-        c = p10 * p10 + p11 * p11 + p12 * p12 + COV2D_BLUR
+        c0 = p10 * p10 + p11 * p11 + p12 * p12
+        a = a0 + filter2d
+        c = c0 + filter2d
         det = a * c - b * b
         if not det > 1e-12:
             continue
         conics[g, 0] = c / det; conics[g, 1] = -b / det; conics[g, 2] = a / det
         op = opacities[g]
+        if compensate:
+            comp = math.sqrt(max((a0 * c0 - b * b) / det, MIP_RATIO_MIN))
+            comps[g] = comp
+            op *= comp
         if not (z > near and op > ALPHA_MIN):
             continue
         mid = 0.5 * (a + c)
@@ -115,14 +126,15 @@ def project_fwd(means, quats, scales, opacities, w2c, fx, fy, cx, cy, width, hei
         r = math.ceil(k * math.sqrt(lam))
         if math.isfinite(r) and mx + r > 0 and mx - r < width and my + r > 0 and my - r < height:
             radii[g] = int(r)
-    return means2d, conics, depths, radii
+    return means2d, conics, depths, radii, comps
 
 
-# numba kernel, kept specialised and whole (82 lines): the chain rule of project_fwd inlined
+# numba kernel, kept specialised and whole (92 lines): the chain rule of project_fwd inlined
 @nb.njit(parallel=True, **_jit)
-def project_bwd(means, quats, scales, w2c, fx, fy, cx, cy, width, height, near,
-                g_means2d, g_conics, g_depths):
-    """Gradients w.r.t. means (N,3), quats (N,4), scales (N,3)."""
+def project_bwd(means, quats, scales, w2c, fx, fy, cx, cy, width, height, near, filter2d, compensate,
+                g_means2d, g_conics, g_depths, g_comps):
+    """Gradients w.r.t. means (N,3), quats (N,4), scales (N,3) of project_fwd's means2d, conics,
+    depths and comps."""
     n = means.shape[0]
     gm = np.zeros((n, 3), np.float32)
     gq = np.zeros((n, 4), np.float32)
@@ -137,9 +149,11 @@ def project_bwd(means, quats, scales, w2c, fx, fy, cx, cy, width, height, near,
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             continue  # non-finite mean: culled, zero gradient (not 0 * inf = NaN)
         in_front = z > near
-        a = p00 * p00 + p01 * p01 + p02 * p02 + COV2D_BLUR
+        a0 = p00 * p00 + p01 * p01 + p02 * p02
         b = p00 * p10 + p01 * p11 + p02 * p12
-        c = p10 * p10 + p11 * p11 + p12 * p12 + COV2D_BLUR
+        c0 = p10 * p10 + p11 * p11 + p12 * p12
+        a = a0 + filter2d
+        c = c0 + filter2d
         det = a * c - b * b
         gxm = g_means2d[g, 0]; gym = g_means2d[g, 1]
         gx = gxm * fx / zs
@@ -153,6 +167,13 @@ def project_bwd(means, quats, scales, w2c, fx, fy, cx, cy, width, height, near,
             ga = (-gA * c * c + gB * b * c - gC * b * b) / d2
             gb = 0.5 * (2 * gA * b * c + gB * (-det - 2 * b * b) + 2 * gC * a * b) / d2
             gc = (-gA * b * b + gB * a * b - gC * a * a) / d2
+            ratio = (a0 * c0 - b * b) / det
+            if compensate and ratio > MIP_RATIO_MIN:
+                # comp = sqrt(ratio), ratio = det0 / det: d ratio = (d det0 - ratio d det) / det
+                gr = 0.5 * g_comps[g] / (math.sqrt(ratio) * det)
+                ga += gr * (c0 - ratio * c)
+                gc += gr * (a0 - ratio * a)
+                gb -= gr * b * (1 - ratio)  # halved, as gb
             # dL/dP = 2 G2 P with G2 = [[ga, gb], [gb, gc]] (gb already halved)
             q00 = 2 * (ga * p00 + gb * p10); q01 = 2 * (ga * p01 + gb * p11); q02 = 2 * (ga * p02 + gb * p12)
             q10 = 2 * (gb * p00 + gc * p10); q11 = 2 * (gb * p01 + gc * p11); q12 = 2 * (gb * p02 + gc * p12)

@@ -10,21 +10,27 @@ below -4.5 (outside 3 sigma) or a_i < 1/255, and compositing stopped before T wo
 below 1e-4. These rules do not depend on the tiling, so the plain-torch reference
 (core/render/raster_torch.py) computes exactly the same function.
 
-Work is split by 16x16 tiles across threads (numba prange). Gradients are accumulated per
-(tile, Gaussian) instance, each owned by one tile, then reduced serially: no atomics, and the
-result is deterministic whatever the thread count.
+Work is split by 16x16 tiles across threads (numba prange); within a tile the per-pixel work
+runs on 8-pixel vectors (AVX2-width LLVM vector code, see the vector section). Gradients are
+accumulated per (tile, Gaussian) instance, each owned by one tile, then reduced serially: no
+atomics, and the result is deterministic whatever the thread count.
 """
 from __future__ import annotations
 
 import math
+import operator
 
+from llvmlite import ir
 import numba as nb
+from numba import types
+from numba.extending import intrinsic, models, overload, register_model
 import numpy as np
 
 ALPHA_MIN = np.float32(1.0 / 255.0)
 ALPHA_MAX = np.float32(0.99)
 T_MIN = np.float32(1e-4)
 POWER_MIN = np.float32(-4.5)  # 3 sigma
+POWER_FLOOR = np.float32(-8.0)  # the vector loops clamp power to [POWER_FLOOR, 0] before exp()
 
 # instance record columns
 _MX, _MY, _CA, _CB, _CC, _OP, _R, _G, _B, _Z, _PT = range(11)
@@ -35,12 +41,210 @@ _jit = dict(nogil=True, cache=True, error_model="numpy")
 FAST = {"contract", "arcp", "reassoc", "nsz", "afn"}
 
 
+# ------------------------------------------------------------------------------------------
+# 8-lane vectors (float32, int32, mask) for the rasterization loops, lowered straight to LLVM
+# vector instructions: numba's auto-vectorizer does not vectorize the per-pixel loops reliably.
+# Scalars broadcast; + - * / and comparisons work lane-wise, masks combine with & | ~.
+# ------------------------------------------------------------------------------------------
+
+LANES = 8
+_I32 = ir.IntType(32)
+
+
+class Vec(types.Type):
+    def __init__(self, kind):
+        self.kind = kind  # "f" float32, "i" int32, "m" mask
+        super().__init__(name=f"vec{LANES}{kind}")
+
+
+F8, M8 = Vec("f"), Vec("m")  # int32 vectors: Vec("i")
+_LL = {"f": ir.VectorType(ir.FloatType(), LANES), "i": ir.VectorType(_I32, LANES),
+       "m": ir.VectorType(ir.IntType(1), LANES)}
+_SCALAR = {"f": types.float32, "i": types.int32}
+_ARRAY_KIND = {types.float32: "f", types.int32: "i"}
+
+
+@register_model(Vec)
+class _VecModel(models.PrimitiveModel):
+    def __init__(self, dmm, fe_type):
+        super().__init__(dmm, fe_type, _LL[fe_type.kind])
+
+
+def _kind(*tys):
+    """The vector kind of an operation on ``tys`` (vectors of one kind, numbers); None if invalid."""
+    kinds = {t.kind for t in tys if isinstance(t, Vec)}
+    if len(kinds) != 1 or not all(isinstance(t, (Vec, types.Number)) for t in tys):
+        return None
+    return kinds.pop()
+
+
+def _shuffle(builder, a, b, idx):
+    return builder.shuffle_vector(a, b, ir.Constant(ir.VectorType(_I32, len(idx)), list(idx)))
+
+
+def _as_vec(context, builder, ty, val, kind):
+    if isinstance(ty, Vec):
+        return val
+    x = context.cast(builder, val, ty, _SCALAR[kind])
+    v = builder.insert_element(ir.Constant(_LL[kind], ir.Undefined), x, ir.Constant(_I32, 0))
+    return _shuffle(builder, v, v, [0] * LANES)
+
+
+def _lanewise(pyop, result, lower):
+    """A lane-wise intrinsic lower(builder, kind, x, y) on the broadcast operands, also the
+    overload of ``pyop`` (if given) for vectors; result(kind): its type, None where invalid."""
+    @intrinsic
+    def vop(typingctx, a, b):
+        k = _kind(a, b)
+        res = result(k)
+        if res is None:
+            return None
+
+        def codegen(context, builder, sig, args):
+            x, y = (_as_vec(context, builder, t, v, k) for t, v in zip(sig.args, args))
+            return lower(builder, k, x, y)
+        return res(a, b), codegen
+
+    if pyop is not None:
+        @overload(pyop)
+        def _ol(a, b):
+            if isinstance(a, Vec) or isinstance(b, Vec):
+                return lambda a, b: vop(a, b)
+    return vop
+
+
+_ARITH = {operator.add: ("fadd", "add"), operator.sub: ("fsub", "sub"), operator.mul: ("fmul", "mul"),
+          operator.truediv: ("fdiv", None)}
+for _op, (_f, _i) in _ARITH.items():
+    _lanewise(_op, lambda k, i=_i: Vec(k) if k == "f" or (k == "i" and i) else None,
+              lambda b, k, x, y, f=_f, i=_i: getattr(b, f if k == "f" else i)(x, y))
+for _op, _name in ((operator.and_, "and_"), (operator.or_, "or_")):
+    _lanewise(_op, lambda k: M8 if k == "m" else None, lambda b, k, x, y, n=_name: getattr(b, n)(x, y))
+for _op, _sym in ((operator.lt, "<"), (operator.le, "<="), (operator.gt, ">"), (operator.ge, ">="),
+                  (operator.eq, "=="), (operator.ne, "!=")):
+    _lanewise(_op, lambda k: M8 if k in ("f", "i") else None,
+              lambda b, k, x, y, s=_sym: b.fcmp_ordered(s, x, y) if k == "f" else b.icmp_signed(s, x, y))
+# min / max as compare + select (what vminps / vmaxps compute)
+vmin = _lanewise(None, lambda k: F8 if k == "f" else None, lambda b, k, x, y: b.select(b.fcmp_ordered("<", x, y), x, y))
+vmax = _lanewise(None, lambda k: F8 if k == "f" else None, lambda b, k, x, y: b.select(b.fcmp_ordered(">", x, y), x, y))
+
+
+def _unary(pyop, kind, lower):
+    @intrinsic
+    def vop(typingctx, a):
+        if a != Vec(kind):
+            return None
+        return a(a), lambda context, builder, sig, args: lower(builder, args[0])
+
+    @overload(pyop)
+    def _ol(a):
+        if a == Vec(kind):
+            return lambda a: vop(a)
+
+
+_unary(operator.neg, "f", lambda b, x: b.fneg(x))
+_unary(operator.invert, "m", lambda b, x: b.xor(x, ir.Constant(_LL["m"], [1] * LANES)))
+
+
+@intrinsic
+def select(typingctx, m, a, b):
+    """Lane-wise ``a if m else b``."""
+    k = _kind(a, b)
+    if m != M8 or k not in ("f", "i"):
+        return None
+
+    def codegen(context, builder, sig, args):
+        x, y = (_as_vec(context, builder, t, v, k) for t, v in zip(sig.args[1:], args[1:]))
+        return builder.select(args[0], x, y)
+    return Vec(k)(m, a, b), codegen
+
+
+def _halves(context, builder, arrty, arr, i, j, kind):
+    """Pointers to arr[i:i+4] and arr[j:j+4] as 4-lane vectors."""
+    data = context.make_array(arrty)(context, builder, value=arr).data
+    half = ir.VectorType(_LL[kind].element, LANES // 2).as_pointer()
+    return [builder.bitcast(builder.gep(data, [k], inbounds=True), half) for k in (i, j)]
+
+
+def _vector_array(arr):
+    return isinstance(arr, types.Array) and arr.ndim == 1 and arr.dtype in _ARRAY_KIND
+
+
+@intrinsic
+def vload2(typingctx, arr, i, j):
+    """The vector (arr[i:i+4], arr[j:j+4]) of a 1-d float32 / int32 array (no bounds check)."""
+    if not _vector_array(arr):
+        return None
+    k = _ARRAY_KIND[arr.dtype]
+
+    def codegen(context, builder, sig, args):
+        lo, hi = (builder.load(p, align=4) for p in _halves(context, builder, sig.args[0], *args, k))
+        return _shuffle(builder, lo, hi, range(LANES))
+    return Vec(k)(arr, i, j), codegen
+
+
+@intrinsic
+def vstore2(typingctx, arr, i, j, v):
+    """arr[i:i+4], arr[j:j+4] = v (no bounds check)."""
+    if not _vector_array(arr) or v != Vec(_ARRAY_KIND[arr.dtype]):
+        return None
+    k = _ARRAY_KIND[arr.dtype]
+
+    def codegen(context, builder, sig, args):
+        x = args[3]
+        for p, idx in zip(_halves(context, builder, sig.args[0], *args[:3], k),
+                          (range(LANES // 2), range(LANES // 2, LANES))):
+            builder.store(_shuffle(builder, x, x, idx), p, align=4)
+        return context.get_dummy_value()
+    return types.none(arr, i, j, v), codegen
+
+
+def _constant(values):
+    @intrinsic
+    def const(typingctx):
+        return F8(), lambda context, builder, sig, args: ir.Constant(_LL["f"], [float(v) for v in values])
+    return const
+
+
+# lane offsets (column, row) of a row of 8 pixels and of a 4x2 block
+row_dx, row_dy = _constant(range(8)), _constant([0] * 8)
+block_dx, block_dy = _constant([0, 1, 2, 3] * 2), _constant([0] * 4 + [1] * 4)
+
+
+@intrinsic
+def hsum(typingctx, v):
+    """Sum of the lanes, pairwise in a fixed order."""
+    if v != F8:
+        return None
+
+    def codegen(context, builder, sig, args):
+        x, n = args[0], LANES
+        while n > 1:
+            n //= 2
+            x = builder.fadd(_shuffle(builder, x, x, range(n)), _shuffle(builder, x, x, range(n, 2 * n)))
+        return builder.extract_element(x, ir.Constant(_I32, 0))
+    return types.float32(v), codegen
+
+
+@intrinsic
+def count(typingctx, m):
+    """Number of true lanes."""
+    if m != M8:
+        return None
+
+    def codegen(context, builder, sig, args):
+        return builder.ctpop(builder.zext(builder.bitcast(args[0], ir.IntType(LANES)), ir.IntType(64)))
+    return types.int64(m), codegen
+
+
 @nb.njit(parallel=True, **_jit)
-def _pixel_rects(means2d, conics, opacities, radii, width, height):
+def _pixel_rects(means2d, conics, opacities, colors, depths, radii, width, height):
     """Per Gaussian: the inclusive pixel rectangle holding every pixel centre it can touch
-    (3 sigma, or less where low opacity makes alpha < 1/255 sooner); x0 > x1 if none."""
+    (3 sigma, or less where low opacity makes alpha < 1/255 sooner; x0 > x1 if none), and its
+    instance record."""
     n = means2d.shape[0]
     rect = np.empty((n, 4), np.int32)
+    grec = np.empty((n, NREC), np.float32)
     for g in nb.prange(n):
         rect[g, 0] = 1; rect[g, 1] = 0; rect[g, 2] = 1; rect[g, 3] = 0
         op = opacities[g]
@@ -50,7 +254,9 @@ def _pixel_rects(means2d, conics, opacities, radii, width, height):
         det = a * c - b * b
         if not det > 0.0:
             continue
-        k2 = -2.0 * max(POWER_MIN, math.log(ALPHA_MIN / op))
+        # power below which alpha < 1/255 (or outside 3 sigma): skip without exp()
+        pt = max(POWER_MIN, math.log(ALPHA_MIN / op))
+        k2 = -2.0 * pt
         hx = math.sqrt(k2 * c / det) * (1.0 + 1e-4) + 1e-3
         hy = math.sqrt(k2 * a / det) * (1.0 + 1e-4) + 1e-3
         mx = means2d[g, 0]; my = means2d[g, 1]
@@ -61,7 +267,12 @@ def _pixel_rects(means2d, conics, opacities, radii, width, height):
         if x0 > x1 or y0 > y1:
             continue
         rect[g, 0] = int(x0); rect[g, 1] = int(x1); rect[g, 2] = int(y0); rect[g, 3] = int(y1)
-    return rect
+        grec[g, _MX] = mx; grec[g, _MY] = my
+        grec[g, _CA] = a; grec[g, _CB] = b; grec[g, _CC] = c
+        grec[g, _OP] = op; grec[g, _PT] = pt
+        grec[g, _R] = colors[g, 0]; grec[g, _G] = colors[g, 1]; grec[g, _B] = colors[g, 2]
+        grec[g, _Z] = depths[g]
+    return rect, grec
 
 
 @nb.njit(**_jit)
@@ -158,26 +369,15 @@ def _bin(rect, depths, width, height, tile):
 
 
 @nb.njit(parallel=True, **_jit)
-def _gather(inst, rect, means2d, conics, opacities, colors, depths):
+def _gather(inst, rect, grec):
     """Pack per-instance records contiguously so the loops stream memory."""
     m = inst.shape[0]
     rec = np.empty((m, NREC), np.float32)
     irect = np.empty((m, 4), np.int32)
     for k in nb.prange(m):
         g = inst[k]
-        op = opacities[g]
-        rec[k, _MX] = means2d[g, 0]
-        rec[k, _MY] = means2d[g, 1]
-        rec[k, _CA] = conics[g, 0]
-        rec[k, _CB] = conics[g, 1]
-        rec[k, _CC] = conics[g, 2]
-        rec[k, _OP] = op
-        rec[k, _R] = colors[g, 0]
-        rec[k, _G] = colors[g, 1]
-        rec[k, _B] = colors[g, 2]
-        rec[k, _Z] = depths[g]
-        # power below which alpha < 1/255 (or outside 3 sigma): skip without exp()
-        rec[k, _PT] = max(POWER_MIN, math.log(ALPHA_MIN / op))
+        for j in range(NREC):
+            rec[k, j] = grec[g, j]
         for j in range(4):
             irect[k, j] = rect[g, j]
     return rec, irect
@@ -185,7 +385,8 @@ def _gather(inst, rect, means2d, conics, opacities, colors, depths):
 
 @nb.njit(inline="always", fastmath=FAST, **_jit)
 def fast_exp(x):
-    """exp(x) for x in [-4.5, 0] (float32, relative error ~1e-7): exp(x/8)^8 by Taylor."""
+    """exp(x) for x in [-4.5, 0] (float32, relative error ~1e-7): exp(x/8)^8 by Taylor.
+    Scalars and vectors alike."""
     y = x * np.float32(0.125)
     p = np.float32(1.0) + y * (np.float32(1.0) + y * (np.float32(0.5) + y * (np.float32(1 / 6) + y * (
         np.float32(1 / 24) + y * (np.float32(1 / 120) + y * (np.float32(1 / 720) + y * np.float32(1 / 5040)))))))
@@ -211,45 +412,54 @@ def _row_span(mx, my, ca, cb, cc, pt, py, x0, x1):
     return dy, a, b
 
 
-# Boxes narrower than this many pixels are scanned whole: the per-pixel test is cheaper than the
-# square root and divisions of the exact span (same pixels pass either way, same results).
-SPAN_MIN_WIDTH = 7
+# The per-pixel loops work on 8 pixels at a time: a row of 8 (rows of wider rectangles are first
+# narrowed to the span the ellipse can reach), or a 4x2 block for rectangles at most 4 pixels
+# wide, most of them. Per-pixel state lives in tile buffers, one array per quantity, with rows
+# tile + 8 apart and one row more than the tile: a vector that starts in the tile's last column
+# or row stays inside (its extra lanes are masked).
 
 
 @nb.njit(inline="always", **_jit)
-def _row_range(mx, my, ca, cb, cc, pt, py, x0, x1):
-    """(dy, xa, xb): the pixels of row ``py`` in [x0, x1] worth testing against the ellipse."""
-    if x1 - x0 + 1 >= SPAN_MIN_WIDTH:
-        return _row_span(mx, my, ca, cb, cc, pt, py, x0, x1)
-    return my - (py + np.float32(0.5)), x0, x1
+def _vector_walk(x0, x1, rs):
+    """Lane offsets (column, row), row step and second-half offset of the vectors covering
+    columns [x0, x1]."""
+    if x1 - x0 < LANES // 2:
+        return block_dx(), block_dy(), 2, rs
+    return row_dx(), row_dy(), 1, LANES // 2
 
 
-# per-pixel forward state columns
-_SC0, _SC1, _SC2, _SD, _ST = range(5)
+@nb.njit(inline="always", **_jit)
+def _buffer_size(tile):
+    return (tile + 1) * (tile + LANES)
 
 
 # numba kernel, kept specialised: its record unpacking repeats in _backward and fisher._fisher,
 # where a shared helper returning 11 values would cost registers in the hot per-pixel loop
 @nb.njit(parallel=True, fastmath=FAST, **_jit)
 def _forward(offsets, rec, irect, width, height, tile):
-    """Per tile, Gaussians front to back, each over the pixels of its ellipse within the tile."""
+    """Per tile, Gaussians front to back, each over the pixels of its rectangle within the tile."""
     ntx = (width + tile - 1) // tile
     nty = (height + tile - 1) // tile
-    color = np.zeros((height, width, 3), np.float32)
-    depth = np.zeros((height, width), np.float32)
-    trans = np.ones((height, width), np.float32)
-    last = np.zeros((height, width), np.int64)
+    rs = tile + LANES
+    nn = _buffer_size(tile)
+    color = np.empty((height, width, 3), np.float32)
+    depth = np.empty((height, width), np.float32)
+    trans = np.empty((height, width), np.float32)
+    last = np.empty((height, width), np.int32)
+    # tile buffers: transmittance, colour, depth, done (0/1), 1 + last contributor
     for t in nb.prange(ntx * nty):
+        bT = np.empty(nn, np.float32); bR = np.empty(nn, np.float32)
+        bG = np.empty(nn, np.float32); bB = np.empty(nn, np.float32)
+        bZ = np.empty(nn, np.float32); bD = np.empty(nn, np.float32)
+        bL = np.empty(nn, np.int32)
         ty = t // ntx
         tx = t - ty * ntx
         ox = tx * tile; oy = ty * tile
         ex = min(width, ox + tile) - 1; ey = min(height, oy + tile) - 1
         npx = (ex - ox + 1) * (ey - oy + 1)
         start = offsets[t]
-        st = np.zeros((tile * tile, 5), np.float32)
-        st[:, _ST] = 1.0
-        lst = np.full(tile * tile, start, np.int64)
-        done = np.zeros(tile * tile, np.bool_)
+        for i in range(nn):
+            bT[i] = 1; bR[i] = 0; bG[i] = 0; bB[i] = 0; bZ[i] = 0; bD[i] = 0; bL[i] = start
         ndone = 0
         for k in range(start, offsets[t + 1]):
             x0 = max(irect[k, 0], ox); x1 = min(irect[k, 1], ex)
@@ -258,74 +468,83 @@ def _forward(offsets, rec, irect, width, height, tile):
             ca = rec[k, _CA]; cb = rec[k, _CB]; cc = rec[k, _CC]
             op = rec[k, _OP]; pt = rec[k, _PT]
             cr = rec[k, _R]; cg = rec[k, _G]; cbl = rec[k, _B]; cz = rec[k, _Z]
-            for py in range(y0, y1 + 1):
-                dy, xa, xb = _row_range(mx, my, ca, cb, cc, pt, py, x0, x1)
-                row = (py - oy) * tile - ox
-                for px in range(xa, xb + 1):
-                    i = row + px
-                    if done[i]:
-                        continue
-                    dx = mx - (px + np.float32(0.5))
+            kk = np.int32(k + 1)
+            lx, ly, rstep, half = _vector_walk(x0, x1, rs)
+            for py in range(y0, y1 + 1, rstep):
+                xa = x0; xb = x1
+                if x1 - x0 >= LANES:
+                    _, xa, xb = _row_span(mx, my, ca, cb, cc, pt, py, x0, x1)
+                dy = (my - np.float32(py) - np.float32(0.5)) - ly
+                in_rows = ly <= np.float32(y1 - py)
+                row = (py - oy) * rs - ox
+                for cs in range(xa, xb + 1, LANES):
+                    i = row + cs
+                    j = i + half
+                    dx = (mx - np.float32(cs) - np.float32(0.5)) - lx
                     power = np.float32(-0.5) * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
-                    if power < pt or power > 0:
-                        continue
-                    a = min(ALPHA_MAX, op * fast_exp(power))
-                    if a < ALPHA_MIN:
-                        continue
-                    T = st[i, _ST]
-                    tt = T * (1 - a)
-                    if tt < T_MIN:
-                        done[i] = True
-                        ndone += 1
-                        continue
+                    # clamped: no overflow in the lanes the mask drops
+                    a = vmin(op * fast_exp(vmin(vmax(power, POWER_FLOOR), np.float32(0))), ALPHA_MAX)
+                    T = vload2(bT, i, j)
+                    tt = T * (np.float32(1) - a)
+                    ok = (in_rows & (lx <= np.float32(xb - cs)) & (power >= pt) & (power <= np.float32(0))
+                          & (a >= ALPHA_MIN) & (vload2(bD, i, j) == np.float32(0)))
+                    c = ok & (tt >= T_MIN)
                     w = a * T
-                    st[i, _SC0] += cr * w
-                    st[i, _SC1] += cg * w
-                    st[i, _SC2] += cbl * w
-                    st[i, _SD] += cz * w
-                    st[i, _ST] = tt
-                    lst[i] = k + 1
+                    r = vload2(bR, i, j); vstore2(bR, i, j, select(c, r + cr * w, r))
+                    g = vload2(bG, i, j); vstore2(bG, i, j, select(c, g + cg * w, g))
+                    b = vload2(bB, i, j); vstore2(bB, i, j, select(c, b + cbl * w, b))
+                    z = vload2(bZ, i, j); vstore2(bZ, i, j, select(c, z + cz * w, z))
+                    vstore2(bT, i, j, select(c, tt, T))
+                    vstore2(bL, i, j, select(c, kk, vload2(bL, i, j)))
+                    stop = ok & (tt < T_MIN)
+                    nstop = count(stop)
+                    if nstop:
+                        vstore2(bD, i, j, select(stop, np.float32(1), vload2(bD, i, j)))
+                        ndone += nstop
             if ndone == npx:
                 break
         for py in range(oy, ey + 1):
             for px in range(ox, ex + 1):
-                i = (py - oy) * tile + px - ox
-                color[py, px, 0] = st[i, _SC0]
-                color[py, px, 1] = st[i, _SC1]
-                color[py, px, 2] = st[i, _SC2]
-                depth[py, px] = st[i, _SD]
-                trans[py, px] = st[i, _ST]
-                last[py, px] = lst[i]
+                i = (py - oy) * rs + px - ox
+                color[py, px, 0] = bR[i]; color[py, px, 1] = bG[i]; color[py, px, 2] = bB[i]
+                depth[py, px] = bZ[i]; trans[py, px] = bT[i]; last[py, px] = bL[i]
     return color, depth, trans, last
 
 
-# numba kernel, kept specialised and whole (83 lines): the reverse pass of _forward, one loop
+# numba kernel, kept specialised and whole: the reverse pass of _forward, one loop
 @nb.njit(parallel=True, fastmath=FAST, **_jit)
 def _backward(offsets, rec, irect, last, trans, g_color, g_depth, g_alpha, width, height, tile):
     """Per-instance gradients: columns mx, my, ca, cb, cc, op, r, g, b, z.
-    Per tile, Gaussians back to front; per-pixel running sums live in a tile-local array."""
+    Per tile, Gaussians back to front from each pixel's last contributor, with T_i recovered
+    from the final T; dL/da_i = T_i c_i.g - (B_i - T_final g_A) / (1 - a_i), where
+    B_i = sum_{j > i} a_j T_j c_j.g is what lies behind (c = rgb and depth, g = dL/d(rgb, depth))."""
     ntx = (width + tile - 1) // tile
     nty = (height + tile - 1) // tile
-    grad = np.zeros((rec.shape[0], 10), np.float32)
+    rs = tile + LANES
+    nn = _buffer_size(tile)
+    grad = np.empty((rec.shape[0], 10), np.float32)
+    # tile buffers (zeros: finite in the lanes outside the image): T, B, T_final g_A,
+    # dL/d(rgb, depth), last contributor + 1
     for t in nb.prange(ntx * nty):
+        bT = np.zeros(nn, np.float32); bB = np.zeros(nn, np.float32)
+        bQ = np.zeros(nn, np.float32)
+        gR = np.zeros(nn, np.float32); gG = np.zeros(nn, np.float32)
+        gB = np.zeros(nn, np.float32); gZ = np.zeros(nn, np.float32)
+        bL = np.zeros(nn, np.int32)
         ty = t // ntx
         tx = t - ty * ntx
         ox = tx * tile; oy = ty * tile
         ex = min(width, ox + tile) - 1; ey = min(height, oy + tile) - 1
         start = offsets[t]
-        nn = tile * tile
-        lst = np.full(nn, start, np.int64)
-        # 0 T, 1 T_final, 2-6 dL/d(C rgb, D, A), 7-10 colour/depth behind, 11-15 previous a, rgb, z
-        st = np.zeros((nn, 16), np.float32)
         kmax = start
         for py in range(oy, ey + 1):
             for px in range(ox, ex + 1):
-                i = (py - oy) * tile + px - ox
-                st[i, 0] = trans[py, px]; st[i, 1] = trans[py, px]
-                lst[i] = last[py, px]
-                kmax = max(kmax, lst[i])
-                st[i, 2] = g_color[py, px, 0]; st[i, 3] = g_color[py, px, 1]
-                st[i, 4] = g_color[py, px, 2]; st[i, 5] = g_depth[py, px]; st[i, 6] = g_alpha[py, px]
+                i = (py - oy) * rs + px - ox
+                bT[i] = trans[py, px]; bB[i] = 0; bQ[i] = trans[py, px] * g_alpha[py, px]
+                gR[i] = g_color[py, px, 0]; gG[i] = g_color[py, px, 1]; gB[i] = g_color[py, px, 2]
+                gZ[i] = g_depth[py, px]
+                bL[i] = last[py, px]
+                kmax = max(kmax, last[py, px])
         for k in range(kmax - 1, start - 1, -1):
             x0 = max(irect[k, 0], ox); x1 = min(irect[k, 1], ex)
             y0 = max(irect[k, 2], oy); y1 = min(irect[k, 3], ey)
@@ -333,56 +552,56 @@ def _backward(offsets, rec, irect, last, trans, g_color, g_depth, g_alpha, width
             ca = rec[k, _CA]; cb = rec[k, _CB]; cc = rec[k, _CC]
             op = rec[k, _OP]; pt = rec[k, _PT]
             cr = rec[k, _R]; cg = rec[k, _G]; cbl = rec[k, _B]; cz = rec[k, _Z]
-            s_mx = np.float32(0); s_my = np.float32(0); s_ca = np.float32(0); s_cb = np.float32(0)
-            s_cc = np.float32(0); s_op = np.float32(0); s_r = np.float32(0); s_g = np.float32(0)
-            s_b = np.float32(0); s_z = np.float32(0)
-            for py in range(y0, y1 + 1):
-                dy, xa, xb = _row_range(mx, my, ca, cb, cc, pt, py, x0, x1)
-                row = (py - oy) * tile - ox
-                for px in range(xa, xb + 1):
-                    i = row + px
-                    if k >= lst[i]:
-                        continue
-                    dx = mx - (px + np.float32(0.5))
+            kk = np.int32(k)
+            # sums over the pixels of u = dL/dG / op, u dx, u dy, u dx^2, u dx dy, u dy^2 and of
+            # dL/d(rgb, depth); the shape gradients follow from them per instance
+            s_u = s_x = s_y = s_xx = s_xy = s_yy = s_r = s_g = s_b = s_z = row_dy()  # zeros
+            lx, ly, rstep, half = _vector_walk(x0, x1, rs)
+            for py in range(y0, y1 + 1, rstep):
+                xa = x0; xb = x1
+                if x1 - x0 >= LANES:
+                    _, xa, xb = _row_span(mx, my, ca, cb, cc, pt, py, x0, x1)
+                dy = (my - np.float32(py) - np.float32(0.5)) - ly
+                in_rows = ly <= np.float32(y1 - py)
+                row = (py - oy) * rs - ox
+                for cs in range(xa, xb + 1, LANES):
+                    i = row + cs
+                    j = i + half
+                    dx = (mx - np.float32(cs) - np.float32(0.5)) - lx
                     power = np.float32(-0.5) * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
-                    if power < pt or power > 0:
-                        continue
-                    G = fast_exp(power)
+                    G = fast_exp(vmin(vmax(power, POWER_FLOOR), np.float32(0)))
                     raw = op * G
-                    a = min(ALPHA_MAX, raw)
-                    if a < ALPHA_MIN:
-                        continue
-                    Ti = st[i, 0] / (1 - a)
-                    st[i, 0] = Ti
-                    w = a * Ti
-                    gr = st[i, 2]; gg = st[i, 3]; gbb = st[i, 4]; gd = st[i, 5]
-                    s_r += w * gr
-                    s_g += w * gg
-                    s_b += w * gbb
-                    s_z += w * gd
-                    la = st[i, 11]
-                    a0 = la * st[i, 12] + (1 - la) * st[i, 7]
-                    a1 = la * st[i, 13] + (1 - la) * st[i, 8]
-                    a2 = la * st[i, 14] + (1 - la) * st[i, 9]
-                    az = la * st[i, 15] + (1 - la) * st[i, 10]
-                    st[i, 7] = a0; st[i, 8] = a1; st[i, 9] = a2; st[i, 10] = az
-                    st[i, 11] = a; st[i, 12] = cr; st[i, 13] = cg; st[i, 14] = cbl; st[i, 15] = cz
-                    g_a = (Ti * ((cr - a0) * gr + (cg - a1) * gg + (cbl - a2) * gbb + (cz - az) * gd)
-                           + st[i, 1] / (1 - a) * st[i, 6])
-                    if raw > ALPHA_MAX:  # clamped: no gradient to opacity or shape
-                        continue
-                    s_op += G * g_a
-                    g_G = op * g_a
-                    gdx = G * dx
-                    gdy = G * dy
-                    s_mx += g_G * (-gdx * ca - gdy * cb)
-                    s_my += g_G * (-gdy * cc - gdx * cb)
-                    s_ca += np.float32(-0.5) * gdx * dx * g_G
-                    s_cb += -gdx * dy * g_G
-                    s_cc += np.float32(-0.5) * gdy * dy * g_G
-            grad[k, 0] = s_mx; grad[k, 1] = s_my; grad[k, 2] = s_ca; grad[k, 3] = s_cb
-            grad[k, 4] = s_cc; grad[k, 5] = s_op; grad[k, 6] = s_r; grad[k, 7] = s_g
-            grad[k, 8] = s_b; grad[k, 9] = s_z
+                    a = vmin(raw, ALPHA_MAX)
+                    m = (in_rows & (lx <= np.float32(xb - cs)) & (power >= pt) & (power <= np.float32(0))
+                         & (a >= ALPHA_MIN) & (vload2(bL, i, j) > kk))
+                    # masked lanes contribute exact zeros, whatever their buffers hold
+                    gr = select(m, vload2(gR, i, j), np.float32(0)); gg = select(m, vload2(gG, i, j), np.float32(0))
+                    gb = select(m, vload2(gB, i, j), np.float32(0)); gd = select(m, vload2(gZ, i, j), np.float32(0))
+                    inv = np.float32(1) / (np.float32(1) - a)
+                    T = vload2(bT, i, j)
+                    Ti = T * inv
+                    w = select(m, a * Ti, np.float32(0))
+                    s_r = s_r + w * gr; s_g = s_g + w * gg; s_b = s_b + w * gb; s_z = s_z + w * gd
+                    cdot = cr * gr + cg * gg + cbl * gb + cz * gd
+                    B = vload2(bB, i, j)
+                    vstore2(bT, i, j, select(m, Ti, T))
+                    vstore2(bB, i, j, select(m, B + w * cdot, B))
+                    # clamped alpha: no gradient to opacity or shape
+                    g_a = select(m & (raw <= ALPHA_MAX), Ti * cdot - inv * (B - vload2(bQ, i, j)), np.float32(0))
+                    u = G * g_a
+                    ux = u * dx
+                    uy = u * dy
+                    s_u = s_u + u; s_x = s_x + ux; s_y = s_y + uy
+                    s_xx = s_xx + ux * dx; s_xy = s_xy + ux * dy; s_yy = s_yy + uy * dy
+            # power = -(ca dx^2 + cc dy^2) / 2 - cb dx dy, with dx = mx - px, dy = my - py
+            x = op * hsum(s_x); y = op * hsum(s_y)
+            grad[k, 0] = -(ca * x + cb * y); grad[k, 1] = -(cc * y + cb * x)
+            grad[k, 2] = np.float32(-0.5) * op * hsum(s_xx); grad[k, 3] = -op * hsum(s_xy)
+            grad[k, 4] = np.float32(-0.5) * op * hsum(s_yy); grad[k, 5] = hsum(s_u)
+            grad[k, 6] = hsum(s_r); grad[k, 7] = hsum(s_g); grad[k, 8] = hsum(s_b); grad[k, 9] = hsum(s_z)
+        for k in range(kmax, offsets[t + 1]):  # behind every pixel's last contributor
+            for j in range(10):
+                grad[k, j] = 0
     return grad
 
 
@@ -403,9 +622,9 @@ class CpuRasterizer:
         self.tile = tile
 
     def forward(self, means2d, conics, opacities, colors, depths, radii, width, height):
-        rect = _pixel_rects(means2d, conics, opacities, radii, width, height)
+        rect, grec = _pixel_rects(means2d, conics, opacities, colors, depths, radii, width, height)
         offsets, inst = _bin(rect, depths, width, height, self.tile)
-        rec, irect = _gather(inst, rect, means2d, conics, opacities, colors, depths)
+        rec, irect = _gather(inst, rect, grec)
         color, depth, trans, last = _forward(offsets, rec, irect, width, height, self.tile)
         self.saved = (offsets, inst, rec, irect, last, trans, width, height, means2d.shape[0])
         return color, depth, 1.0 - trans

@@ -112,7 +112,7 @@ class ScanStore:
         tr = loop.trainer if loop is not None else None
         if tr is None or tr.step == 0:
             return None
-        return loop.setup.frame.asset_to_world(tr.gaussians.to_asset(sh_degree=tr.config.sh_degree))
+        return loop.setup.frame.asset_to_world(tr.to_asset(sh_degree=tr.config.sh_degree))
 
 
 def check_resumable(out) -> dict:

@@ -29,6 +29,11 @@ class Layout(str, Enum):
     ROBOT = "robot"              # the poses an AgileX Piper arm's wrist camera reaches (core/robot)
 
 
+class Densify(str, Enum):
+    DEFAULT = "default"  # INRIA's clone / split / prune on screen gradients (max_gaussians caps it)
+    MCMC = "mcmc"        # 3DGS-MCMC: Gaussians relocated within a fixed budget (cap_max)
+
+
 class Quality(str, Enum):
     PREVIEW = "preview"
     STANDARD = "standard"
@@ -182,7 +187,16 @@ class ScanConfig:
     hdri: str = _opt("courtyard", "Blender world HDRI: city courtyard forest interior night studio "
                      "sunrise sunset")
     init_points: int = _opt(5000, "random initial Gaussians inside the object's bounds")
-    max_gaussians: int = _opt(200_000, "densification stops at this many Gaussians")
+    max_gaussians: int = _opt(200_000, "densification stops at this many Gaussians (densify default)")
+    densify: Densify = _opt(Densify.DEFAULT, "how the Gaussians grow: default (INRIA's clone, split and prune "
+                            "on screen gradients, up to max_gaussians) or mcmc (3DGS as Markov chain Monte Carlo: "
+                            "nearly transparent Gaussians moved onto opaque ones and a twentieth more added every "
+                            "refinement up to cap_max, with noise on their positions)")
+    cap_max: int = _opt(0, "densify mcmc: the Gaussian budget (0: one Gaussian per 8 pixels of a view, e.g. "
+                        "32,768 at 512 px, at least init_points)")
+    antialias: bool = _opt(False, "Mip-Splatting's anti-aliasing (a 3D smoothing filter from the views' sampling "
+                           "rates and a 2D mip filter) instead of a fixed 0.3 px^2 dilation: the asset looks the "
+                           "same at any size and in any viewer")
     warmup: int = _opt(300, "no view is added before this iteration (capped at a quarter of the budget)")
     select_iterations: int = _opt(0, "active: choose the views on a provisional reconstruction of this many "
                                   "iterations, then train a fresh one for --iterations on all of them (0: one "
@@ -266,6 +280,14 @@ class ScanConfig:
                   (c.init_points >= 1, "{init_points} must be at least 1", ("init_points",)),
                   (c.max_gaussians >= c.init_points, "{max_gaussians} must be at least {init_points}",
                    ("max_gaussians", "init_points")),
+                  (c.cap_max >= 0, "{cap_max} must be 0 (sized to the resolution) or positive", ("cap_max",)),
+                  (c.cap_max == 0 or c.cap_max >= c.init_points, "{cap_max} must be at least {init_points} (the "
+                   "Gaussians training starts from), or 0 (sized to the resolution)", ("cap_max", "init_points")),
+                  (c.cap_max <= MAX_GAUSSIANS, f"{{cap_max}} must be at most {MAX_GAUSSIANS:,} (about "
+                   f"{MAX_GAUSSIANS * 1000 // 2**30} GB for the Gaussians and their optimiser state)", ("cap_max",)),
+                  (c.cap_max == 0 or c.densify is Densify.MCMC, "{cap_max} is the budget of {densify} mcmc: set "
+                   "{densify} to mcmc, or leave {cap_max} at 0 ({max_gaussians} caps the default densification)",
+                   ("cap_max", "densify", "max_gaussians")),
                   (c.warmup >= 0 and c.eval_every >= 0 and c.checkpoint_every >= 0,
                    "{warmup}, {eval_every} and {checkpoint_every} must be at least 0",
                    ("warmup", "eval_every", "checkpoint_every")),

@@ -8,7 +8,7 @@ Test views are only ever used for evaluation: they are not part of the candidate
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 import time
 from typing import Callable
@@ -18,6 +18,7 @@ import numpy as np
 from ..assets.captures import View
 from ..cameras import Camera
 from ..training.densify import DefaultStrategy
+from ..training.mcmc import MCMCStrategy
 from ..training.trainer import Trainer, TrainConfig
 from ..viewpoints import farthest_point_order
 from .checkpoint import ScanStore
@@ -59,7 +60,7 @@ class ScanResult:
         tr = self.trainer
         if tr is None or tr.step == 0:
             return None
-        return self.setup.frame.asset_to_world(tr.gaussians.to_asset(sh_degree=tr.config.sh_degree))
+        return self.setup.frame.asset_to_world(tr.to_asset(sh_degree=tr.config.sh_degree))
 
 
 def make_policy(config: ScanConfig) -> Policy | None:
@@ -85,10 +86,14 @@ def train_config(config: ScanConfig, iterations: int | None = None) -> TrainConf
     """The trainer's settings (``iterations``: another budget, a two-phase scan's provisional one)."""
     from .config import parse_stages
     until = config.preset.densify_until   # a fraction of the budget (0.5: INRIA)
+    stages = parse_stages(config.stages)
+    mcmc = MCMCStrategy(cap_max=config.cap_max or None)
+    if stages:   # coarse-to-fine: the budget keeps relocating through the first half of the last stage
+        mcmc = replace(mcmc, refine_until=max(mcmc.refine_until, int(round((1 + stages[-1][0]) / 2 * 30000))))
     return TrainConfig(iterations=iterations or config.iterations, seed=config.seed, init_points=config.init_points,
                        strategy=DefaultStrategy(max_gaussians=config.max_gaussians,
                                                 densify_until=int(round(until * 30000))),
-                       stages=parse_stages(config.stages))
+                       densify=config.densify.value, mcmc=mcmc, antialias=config.antialias, stages=stages)
 
 
 def run_scan(config: ScanConfig, setup: ScanSetup, capture: Capture, progress: Progress | None = None,
@@ -122,7 +127,6 @@ def _fit_to_pool(config: ScanConfig, setup: ScanSetup) -> tuple[ScanConfig, list
     n = len(setup.candidates)
     if setup.robot is None or config.mode is not ScanMode.ACTIVE or n >= config.views:
         return config, []
-    from dataclasses import replace
     fitted = replace(config, views=n, initial_views=min(config.initial_views, n))
     return fitted, [f"the arm reaches {n} of the {setup.robot.lattice} lattice poses: the scan takes those "
                     f"{n} views instead of {config.views}"]
@@ -400,7 +404,8 @@ class _ScanLoop:
         if self.estimator is None or self.trainer is None:
             return {}
         t0 = time.perf_counter()
-        est = self.estimator.estimate(self.trainer, self.probes, self.config.resolution)
+        est = self.estimator.estimate(self.trainer, self.probes, self.config.resolution,
+                                      self.config.layout.value)
         self.estimate_seconds += time.perf_counter() - t0
         return {**est, "estimate_rough": self.estimate_rough} if self.estimate_rough else est
 

@@ -17,9 +17,10 @@ import warnings
 import numpy as np
 import torch
 
-from . import gaussians as G
+from . import filters, gaussians as G
 from ..cameras import Camera
 from .densify import DefaultStrategy
+from .mcmc import MCMCStrategy
 from ..fileio import atomic_write_bytes
 from .losses import photometric_loss
 from ..render import RenderResult, render
@@ -49,7 +50,12 @@ class TrainConfig:
     init_points: int = 5000           # random initialisation inside the object's bounds
     init_opacity: float = 0.1
     background: tuple = (1.0, 1.0, 1.0)
+    # Mip-Splatting's anti-aliasing: the 2D mip filter and the 3D smoothing filter (filters.py);
+    # False: INRIA's fixed 0.3 px^2 screen-space dilation, as before
+    antialias: bool = False
     strategy: DefaultStrategy = field(default_factory=DefaultStrategy)
+    densify: str = "default"          # "default": ``strategy`` (INRIA); "mcmc": ``mcmc`` (3DGS-MCMC, a Gaussian budget)
+    mcmc: MCMCStrategy = field(default_factory=MCMCStrategy)
     min_densify_every: int = 20       # scaled densification interval never goes below this
     seed: int = 0
     device: str = "auto"              # "auto": CUDA when available, else CPU
@@ -64,8 +70,15 @@ class TrainConfig:
     def factor(self) -> float:
         return self.iterations / self.reference_iterations
 
-    def scaled_strategy(self) -> DefaultStrategy:
-        return self.strategy.scaled(self.factor, self.min_densify_every)
+    def scaled_strategy(self) -> DefaultStrategy | MCMCStrategy:
+        if self.densify not in ("default", "mcmc"):
+            raise ValueError(f"densify must be 'default' or 'mcmc', not {self.densify!r}")
+        if self.densify == "default":
+            return self.strategy.scaled(self.factor, self.min_densify_every)
+        cap = self.mcmc.cap_max
+        if cap is not None and cap < self.init_points:
+            raise ValueError(f"the MCMC budget cap_max ({cap}) is below init_points ({self.init_points})")
+        return self.mcmc.scaled(self.factor, self.min_densify_every)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -125,6 +138,7 @@ class Trainer:
         self._snapshot = None
         self.history: list[dict] = []
         self.seconds = 0.0
+        self.filter3d = filters.Filter3D() if config.antialias else None
         for v in views:
             self.add_view(v)
 
@@ -141,6 +155,8 @@ class Trainer:
         gt = torch.from_numpy(view.composite(self.config.background)).to(self.device)
         self._targets.append(gt)
         self._order = []  # reshuffle including the new view
+        if self.filter3d is not None:
+            self.filter3d.invalidate()
 
     def _grad_scale(self, cam: Camera) -> float:
         """Coarse-to-fine: (this stage's size over the first stage's) ** stage_grad_power (1 without stages)."""
@@ -184,11 +200,25 @@ class Trainer:
         return lr * self.extent * c.lr_boost
 
     # --- rendering ----------------------------------------------------------------------
+    def _filter_var(self) -> torch.Tensor:
+        return self.filter3d.variances(self.gaussians.means, [v.camera for v in self.views])
+
     def render(self, camera: Camera, sh_degree: int | None = None, **kw) -> RenderResult:
         g = self.gaussians
-        return render(g.means, g.quats, g.scales, g.opacities, camera, sh=g.sh,
+        scales, opacities = g.scales, g.opacities
+        if self.filter3d is not None:
+            scales, opacities = filters.apply(scales, opacities, self._filter_var())
+        return render(g.means, g.quats, scales, opacities, camera, sh=g.sh,
                       sh_degree=self.sh_degree if sh_degree is None else sh_degree,
-                      background=self.config.background, **kw)
+                      background=self.config.background, antialias=self.config.antialias, **kw)
+
+    def to_asset(self, sh_degree: int = 3):
+        """The Gaussians as a GaussianAsset (the trainer's frame) as they render: the 3D filter baked in."""
+        a = self.gaussians.to_asset(sh_degree)
+        if self.filter3d is None:
+            return a
+        with torch.no_grad():
+            return filters.bake(a, self._filter_var().cpu().numpy())
 
     @torch.no_grad()
     def render_image(self, camera: Camera) -> np.ndarray:
@@ -213,18 +243,25 @@ class Trainer:
         for group in self.optimizer.param_groups:
             if group["name"] == "means":
                 group["lr"] = self._means_lr()
-        res = self.render(cam, retain_means2d_grad=True)
+        mcmc = isinstance(self.strategy, MCMCStrategy)   # needs no screen-space gradients
+        res = self.render(cam, retain_means2d_grad=not mcmc)
         loss = photometric_loss(res.color, gt, self.config.lambda_dssim)
+        if mcmc:
+            loss = loss + self.strategy.regularization(self.gaussians)
         if not torch.isfinite(loss):
             return self._recover("loss")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        info = self.strategy.step_post_backward(self.gaussians, self.optimizer, self.sstate, self.step,
-                                                res, cam.width, cam.height, self.extent,
-                                                self.gen, self._grad_scale(cam))
+        info = {} if mcmc else self.strategy.step_post_backward(self.gaussians, self.optimizer, self.sstate,
+                                                                self.step, res, cam.width, cam.height, self.extent,
+                                                                self.gen, self._grad_scale(cam))
         self.optimizer.step()
         if not self._params_finite():
             return self._recover("parameters")
+        if mcmc:  # after the Adam step, as gsplat: relocate and add on schedule, perturb the means
+            view = self.views[i].camera
+            info = self.strategy.step_post_backward(self.gaussians, self.optimizer, self.sstate, self.step,
+                                                    self._means_lr(), view.width * view.height, self.gen)
         self.step += 1
         self.seconds += time.perf_counter() - t0
         info.update(step=self.step, loss=loss.item(), n=len(self.gaussians), view=i)
@@ -290,7 +327,8 @@ class Trainer:
                 "optimizer": self._opt_state_cpu(), "strategy": {k: v.cpu() for k, v in self.sstate.items()},
                 "rng": self.rng.bit_generator.state, "gen": self.gen.get_state(), "order": self._order,
                 "torch_rng": torch.get_rng_state(), "recoveries": self.recoveries, "seconds": self.seconds,
-                "views": [v.name for v in self.views]}
+                "views": [v.name for v in self.views],
+                "filter3d": self.filter3d.state(self.gaussians.means) if self.filter3d is not None else None}
 
     def save_checkpoint(self, path: str | os.PathLike) -> Path:
         buf = io.BytesIO()
@@ -323,4 +361,6 @@ class Trainer:
         self._order = list(st["order"])
         self.recoveries = st["recoveries"]
         self.seconds = st.get("seconds", 0.0)
+        if self.filter3d is not None:   # older checkpoints have none: recomputed
+            self.filter3d.load(st.get("filter3d"), self.gaussians.means)
         self._snapshot = None
