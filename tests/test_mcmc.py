@@ -78,6 +78,10 @@ def test_default_budget_is_sized_to_the_pixels(data):
     assert s.budget(state, 512 * 512) == 32768 and s.budget(state, 256 * 256) == 8192
     assert s.budget(state, 128 * 128) == 5000             # never below the Gaussians it starts from
     assert MCMCStrategy(cap_max=7000).budget(state, 512 * 512) == 7000
+    # coarse to fine: a 256 px stage of 512 px captures holds a quarter of the budget, never below the start
+    assert s.budget(state, 512 * 512, 256 * 256) == 8192 and s.budget(state, 512 * 512, 128 * 128) == 5000
+    assert MCMCStrategy(cap_max=40000).budget(state, 512 * 512, 256 * 256) == 10000
+    assert s.budget(state, 512 * 512, 512 * 512) == 32768
     t = _trainer(data[0][:2], cap=None)                    # 32 px views: 128 pixels, so the 300 stay
     t.train(40)
     assert len(t.gaussians) == 300
@@ -173,10 +177,13 @@ def test_nan_recovery_with_mcmc(data):
 
 
 def test_refinement_goes_on_through_the_stages(data):
-    """Coarse-to-fine: relocation and adding go on after the switch to the capture size."""
+    """Coarse-to-fine: the budget follows the stage's pixels; relocation and adding go on after
+    the switch to the capture size."""
     t = _trainer(data[0][:4], cap=400, stages=((0.0, 16), (0.5, 0)))
     infos = []
     t.train(40, infos.append)
+    # the 16 px stage of 32 px captures holds a quarter of the 400: below the 300 it starts from
+    assert all(i["n"] == 300 for i in infos if i["step"] <= 20)
     late = [i for i in infos if i["step"] > 20 and "added" in i]
     assert late and sum(i["added"] for i in late) > 0 and len(t.gaussians) <= 400
     assert all("relocated" in i for i in late)

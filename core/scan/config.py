@@ -193,7 +193,8 @@ class ScanConfig:
                             "nearly transparent Gaussians moved onto opaque ones and a twentieth more added every "
                             "refinement up to cap_max, with noise on their positions)")
     cap_max: int = _opt(0, "densify mcmc: the Gaussian budget (0: one Gaussian per 8 pixels of a view, e.g. "
-                        "32,768 at 512 px, at least init_points)")
+                        "32,768 at 512 px, at least init_points); coarse to fine, each stage holds its share of "
+                        "the pixels")
     antialias: bool = _opt(False, "Mip-Splatting's anti-aliasing (a 3D smoothing filter from the views' sampling "
                            "rates and a 2D mip filter) instead of a fixed 0.3 px^2 dilation: the asset looks the "
                            "same at any size and in any viewer")

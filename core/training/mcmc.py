@@ -53,7 +53,7 @@ def relocation(opacities: torch.Tensor, scales: torch.Tensor, copies: torch.Tens
 
 @dataclass
 class MCMCStrategy:
-    cap_max: int | None = None        # the Gaussian budget (None: per_pixel x the capture's pixels)
+    cap_max: int | None = None        # the Gaussian budget at full size (None: per_pixel x the capture's pixels)
     per_pixel: float = 0.125          # default budget: one Gaussian per 8 capture pixels, at least the start's
     refine_from: int = 500            # (in iterations of a 30k run; the trainer rescales them)
     refine_until: int = 25000
@@ -75,23 +75,28 @@ class MCMCStrategy:
     def initialize_state(self, n: int) -> dict:
         return {"n_init": torch.tensor(n)}
 
-    def budget(self, state: dict, pixels: int) -> int:
-        """cap_max, or max(per_pixel * pixels, the initial Gaussians)."""
-        if self.cap_max is not None:
-            return self.cap_max
-        return max(int(state["n_init"]), int(self.per_pixel * pixels))
+    def budget(self, state: dict, pixels: int, stage_pixels: int | None = None) -> int:
+        """The Gaussian budget: cap_max, or per_pixel x the capture's ``pixels``; coarse to fine, a
+        stage of ``stage_pixels`` holds that share of it (the budget is reached at full size, so
+        the early, small stages stay cheap); at least the initial Gaussians."""
+        cap = self.cap_max if self.cap_max is not None else self.per_pixel * pixels
+        if stage_pixels is not None and stage_pixels < pixels:
+            cap = cap * stage_pixels / pixels
+        return max(int(state["n_init"]), int(cap))
 
     def regularization(self, gs: G.Gaussians) -> torch.Tensor:
         return self.opacity_reg * gs.opacities.mean() + self.scale_reg * gs.scales.mean()
 
     def step_post_backward(self, gaussians: G.Gaussians, optimizer, state: dict, step: int, lr: float,
-                           pixels: int, generator: torch.Generator | None = None) -> dict:
+                           pixels: int, generator: torch.Generator | None = None,
+                           stage_pixels: int | None = None) -> dict:
         """Call after optimizer.step(): refine on schedule, then perturb the means. ``lr``: the
-        means' learning rate of this step; ``pixels``: the capture size (the default budget)."""
+        means' learning rate of this step; ``pixels``: the capture size, ``stage_pixels`` the size
+        trained at now (coarse to fine; see :meth:`budget`)."""
         info = {}
         if self.refine_from < step < self.refine_until and step % self.refine_every == 0:
             info["relocated"] = self._relocate(gaussians, optimizer, generator)
-            info["added"] = self._add(gaussians, optimizer, self.budget(state, pixels), generator)
+            info["added"] = self._add(gaussians, optimizer, self.budget(state, pixels, stage_pixels), generator)
         self._inject_noise(gaussians, lr, generator)
         return info
 

@@ -261,7 +261,8 @@ class Trainer:
         if mcmc:  # after the Adam step, as gsplat: relocate and add on schedule, perturb the means
             view = self.views[i].camera
             info = self.strategy.step_post_backward(self.gaussians, self.optimizer, self.sstate, self.step,
-                                                    self._means_lr(), view.width * view.height, self.gen)
+                                                    self._means_lr(), view.width * view.height, self.gen,
+                                                    cam.width * cam.height)
         self.step += 1
         self.seconds += time.perf_counter() - t0
         info.update(step=self.step, loss=loss.item(), n=len(self.gaussians), view=i)
