@@ -17,10 +17,11 @@ The torch reference is skipped where one forward+backward is estimated (from the
 pixel-Gaussian pairs it evaluates and the rate measured on earlier configurations) to take
 longer than --ref-max-s (60 s) or to need more than --ref-max-gb of memory.
 
-The baseline (--baseline REV, default the rasterizer before issue 40's vector kernels) is
-core/render/raster_cpu.py at a git revision, loaded under another module name: the per-stage
-profile runs its rasterization stages interleaved with the current ones on the same inputs
-(time and peak memory per stage), and render() is timed once more with its CpuRasterizer. The
+The baseline (--baseline REV, default the renderer before the fused per-Gaussian kernels) is
+the package core/render at a git revision (from 3ecc7f6 on: project_fwd, sh_fwd and
+raster_cpu's stages as separate kernels), imported as auto3r.core.render_<rev>: the per-stage
+profile runs its stages interleaved with the current ones on the same inputs (time and peak
+memory per stage), and its render() is timed end to end in a worker of its own. The
 scaling table divides each group of stages by the work driving it (pixel-Gaussian pairs tested,
 Gaussians, instances); --floor measures this machine's FMA rate and memory bandwidth.
 """
@@ -41,10 +42,10 @@ HEADLINE = (128, 128, 20000)
 FULL = [(128, 128, 20000), (64, 64, 20000), (256, 256, 20000), (128, 128, 5000), (128, 128, 100000),
         (128, 128, 500000), (512, 512, 100000), (1024, 1024, 100000), (1024, 1024, 500000)]
 QUICK = [(128, 128, 20000), (64, 64, 20000)]
-# the rasterizer before issue 40's vector kernels: measured in the same run, same inputs
-BASELINE_REV = "5b5ec5c56557bf1e6d84e2cc5b5634bbb225ad74"
+# the renderer before the fused per-Gaussian kernels: measured in the same run, same inputs
+BASELINE_REV = "3ecc7f6"
 # per-Gaussian stages (cost ~ N) and per-instance ones (cost ~ instances), for the scaling table
-PER_GAUSSIAN = ("project_fwd", "sh_fwd", "rects", "project_bwd", "sh_bwd")
+PER_GAUSSIAN = ("render_fwd", "render_bwd")
 PER_PAIR = ("raster_fwd", "raster_bwd")
 
 # Initial guesses for the reference cost model (refined from each reference run of this
@@ -180,41 +181,64 @@ def _time_iters(fn, warmup: int, repeats: int, budget_s: float):
 
 
 def load_baseline(rev: str):
-    """core/render/raster_cpu.py at git revision ``rev``, imported as module raster_cpu_baseline
-    (from a per-revision folder under the temp dir, where numba caches its kernels)."""
-    import importlib.util
+    """The package core/render at git revision ``rev``, imported as auto3r.core.render_<rev>
+    (from a per-revision folder under the temp dir added to auto3r.core's path, so that its
+    relative imports find this tree's auto3r.core; numba caches its kernels there)."""
+    import importlib
     import tempfile
-    name = "raster_cpu_baseline"
-    if name in sys.modules:
-        return sys.modules[name]
-    src = subprocess.run(["git", "-C", str(Path(__file__).resolve().parents[1]), "show",
-                          f"{rev}:core/render/raster_cpu.py"], capture_output=True, text=True, check=True).stdout
-    folder = Path(tempfile.gettempdir()) / f"auto3r-raster-baseline-{rev[:12]}"
-    folder.mkdir(exist_ok=True)
-    path = folder / f"{name}.py"
-    if not path.exists() or path.read_text() != src:
-        path.write_text(src)
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod  # numba's cache pickles refer to the module by name
-    spec.loader.exec_module(mod)
-    return mod
+    import auto3r.core
+    repo = str(Path(__file__).resolve().parents[1])
+    sha = subprocess.run(["git", "-C", repo, "rev-parse", rev], capture_output=True, text=True, check=True).stdout.strip()
+    name = f"render_{sha[:12]}"
+    root = Path(tempfile.gettempdir()) / f"auto3r-render-baseline-{sha[:12]}"
+    pkg = root / name
+    pkg.mkdir(parents=True, exist_ok=True)
+    files = subprocess.run(["git", "-C", repo, "ls-tree", "--name-only", sha, "core/render/"],
+                           capture_output=True, text=True, check=True).stdout.split()
+    for f in files:
+        if f.endswith(".py"):
+            src = subprocess.run(["git", "-C", repo, "show", f"{sha}:{f}"], capture_output=True, text=True,
+                                 check=True).stdout
+            path = pkg / Path(f).name
+            if not path.exists() or path.read_text() != src:
+                path.write_text(src)
+    if str(root) not in auto3r.core.__path__:
+        auto3r.core.__path__.append(str(root))
+    return importlib.import_module(f"auto3r.core.{name}")
 
 
-def _raster_stages(R, tm, m2, con, op, col, dep, radii, W, H, tile, gc, gd, ga, n):
-    """The rasterization stages of raster_cpu module R: this tree's, or the baseline's (whose
-    rects and gather took the projected arrays apart)."""
-    if R._pixel_rects.py_func.__code__.co_argcount == 6:
-        rect = tm("rects", R._pixel_rects, m2, con, op, radii, W, H)
-        offsets, inst = tm("bin", R._bin, rect, dep, W, H, tile)
-        rec, irect = tm("gather", R._gather, inst, rect, m2, con, op, col, dep)
-    else:
-        rect, grec = tm("rects", R._pixel_rects, m2, con, op, col, dep, radii, W, H)
-        offsets, inst = tm("bin", R._bin, rect, dep, W, H, tile)
-        rec, irect = tm("gather", R._gather, inst, rect, grec)
+def _new_stages(P, R, tm, m, q, s, o, sh, cam_args, W, H, tile, gc, gd, ga, n):
+    """This tree's CPU path, kernel by kernel (what render() runs, without the torch glue)."""
+    import numpy as np
+    m2, con, dep, radii, comps, col, rect, grec = tm("render_fwd", P.render_fwd, m, q, s, o, sh, 3,
+                                                     np.zeros((0, 3), np.float32), *cam_args)
+    offsets, inst = tm("bin", R._bin, rect, dep, W, H, tile)
+    rec, irect = tm("gather", R._gather, inst, rect, grec)
     color, depth, trans, last = tm("raster_fwd", R._forward, offsets, rec, irect, W, H, tile)
     grad = tm("raster_bwd", R._backward, offsets, rec, irect, last, trans, gc, gd, ga, W, H, tile)
-    return tm("reduce", R._reduce, inst, grad, n), offsets, irect
+    out = tm("reduce", R._reduce, inst, grad, n)
+    tm("render_bwd", P.render_bwd, m, q, s, o, sh, 3, col, *cam_args, comps, out)
+    return offsets, irect, radii
+
+
+def _old_stages(P, R, tm, m, q, s, o, sh, cam_args, W, H, tile, gc, gd, ga, n):
+    """The baseline's CPU path (separate projection, SH and rectangle kernels), kernel by kernel."""
+    import numpy as np
+    campos, w2c, fx, fy, cx, cy, W, H, near, filt, comp = cam_args
+    m2, con, dep, radii, comps = tm("project_fwd", P.project_fwd, m, q, s, o, w2c, fx, fy, cx, cy, W, H, near,
+                                    filt, comp)
+    op = o * comps  # what render() rasterizes
+    col = tm("sh_fwd", P.sh_fwd, sh, m, campos, 3)
+    rect, grec = tm("rects", R._pixel_rects, m2, con, op, col, dep, radii, W, H)
+    offsets, inst = tm("bin", R._bin, rect, dep, W, H, tile)
+    rec, irect = tm("gather", R._gather, inst, rect, grec)
+    color, depth, trans, last = tm("raster_fwd", R._forward, offsets, rec, irect, W, H, tile)
+    grad = tm("raster_bwd", R._backward, offsets, rec, irect, last, trans, gc, gd, ga, W, H, tile)
+    out = tm("reduce", R._reduce, inst, grad, n)
+    tm("project_bwd", P.project_bwd, m, q, s, w2c, fx, fy, cx, cy, W, H, near, filt, comp,
+       np.ascontiguousarray(out[:, 0:2]), np.ascontiguousarray(out[:, 2:5]), np.ascontiguousarray(out[:, 9]),
+       np.ascontiguousarray(out[:, 5] * o))
+    tm("sh_bwd", P.sh_bwd, sh, m, campos, 3, col, np.ascontiguousarray(out[:, 6:9]))
 
 
 def _rect_pairs(offsets, irect, W, H, tile) -> int:
@@ -231,8 +255,8 @@ def _rect_pairs(offsets, irect, W, H, tile) -> int:
 
 def _stage_profile(scene, cam, repeats: int, baseline=None) -> dict:
     """Median ms and peak memory per kernel stage of the CPU path, called directly (no torch
-    glue); with ``baseline`` (a raster_cpu module), its rasterization stages too, interleaved
-    on the same inputs."""
+    glue); with ``baseline`` (a core/render package), its stages too, interleaved on the same
+    inputs."""
     import gc as gc_
     import numpy as np
     from auto3r.core.render import project_cpu as P
@@ -241,10 +265,9 @@ def _stage_profile(scene, cam, repeats: int, baseline=None) -> dict:
     f = lambda t: np.ascontiguousarray(t.numpy(), dtype=np.float32)
     m, q, s, o, sh = (f(scene[k]) for k in ("means", "quats", "scales", "opacities", "sh"))
     n = m.shape[0]
-    w2c = np.ascontiguousarray(cam.w2c)
-    intr = (float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy))
     W, H, tile = cam.width, cam.height, 16
-    campos = cam.center.astype(np.float64)
+    cam_args = (cam.center.astype(np.float64), np.ascontiguousarray(cam.w2c), float(cam.fx), float(cam.fy),
+                float(cam.cx), float(cam.cy), W, H, cam.near, P.MIP_FILTER_2D, True)
     rng = np.random.default_rng(1)
     gc = rng.normal(size=(H, W, 3)).astype(np.float32)
     gd = rng.normal(size=(H, W)).astype(np.float32)
@@ -271,22 +294,15 @@ def _stage_profile(scene, cam, repeats: int, baseline=None) -> dict:
     def tm_base(name, fn, *a):
         return tm("baseline/" + name, fn, *a)
 
+    args = (m, q, s, o, sh, cam_args, W, H, tile, gc, gd, ga, n)
     info = {}
     for it in range(repeats + 3):
         measure_memory = it == repeats + 2 and os.path.exists("/proc/self/clear_refs")
         if it == repeats + 2 and not measure_memory:
             break
-        m2, con, dep, radii, comps = tm("project_fwd", P.project_fwd, m, q, s, o, w2c, *intr, W, H, cam.near,
-                                        P.MIP_FILTER_2D, True)
-        op = o * comps  # what render() rasterizes
-        col = tm("sh_fwd", P.sh_fwd, sh, m, campos, 3)
-        out, offsets, irect = _raster_stages(R, tm, m2, con, op, col, dep, radii, W, H, tile, gc, gd, ga, n)
+        offsets, irect, radii = _new_stages(P, R, tm, *args)
         if baseline is not None:
-            _raster_stages(baseline, tm_base, m2, con, op, col, dep, radii, W, H, tile, gc, gd, ga, n)
-        tm("project_bwd", P.project_bwd, m, q, s, w2c, *intr, W, H, cam.near, P.MIP_FILTER_2D, True,
-           np.ascontiguousarray(out[:, 0:2]), np.ascontiguousarray(out[:, 2:5]), np.ascontiguousarray(out[:, 9]),
-           np.ascontiguousarray(out[:, 5] * o))
-        tm("sh_bwd", P.sh_bwd, sh, m, campos, 3, col, np.ascontiguousarray(out[:, 6:9]))
+            _old_stages(baseline.project_cpu, baseline.raster_cpu, tm_base, *args)
         if it < 2:  # warm-up (cache load / JIT)
             times.clear()
         if it == 0:
@@ -294,17 +310,16 @@ def _stage_profile(scene, cam, repeats: int, baseline=None) -> dict:
                     "n_pairs": _rect_pairs(offsets, irect, W, H, tile)}
     split = lambda d, base: {k.removeprefix("baseline/"): v for k, v in d.items() if k.startswith("baseline/") == base}
     med = {k: statistics.median(v) for k, v in times.items()}
-    info["stages_ms"] = split(med, False)
-    info["stages_sum_ms"] = sum(info["stages_ms"].values())
-    if mem:
-        info["stages_peak_mb"] = {k: v / 2 ** 20 for k, v in split(mem, False).items()}
-    raster = ("rects", "bin", "gather", "raster_fwd", "raster_bwd", "reduce")
-    info["raster_sum_ms"] = sum(info["stages_ms"][k] for k in raster)
-    if baseline is not None:
-        info["baseline_stages_ms"] = split(med, True)
-        info["baseline_raster_sum_ms"] = sum(info["baseline_stages_ms"].values())
+    raster = ("bin", "gather", "raster_fwd", "raster_bwd", "reduce")
+    for key, base in (("", False), ("baseline_", True)):
+        if base and baseline is None:
+            continue
+        st = split(med, base)
+        info[key + "stages_ms"] = st
+        info[key + "stages_sum_ms"] = sum(st.values())
+        info[key + "raster_sum_ms"] = sum(st[k] for k in raster)
         if mem:
-            info["baseline_stages_peak_mb"] = {k: v / 2 ** 20 for k, v in split(mem, True).items()}
+            info[key + "stages_peak_mb"] = {k: v / 2 ** 20 for k, v in split(mem, base).items()}
     return info
 
 
@@ -375,9 +390,8 @@ def worker(cfg: dict) -> dict:
     bk = Backend.TORCH if backend == "torch" else Backend.CPU
     rec = {"backend": backend, "nn_spacing": spacing}
     baseline = load_baseline(cfg["baseline"]) if cfg.get("baseline") else None
-    if backend == "cpu-baseline":  # render() with the baseline's rasterizer, all else this tree's
-        import auto3r.core.render as render_mod
-        render_mod.CpuRasterizer = baseline.CpuRasterizer
+    if backend == "cpu-baseline":  # the baseline revision's render(), end to end
+        render, bk = baseline.render, baseline.Backend.CPU
         rec["baseline"] = cfg["baseline"]
 
     params = {k: v.clone().requires_grad_() for k, v in scene.items()}
@@ -481,8 +495,8 @@ def main(argv=None):
     ap.add_argument("--no-ref", action="store_true", help="CPU path only")
     ap.add_argument("--no-profile", action="store_true", help="skip the per-stage profile")
     ap.add_argument("--baseline", default=BASELINE_REV,
-                    help="git revision whose core/render/raster_cpu.py is the baseline (default: %(default).12s)")
-    ap.add_argument("--no-baseline", action="store_true", help="skip the baseline rasterizer")
+                    help="git revision whose core/render is the baseline (default: %(default)s)")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the baseline renderer")
     ap.add_argument("--floor", action="store_true", help="also measure this machine's FMA rate and memory bandwidth")
     ap.add_argument("--_worker", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -550,7 +564,7 @@ def main(argv=None):
                 "loss": "sum(w_c * color) + sum(w_d * depth) + sum(w_a * alpha), fixed random weights",
                 "floor": floor,
                 "baseline": None if args.no_baseline else
-                f"core/render/raster_cpu.py at {args.baseline} (render() with its CpuRasterizer; stages on the same inputs)"}
+                f"core/render at {args.baseline} (its render() end to end; its stages on the same inputs)"}
         args.json.write_text(json.dumps({"meta": meta, "records": records}, indent=1))
         print(f"wrote {args.json}")
     return 0
@@ -602,7 +616,7 @@ def _print_table(records):
     for cfg, why in skipped:
         print(f"  torch reference skipped for {cfg}: {why}")
     print("  times in ms (median over repeats after warm-up), speedup = ref / cpu median fwd+bwd; "
-          "base = render() with the baseline rasterizer; MB = peak RSS increase during the timed runs; "
+          "base = render() of the baseline revision; MB = peak RSS increase during the timed runs; "
           "load1 = 1-min load average before the config")
     for rec in records:
         c = rec["cpu"]
@@ -610,12 +624,14 @@ def _print_table(records):
             continue
         print(f"\n  {rec['config']} CPU stages: ms (peak MB)" + ("  | baseline ms (peak MB)" if "baseline_stages_ms" in c else ""))
         pk, bst, bpk = c.get("stages_peak_mb", {}), c.get("baseline_stages_ms", {}), c.get("baseline_stages_peak_mb", {})
-        for k, v in c["stages_ms"].items():
+        st = c["stages_ms"]
+        for k in list(st) + [k for k in bst if k not in st]:
+            new = f"{st[k]:8.2f} ({fmt(pk.get(k), '.1f')})" if k in st else f"{'-':>8}"
             old = f"  | {bst[k]:8.2f} ({fmt(bpk.get(k), '.1f')})" if k in bst else ""
-            print(f"    {k:>12} {v:8.2f} ({fmt(pk.get(k), '.1f')}){old}")
-        old = f"  | {c['baseline_raster_sum_ms']:8.2f}" if bst else ""
-        print(f"    {'raster sum':>12} {c['raster_sum_ms']:8.2f}{old}")
-        print(f"    {'sum':>12} {c['stages_sum_ms']:8.2f}")
+            print(f"    {k:>12} {new}{old}")
+        for name, key in (("raster sum", "raster_sum_ms"), ("sum", "stages_sum_ms")):
+            old = f"  | {c['baseline_' + key]:8.2f}" if bst else ""
+            print(f"    {name:>12} {c[key]:8.2f}{old}")
     _print_scaling(records)
 
 

@@ -649,6 +649,29 @@ def test_means2d_grad_retained(deg):
     assert rel_err(gc, gr) < 1e-3
 
 
+def test_loss_on_means2d_and_conics():
+    """A loss on render()'s means2d and conics too: the CPU path's single Function adds their
+    gradients to the rasterizer's before its one backward pass through projection and SH."""
+    n, w, h = 300, 48, 32
+    scene = make_scene(n, 31, 2)
+    cam = make_camera(w, h)
+    wc, wd, wa = loss_weights(h, w, 31)
+    g = torch.Generator().manual_seed(7)
+    w2, w3 = (torch.randn(n, k, generator=g, dtype=torch.float64) for k in (2, 3))
+    grads = {}
+    for backend in (Backend.CPU, Backend.TORCH):
+        p = {k: v.detach().clone().requires_grad_() for k, v in scene.items()}
+        r = render(p["means"], p["quats"], p["scales"], p["opacities"], cam, sh=p["sh"], sh_degree=2,
+                   background=BG, backend=backend, retain_means2d_grad=True)
+        vis = r.visible[:, None].double()
+        loss = ((r.color * wc).sum() + (r.depth * wd).sum() + (r.alpha * wa).sum()
+                + (r.means2d * w2 * vis).sum() + 1e-3 * (r.conics * w3 * vis).sum())
+        loss.backward()
+        grads[backend] = {k: v.grad for k, v in p.items()} | {"means2d": r.means2d.grad}
+    for k, got in grads[Backend.CPU].items():
+        assert rel_err(got, grads[Backend.TORCH][k]) < 1e-3, (k, rel_err(got, grads[Backend.TORCH][k]))
+
+
 # ------------------------------------------------------------------------------------------
 # the 2D filter: Mip-Splatting's mip filter (antialias, the default) or INRIA's dilation
 # ------------------------------------------------------------------------------------------

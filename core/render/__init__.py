@@ -1,15 +1,17 @@
 """The single rendering entry point for 3D Gaussians: :func:`render`.
 
-Stages: spherical harmonics -> colour (torch), EWA projection to 2D Gaussians (numba kernel with
-a hand-written backward, or the torch reference; the 2D filter is Mip-Splatting's mip filter with
-opacity compensation, or INRIA's fixed dilation with ``antialias=False``), 2D rasterization (fast
-numba kernel on the CPU wrapped in a ``torch.autograd.Function``, or the plain-torch reference,
-used on CUDA).
+Stages: spherical harmonics -> colour, EWA projection to 2D Gaussians (the 2D filter is
+Mip-Splatting's mip filter with opacity compensation, or INRIA's fixed dilation with
+``antialias=False``), 2D rasterization, compositing over the background. On the CPU one
+``torch.autograd.Function`` runs them all as numba kernels with hand-written backwards (the
+per-Gaussian stages fused into one pass each way); elsewhere (CUDA) the plain-torch reference
+(``eval_sh``, ``project_torch``, ``rasterize_torch``), which the tests differentiate with autograd.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 import enum
+import weakref
 
 import numpy as np
 import torch
@@ -128,45 +130,58 @@ def _np32(x: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(x.detach().cpu().numpy(), dtype=np.float32)
 
 
-class _ProjectCPU(torch.autograd.Function):
+_NO_SH = np.zeros((0, 1, 3), np.float32)
+_NO_COLORS = np.zeros((0, 3), np.float32)
+
+
+class _RenderCPU(torch.autograd.Function):
+    """render() on the CPU as one Function: projection, colours (SH or given) and the
+    rasterizer's records in one numba pass (project_cpu.render_fwd), rasterization, compositing
+    over the background; backward: the rasterizer's, then one pass through the rest
+    (project_cpu.render_bwd)."""
+
     @staticmethod
-    def forward(ctx, means, quats, scales, opacities, w2c, intr, width, height, near, filter2d, compensate):
-        args = (_np32(means), _np32(quats), _np32(scales))
-        w2c_np = np.ascontiguousarray(w2c, dtype=np.float64)
-        m2, con, dep, radii, comps = project_cpu.project_fwd(*args, _np32(opacities), w2c_np, *intr,
-                                                              width, height, near, filter2d, compensate)
-        ctx.saved = (args, w2c_np, intr, width, height, near, filter2d, compensate)
-        ctx.dtype = means.dtype
+    def forward(ctx, means, quats, scales, opacities, sh_or_colors, degree, campos, w2c, intr, width, height,
+                near, filter2d, compensate, bg, tile, means2d_ref):
+        dt = means.dtype
+        sh_np, col_np = (_np32(sh_or_colors), _NO_COLORS) if degree >= 0 else (_NO_SH, _np32(sh_or_colors))
+        args = (_np32(means), _np32(quats), _np32(scales), _np32(opacities), sh_np, degree)
+        cam = (campos, w2c, *intr, width, height, near, filter2d, compensate)
+        m2, con, dep, radii, comps, colors, rect, grec = project_cpu.render_fwd(*args, col_np, *cam)
+        r = CpuRasterizer(tile)
+        color, depth, alpha = r.forward_rects(rect, grec, dep, width, height)
+        color = torch.from_numpy(color).to(dt)
+        alpha = torch.from_numpy(alpha).to(dt)
+        color.addcmul_((1 - alpha)[..., None], torch.as_tensor(bg, dtype=dt))
         radii_t = torch.from_numpy(radii)
         ctx.mark_non_differentiable(radii_t)
-        t = lambda x: torch.from_numpy(x).to(means.dtype)
-        return t(m2), t(con), t(dep), radii_t, t(comps)
+        ctx.set_materialize_grads(False)   # unused outputs: None, no zero tensors
+        ctx.saved = (r, args, colors, cam, comps, bg, means2d_ref)
+        ctx.dtype = dt
+        return color, torch.from_numpy(depth).to(dt), alpha, torch.from_numpy(m2).to(dt), \
+            torch.from_numpy(con).to(dt), radii_t
 
     @staticmethod
-    def backward(ctx, g_m2, g_con, g_dep, _g_radii, g_comps):
-        args, w2c_np, intr, width, height, near, filter2d, compensate = ctx.saved
-        n = args[0].shape[0]
-        grad = lambda g, shape: np.zeros(shape, np.float32) if g is None else _np32(g)
-        gm, gq, gs = project_cpu.project_bwd(
-            *args, w2c_np, *intr, width, height, near, filter2d, compensate,
-            grad(g_m2, (n, 2)), grad(g_con, (n, 3)), grad(g_dep, n), grad(g_comps, n))
+    def backward(ctx, g_color, g_depth, g_alpha, g_m2, g_con, _g_radii):
+        r, args, colors, cam, comps, bg, means2d_ref = ctx.saved
+        ctx.saved = None
+        h, w = r.saved[7], r.saved[6]
+        zeros = lambda *shape: np.zeros(shape, np.float32)
+        g_color = zeros(h, w, 3) if g_color is None else _np32(g_color)
+        g_alpha = zeros(h, w) if g_alpha is None else _np32(g_alpha)
+        # colour + (1 - alpha) bg: the background's share of dL/dalpha
+        g_alpha = g_alpha - g_color @ np.asarray(bg, np.float32)
+        grad = r.backward(g_color, zeros(h, w) if g_depth is None else _np32(g_depth), g_alpha)
+        if g_m2 is not None:
+            grad[:, 0:2] += _np32(g_m2)
+        if g_con is not None:
+            grad[:, 2:5] += _np32(g_con)
         t = lambda x: torch.from_numpy(x).to(ctx.dtype)
-        return t(gm), t(gq), t(gs), None, None, None, None, None, None, None, None
-
-
-class _SHCPU(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, sh, means, campos, degree):
-        sh_np, m_np = _np32(sh), _np32(means)
-        colors = project_cpu.sh_fwd(sh_np, m_np, campos, degree)
-        ctx.saved = (sh_np, m_np, campos, degree, colors)
-        return torch.from_numpy(colors).to(sh.dtype)
-
-    @staticmethod
-    def backward(ctx, g_colors):
-        sh_np, m_np, campos, degree, colors = ctx.saved
-        gsh = project_cpu.sh_bwd(sh_np, m_np, campos, degree, colors, _np32(g_colors))
-        return torch.from_numpy(gsh).to(g_colors.dtype), None, None, None
+        if means2d_ref and means2d_ref[0]() is not None:   # retain_means2d_grad
+            means2d_ref[0]().grad = t(np.ascontiguousarray(grad[:, 0:2]))
+        gm, gq, gs, gop, gsh = project_cpu.render_bwd(*args, colors, *cam, comps, grad)
+        g_sh_or_colors = t(gsh) if args[5] >= 0 else t(np.ascontiguousarray(grad[:, 6:9]))
+        return (t(gm), t(gq), t(gs), t(gop), g_sh_or_colors) + (None,) * 12
 
 
 class _RasterizeCPU(torch.autograd.Function):
@@ -240,30 +255,34 @@ def render(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opaci
         _check("sh", sh, (n, None, 3))
         if sh.shape[1] < (sh_degree + 1) ** 2:
             raise ValueError(f"render: sh has {sh.shape[1]} coefficients, degree {sh_degree} needs {(sh_degree + 1) ** 2}")
-        if backend is Backend.CPU:
-            colors = _SHCPU.apply(sh, means, camera.center.astype(np.float64), sh_degree)
-        else:
-            center = torch.as_tensor(camera.center, device=dev, dtype=dt)
-            dirs = means.detach() - center
-            dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-            colors = (eval_sh(sh, dirs, sh_degree) + 0.5).clamp_min(0.0)
     else:
         _check("colors", colors, (n, 3))
     intr = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy))
     filt = (MIP_FILTER_2D, True) if antialias else (COV2D_BLUR, False)
     if backend is Backend.CPU:
-        means2d, conics, depths, radii, comps = _ProjectCPU.apply(
-            means, quats, scales, opacities, camera.w2c, intr, camera.width, camera.height, camera.near, *filt)
-    else:
-        w2c = torch.as_tensor(camera.w2c, device=dev, dtype=dt)
-        means2d, conics, depths, radii, comps = project_torch(means, quats, scales, opacities, w2c, *intr,
-                                                              camera.width, camera.height, camera.near, *filt)
+        ref = [] if retain_means2d_grad else None
+        color, depth, alpha, means2d, conics, radii = _RenderCPU.apply(
+            means, quats, scales, opacities, sh if colors is None else colors, sh_degree if colors is None else -1,
+            camera.center.astype(np.float64), np.ascontiguousarray(camera.w2c, dtype=np.float64), intr,
+            camera.width, camera.height, camera.near, *filt, tuple(float(v) for v in background), tile, ref)
+        if ref is not None and means2d.requires_grad:   # its backward sets means2d.grad
+            means2d.retain_grad()
+            ref.append(weakref.ref(means2d))
+        return RenderResult(color, depth, alpha, means2d, radii, conics)
+    if colors is None:
+        center = torch.as_tensor(camera.center, device=dev, dtype=dt)
+        dirs = means.detach() - center
+        dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        colors = (eval_sh(sh, dirs, sh_degree) + 0.5).clamp_min(0.0)
+    w2c = torch.as_tensor(camera.w2c, device=dev, dtype=dt)
+    means2d, conics, depths, radii, comps = project_torch(means, quats, scales, opacities, w2c, *intr,
+                                                          camera.width, camera.height, camera.near, *filt)
     if retain_means2d_grad and means2d.requires_grad:
         means2d.retain_grad()
     if antialias:
         opacities = opacities * comps
-    color, depth, alpha = rasterize(means2d, conics, opacities, colors, depths, radii,
-                                    camera.width, camera.height, backend, tile)
+    color, depth, alpha = rasterize_torch(means2d, conics, opacities, colors, depths, radii,
+                                          camera.width, camera.height)
     bg = torch.as_tensor(background, device=dev, dtype=dt)
     color = color + (1 - alpha)[..., None] * bg
     return RenderResult(color, depth, alpha, means2d, radii, conics)

@@ -11,7 +11,7 @@ import numba as nb
 import numpy as np
 
 from ..mathutil import SH_C0
-from .raster_cpu import ALPHA_MIN
+from .raster_cpu import ALPHA_MIN, NREC, rect_record
 
 COV2D_BLUR = 0.3        # px^2: INRIA 3DGS's screen-space dilation (antialias off)
 MIP_FILTER_2D = 0.1     # px^2: Mip-Splatting's 2D mip filter, with opacity compensation
@@ -29,7 +29,8 @@ _jit = dict(nogil=True, cache=True, error_model="numpy")
 def _rotmat(qw, qx, qy, qz):
     """Normalised quaternion (w, x, y, z) and its rotation matrix, as scalars."""
     n = max(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12)
-    w = qw / n; x = qx / n; y = qy / n; z = qz / n
+    inv = 1.0 / n
+    w = qw * inv; x = qx * inv; y = qy * inv; z = qz * inv
     return (w, x, y, z, n,
             1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
             2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
@@ -57,10 +58,11 @@ def _setup(means, quats, scales, V, t, g, fx, fy, limx, limy, near):
     y = V[1, 0] * px + V[1, 1] * py + V[1, 2] * pz + t[1]
     z = V[2, 0] * px + V[2, 1] * py + V[2, 2] * pz + t[2]
     zs = z if z > near else 1.0
-    u = min(limx, max(-limx, x / zs))
-    v = min(limy, max(-limy, y / zs))
-    j00 = fx / zs; j02 = -fx * u / zs
-    j11 = fy / zs; j12 = -fy * v / zs
+    iz = 1.0 / zs
+    u = min(limx, max(-limx, x * iz))
+    v = min(limy, max(-limy, y * iz))
+    j00 = fx * iz; j02 = -fx * u * iz
+    j11 = fy * iz; j12 = -fy * v * iz
     # T = J V (2x3)
     t00 = j00 * V[0, 0] + j02 * V[2, 0]; t01 = j00 * V[0, 1] + j02 * V[2, 1]; t02 = j00 * V[0, 2] + j02 * V[2, 2]
     t10 = j11 * V[1, 0] + j12 * V[2, 0]; t11 = j11 * V[1, 1] + j12 * V[2, 1]; t12 = j11 * V[1, 2] + j12 * V[2, 2]
@@ -80,153 +82,181 @@ def _setup(means, quats, scales, V, t, g, fx, fy, limx, limy, near):
             p00, p01, p02, p10, p11, p12)
 
 
-# numba kernel, kept specialised: its prologue repeats in project_bwd (the math is shared in
-# _setup; numba cannot share the 41-value unpacking of its result)
+@nb.njit(inline="always", **_jit)
+def _project(g, means, quats, scales, opacities, V, t, fx, fy, cx, cy, limx, limy, width, height, near,
+             filter2d, compensate, means2d, conics, depths, radii, comps):
+    """Gaussian g's row of every project_fwd output."""
+    (x, y, z, zs, u, v, t00, t01, t02, t10, t11, t12, w, qx, qy, qz, qn,
+     r00, r01, r02, r10, r11, r12, r20, r21, r22, m00, m01, m02, m10, m11, m12, m20, m21, m22,
+     p00, p01, p02, p10, p11, p12) = _setup(means, quats, scales, V, t, g, fx, fy, limx, limy, near)
+    depths[g] = z
+    iz = 1.0 / zs
+    mx = fx * x * iz + cx
+    my = fy * y * iz + cy
+    means2d[g, 0] = mx
+    means2d[g, 1] = my
+    conics[g, 0] = 0; conics[g, 1] = 0; conics[g, 2] = 0
+    radii[g] = 0
+    comps[g] = 1
+    a0 = p00 * p00 + p01 * p01 + p02 * p02
+    b = p00 * p10 + p01 * p11 + p02 * p12
+    c0 = p10 * p10 + p11 * p11 + p12 * p12
+    a = a0 + filter2d
+    c = c0 + filter2d
+    det = a * c - b * b
+    if not det > 1e-12:
+        return
+    idet = 1.0 / det
+    conics[g, 0] = c * idet; conics[g, 1] = -b * idet; conics[g, 2] = a * idet
+    op = opacities[g]
+    if compensate:
+        comp = math.sqrt(max((a0 * c0 - b * b) * idet, MIP_RATIO_MIN))
+        comps[g] = comp
+        op *= comp
+    if not (z > near and op > ALPHA_MIN):
+        return
+    mid = 0.5 * (a + c)
+    lam = mid + math.sqrt(max(0.1, mid * mid - det))
+    k = min(3.0, math.sqrt(2.0 * math.log(max(1.0, op / ALPHA_MIN))))
+    r = math.ceil(k * math.sqrt(lam))
+    if math.isfinite(r) and mx + r > 0 and mx - r < width and my + r > 0 and my - r < height:
+        radii[g] = int(r)
+
+
 @nb.njit(parallel=True, **_jit)
 def project_fwd(means, quats, scales, opacities, w2c, fx, fy, cx, cy, width, height, near, filter2d, compensate):
-    """cov2d + filter2d * I; ``compensate``: also the opacity factor comp = sqrt(max(det(cov2d) /
-    det(cov2d + filter2d I), MIP_RATIO_MIN)) (else 1), which the extent and culling use too."""
+    """EWA projection of cov2d + filter2d * I: means2d (N,2), conics (N,3), depths (N,), radii (N,)
+    int32 (0 = culled) and comps (N,); ``compensate``: comp = sqrt(max(det(cov2d) /
+    det(cov2d + filter2d I), MIP_RATIO_MIN)) (else 1), the opacity factor the extent and culling use too."""
     n = means.shape[0]
-    means2d = np.zeros((n, 2), np.float32)
-    conics = np.zeros((n, 3), np.float32)
-    depths = np.zeros(n, np.float32)
-    radii = np.zeros(n, np.int32)
-    comps = np.ones(n, np.float32)
+    means2d = np.empty((n, 2), np.float32)
+    conics = np.empty((n, 3), np.float32)
+    depths = np.empty(n, np.float32)
+    radii = np.empty(n, np.int32)
+    comps = np.empty(n, np.float32)
     limx = 1.3 * 0.5 * width / fx
     limy = 1.3 * 0.5 * height / fy
     V, t = _rigid(w2c)
     for g in nb.prange(n):
-        (x, y, z, zs, u, v, t00, t01, t02, t10, t11, t12, w, qx, qy, qz, qn,
-         r00, r01, r02, r10, r11, r12, r20, r21, r22, m00, m01, m02, m10, m11, m12, m20, m21, m22,
-         p00, p01, p02, p10, p11, p12) = _setup(means, quats, scales, V, t, g, fx, fy, limx, limy, near)
-        depths[g] = z
-        mx = fx * x / zs + cx
-        my = fy * y / zs + cy
-        means2d[g, 0] = mx
-        means2d[g, 1] = my
-        a0 = p00 * p00 + p01 * p01 + p02 * p02
-        b = p00 * p10 + p01 * p11 + p02 * p12
-        c0 = p10 * p10 + p11 * p11 + p12 * p12
-        a = a0 + filter2d
-        c = c0 + filter2d
-        det = a * c - b * b
-        if not det > 1e-12:
-            continue
-        conics[g, 0] = c / det; conics[g, 1] = -b / det; conics[g, 2] = a / det
-        op = opacities[g]
-        if compensate:
-            comp = math.sqrt(max((a0 * c0 - b * b) / det, MIP_RATIO_MIN))
-            comps[g] = comp
-            op *= comp
-        if not (z > near and op > ALPHA_MIN):
-            continue
-        mid = 0.5 * (a + c)
-        lam = mid + math.sqrt(max(0.1, mid * mid - det))
-        k = min(3.0, math.sqrt(2.0 * math.log(max(1.0, op / ALPHA_MIN))))
-        r = math.ceil(k * math.sqrt(lam))
-        if math.isfinite(r) and mx + r > 0 and mx - r < width and my + r > 0 and my - r < height:
-            radii[g] = int(r)
+        _project(g, means, quats, scales, opacities, V, t, fx, fy, cx, cy, limx, limy, width, height, near,
+                 filter2d, compensate, means2d, conics, depths, radii, comps)
     return means2d, conics, depths, radii, comps
 
 
-# numba kernel, kept specialised and whole (92 lines): the chain rule of project_fwd inlined
+# the chain rule of _project, inlined whole (one function: numba cannot share the 41-value
+# unpacking of _setup's result)
+@nb.njit(inline="always", **_jit)
+def _project_grad(g, means, quats, scales, V, t, fx, fy, limx, limy, near, filter2d, compensate,
+                  gxm, gym, gA, gB, gC, gz, g_comp, gm, gq, gs):
+    """Gaussian g's rows of the gradients w.r.t. means, quats and scales, given those of
+    means2d (gxm, gym), conics (gA, gB, gC), depth (gz) and comp."""
+    for j in range(3):
+        gm[g, j] = 0; gs[g, j] = 0
+    for j in range(4):
+        gq[g, j] = 0
+    (x, y, z, zs, u, v, t00, t01, t02, t10, t11, t12, w, qx, qy, qz, qn,
+     r00, r01, r02, r10, r11, r12, r20, r21, r22, m00, m01, m02, m10, m11, m12, m20, m21, m22,
+     p00, p01, p02, p10, p11, p12) = _setup(means, quats, scales, V, t, g, fx, fy, limx, limy, near)
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        return  # non-finite mean: culled, zero gradient (not 0 * inf = NaN)
+    in_front = z > near
+    a0 = p00 * p00 + p01 * p01 + p02 * p02
+    b = p00 * p10 + p01 * p11 + p02 * p12
+    c0 = p10 * p10 + p11 * p11 + p12 * p12
+    a = a0 + filter2d
+    c = c0 + filter2d
+    det = a * c - b * b
+    iz = 1.0 / zs
+    iz2 = iz * iz
+    gx = gxm * fx * iz
+    gy = gym * fy * iz
+    if in_front:
+        gz += -(gxm * fx * x + gym * fy * y) * iz2
+    if det > 1e-12:
+        idet = 1.0 / det
+        id2 = idet * idet
+        ga = (-gA * c * c + gB * b * c - gC * b * b) * id2
+        gb = 0.5 * (2 * gA * b * c + gB * (-det - 2 * b * b) + 2 * gC * a * b) * id2
+        gc = (-gA * b * b + gB * a * b - gC * a * a) * id2
+        ratio = (a0 * c0 - b * b) * idet
+        if compensate and ratio > MIP_RATIO_MIN:
+            # comp = sqrt(ratio), ratio = det0 / det: d ratio = (d det0 - ratio d det) / det
+            gr = 0.5 * g_comp * idet / math.sqrt(ratio)
+            ga += gr * (c0 - ratio * c)
+            gc += gr * (a0 - ratio * a)
+            gb -= gr * b * (1 - ratio)  # halved, as gb
+        # dL/dP = 2 G2 P with G2 = [[ga, gb], [gb, gc]] (gb already halved)
+        q00 = 2 * (ga * p00 + gb * p10); q01 = 2 * (ga * p01 + gb * p11); q02 = 2 * (ga * p02 + gb * p12)
+        q10 = 2 * (gb * p00 + gc * p10); q11 = 2 * (gb * p01 + gc * p11); q12 = 2 * (gb * p02 + gc * p12)
+        # dL/dM = T^T dL/dP
+        gm00 = t00 * q00 + t10 * q10; gm01 = t00 * q01 + t10 * q11; gm02 = t00 * q02 + t10 * q12
+        gm10 = t01 * q00 + t11 * q10; gm11 = t01 * q01 + t11 * q11; gm12 = t01 * q02 + t11 * q12
+        gm20 = t02 * q00 + t12 * q10; gm21 = t02 * q01 + t12 * q11; gm22 = t02 * q02 + t12 * q12
+        s0 = scales[g, 0]; s1 = scales[g, 1]; s2 = scales[g, 2]
+        gs[g, 0] = gm00 * r00 + gm10 * r10 + gm20 * r20
+        gs[g, 1] = gm01 * r01 + gm11 * r11 + gm21 * r21
+        gs[g, 2] = gm02 * r02 + gm12 * r12 + gm22 * r22
+        G00 = gm00 * s0; G01 = gm01 * s1; G02 = gm02 * s2
+        G10 = gm10 * s0; G11 = gm11 * s1; G12 = gm12 * s2
+        G20 = gm20 * s0; G21 = gm21 * s1; G22 = gm22 * s2
+        dw = 2 * (-qz * G01 + qy * G02 + qz * G10 - qx * G12 - qy * G20 + qx * G21)
+        dx = 2 * (qy * G01 + qz * G02 + qy * G10 - 2 * qx * G11 - w * G12 + qz * G20 + w * G21 - 2 * qx * G22)
+        dy = 2 * (-2 * qy * G00 + qx * G01 + w * G02 + qx * G10 + qz * G12 - w * G20 + qz * G21 - 2 * qy * G22)
+        dz = 2 * (-2 * qz * G00 - w * G01 + qx * G02 + w * G10 - 2 * qz * G11 + qy * G12 + qx * G20 + qy * G21)
+        dot = w * dw + qx * dx + qy * dy + qz * dz
+        iqn = 1.0 / qn
+        gq[g, 0] = (dw - w * dot) * iqn
+        gq[g, 1] = (dx - qx * dot) * iqn
+        gq[g, 2] = (dy - qy * dot) * iqn
+        gq[g, 3] = (dz - qz * dot) * iqn
+        # dL/dT = dL/dP M^T; T = J V, so dL/dJ = dL/dT V^T (only the 4 non-zero J entries)
+        gt00 = q00 * m00 + q01 * m01 + q02 * m02; gt01 = q00 * m10 + q01 * m11 + q02 * m12
+        gt02 = q00 * m20 + q01 * m21 + q02 * m22
+        gt10 = q10 * m00 + q11 * m01 + q12 * m02; gt11 = q10 * m10 + q11 * m11 + q12 * m12
+        gt12 = q10 * m20 + q11 * m21 + q12 * m22
+        gj00 = gt00 * V[0, 0] + gt01 * V[0, 1] + gt02 * V[0, 2]
+        gj02 = gt00 * V[2, 0] + gt01 * V[2, 1] + gt02 * V[2, 2]
+        gj11 = gt10 * V[1, 0] + gt11 * V[1, 1] + gt12 * V[1, 2]
+        gj12 = gt10 * V[2, 0] + gt11 * V[2, 1] + gt12 * V[2, 2]
+        # J00 = fx/z, J02 = -fx u/z, J11 = fy/z, J12 = -fy v/z, u = clamp(x/z); behind the
+        # near plane z is replaced by the constant 1, but u = clamp(x) still depends on x
+        if in_front:
+            gz += (-fx * gj00 - fy * gj11 + fx * u * gj02 + fy * v * gj12) * iz2
+        if -limx <= x * iz <= limx:
+            gx += -fx * iz2 * gj02
+            if in_front:
+                gz += fx * x * iz2 * iz * gj02
+        if -limy <= y * iz <= limy:
+            gy += -fy * iz2 * gj12
+            if in_front:
+                gz += fy * y * iz2 * iz * gj12
+    gm[g, 0] = V[0, 0] * gx + V[1, 0] * gy + V[2, 0] * gz
+    gm[g, 1] = V[0, 1] * gx + V[1, 1] * gy + V[2, 1] * gz
+    gm[g, 2] = V[0, 2] * gx + V[1, 2] * gy + V[2, 2] * gz
+
+
 @nb.njit(parallel=True, **_jit)
 def project_bwd(means, quats, scales, w2c, fx, fy, cx, cy, width, height, near, filter2d, compensate,
                 g_means2d, g_conics, g_depths, g_comps):
     """Gradients w.r.t. means (N,3), quats (N,4), scales (N,3) of project_fwd's means2d, conics,
     depths and comps."""
     n = means.shape[0]
-    gm = np.zeros((n, 3), np.float32)
-    gq = np.zeros((n, 4), np.float32)
-    gs = np.zeros((n, 3), np.float32)
+    gm = np.empty((n, 3), np.float32)
+    gq = np.empty((n, 4), np.float32)
+    gs = np.empty((n, 3), np.float32)
     limx = 1.3 * 0.5 * width / fx
     limy = 1.3 * 0.5 * height / fy
     V, t = _rigid(w2c)
     for g in nb.prange(n):
-        (x, y, z, zs, u, v, t00, t01, t02, t10, t11, t12, w, qx, qy, qz, qn,
-         r00, r01, r02, r10, r11, r12, r20, r21, r22, m00, m01, m02, m10, m11, m12, m20, m21, m22,
-         p00, p01, p02, p10, p11, p12) = _setup(means, quats, scales, V, t, g, fx, fy, limx, limy, near)
-        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-            continue  # non-finite mean: culled, zero gradient (not 0 * inf = NaN)
-        in_front = z > near
-        a0 = p00 * p00 + p01 * p01 + p02 * p02
-        b = p00 * p10 + p01 * p11 + p02 * p12
-        c0 = p10 * p10 + p11 * p11 + p12 * p12
-        a = a0 + filter2d
-        c = c0 + filter2d
-        det = a * c - b * b
-        gxm = g_means2d[g, 0]; gym = g_means2d[g, 1]
-        gx = gxm * fx / zs
-        gy = gym * fy / zs
-        gz = g_depths[g]
-        if in_front:
-            gz += -gxm * fx * x / (zs * zs) - gym * fy * y / (zs * zs)
-        if det > 1e-12:
-            gA = g_conics[g, 0]; gB = g_conics[g, 1]; gC = g_conics[g, 2]
-            d2 = det * det
-            ga = (-gA * c * c + gB * b * c - gC * b * b) / d2
-            gb = 0.5 * (2 * gA * b * c + gB * (-det - 2 * b * b) + 2 * gC * a * b) / d2
-            gc = (-gA * b * b + gB * a * b - gC * a * a) / d2
-            ratio = (a0 * c0 - b * b) / det
-            if compensate and ratio > MIP_RATIO_MIN:
-                # comp = sqrt(ratio), ratio = det0 / det: d ratio = (d det0 - ratio d det) / det
-                gr = 0.5 * g_comps[g] / (math.sqrt(ratio) * det)
-                ga += gr * (c0 - ratio * c)
-                gc += gr * (a0 - ratio * a)
-                gb -= gr * b * (1 - ratio)  # halved, as gb
-            # dL/dP = 2 G2 P with G2 = [[ga, gb], [gb, gc]] (gb already halved)
-            q00 = 2 * (ga * p00 + gb * p10); q01 = 2 * (ga * p01 + gb * p11); q02 = 2 * (ga * p02 + gb * p12)
-            q10 = 2 * (gb * p00 + gc * p10); q11 = 2 * (gb * p01 + gc * p11); q12 = 2 * (gb * p02 + gc * p12)
-            # dL/dM = T^T dL/dP
-            gm00 = t00 * q00 + t10 * q10; gm01 = t00 * q01 + t10 * q11; gm02 = t00 * q02 + t10 * q12
-            gm10 = t01 * q00 + t11 * q10; gm11 = t01 * q01 + t11 * q11; gm12 = t01 * q02 + t11 * q12
-            gm20 = t02 * q00 + t12 * q10; gm21 = t02 * q01 + t12 * q11; gm22 = t02 * q02 + t12 * q12
-            s0 = scales[g, 0]; s1 = scales[g, 1]; s2 = scales[g, 2]
-            gs[g, 0] = gm00 * r00 + gm10 * r10 + gm20 * r20
-            gs[g, 1] = gm01 * r01 + gm11 * r11 + gm21 * r21
-            gs[g, 2] = gm02 * r02 + gm12 * r12 + gm22 * r22
-            G00 = gm00 * s0; G01 = gm01 * s1; G02 = gm02 * s2
-            G10 = gm10 * s0; G11 = gm11 * s1; G12 = gm12 * s2
-            G20 = gm20 * s0; G21 = gm21 * s1; G22 = gm22 * s2
-            dw = 2 * (-qz * G01 + qy * G02 + qz * G10 - qx * G12 - qy * G20 + qx * G21)
-            dx = 2 * (qy * G01 + qz * G02 + qy * G10 - 2 * qx * G11 - w * G12 + qz * G20 + w * G21 - 2 * qx * G22)
-            dy = 2 * (-2 * qy * G00 + qx * G01 + w * G02 + qx * G10 + qz * G12 - w * G20 + qz * G21 - 2 * qy * G22)
-            dz = 2 * (-2 * qz * G00 - w * G01 + qx * G02 + w * G10 - 2 * qz * G11 + qy * G12 + qx * G20 + qy * G21)
-            dot = w * dw + qx * dx + qy * dy + qz * dz
-            gq[g, 0] = (dw - w * dot) / qn
-            gq[g, 1] = (dx - qx * dot) / qn
-            gq[g, 2] = (dy - qy * dot) / qn
-            gq[g, 3] = (dz - qz * dot) / qn
-            # dL/dT = dL/dP M^T; T = J V, so dL/dJ = dL/dT V^T (only the 4 non-zero J entries)
-            gt00 = q00 * m00 + q01 * m01 + q02 * m02; gt01 = q00 * m10 + q01 * m11 + q02 * m12
-            gt02 = q00 * m20 + q01 * m21 + q02 * m22
-            gt10 = q10 * m00 + q11 * m01 + q12 * m02; gt11 = q10 * m10 + q11 * m11 + q12 * m12
-            gt12 = q10 * m20 + q11 * m21 + q12 * m22
-            gj00 = gt00 * V[0, 0] + gt01 * V[0, 1] + gt02 * V[0, 2]
-            gj02 = gt00 * V[2, 0] + gt01 * V[2, 1] + gt02 * V[2, 2]
-            gj11 = gt10 * V[1, 0] + gt11 * V[1, 1] + gt12 * V[1, 2]
-            gj12 = gt10 * V[2, 0] + gt11 * V[2, 1] + gt12 * V[2, 2]
-            z2 = zs * zs
-            # J00 = fx/z, J02 = -fx u/z, J11 = fy/z, J12 = -fy v/z, u = clamp(x/z); behind the
-            # near plane z is replaced by the constant 1, but u = clamp(x) still depends on x
-            if in_front:
-                gz += -fx / z2 * gj00 - fy / z2 * gj11 + fx * u / z2 * gj02 + fy * v / z2 * gj12
-            if -limx <= x / zs <= limx:
-                gx += -fx / z2 * gj02
-                if in_front:
-                    gz += fx * x / (z2 * zs) * gj02
-            if -limy <= y / zs <= limy:
-                gy += -fy / z2 * gj12
-                if in_front:
-                    gz += fy * y / (z2 * zs) * gj12
-        gm[g, 0] = V[0, 0] * gx + V[1, 0] * gy + V[2, 0] * gz
-        gm[g, 1] = V[0, 1] * gx + V[1, 1] * gy + V[2, 1] * gz
-        gm[g, 2] = V[0, 2] * gx + V[1, 2] * gy + V[2, 2] * gz
+        _project_grad(g, means, quats, scales, V, t, fx, fy, limx, limy, near, filter2d, compensate,
+                      g_means2d[g, 0], g_means2d[g, 1], g_conics[g, 0], g_conics[g, 1], g_conics[g, 2],
+                      g_depths[g], g_comps[g], gm, gq, gs)
     return gm, gq, gs
 
 
-@nb.njit(**_jit)
+@nb.njit(inline="always", **_jit)
 def _sh_basis(x, y, z, degree, out):
+    """Real SH basis of a unit direction into out[:(degree + 1)^2]."""
     out[0] = SH_C0
     if degree < 1:
         return
@@ -244,6 +274,43 @@ def _sh_basis(x, y, z, degree, out):
     out[15] = SH_C3[6] * x * (xx - 3 * yy)
 
 
+@nb.njit(inline="always", **_jit)
+def _view_basis(g, means, campos, degree, basis):
+    """SH basis of the direction from the camera to mean g (not differentiated) into basis;
+    False where that direction is not finite."""
+    dx = means[g, 0] - campos[0]; dy = means[g, 1] - campos[1]; dz = means[g, 2] - campos[2]
+    l = max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-12)
+    _sh_basis(dx / l, dy / l, dz / l, degree, basis)
+    return math.isfinite(l)
+
+
+@nb.njit(inline="always", **_jit)
+def _sh_color(g, sh, degree, basis, colors):
+    """colors[g] = clamp(SH + 0.5, 0)."""
+    acc0 = acc1 = acc2 = 0.5
+    for k in range((degree + 1) ** 2):
+        acc0 += basis[k] * sh[g, k, 0]; acc1 += basis[k] * sh[g, k, 1]; acc2 += basis[k] * sh[g, k, 2]
+    colors[g, 0] = max(acc0, 0.0); colors[g, 1] = max(acc1, 0.0); colors[g, 2] = max(acc2, 0.0)
+
+
+@nb.njit(inline="always", **_jit)
+def _sh_grad(g, degree, finite, basis, colors, g0, g1, g2, gsh):
+    """gsh[g] from the colour gradient (g0, g1, g2); none through a clamped channel."""
+    nb_ = (degree + 1) ** 2
+    if not finite:  # non-finite mean: culled, zero gradient (not NaN)
+        g0 = g1 = g2 = 0.0
+    g0 = g0 if colors[g, 0] > 0 else 0.0
+    g1 = g1 if colors[g, 1] > 0 else 0.0
+    g2 = g2 if colors[g, 2] > 0 else 0.0
+    for k in range(gsh.shape[1]):
+        bk = basis[k] if k < nb_ else 0.0
+        gsh[g, k, 0] = bk * g0; gsh[g, k, 1] = bk * g1; gsh[g, k, 2] = bk * g2
+
+
+# the per-Gaussian kernels run over chunks of CHUNK Gaussians, each with its own SH basis buffer
+CHUNK = 256
+
+
 @nb.njit(parallel=True, **_jit)
 def sh_basis_all(dirs, degree):
     """Real SH basis (N, 16) for unit directions (N, 3), zero beyond ``degree``."""
@@ -258,38 +325,105 @@ def sh_basis_all(dirs, degree):
 def sh_fwd(sh, means, campos, degree):
     """Colours (N,3) = clamp(SH(dir) + 0.5, 0); dir from the camera to each mean (not differentiated)."""
     n = sh.shape[0]
-    nb_ = (degree + 1) ** 2
-    colors = np.zeros((n, 3), np.float32)
-    basis_all = np.empty((n, 16))
-    for g in nb.prange(n):
-        dx = means[g, 0] - campos[0]; dy = means[g, 1] - campos[1]; dz = means[g, 2] - campos[2]
-        l = max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-12)
-        basis = basis_all[g]
-        _sh_basis(dx / l, dy / l, dz / l, degree, basis)
-        for ch in range(3):
-            acc = 0.5
-            for k in range(nb_):
-                acc += basis[k] * sh[g, k, ch]
-            colors[g, ch] = max(acc, 0.0)
+    colors = np.empty((n, 3), np.float32)
+    for c in nb.prange((n + CHUNK - 1) // CHUNK):
+        basis = np.empty(16)
+        for g in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+            _view_basis(g, means, campos, degree, basis)
+            _sh_color(g, sh, degree, basis, colors)
     return colors
 
 
 @nb.njit(parallel=True, **_jit)
 def sh_bwd(sh, means, campos, degree, colors, g_colors):
     n, K = sh.shape[0], sh.shape[1]
-    nb_ = (degree + 1) ** 2
-    gsh = np.zeros((n, K, 3), np.float32)
-    basis_all = np.empty((n, 16))
-    for g in nb.prange(n):
-        dx = means[g, 0] - campos[0]; dy = means[g, 1] - campos[1]; dz = means[g, 2] - campos[2]
-        l = max(math.sqrt(dx * dx + dy * dy + dz * dz), 1e-12)
-        if not math.isfinite(l):
-            continue  # non-finite mean: culled, zero gradient (not NaN)
-        basis = basis_all[g]
-        _sh_basis(dx / l, dy / l, dz / l, degree, basis)
-        for ch in range(3):
-            if colors[g, ch] <= 0.0:
-                continue
-            for k in range(nb_):
-                gsh[g, k, ch] = basis[k] * g_colors[g, ch]
+    gsh = np.empty((n, K, 3), np.float32)
+    for c in nb.prange((n + CHUNK - 1) // CHUNK):
+        basis = np.empty(16)
+        for g in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+            finite = _view_basis(g, means, campos, degree, basis)
+            _sh_grad(g, degree, finite, basis, colors, g_colors[g, 0], g_colors[g, 1], g_colors[g, 2], gsh)
     return gsh
+
+
+# ------------------------------------------------------------------------------------------
+# render()'s CPU path: projection, colours and the rasterizer's per-Gaussian records in one
+# pass forward, their chain rule in one pass backward
+# ------------------------------------------------------------------------------------------
+
+@nb.njit(parallel=True, **_jit)
+def render_fwd(means, quats, scales, opacities, sh, degree, colors_in, campos, w2c, fx, fy, cx, cy,
+               width, height, near, filter2d, compensate):
+    """project_fwd's outputs, the colours (sh_fwd; colors_in where degree < 0; 0 where culled) and
+    the rasterizer's rectangles and records (raster_cpu.rect_record) of opacities * comps."""
+    n = means.shape[0]
+    means2d = np.empty((n, 2), np.float32)
+    conics = np.empty((n, 3), np.float32)
+    depths = np.empty(n, np.float32)
+    radii = np.empty(n, np.int32)
+    comps = np.empty(n, np.float32)
+    colors = np.empty((n, 3), np.float32)
+    rect = np.empty((n, 4), np.int32)
+    grec = np.empty((n, NREC), np.float32)
+    limx = 1.3 * 0.5 * width / fx
+    limy = 1.3 * 0.5 * height / fy
+    V, t = _rigid(w2c)
+    for ci in nb.prange((n + CHUNK - 1) // CHUNK):
+        basis = np.empty(16)
+        for g in range(ci * CHUNK, min(n, (ci + 1) * CHUNK)):
+            _project(g, means, quats, scales, opacities, V, t, fx, fy, cx, cy, limx, limy, width, height, near,
+                     filter2d, compensate, means2d, conics, depths, radii, comps)
+            if degree < 0:
+                for ch in range(3):
+                    colors[g, ch] = colors_in[g, ch]
+            elif radii[g] > 0:
+                _view_basis(g, means, campos, degree, basis)
+                _sh_color(g, sh, degree, basis, colors)
+            else:
+                for ch in range(3):
+                    colors[g, ch] = 0
+            rect_record(g, means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2],
+                        opacities[g] * comps[g], colors[g, 0], colors[g, 1], colors[g, 2], depths[g], radii[g],
+                        width, height, rect, grec)
+    return means2d, conics, depths, radii, comps, colors, rect, grec
+
+
+@nb.njit(parallel=True, **_jit)
+def render_bwd(means, quats, scales, opacities, sh, degree, colors, campos, w2c, fx, fy, cx, cy,
+               width, height, near, filter2d, compensate, comps, grad):
+    """Gradients w.r.t. means, quats, scales, opacities and sh (N, K, 3; degree < 0: none, the
+    colours' are grad[:, 6:9]) from those of means2d, conics, the rasterized opacity, colour and
+    depth (grad (N, 10), the rasterizer's columns). A zero row gives zeros without work."""
+    n = means.shape[0]
+    gm = np.empty((n, 3), np.float32)
+    gq = np.empty((n, 4), np.float32)
+    gs = np.empty((n, 3), np.float32)
+    gop = np.empty(n, np.float32)
+    gsh = np.empty((sh.shape[0], sh.shape[1], 3), np.float32)
+    limx = 1.3 * 0.5 * width / fx
+    limy = 1.3 * 0.5 * height / fy
+    V, t = _rigid(w2c)
+    for ci in nb.prange((n + CHUNK - 1) // CHUNK):
+        basis = np.empty(16)
+        for g in range(ci * CHUNK, min(n, (ci + 1) * CHUNK)):
+            gop[g] = grad[g, 5] * comps[g]
+            live = False
+            for j in range(10):
+                live = live or grad[g, j] != 0
+            if not live:
+                for j in range(3):
+                    gm[g, j] = 0; gs[g, j] = 0
+                for j in range(4):
+                    gq[g, j] = 0
+                if degree >= 0:
+                    for k in range(gsh.shape[1]):
+                        for ch in range(3):
+                            gsh[g, k, ch] = 0
+                continue
+            _project_grad(g, means, quats, scales, V, t, fx, fy, limx, limy, near, filter2d, compensate,
+                          grad[g, 0], grad[g, 1], grad[g, 2], grad[g, 3], grad[g, 4], grad[g, 9],
+                          grad[g, 5] * opacities[g], gm, gq, gs)
+            if degree >= 0:
+                finite = _view_basis(g, means, campos, degree, basis)
+                _sh_grad(g, degree, finite, basis, colors, grad[g, 6], grad[g, 7], grad[g, 8], gsh)
+    return gm, gq, gs, gop, gsh

@@ -237,41 +237,45 @@ def count(typingctx, m):
     return types.int64(m), codegen
 
 
+@nb.njit(inline="always", **_jit)
+def rect_record(g, mx, my, a, b, c, op, cr, cg, cbl, z, radius, width, height, rect, grec):
+    """Gaussian g's inclusive pixel rectangle holding every pixel centre it can touch (3 sigma,
+    or less where low opacity makes alpha < 1/255 sooner; x0 > x1 if none) into rect[g], and
+    its instance record into grec[g]."""
+    rect[g, 0] = 1; rect[g, 1] = 0; rect[g, 2] = 1; rect[g, 3] = 0
+    if radius <= 0 or not op > ALPHA_MIN:
+        return
+    det = a * c - b * b
+    if not det > 0.0:
+        return
+    # power below which alpha < 1/255 (or outside 3 sigma): skip without exp()
+    pt = max(POWER_MIN, math.log(ALPHA_MIN / op))
+    k2 = -2.0 * pt
+    hx = math.sqrt(k2 * c / det) * (1.0 + 1e-4) + 1e-3
+    hy = math.sqrt(k2 * a / det) * (1.0 + 1e-4) + 1e-3
+    if not (math.isfinite(hx) and math.isfinite(hy) and math.isfinite(mx) and math.isfinite(my)):
+        return
+    x0 = max(0.0, math.ceil(mx - hx - 0.5)); x1 = min(width - 1.0, math.floor(mx + hx - 0.5))
+    y0 = max(0.0, math.ceil(my - hy - 0.5)); y1 = min(height - 1.0, math.floor(my + hy - 0.5))
+    if x0 > x1 or y0 > y1:
+        return
+    rect[g, 0] = int(x0); rect[g, 1] = int(x1); rect[g, 2] = int(y0); rect[g, 3] = int(y1)
+    grec[g, _MX] = mx; grec[g, _MY] = my
+    grec[g, _CA] = a; grec[g, _CB] = b; grec[g, _CC] = c
+    grec[g, _OP] = op; grec[g, _PT] = pt
+    grec[g, _R] = cr; grec[g, _G] = cg; grec[g, _B] = cbl
+    grec[g, _Z] = z
+
+
 @nb.njit(parallel=True, **_jit)
 def _pixel_rects(means2d, conics, opacities, colors, depths, radii, width, height):
-    """Per Gaussian: the inclusive pixel rectangle holding every pixel centre it can touch
-    (3 sigma, or less where low opacity makes alpha < 1/255 sooner; x0 > x1 if none), and its
-    instance record."""
+    """Per Gaussian: its pixel rectangle and instance record (rect_record)."""
     n = means2d.shape[0]
     rect = np.empty((n, 4), np.int32)
     grec = np.empty((n, NREC), np.float32)
     for g in nb.prange(n):
-        rect[g, 0] = 1; rect[g, 1] = 0; rect[g, 2] = 1; rect[g, 3] = 0
-        op = opacities[g]
-        if radii[g] <= 0 or not op > ALPHA_MIN:
-            continue
-        a = conics[g, 0]; b = conics[g, 1]; c = conics[g, 2]
-        det = a * c - b * b
-        if not det > 0.0:
-            continue
-        # power below which alpha < 1/255 (or outside 3 sigma): skip without exp()
-        pt = max(POWER_MIN, math.log(ALPHA_MIN / op))
-        k2 = -2.0 * pt
-        hx = math.sqrt(k2 * c / det) * (1.0 + 1e-4) + 1e-3
-        hy = math.sqrt(k2 * a / det) * (1.0 + 1e-4) + 1e-3
-        mx = means2d[g, 0]; my = means2d[g, 1]
-        if not (math.isfinite(hx) and math.isfinite(hy) and math.isfinite(mx) and math.isfinite(my)):
-            continue
-        x0 = max(0.0, math.ceil(mx - hx - 0.5)); x1 = min(width - 1.0, math.floor(mx + hx - 0.5))
-        y0 = max(0.0, math.ceil(my - hy - 0.5)); y1 = min(height - 1.0, math.floor(my + hy - 0.5))
-        if x0 > x1 or y0 > y1:
-            continue
-        rect[g, 0] = int(x0); rect[g, 1] = int(x1); rect[g, 2] = int(y0); rect[g, 3] = int(y1)
-        grec[g, _MX] = mx; grec[g, _MY] = my
-        grec[g, _CA] = a; grec[g, _CB] = b; grec[g, _CC] = c
-        grec[g, _OP] = op; grec[g, _PT] = pt
-        grec[g, _R] = colors[g, 0]; grec[g, _G] = colors[g, 1]; grec[g, _B] = colors[g, 2]
-        grec[g, _Z] = depths[g]
+        rect_record(g, means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2], opacities[g],
+                    colors[g, 0], colors[g, 1], colors[g, 2], depths[g], radii[g], width, height, rect, grec)
     return rect, grec
 
 
@@ -623,10 +627,14 @@ class CpuRasterizer:
 
     def forward(self, means2d, conics, opacities, colors, depths, radii, width, height):
         rect, grec = _pixel_rects(means2d, conics, opacities, colors, depths, radii, width, height)
+        return self.forward_rects(rect, grec, depths, width, height)
+
+    def forward_rects(self, rect, grec, depths, width, height):
+        """forward() from the rectangles and records (rect_record) of the Gaussians."""
         offsets, inst = _bin(rect, depths, width, height, self.tile)
         rec, irect = _gather(inst, rect, grec)
         color, depth, trans, last = _forward(offsets, rec, irect, width, height, self.tile)
-        self.saved = (offsets, inst, rec, irect, last, trans, width, height, means2d.shape[0])
+        self.saved = (offsets, inst, rec, irect, last, trans, width, height, rect.shape[0])
         return color, depth, 1.0 - trans
 
     def backward(self, g_color, g_depth, g_alpha):
