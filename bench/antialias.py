@@ -1,4 +1,4 @@
-"""Anti-aliasing: Mip-Splatting's filters (TrainConfig.antialias, the default) against INRIA's fixed
+"""Anti-aliasing: Mip-Splatting's filters (TrainConfig.antialias; the artist preset's) against INRIA's fixed
 0.3 px^2 dilation.   Run:  .venv-bpy-5.3.1/bin/python bench/antialias.py   (any bpy; 5.3+ adds
 the native-splat check)  [--iterations 3000] [--json bench/results/antialias.json]
 

@@ -190,8 +190,12 @@ def test_refinement_goes_on_through_the_stages(data):
 
 
 def test_scan_settings_reach_the_trainer_and_are_checked():
-    assert ScanConfig().densify.value == "default"             # the shipped default is unchanged
-    assert train_config(ScanConfig().resolved()).densify == "default"
+    assert ScanConfig().densify.value == "auto"                # the quality preset's:
+    assert train_config(ScanConfig().resolved()).densify == "default"         # default for standard,
+    art = train_config(ScanConfig(quality="artist").resolved())               # mcmc and the filters for artist
+    assert art.densify == "mcmc" and art.antialias
+    assert not train_config(ScanConfig(quality="artist", antialias="off").validate().resolved()).antialias
+    assert train_config(ScanConfig(quality="artist", densify="default").resolved()).densify == "default"
     tc = train_config(ScanConfig(quality="artist", densify="mcmc").validate().resolved())
     s = tc.scaled_strategy()
     assert isinstance(s, MCMCStrategy) and s.cap_max is None
@@ -207,7 +211,7 @@ def test_scan_settings_reach_the_trainer_and_are_checked():
                       (dict(densify="mcmc", cap_max=1.5), "cap_max must be a whole number")]:
         with pytest.raises(ConfigError, match=match):
             ScanConfig(**kw).validate()
-    with pytest.raises(ConfigError, match="densify must be one of default, mcmc"):
+    with pytest.raises(ConfigError, match="densify must be one of auto, default, mcmc"):
         ScanConfig(densify="fast")
     with pytest.raises(ValueError, match="densify must be 'default' or 'mcmc'"):
         TrainConfig(densify="fast").scaled_strategy()

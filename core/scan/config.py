@@ -30,8 +30,15 @@ class Layout(str, Enum):
 
 
 class Densify(str, Enum):
+    AUTO = "auto"        # the quality preset's
     DEFAULT = "default"  # INRIA's clone / split / prune on screen gradients (max_gaussians caps it)
     MCMC = "mcmc"        # 3DGS-MCMC: Gaussians relocated within a fixed budget (cap_max)
+
+
+class Switch(str, Enum):
+    AUTO = "auto"        # the quality preset's
+    ON = "on"
+    OFF = "off"
 
 
 class Quality(str, Enum):
@@ -48,6 +55,8 @@ class Preset:
     samples: int        # Cycles samples per pixel
     stages: str = ""    # coarse-to-fine training (see parse_stages)
     densify_until: float = 0.5   # fraction of the budget with densification (INRIA: 15k of 30k)
+    densify: str = "default"     # Densify: how the Gaussians grow
+    antialias: bool = False      # Mip-Splatting's filters instead of the fixed dilation
 
 
 QUALITY_PRESETS = {
@@ -58,7 +67,9 @@ QUALITY_PRESETS = {
     # eighth (11-12 min measured; 450 fewer 512 px iterations than a fifth cost 0.05-0.07 dB);
     # densification ends at half the budget, as INRIA's
     # (into the fine stages it grew opaque clusters the views could not remove: docs/history.md)
-    Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.875"),
+    # MCMC with a budget that follows the stage and the anti-aliasing filters: the duck at 512 px
+    # 33.66 dB against 32.53 (docs/results.md, the quality presets)
+    Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.875", densify="mcmc", antialias=True),
 }
 
 
@@ -188,16 +199,18 @@ class ScanConfig:
                      "sunrise sunset")
     init_points: int = _opt(5000, "random initial Gaussians inside the object's bounds")
     max_gaussians: int = _opt(200_000, "densification stops at this many Gaussians (densify default)")
-    densify: Densify = _opt(Densify.DEFAULT, "how the Gaussians grow: default (INRIA's clone, split and prune "
-                            "on screen gradients, up to max_gaussians) or mcmc (3DGS as Markov chain Monte Carlo: "
-                            "nearly transparent Gaussians moved onto opaque ones and a twentieth more added every "
-                            "refinement up to cap_max, with noise on their positions)")
+    densify: Densify = _opt(Densify.AUTO, "how the Gaussians grow: auto (the quality preset's: mcmc for artist, "
+                            "else default), default (INRIA's clone, split and prune on screen gradients, up to "
+                            "max_gaussians) or mcmc (3DGS as Markov chain Monte Carlo: nearly transparent Gaussians "
+                            "moved onto opaque ones and a twentieth more added every refinement up to cap_max, with "
+                            "noise on their positions)")
     cap_max: int = _opt(0, "densify mcmc: the Gaussian budget (0: one Gaussian per 8 pixels of a view, e.g. "
                         "32,768 at 512 px, at least init_points); coarse to fine, each stage holds its share of "
                         "the pixels")
-    antialias: bool = _opt(False, "Mip-Splatting's anti-aliasing (a 3D smoothing filter from the views' sampling "
-                           "rates and a 2D mip filter) instead of a fixed 0.3 px^2 dilation: the asset looks the "
-                           "same at any size and in any viewer")
+    antialias: Switch = _opt(Switch.AUTO, "Mip-Splatting's anti-aliasing (a 3D smoothing filter from the views' "
+                             "sampling rates and a 2D mip filter) instead of a fixed 0.3 px^2 dilation, so the asset "
+                             "looks the same at any size and in any viewer: auto (the quality preset's: on for "
+                             "artist), on or off")
     warmup: int = _opt(300, "no view is added before this iteration (capped at a quarter of the budget)")
     select_iterations: int = _opt(0, "active: choose the views on a provisional reconstruction of this many "
                                   "iterations, then train a fresh one for --iterations on all of them (0: one "
@@ -224,11 +237,13 @@ class ScanConfig:
         return QUALITY_PRESETS[self.quality]
 
     def resolved(self) -> "ScanConfig":
-        """A copy with resolution, iterations and samples taken from the preset where unset, and
-        mode auto made concrete (:meth:`auto_mode`)."""
+        """A copy with resolution, iterations, samples, stages, densify and antialias taken from the
+        preset where unset (or auto), and mode auto made concrete (:meth:`auto_mode`)."""
         p = self.preset
         mode = self.auto_mode() if self.mode is ScanMode.AUTO else self.mode
-        return replace(self, mode=mode,
+        densify = Densify(p.densify) if self.densify is Densify.AUTO else self.densify
+        antialias = (Switch.ON if p.antialias else Switch.OFF) if self.antialias is Switch.AUTO else self.antialias
+        return replace(self, mode=mode, densify=densify, antialias=antialias,
                        **{k: getattr(p, k) if getattr(self, k) is None else getattr(self, k)
                           for k in ("resolution", "iterations", "samples", "stages")})
 

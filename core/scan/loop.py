@@ -22,7 +22,7 @@ from ..training.mcmc import MCMCStrategy
 from ..training.trainer import Trainer, TrainConfig
 from ..viewpoints import farthest_point_order
 from .checkpoint import ScanStore
-from .config import ScanConfig, ScanMode
+from .config import ScanConfig, ScanMode, Switch
 from .evaluation import evaluate
 from .protocol import FG_MIN, CaptureCancelled, CaptureFailed, Pool, view_name
 from .policies import Policy, SelectionCancelled, SelectionContext, get_policy, select
@@ -85,6 +85,7 @@ def first_view(config: ScanConfig, n: int) -> int:
 def train_config(config: ScanConfig, iterations: int | None = None) -> TrainConfig:
     """The trainer's settings (``iterations``: another budget, a two-phase scan's provisional one)."""
     from .config import parse_stages
+    config = config.resolved()
     until = config.preset.densify_until   # a fraction of the budget (0.5: INRIA)
     stages = parse_stages(config.stages)
     mcmc = MCMCStrategy(cap_max=config.cap_max or None)
@@ -93,7 +94,8 @@ def train_config(config: ScanConfig, iterations: int | None = None) -> TrainConf
     return TrainConfig(iterations=iterations or config.iterations, seed=config.seed, init_points=config.init_points,
                        strategy=DefaultStrategy(max_gaussians=config.max_gaussians,
                                                 densify_until=int(round(until * 30000))),
-                       densify=config.densify.value, mcmc=mcmc, antialias=config.antialias, stages=stages)
+                       densify=config.densify.value, mcmc=mcmc, antialias=config.antialias is Switch.ON,
+                       stages=stages)
 
 
 def run_scan(config: ScanConfig, setup: ScanSetup, capture: Capture, progress: Progress | None = None,
