@@ -7,7 +7,8 @@ calibration (core/weights/auto3r_uq_calibration.json) and prints the mean absolu
 the bias (predicted minus true), with whether the calibration's domain covers the group (layout,
 resolution, view budget). ``--refit GROUPS`` also fits the calibration's features on those
 groups' states (every selection step and the final one) and reports it on every group, so a
-refit is judged on groups it was not fitted on.
+refit is judged on groups it was not fitted on (``--final-only``: fitted on the final states alone).
+The selection steps' error is shown beside the final states': a stop rule reads those.
 """
 from __future__ import annotations
 
@@ -33,22 +34,28 @@ def _table(coef: dict, groups: dict, cal: Calibration) -> list[dict]:
             continue
         p, t = predict(coef, final), np.array([r["psnr"] for r in final])
         r0 = final[0]
-        out.append({"group": name, "runs": len(final), "mae": float(np.abs(p - t).mean()),
+        steps = [r for r in rows if not r["final"]]   # the selection steps (what a stop rule reads)
+        steps_mae = float(np.abs(predict(coef, steps) - np.array([r["psnr"] for r in steps])).mean()) if steps else None
+        out.append({"group": name, "runs": len(final), "mae": float(np.abs(p - t).mean()), "steps_mae": steps_mae,
                     "bias": float((p - t).mean()), "layout": r0["layout"], "resolution": r0["resolution"],
                     "views": r0["budget"], "rough": cal.covers(r0["layout"], r0["resolution"], r0["budget"])})
     return out
 
 
 def _print(title: str, rows: list[dict]) -> None:
-    print(f"\n{title}\n\n| group | runs | MAE dB | bias dB | calibrated for it |\n|---|---:|---:|---:|---|")
+    print(f"\n{title}\n\n| group | runs | MAE dB | bias dB | selection steps: MAE dB | calibrated for it |\n"
+          "|---|---:|---:|---:|---:|---|")
     for r in rows:
-        print(f"| {r['group']} | {r['runs']} | {r['mae']:.2f} | {r['bias']:+.2f} | {'no: ' + r['rough'] if r['rough'] else 'yes'} |")
+        st = "-" if r["steps_mae"] is None else f"{r['steps_mae']:.2f}"
+        print(f"| {r['group']} | {r['runs']} | {r['mae']:.2f} | {r['bias']:+.2f} | {st} | "
+              f"{'no: ' + r['rough'] if r['rough'] else 'yes'} |")
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--group", action="append", required=True, metavar="NAME=DIR[,DIR]")
     ap.add_argument("--refit", default=None, metavar="NAME,NAME", help="fit on these groups' states too")
+    ap.add_argument("--final-only", action="store_true", help="refit on the scans' final states only")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     groups, dirs_of = {}, {}
@@ -69,8 +76,8 @@ def main(argv=None):
         unknown = [n for n in names if n not in groups]
         if unknown:
             raise SystemExit(f"--refit: unknown group(s) {', '.join(unknown)}")
-        coef = fit([r for n in names for r in groups[n]], SETS[WRITTEN])
-        report["refit"] = {"on": names, "coef": coef, "table": _table(coef, groups, cal)}
+        coef = fit([r for n in names for r in groups[n] if r["final"] or not args.final_only], SETS[WRITTEN])
+        report["refit"] = {"on": names, "final_only": args.final_only, "coef": coef, "table": _table(coef, groups, cal)}
         _print(f"Refitted on {', '.join(names)}", report["refit"]["table"])
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

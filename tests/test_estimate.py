@@ -74,6 +74,9 @@ def test_calibration_belongs_to_its_weights(tmp_path):
     feats = features({"predicted_log10_u": -1.0, "train_psnr": 30.0}, 128)
     assert cal.psnr(feats) == pytest.approx(10.0 + 15.0 + 1.0 + 15.0)
     assert cal.psnr({**feats, "train_psnr": None}) is None      # a feature it uses is missing
+    f = features({"predicted_log10_u": -1.0, "train_psnr": 30.0}, 128, views=40, layout="robot")
+    assert (f["log2_views"], f["train_psnr_log2_views"], f["robot"], f["hemisphere"]) == (1.0, 30.0, 1.0, 0.0)
+    assert Calibration(1.0, {"log2_views": 2.0}).psnr(feats) is None   # uses the view count: unknown here
     w.write_bytes(w.read_bytes() + b"\0")          # the weights changed: the fit no longer applies
     assert Calibration.load(w) is None
     for bad in ("{not json", '{"a": 1, "b": -15}', '{"intercept": 1, "coef": {"mystery": 2}}'):
