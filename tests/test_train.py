@@ -155,7 +155,7 @@ def reconstruction(data):
     setup = ScanSetup([v.camera for v in train], [v.camera for v in evals], np.zeros(3), 0.92,
                       np.array(BOX_MIN), np.array(BOX_MAX), DIST)
     config = ScanConfig(mode=ScanMode.FIXED, views=N_TRAIN, eval_views=N_EVAL, iterations=ITERS,
-                        init_points=300, seed=0, max_gaussians=1000, eval_every=100, antialias=True)
+                        init_points=300, seed=0, max_gaussians=1000, eval_every=100, antialias="on")
     result = run_scan(config, setup, lambda pool, i: (train if pool is Pool.CANDIDATE else evals)[i],
                       progress=lambda info: progress.append(info) if info["stage"] == "train" else None)
     # the scan's trainer is the pipeline configuration's: same schedule, same cap
@@ -614,9 +614,10 @@ def test_coarse_to_fine_stages(data):
     with pytest.raises(ConfigError, match="PX@FRACTION"):
         ScanConfig(stages="64").validate()
     assert ScanConfig(quality="artist").resolved().stages == "128@0,256@0.55,512@0.875"
-    # its densification ends at half the budget: running it into the fine stages cost the duck 8 dB
+    # with the default densification it ends at half the budget (running it into the fine stages
+    # cost the duck 8 dB); the preset's own MCMC refines into the last stage (test_mcmc.py)
     from auto3r.core.scan.loop import train_config
-    assert train_config(ScanConfig(quality="artist").resolved()).scaled_strategy().densify_until == 3000
+    assert train_config(ScanConfig(quality="artist", densify="default").resolved()).scaled_strategy().densify_until == 3000
     # screen gradients grow with the stage size ** stage_grad_power (16 px first, 32 px capture)
     full = train[0].camera
     assert [_trainer(train[:1], stages=((0.0, 16), (0.5, 0)), stage_grad_power=p)._grad_scale(full)

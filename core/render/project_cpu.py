@@ -143,8 +143,8 @@ def project_fwd(means, quats, scales, opacities, w2c, fx, fy, cx, cy, width, hei
     return means2d, conics, depths, radii, comps
 
 
-# the chain rule of _project, inlined whole (one function: numba cannot share the 41-value
-# unpacking of _setup's result)
+# numba kernel, the chain rule of _project inlined whole (one function: numba cannot share the
+# 41-value unpacking of _setup's result)
 @nb.njit(inline="always", **_jit)
 def _project_grad(g, means, quats, scales, V, t, fx, fy, limx, limy, near, filter2d, compensate,
                   gxm, gym, gA, gB, gC, gz, g_comp, gm, gq, gs):

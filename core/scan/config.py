@@ -333,22 +333,27 @@ class ScanConfig:
         if c.hdri not in HDRI_NAMES:
             raise ConfigError(f"{{hdri}} must be one of {', '.join(HDRI_NAMES)}, not {c.hdri!r}", ("hdri",))
         if active:
-            from .policies import available_policies, check_name
-            from .policies.registry import MOVED
-            try:
-                check_name(c.policy)        # a deprecated name warns once, in one line
-            except ValueError:
-                moved = " (a research variant, run only by the benchmarks: bench/active.py)" if c.policy in MOVED else ""
-                raise ConfigError(f"{{policy}} must be one of {', '.join(available_policies())}, "
-                                  f"not {c.policy!r}{moved}", ("policy",)) from None
-            from .schedule import view_schedule
-            name = "select_iterations" if c.select_iterations else "iterations"
-            try:
-                view_schedule(c.select_iterations or c.iterations, c.initial_views, c.views, warmup=c.warmup)
-            except ValueError:
-                raise ConfigError(f"{c.select_iterations or c.iterations} {{{name}}} are too few to add "
-                                  f"{c.views - c.initial_views} views; raise {{{name}}}", (name,)) from None
+            self._check_active(c)
         return self
+
+    @staticmethod
+    def _check_active(c: "ScanConfig") -> None:
+        """An active scan's policy name and view schedule."""
+        from .policies import available_policies, check_name
+        from .policies.registry import MOVED
+        try:
+            check_name(c.policy)        # a deprecated name warns once, in one line
+        except ValueError:
+            moved = " (a research variant, run only by the benchmarks: bench/active.py)" if c.policy in MOVED else ""
+            raise ConfigError(f"{{policy}} must be one of {', '.join(available_policies())}, "
+                              f"not {c.policy!r}{moved}", ("policy",)) from None
+        from .schedule import view_schedule
+        name = "select_iterations" if c.select_iterations else "iterations"
+        try:
+            view_schedule(c.select_iterations or c.iterations, c.initial_views, c.views, warmup=c.warmup)
+        except ValueError:
+            raise ConfigError(f"{c.select_iterations or c.iterations} {{{name}}} are too few to add "
+                              f"{c.views - c.initial_views} views; raise {{{name}}}", (name,)) from None
 
     @staticmethod
     def _check_robot(c: "ScanConfig", active: bool) -> None:
