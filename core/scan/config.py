@@ -67,8 +67,8 @@ QUALITY_PRESETS = {
     # eighth (11-12 min measured; 450 fewer 512 px iterations than a fifth cost 0.05-0.07 dB);
     # densification ends at half the budget, as INRIA's
     # (into the fine stages it grew opaque clusters the views could not remove: docs/history.md)
-    # MCMC with a budget that follows the stage and the anti-aliasing filters: the duck at 512 px
-    # 33.66 dB against 32.53 (docs/results.md, the quality presets)
+    # MCMC with a budget that follows the stage and the anti-aliasing filters: at 512 px the duck
+    # 33.66 dB against 32.53, Suzanne 32.89 against 32.45 (docs/results.md, the quality presets)
     Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.875", densify="mcmc", antialias=True),
 }
 
