@@ -63,12 +63,11 @@ QUALITY_PRESETS = {
     Quality.PREVIEW: Preset(64, 1000, 8),       # a quick look (~20 s on 2 cores)
     Quality.STANDARD: Preset(128, 3000, 32),    # the default (~1.5 min on 2 cores)
     Quality.HIGH: Preset(256, 10000, 64),       # a GPU or patience
-    # 512 px on a CPU: views chosen while training at 128 px, then 256 px, 512 px for the last
-    # eighth (11-12 min measured; 450 fewer 512 px iterations than a fifth cost 0.05-0.07 dB);
-    # densification ends at half the budget, as INRIA's
-    # (into the fine stages it grew opaque clusters the views could not remove: docs/history.md)
-    # MCMC with a budget that follows the stage and the anti-aliasing filters: at 512 px the duck
-    # 33.66 dB against 32.53, Suzanne 32.89 against 32.45 (docs/results.md, the quality presets)
+    # 512 px on a CPU: 128 px, then 256 px, 512 px for the last eighth (450 fewer 512 px
+    # iterations than a fifth cost 0.05-0.07 dB). The default densification could not grow into
+    # the fine stages (opaque clusters the views could not remove: docs/history.md); MCMC, with a
+    # budget that follows the stage, and the anti-aliasing filters do: at 512 px the duck 33.66 dB
+    # against 32.53, Suzanne 32.89 against 32.45, 22-27 min under load (docs/results.md, presets)
     Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.875", densify="mcmc", antialias=True),
 }
 
