@@ -44,9 +44,10 @@ METHODS = [("AUTO3R", "Auto3R", "The data-driven Auto3R next-best-view policy, c
            ("COVERAGE", "Coverage", "The candidate farthest from the captured views (heuristic)", 3),
            ("FISHERRF", "FisherRF", "Fisher information of the current reconstruction", 1),
            ("RANDOM", "Random", "A random candidate each step (baseline)", 2)]
-SELECTIONS = [("AUTO", "Automatic", "Well-spread views where a capture is a cheap render (as good as chosen ones "
-                                    "in half the time, measured); the Method chooses them on the robot, with a "
-                                    "stop target, or when another Method is picked", 0),
+SELECTIONS = [("AUTO", "Automatic", "Well-spread views (on the robot, visited in the quickest order): as good as "
+                                    "chosen ones in less time, measured; the Method chooses them with a stop "
+                                    "target, travel, a robot budget or path frames, or when another Method is "
+                                    "picked", 0),
               ("ACTIVE", "Chosen by Method", "The Method chooses each next view from the reconstruction so far", 1),
               ("FIXED", "Well Spread", "The views spread evenly over the layout, no selection", 2)]
 METHOD_POLICIES = {"AUTO3R": "auto3r", "AUTO3R_PAPER": "auto3r-paper", "COVERAGE": "coverage",

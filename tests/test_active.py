@@ -472,15 +472,17 @@ def test_a_two_phase_scan_stopped_in_either_phase_resumes_to_the_same_scan(repla
 
 
 def test_auto_mode_selects_only_where_it_was_measured_to_pay():
-    """The default mode: fixed well-spread views for a Blender scan of the sphere or hemisphere;
-    active for the robot, a stop target, a named policy or the two-phase selection; an explicit
-    mode is kept."""
+    """The default mode: fixed well-spread views for a Blender scan of the sphere or hemisphere and a
+    planned tour on the robot; active for a stop target, a named policy, the two-phase selection or
+    the robot's travel, budget and path selection; an explicit mode is kept."""
     from auto3r.core.scan.config import ScanMode
     assert ScanConfig().mode is ScanMode.AUTO
-    for kw, views in (({}, 20), ({"layout": "hemisphere"}, 20), ({"policy": "auto3r", "views": 32}, 32)):
+    for kw, views in (({}, 20), ({"layout": "hemisphere"}, 20), ({"policy": "auto3r", "views": 32}, 32),
+                      ({"layout": "robot", "views": 12}, 12)):
         c = ScanConfig(**kw).validate().resolved()
         assert c.mode is ScanMode.FIXED and c.views == views and ScanConfig(**kw).pool_size == views, kw
-    for kw in ({"layout": "robot"}, {"stop_at": 30.0}, {"stop_gain": 0.2}, {"policy": "coverage"},
+    for kw in ({"layout": "robot", "travel": 0.5}, {"layout": "robot", "robot_budget": 60.0},
+               {"layout": "robot", "path_frames": 4}, {"stop_at": 30.0}, {"stop_gain": 0.2}, {"policy": "coverage"},
                {"select_iterations": 1500}, {"uq_weights": "w.pt"}):
         assert ScanConfig(**kw).validate().resolved().mode is ScanMode.ACTIVE, kw
     assert ScanConfig(mode="active").resolved().mode is ScanMode.ACTIVE

@@ -137,8 +137,9 @@ class ScanConfig:
     # what the scan does
     mode: ScanMode = _opt(ScanMode.AUTO, "auto (the default): fixed where a capture is a cheap Blender render "
                           "(the sphere and hemisphere layouts: well-spread views measured as good as chosen ones "
-                          "in half the time), active for the robot layout, a stop target, a policy other than "
-                          "the default or --uq-weights; active: the policy chooses each next view; fixed: train "
+                          "in half the time) and a planned tour on the robot (as good as chosen poses, in fewer "
+                          "robot seconds); active for a stop target, a policy other than the default, "
+                          "--uq-weights, --travel, --robot-budget or --path-frames; active: the policy chooses each next view; fixed: train "
                           "on the views of the layout with no selection")
     policy: str = _opt(DEFAULT_POLICY, "next-best-view policy: auto3r (the default: the data-driven uncertainty "
                        "model where no captured view saw the surface, times how much the captured images disagree "
@@ -250,12 +251,13 @@ class ScanConfig:
         """What ``mode`` auto means for these settings. Measured (docs/results.md, planned or active):
         20 well-spread views trained from the start match the best active scan on the development
         objects (+0.09 dB for it, 18 pairs) and beat the one-phase scan by 0.29 dB, are ahead at 8
-        views and on five held-out real meshes (+1.42 dB), in about half the time; on the robot
-        selection leads at equal views. So selection is used where captures are costly (the
-        robot's moves) or it is asked for: an early stop from the estimate, a named policy or
-        uncertainty model, the two-phase selection."""
-        if (self.layout is Layout.ROBOT or self.stop_at or self.stop_gain or self.select_iterations
-                or self.policy != DEFAULT_POLICY or self.uq_weights):
+        views and on five held-out real meshes (+1.42 dB), in about half the time; on the robot a
+        planned tour of spread reachable poses is level with selection on held-out meshes (-0.04 dB,
+        25 pairs) in 7.6 fewer robot seconds. So selection is used only where it is asked for: an
+        early stop from the estimate, a named policy or uncertainty model, the two-phase selection,
+        or the robot's travel-aware, budgeted or path selection."""
+        if (self.stop_at or self.stop_gain or self.select_iterations or self.policy != DEFAULT_POLICY
+                or self.uq_weights or self.travel or self.robot_budget or self.path_frames):
             return ScanMode.ACTIVE
         return ScanMode.FIXED
 

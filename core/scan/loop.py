@@ -127,7 +127,7 @@ def run_scan(config: ScanConfig, setup: ScanSetup, capture: Capture, progress: P
 def _fit_to_pool(config: ScanConfig, setup: ScanSetup) -> tuple[ScanConfig, list[str]]:
     """A robot pool smaller than the view budget: scan every reachable view, and say so."""
     n = len(setup.candidates)
-    if setup.robot is None or config.mode is not ScanMode.ACTIVE or n >= config.views:
+    if setup.robot is None or n >= config.views:
         return config, []
     fitted = replace(config, views=n, initial_views=min(config.initial_views, n))
     return fitted, [f"the arm reaches {n} of the {setup.robot.lattice} lattice poses: the scan takes those "
