@@ -21,6 +21,7 @@ from . import filters, gaussians as G
 from ..cameras import Camera
 from .densify import DefaultStrategy
 from .mcmc import MCMCStrategy
+from .poses import PoseConfig, PoseRefiner
 from ..fileio import atomic_write_bytes
 from .losses import photometric_loss
 from ..render import RenderResult, render
@@ -65,6 +66,9 @@ class TrainConfig:
     # views train at that size (0: as captured); () trains at the capture size throughout
     stages: tuple = ()
     stage_grad_power: float = 1.0     # screen gradients x (stage size / first size) ** this
+    # live captures: learn a correction of each training view's pose with the Gaussians (poses.py)
+    pose_refine: bool = False
+    pose: PoseConfig = field(default_factory=PoseConfig)
 
     @property
     def factor(self) -> float:
@@ -139,6 +143,7 @@ class Trainer:
         self.history: list[dict] = []
         self.seconds = 0.0
         self.filter3d = filters.Filter3D() if config.antialias else None
+        self.poses = PoseRefiner(config.pose, config.iterations) if config.pose_refine else None
         for v in views:
             self.add_view(v)
 
@@ -240,6 +245,8 @@ class Trainer:
             self._take_snapshot()
         i = self._next_view()
         cam, gt = self._training_pair(i)
+        if self.poses is not None:
+            cam = self.poses.camera(i, cam)
         for group in self.optimizer.param_groups:
             if group["name"] == "means":
                 group["lr"] = self._means_lr()
@@ -252,6 +259,9 @@ class Trainer:
             return self._recover("loss")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if self.poses is not None:
+            means = self.gaussians.params["means"]
+            self.poses.update(i, cam, means, means.grad, self.step)
         info = {} if mcmc else self.strategy.step_post_backward(self.gaussians, self.optimizer, self.sstate,
                                                                 self.step, res, cam.width, cam.height, self.extent,
                                                                 self.gen, self._grad_scale(cam))
@@ -329,7 +339,8 @@ class Trainer:
                 "rng": self.rng.bit_generator.state, "gen": self.gen.get_state(), "order": self._order,
                 "torch_rng": torch.get_rng_state(), "recoveries": self.recoveries, "seconds": self.seconds,
                 "views": [v.name for v in self.views],
-                "filter3d": self.filter3d.state(self.gaussians.means) if self.filter3d is not None else None}
+                "filter3d": self.filter3d.state(self.gaussians.means) if self.filter3d is not None else None,
+                "poses": self.poses.state() if self.poses is not None else None}
 
     def save_checkpoint(self, path: str | os.PathLike) -> Path:
         buf = io.BytesIO()
@@ -364,4 +375,6 @@ class Trainer:
         self.seconds = st.get("seconds", 0.0)
         if self.filter3d is not None:   # older checkpoints have none: recomputed
             self.filter3d.load(st.get("filter3d"), self.gaussians.means)
+        if self.poses is not None:
+            self.poses.load(st.get("poses"))
         self._snapshot = None

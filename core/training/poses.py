@@ -1,0 +1,131 @@
+"""Per-view camera pose refinement during training (no bpy).
+
+A live capture is posed from the joints the arm reports and a calibrated mount: right to a few
+millimetres, which at 640x480 is several pixels. ``PoseRefiner`` learns a small correction of
+each training view's camera (a translation and a rotation in the camera's own frame) with the
+Gaussians, from the gradient training computes anyway: moving the camera by ``t`` renders what
+moving every Gaussian by ``-t`` renders, so dL/dt = -sum(dL/dmean), and turning it by ``w``
+about its centre gives dL/dw = sum(dL/dmean x (mean - centre)) (the Gaussians' own orientation
+and view-dependent colour left out: they move the image far less than the means do). Each
+correction has its own Adam state; the rates decay to a tenth by the end of training. The
+Gaussians and all cameras could drift together (nothing in the images fixes where the whole scene
+sits, nor its scale), so after each step the corrections are re-centred: their mean translation
+and rotation in the world frame, and their mean move along the cameras' axes, are removed (the arm's errors scatter about the true poses; the scene stays where
+the arm's kinematics put it).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+import math
+
+import numpy as np
+import torch
+
+from ..cameras import Camera
+
+
+def _so3(w: np.ndarray) -> np.ndarray:
+    """Rodrigues: rotation matrix of the rotation vector ``w``."""
+    th = float(np.linalg.norm(w))
+    if th < 1e-12:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * K @ K
+
+
+def correction_matrix(delta: np.ndarray) -> np.ndarray:
+    """(6,) [translation, rotation vector] in the camera frame -> 4x4 right factor of c2w."""
+    T = np.eye(4)
+    T[:3, :3] = _so3(np.asarray(delta[3:], np.float64))
+    T[:3, 3] = delta[:3]
+    return T
+
+
+@dataclass
+class PoseConfig:
+    start: float = 0.1          # fraction of the iterations before the poses move (a rough shape first)
+    lr_translation: float = 3e-3  # trainer units (the object's radius is 1) per update
+    lr_rotation: float = 3e-3   # rad per update
+    final_factor: float = 0.1   # the rates decay exponentially to this fraction at the end
+
+
+class PoseRefiner:
+    def __init__(self, config: PoseConfig, iterations: int):
+        self.config, self.iterations = config, int(iterations)
+        self.delta: dict[int, np.ndarray] = {}
+        self._m: dict[int, np.ndarray] = {}
+        self._v: dict[int, np.ndarray] = {}
+        self._n: dict[int, int] = {}
+        self._R: dict[int, np.ndarray] = {}   # each view's camera rotation (world from camera)
+
+    def camera(self, i: int, cam: Camera) -> Camera:
+        d = self.delta.get(i)
+        return cam if d is None else replace(cam, c2w=cam.c2w @ correction_matrix(d))
+
+    def active(self, step: int) -> bool:
+        return step >= int(self.config.start * self.iterations)
+
+    def update(self, i: int, cam: Camera, means: torch.Tensor, grad: torch.Tensor | None, step: int) -> None:
+        """One Adam step of view ``i``'s correction from the means' gradient of its loss
+        (``cam``: the corrected camera that rendered it)."""
+        if grad is None or not self.active(step):
+            return
+        c = torch.as_tensor(cam.center, dtype=means.dtype, device=means.device)
+        g = grad.detach()
+        t_w = -g.sum(0)
+        w_w = torch.linalg.cross(g, means.detach() - c).sum(0)
+        R = cam.c2w[:3, :3]
+        gr = np.concatenate([R.T @ t_w.double().cpu().numpy(), R.T @ w_w.double().cpu().numpy()])
+        if not np.all(np.isfinite(gr)):
+            return
+        m = self._m.get(i, np.zeros(6)) * 0.9 + 0.1 * gr
+        v = self._v.get(i, np.zeros(6)) * 0.999 + 0.001 * gr * gr
+        n = self._n.get(i, 0) + 1
+        self._m[i], self._v[i], self._n[i] = m, v, n
+        lr = self._rates(step)
+        step_vec = lr * (m / (1 - 0.9 ** n)) / (np.sqrt(v / (1 - 0.999 ** n)) + 1e-12)
+        self.delta[i] = self.delta.get(i, np.zeros(6)) - step_vec
+        self._R[i] = R
+        self._recentre()
+
+    def _recentre(self) -> None:
+        """Remove the corrections' mean world-frame translation and rotation (the gauge)."""
+        if len(self.delta) < 3:
+            return
+        keys = list(self.delta)
+        R = np.stack([self._R[k] for k in keys])
+        d = np.stack([self.delta[k] for k in keys])
+        mt = np.einsum("nij,nj->i", R, d[:, :3]) / len(keys)
+        mr = np.einsum("nij,nj->i", R, d[:, 3:]) / len(keys)
+        mz = d[:, 2].mean()   # every camera along its own axis: the scene's scale
+        for k, Rk in zip(keys, R):
+            self.delta[k] = self.delta[k] - np.concatenate([Rk.T @ mt + [0.0, 0.0, mz], Rk.T @ mr])
+
+    def _rates(self, step: int) -> np.ndarray:
+        c = self.config
+        s0 = int(c.start * self.iterations)
+        t = min(1.0, max(0.0, (step - s0) / max(1, self.iterations - s0)))
+        f = c.final_factor ** t
+        return np.array([c.lr_translation] * 3 + [c.lr_rotation] * 3) * f
+
+    def summary(self, mm_per_unit: float = 1.0) -> dict:
+        """The corrections learned: mean and largest translation (mm, ``mm_per_unit`` millimetres
+        per trainer unit) and rotation (degrees) over the views."""
+        if not self.delta:
+            return {"views": 0}
+        d = np.stack(list(self.delta.values()))
+        t = np.linalg.norm(d[:, :3], axis=1) * mm_per_unit
+        r = np.degrees(np.linalg.norm(d[:, 3:], axis=1))
+        return {"views": len(d), "translation_mean_mm": float(t.mean()), "translation_max_mm": float(t.max()),
+                "rotation_mean_deg": float(r.mean()), "rotation_max_deg": float(r.max())}
+
+    def state(self) -> dict:
+        return {k: {int(i): a.tolist() for i, a in getattr(self, k).items()}
+                for k in ("delta", "_m", "_v", "_R")} | {"_n": dict(self._n)}
+
+    def load(self, st: dict | None) -> None:
+        st = st or {}
+        for k in ("delta", "_m", "_v", "_R"):
+            setattr(self, k, {int(i): np.asarray(a, np.float64) for i, a in st.get(k, {}).items()})
+        self._n = {int(i): int(n) for i, n in st.get("_n", {}).items()}
