@@ -130,6 +130,13 @@ class CameraMount:
                              f"(mm, degrees), not {text!r}")
         return cls(*vals)
 
+    @classmethod
+    def from_matrix(cls, T) -> "CameraMount":
+        """From a camera (OpenCV axes) to flange 4x4 in metres (the inverse of :attr:`matrix`)."""
+        T = np.asarray(T, np.float64)
+        rpy = np.degrees(rpy_from_matrix(T[:3, :3]))
+        return cls(*(T[:3, 3] / MM), *rpy)
+
     def __str__(self) -> str:
         return " ".join(f"{v:.15g}" for v in (self.x_mm, self.y_mm, self.z_mm, self.roll_deg, self.pitch_deg,
                                            self.yaw_deg))
@@ -167,6 +174,7 @@ def camera_pose(q, mount: CameraMount = CameraMount()) -> np.ndarray:
 # the D435 colour stream at 640x480 (one unit's factory values; fx and fy averaged: Blender
 # renders square pixels)
 D435_COLOR = {"width": 640, "height": 480, "f": 611.5, "cx": 314.3, "cy": 237.8}
+D435_MIN_DEPTH = 0.2    # m: the D435's stereo depth has holes closer than about this
 
 
 def d435_intrinsics(width: int) -> tuple[int, int, float, float, float]:
