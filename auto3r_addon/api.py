@@ -197,7 +197,8 @@ def _resume(store: ScanStore, progress, should_stop, object) -> dict:
 def _run(config, out, object, progress, should_stop, policy, store, resume_state, extra, saved=None) -> dict:
     say = (lambda m: progress({"stage": "info", "message": m})) if progress else (lambda m: None)
     t0 = time.perf_counter()
-    with open_target(config, object, say, saved) as (setup, capture):
+    with open_target(config, object, say, saved) as (setup, blender_capture), \
+            _live(config, setup, blender_capture, out, say) as capture:
         if resume_state is not None:
             tr = resume_state.get("trainer")
             say(f"resuming at iteration {tr['step'] if tr else 0} with {len(resume_state['captured'])} views")
@@ -226,6 +227,15 @@ def _run(config, out, object, progress, should_stop, policy, store, resume_state
         f"{metrics['ssim_mean']:.4f}; {metrics['gaussians']} Gaussians; {metrics['views']} views; wrote {out}"
         if "psnr_mean" in metrics else f"{metrics['gaussians']} Gaussians; wrote {out}")
     return metrics
+
+
+def _live(config, setup, capture, out, say):
+    """The scan's capture: Blender's, or a live arm and camera (auto3r_addon/live.py)."""
+    from contextlib import nullcontext
+    if config.capture.value == "blender":
+        return nullcontext(capture)
+    from .live import live_capture
+    return live_capture(config.resolved(), setup, capture, out, say)
 
 
 def load_target_check(spec) -> None:

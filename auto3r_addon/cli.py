@@ -5,6 +5,8 @@
     auto3r scan --resume DIR      continue a stopped (Ctrl-C, SIGTERM) or killed scan
     auto3r batch INPUT... --out DIR [--workers N] [--timeout S] [--retry-failed] [--ray ADDRESS|local]
                 [scan flags]      many objects, one process each, resumable, summary.csv + report.html
+    auto3r calibrate --out FILE [--capture realsense|twin] [--board-at "X Y YAW"] [--views N]
+                                  the wrist camera's mount and the board's place (ChArUco hand-eye)
 
 Errors print one readable line and exit with status 2 (bad input) or 1 (unexpected); a scan
 stopped by SIGINT / SIGTERM saves its work and exits with 130 / 143.
@@ -26,7 +28,7 @@ from ..core.scan.protocol import ScanFailed
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="auto3r", description="Auto3R: automatic 3D Gaussian Splatting scans with Blender")
     p.add_argument("--debug", action="store_true", help="print full tracebacks")
-    sub = p.add_subparsers(dest="command", required=True, metavar="{scan,batch}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="{scan,batch,calibrate}")
     s = sub.add_parser("scan", help="scan an object headlessly and write a Gaussian asset and a report")
     s.add_argument("--out", help="output folder (refused if it holds a scan, unless --overwrite)")
     s.add_argument("--object", default=DEFAULT_OBJECT,
@@ -66,9 +68,31 @@ def _parser() -> argparse.ArgumentParser:
                    help="scan each object in this Blender binary (default: this Python's bpy module, or the "
                         "running Blender)")
     add_config_arguments(b)
+    _calibrate_parser(sub)
     w = sub.add_parser("batch-worker")   # internal: one object of a batch (core/batch/runner.py); not listed
     w.add_argument("job")
     return p
+
+
+def _calibrate_parser(sub) -> None:
+    c = sub.add_parser("calibrate", help="calibrate the wrist camera: its mount on the flange and the board's place",
+                       description="Lay the ChArUco board (auto3r calibrate --board-image FILE prints it) face up on "
+                                   "the table where the object will stand; the arm moves the camera through views of "
+                                   "it and the hand-eye fit writes the mount and the board's place into --out, which "
+                                   "auto3r scan --calibration reads. Exit status 0: written; 2: refused (one line).")
+    c.add_argument("--out", help="the calibration file to write (JSON)")
+    c.add_argument("--capture", default="realsense", choices=["realsense", "twin"],
+                   help="realsense: the real arm and camera; twin: the digital twin (no hardware)")
+    c.add_argument("--board-at", default="0.3 0 0", metavar='"X Y YAW"',
+                   help="roughly where the board's centre lies in the arm's base frame (m, m, degrees): it plans "
+                        "the views, the fit finds the board's true place (default 0.3 0 0)")
+    c.add_argument("--views", type=int, default=20, help="views of the board, 15 to 30 (default 20)")
+    c.add_argument("--robot-mount", default="0 0 10 0 0 0",
+                   help="the mount as roughly measured, 'x y z roll pitch yaw' (mm, degrees)")
+    c.add_argument("--can-port", default="can0", help="realsense: the arm's CAN port")
+    c.add_argument("--speed", type=float, default=0.3, help="fraction of the arm's limits the moves use")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--board-image", metavar="PNG", help="write the printable board (A4, 10 px/mm) and exit")
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
@@ -182,6 +206,11 @@ def _batch(args) -> int:
     return run_batch(args.inputs, args.out, config_from_args(args), opts)
 
 
+def _calibrate(args) -> int:
+    from .live import run_calibration
+    return run_calibration(args)
+
+
 def _batch_worker(args) -> int:
     from .batch_worker import main as worker_main
     return worker_main([args.job])
@@ -202,7 +231,7 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None,
 
 
 def _dispatch(args) -> int:
-    return {"scan": _scan, "batch": _batch, "batch-worker": _batch_worker}[args.command](args)
+    return {"scan": _scan, "batch": _batch, "calibrate": _calibrate, "batch-worker": _batch_worker}[args.command](args)
 
 
 def run(argv=None) -> int:

@@ -77,11 +77,13 @@ class PiperArm:
         "virtual" (the in-process twin) goes through the SDK's unchanged code. judge_flag (the
         /sys/class/net check) only makes sense for socketcan."""
         try:
-            from piper_sdk import C_PiperInterface_V2
+            from piper_sdk import C_PiperInterface_V2, LogLevel
         except ImportError as e:
             raise ArmError(f"piper_sdk is not installed ({e}): pip install piper_sdk python-can") from None
         try:
-            piper = C_PiperInterface_V2(self.can_name, judge_flag=False, can_auto_init=False)
+            # the SDK's own log lines would repeat our one-line errors: keep them to its critical ones
+            piper = C_PiperInterface_V2(self.can_name, judge_flag=False, can_auto_init=False,
+                                        logger_level=LogLevel.CRITICAL)
             with warnings.catch_warnings():     # the SDK passes python-can's deprecated 'bustype='
                 warnings.simplefilter("ignore", DeprecationWarning)
                 piper.CreateCanBus(self.can_name, bustype=self.bustype, judge_flag=self.bustype == "socketcan")

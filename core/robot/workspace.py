@@ -71,20 +71,21 @@ class RobotSetup:
                    float(d["speed"]), int(d["lattice"]), int(d["reachable"]))
 
 
-def place_base(center, vert_min, vert_max, distance: float, height: float) -> np.ndarray:
-    """The base frame (4x4, scene) that puts the object ``distance`` m in front of the arm with its
-    lowest point ``height`` m above the table."""
-    if not (math.isfinite(distance) and math.isfinite(height)):
+def place_base(center, vert_min, vert_max, distance: float, height: float, lateral: float = 0.0) -> np.ndarray:
+    """The base frame (4x4, scene) that puts the object ``distance`` m in front of the arm (and
+    ``lateral`` m to its left: a calibrated place) with its lowest point ``height`` m above the
+    table."""
+    if not (math.isfinite(distance) and math.isfinite(height) and math.isfinite(lateral)):
         raise WorkspaceError("the object's distance and height in the workspace must be finite numbers")
     if height < 0:
         raise WorkspaceError(f"the object would reach {-height * 1e3:.0f} mm into the table (height "
                              f"{height:g} m): set the height above the table to 0 or more")
     c = np.asarray(center, np.float64)
     T = np.eye(4)
-    T[:3, 3] = (c[0] - distance, c[1], float(vert_min[2]) - height)
+    T[:3, 3] = (c[0] - distance, c[1] - lateral, float(vert_min[2]) - height)
     half_x = 0.5 * (float(vert_max[0]) - float(vert_min[0]))
     half_y = 0.5 * (float(vert_max[1]) - float(vert_min[1]))
-    if distance - half_x < BASE_CLEARANCE and abs(distance) < half_x + BASE_CLEARANCE and half_y > 0:
+    if math.hypot(distance, lateral) < half_x + BASE_CLEARANCE and half_y > 0:
         raise WorkspaceError(f"the object ({2 * half_x * 1e3:.0f} mm deep) at {distance * 1e3:.0f} mm from the "
                              f"arm's base overlaps it: set the distance to at least "
                              f"{(half_x + BASE_CLEARANCE) * 1e3:.0f} mm")
@@ -98,7 +99,7 @@ def lattice_directions(n: int) -> np.ndarray:
 
 def robot_candidates(center, radius: float, vert_min, vert_max, camera_distance: float, n_candidates: int,
                      distance: float, height: float, mount: CameraMount, roll_limit_deg: float = 180.0,
-                     speed: float = 0.5, lattice: int = 0) -> tuple[list[np.ndarray], RobotSetup]:
+                     speed: float = 0.5, lattice: int = 0, lateral: float = 0.0) -> tuple[list[np.ndarray], RobotSetup]:
     """Candidate camera poses (OpenCV camera-to-world, scene units = m) the arm reaches, and the
     :class:`RobotSetup`. At most ``n_candidates``, well spread (farthest points) over those of a
     lattice of ``lattice`` directions (default 4 x n_candidates) on spheres at :data:`SHELLS` x
@@ -110,7 +111,7 @@ def robot_candidates(center, radius: float, vert_min, vert_max, camera_distance:
         raise WorkspaceError(f"the object (radius {radius:.3g} m) is too large for the Piper's workspace: its "
                              f"camera would stand {camera_distance:.2f} m from the centre and the arm reaches "
                              f"{REACH:.2f} m; scale it below {MAX_RADIUS:g} m radius (the scan's object size)")
-    base = place_base(center, vert_min, vert_max, distance, height)
+    base = place_base(center, vert_min, vert_max, distance, height, lateral)
     inv = np.linalg.inv(base)
     c = inv[:3, :3] @ np.asarray(center, np.float64) + inv[:3, 3]
     box_min = inv[:3, :3] @ np.asarray(vert_min, np.float64) + inv[:3, 3]

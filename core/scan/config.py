@@ -29,6 +29,13 @@ class Layout(str, Enum):
     ROBOT = "robot"              # the poses an AgileX Piper arm's wrist camera reaches (core/robot)
 
 
+class Capture(str, Enum):
+    BLENDER = "blender"      # Cycles renders of the scene (every layout)
+    TWIN = "twin"            # the digital twin: piper_sdk and pyrealsense2 against a simulated arm and D435
+    REALSENSE = "realsense"  # a real Piper on a CAN port and a D435 on USB (core/robot/live.py)
+    REPLAY = "replay"        # a recorded live session (--recording), replayed to the same scan
+
+
 class Densify(str, Enum):
     AUTO = "auto"        # the quality preset's
     DEFAULT = "default"  # INRIA's clone / split / prune on screen gradients (max_gaussians caps it)
@@ -184,6 +191,18 @@ class ScanConfig:
                             "frames along the best, the last at the view (0: one view per move)")
     path_candidates: int = _opt(0, "path mode: candidate paths scored at each move, the nearest in move time "
                                 "(0: a path to every reachable candidate)")
+    # live capture (layout robot): a real or simulated arm and camera instead of Blender renders
+    capture: Capture = _opt(Capture.BLENDER, "where the views come from: blender (Cycles renders), twin (the "
+                            "digital twin: piper_sdk and pyrealsense2 driving a simulated arm and D435 that Cycles "
+                            "renders for), realsense (a real Piper arm and D435; see docs/robot.md), replay (a "
+                            "session recorded by a live scan, --recording)")
+    recording: str = _opt("", "live capture: the folder a live scan records its frames and joints into "
+                          "(default OUT/recording); replay: the recording to replay")
+    calibration: str = _opt("", "live capture: the calibration file auto3r calibrate wrote (the camera mount; "
+                            "empty: --robot-mount as given)")
+    can_port: str = _opt("can0", "realsense: the arm's CAN port")
+    pose_refine: Switch = _opt(Switch.AUTO, "learn a small correction of each view's camera pose while training "
+                               "(auto: on for live and replayed captures, whose poses come from the arm's joints)")
     # how well
     quality: Quality = _opt(Quality.STANDARD, "preset of resolution, iterations and samples: preview "
                             "(64 px, 1000, 8), standard (128 px, 3000, 32), high (256 px, 10000, 64), artist "
@@ -238,12 +257,16 @@ class ScanConfig:
 
     def resolved(self) -> "ScanConfig":
         """A copy with resolution, iterations, samples, stages, densify and antialias taken from the
-        preset where unset (or auto), and mode auto made concrete (:meth:`auto_mode`)."""
+        preset where unset (or auto), mode auto made concrete (:meth:`auto_mode`) and pose_refine
+        on for a live or replayed capture."""
         p = self.preset
         mode = self.auto_mode() if self.mode is ScanMode.AUTO else self.mode
         densify = Densify(p.densify) if self.densify is Densify.AUTO else self.densify
         antialias = (Switch.ON if p.antialias else Switch.OFF) if self.antialias is Switch.AUTO else self.antialias
-        return replace(self, mode=mode, densify=densify, antialias=antialias,
+        pose_refine = self.pose_refine
+        if pose_refine is Switch.AUTO:
+            pose_refine = Switch.OFF if self.capture is Capture.BLENDER else Switch.ON
+        return replace(self, mode=mode, densify=densify, antialias=antialias, pose_refine=pose_refine,
                        **{k: getattr(p, k) if getattr(self, k) is None else getattr(self, k)
                           for k in ("resolution", "iterations", "samples", "stages")})
 
@@ -382,6 +405,24 @@ class ScanConfig:
                 CameraMount.parse(c.robot_mount).check()
             except MountError as e:
                 raise ConfigError(f"{{robot_mount}}: {e}", ("robot_mount",)) from None
+        ScanConfig._check_capture(c, robot)
+
+    @staticmethod
+    def _check_capture(c: "ScanConfig", robot: bool) -> None:
+        """A live or replayed capture: the robot layout, one view per move, a recording to replay."""
+        if c.capture is Capture.BLENDER:
+            return
+        if not robot:
+            raise ConfigError(f"{{capture}} {c.capture.value} drives the arm: set {{layout}} to robot",
+                              ("capture", "layout"))
+        if c.path_frames:
+            raise ConfigError("{path_frames} needs Blender captures (frames taken while the arm moves are not "
+                              "supported live yet): leave it 0", ("path_frames", "capture"))
+        if c.capture is Capture.REPLAY and not c.recording:
+            raise ConfigError("{capture} replay needs {recording}: the folder a live scan recorded", ("capture", "recording"))
+        if c.capture is Capture.REALSENSE and c.eval_views:
+            raise ConfigError("a real camera has no ground truth for held-out views: set {eval_views} to 0 "
+                              "(the scan's own estimate still reports its quality)", ("eval_views", "capture"))
 
     def _check_types(self) -> None:
         for f in fields(self):

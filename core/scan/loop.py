@@ -95,7 +95,7 @@ def train_config(config: ScanConfig, iterations: int | None = None) -> TrainConf
                        strategy=DefaultStrategy(max_gaussians=config.max_gaussians,
                                                 densify_until=int(round(until * 30000))),
                        densify=config.densify.value, mcmc=mcmc, antialias=config.antialias is Switch.ON,
-                       stages=stages)
+                       stages=stages, pose_refine=config.pose_refine is Switch.ON)
 
 
 def run_scan(config: ScanConfig, setup: ScanSetup, capture: Capture, progress: Progress | None = None,
@@ -659,6 +659,8 @@ class _ScanLoop:
         if self.robot is not None:
             trajectory = self.robot.trajectory()
             metrics.update(self.robot.metrics(), frames=len(self.view_names))
+        if tr is not None and tr.poses is not None:   # world millimetres (metres in the robot layout)
+            metrics["pose_refinement"] = tr.poses.summary(self.setup.frame.scale * 1000.0)
         notes = self.notes + self._blind_notes()
         if notes:
             metrics["notes"] = notes

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..cameras import Camera, look_at
 from ..viewpoints import candidate_directions, fit_distance, test_directions
-from .config import Layout, ScanConfig
+from .config import Capture, Layout, ScanConfig
 from .frame import Frame
 from .protocol import Pool
 
@@ -77,11 +77,14 @@ class ScanSetup:
             distance = config.distance or fit_distance(radius, math.degrees(min(cam.fov_x, cam.fov_y)))
         if candidates is None and config.layout is Layout.ROBOT:
             from ..robot.workspace import robot_candidates, test_poses
-            from ..robot.piper import CameraMount
+            from ..robot.piper import D435_MIN_DEPTH
+            if config.capture is not Capture.BLENDER and not config.distance:
+                # a live camera's depth (the object's mask) needs the near side past its minimum range
+                distance = max(distance, D435_MIN_DEPTH + 1.1 * radius)
+            mount, place = robot_place(config)
             poses, robot = robot_candidates(center, radius, geometry.vert_min, geometry.vert_max, distance,
-                                            config.pool_size, config.robot_distance, config.robot_height,
-                                            CameraMount.parse(config.robot_mount), config.robot_roll,
-                                            config.robot_speed)
+                                            config.pool_size, place[0], place[2], mount, config.robot_roll,
+                                            config.robot_speed, lateral=place[1])
             candidates = [make_camera(T) for T in poses]
             tests = [make_camera(T) for T in test_poses(center, distance, config.eval_views,
                                                         float(robot.base_world[2, 3]))]
@@ -165,6 +168,22 @@ class ScanSetup:
         return cls([f.camera_to_local(c) for c in candidates], [f.camera_to_local(c) for c in test_cameras],
                    loc(d["center"]), float(d["radius"]) / f.scale, loc(d["box_min"]), loc(d["box_max"]),
                    float(d["distance"]) / f.scale, f, RobotSetup.from_state(d.get("robot")))
+
+
+def robot_place(config: ScanConfig):
+    """The camera mount and where the object stands in the arm's base frame, (forward, left,
+    height) m: from the calibration file (the board's centre, which the object replaces), else
+    --robot-mount, --robot-distance and --robot-height."""
+    from ..robot.piper import CameraMount
+    if config.calibration:
+        from ..robot.calibrate import CalibrationError, load
+        try:
+            cal = load(config.calibration)
+        except CalibrationError as e:
+            raise SetupError(str(e)) from None
+        x, y, z = cal.object_position()
+        return cal.mount, (float(x), float(y), max(0.0, float(z)))
+    return CameraMount.parse(config.robot_mount), (config.robot_distance, 0.0, config.robot_height)
 
 
 def padded_box(geometry: ObjectGeometry) -> tuple[np.ndarray, np.ndarray]:

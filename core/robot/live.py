@@ -1,0 +1,185 @@
+"""Live capture (no bpy): the scan's capture callback on a Piper arm with a wrist D435.
+
+``LiveCapture(pool, i)`` is what :func:`~..scan.loop.run_scan` calls for each view, as it calls a
+Blender render otherwise, so the same policies, checkpoints, resume and outputs serve a real arm:
+
+1. plan a collision-free move from the joints the arm reports to candidate ``i``'s joints and
+   stream it (:class:`~.arm.PiperArm`), then wait until the arm has settled there;
+2. grab colour and aligned depth (:class:`~.camera.RealSenseCamera`);
+3. pose the view from the joints the arm *reached* (forward kinematics and the calibrated mount),
+   not the planned ones, and mask the object from the depth (:mod:`.mask`);
+4. log the capture (planned and reached joints, the frame's number and time) so a recorded
+   session replays to the same scan.
+
+Held-out views come from ``held_out`` (the digital twin renders them in Blender; a real arm has
+no ground truth to evaluate against).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import json
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..cameras import Camera
+from ..fileio import atomic_write_text
+from ..scan.protocol import CaptureFailed, Pool, view_name
+from .mask import area_resize, depth_mask
+from .piper import JOINT_MAX, JOINT_MIN, CameraMount, camera_pose
+from .planning import Planner, PlanningError
+
+SETTLE_TOL_RAD = np.radians(0.05)   # the arm's settled pose, per joint
+SETTLE_TIMEOUT = 15.0                # s: a move that has not settled by then is a fault
+STREAM_DT = 0.01                     # s between streamed joint targets (100 Hz)
+MIN_OBJECT_PX = 16                   # a mask smaller than this (at the capture's size) sees nothing
+
+
+@dataclass
+class CaptureLog:
+    """What a live scan captured, in order: enough to replay it from a recording. With ``path``
+    every capture rewrites the file (atomically), so a crash keeps all but the frame in flight."""
+    entries: list[dict] = field(default_factory=list)
+    path: Path | None = None
+
+    def add(self, name: str, planned, reached, frame) -> None:
+        self.entries.append({"name": name, "planned": [float(v) for v in planned],
+                             "reached": [float(v) for v in reached], "frame": int(frame.index),
+                             "timestamp": float(frame.timestamp)})
+        if self.path is not None:
+            self.save(self.path)
+
+    def save(self, path) -> None:
+        atomic_write_text(Path(path), json.dumps({"format": "auto3r-capture-log", "version": 1,
+                                                  "captures": self.entries}, indent=1))
+
+    @classmethod
+    def load(cls, path) -> "CaptureLog":
+        try:
+            d = json.loads(Path(path).read_text())
+            if d.get("format") != "auto3r-capture-log":
+                raise ValueError("not an auto3r capture log")
+            return cls(list(d["captures"]))
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise CaptureFailed(f"cannot read the capture log {path} ({e}): record the session again") from None
+
+
+def live_view(frame, joints, mount: CameraMount, robot, planned: Camera, name: str):
+    """The :class:`~..assets.captures.View` of a live ``frame`` taken at ``joints`` (reached),
+    at the planned camera's size and in world units. Colour is averaged over the mask (straight
+    colour), alpha is the mask's coverage, depth its mean over the mask."""
+    from ..assets.captures import View
+    intr = frame.intrinsics
+    # RealSense's principal point counts pixel centres from 0; the product's from 0.5
+    K = np.array([[intr.fx, 0, intr.cx + 0.5], [0, intr.fy, intr.cy + 0.5], [0, 0, 1.0]])
+    cam_base = camera_pose(np.asarray(joints, np.float64), mount)
+    m = depth_mask(frame.depth, K, cam_base, robot.box_min, robot.box_max, 0.0).astype(np.float32)
+    w, h = planned.width, planned.height
+    a = area_resize(m, w, h)
+    safe = np.maximum(a, 1e-6)
+    rgb = area_resize(frame.rgb.astype(np.float32) / 255.0 * m[..., None], w, h) / safe[..., None]
+    depth = area_resize(frame.depth * m, w, h) / safe
+    sx, sy = w / intr.width, h / intr.height
+    cam = Camera(w, h, intr.fx * sx, intr.fy * sy, K[0, 2] * sx, K[1, 2] * sy,
+                 robot.base_world @ cam_base, planned.near, planned.far)
+    return View(cam, np.clip(rgb, 0, 1) * (a[..., None] > 0), a, np.where(a > 0, depth, 0.0), name)
+
+
+class LiveCapture:
+    """The capture callback of a scan on ``arm`` and ``camera``. ``setup``: the scan's setup (world
+    units; its ``robot`` the arm's side); ``mount``: the calibrated camera mount; ``held_out``:
+    a callback ``(pool, i) -> View`` for the held-out views (the twin's Blender renders)."""
+
+    def __init__(self, setup, config, arm, camera, mount: CameraMount,
+                 held_out: Callable | None = None, log: CaptureLog | None = None,
+                 settle_tol: float = SETTLE_TOL_RAD, settle_timeout: float = SETTLE_TIMEOUT):
+        r = setup.robot
+        if r is None:
+            raise ValueError("a live capture needs the robot layout (--layout robot)")
+        self.setup, self.robot, self.arm, self.camera, self.mount = setup, r, arm, camera, mount
+        self.held_out, self.log = held_out, log if log is not None else CaptureLog()
+        self.settle_tol, self.settle_timeout = settle_tol, settle_timeout
+        self.planner = Planner(r.obstacles, mount, config.robot_speed, config.robot_roll,
+                               nodes=np.concatenate([r.home[None], r.joints]))
+
+    def __call__(self, pool: Pool, i: int):
+        name = view_name(pool, i)
+        if pool is Pool.TEST:
+            if self.held_out is None:
+                raise CaptureFailed("a live scan has no held-out views to evaluate against: run it with "
+                                    "--eval-views 0")
+            return self.held_out(pool, i)
+        if pool is not Pool.CANDIDATE:
+            raise CaptureFailed("path mode (--path-frames) is not supported with a live camera yet: "
+                                "scan with one view per move")
+        from .arm import ArmError
+        from .camera import CameraError
+        target = self.robot.joints[i]
+        try:
+            self.go(target)
+            q, _ = self.arm.settle(target, self.settle_tol, self.settle_timeout)
+            frame = self.camera.grab()
+        except (ArmError, CameraError) as e:
+            raise CaptureFailed(str(e)) from None
+        self.log.add(name, target, q, frame)
+        return live_view(frame, q, self.mount, self.robot, self.setup.world_camera(pool, i), name)
+
+    def go(self, target) -> None:
+        """Plan from where the arm is to ``target`` and stream the move."""
+        q0, _ = self.arm.joints()
+        try:
+            move = self.planner.plan(q0, target)
+        except PlanningError as e:
+            raise CaptureFailed(f"no collision-free move from the arm's pose to the next view ({e}): "
+                                f"move the arm to its rest pose and resume") from None
+        if move.duration <= 0.0:    # already there
+            return
+        n = max(1, int(np.ceil(move.duration / STREAM_DT)))
+        q = move.joints(np.arange(1, n + 1) * (move.duration / n))
+        # a plan is within the limits up to rounding (the rest pose sits on joint 3's)
+        self.arm.follow(np.clip(q, JOINT_MIN, JOINT_MAX), move.duration / n)
+
+    def home(self) -> None:
+        """To the rest pose the scan's plan starts from (before the first view)."""
+        from .arm import ArmError
+        try:
+            self.go(self.robot.home)
+            self.arm.settle(self.robot.home, self.settle_tol, self.settle_timeout)
+        except ArmError as e:
+            raise CaptureFailed(str(e)) from None
+
+
+class ReplayArm:
+    """The arm of a recorded live session: each settle returns the joints the arm reached at that
+    capture then (a capture log's entries, in order), and refuses a scan that asks for another
+    view than the recording holds, since its frames would not match."""
+
+    def __init__(self, log: CaptureLog, home):
+        self.entries, self.k = list(log.entries), 0
+        self.q = np.asarray(home, np.float64)
+
+    def joints(self):
+        return self.q.copy(), 0.0
+
+    def follow(self, samples, dt):
+        return self.q.copy(), 0.0
+
+    def settle(self, target, tol_rad=None, timeout=None):
+        from .arm import ArmError
+        if self.k >= len(self.entries):
+            raise ArmError(f"the recording ends after {len(self.entries)} captures: replay it with the "
+                           f"settings it was recorded with (its metrics.json)")
+        e = self.entries[self.k]
+        if not np.allclose(e["planned"], np.asarray(target, np.float64), atol=1e-9):
+            raise ArmError(f"capture {self.k + 1} of the recording is {e['name']}, not this view: replay it "
+                           f"with the settings it was recorded with (its metrics.json)")
+        self.k += 1
+        self.q = np.asarray(e["reached"], np.float64)
+        return self.q.copy(), float(e["timestamp"])
+
+    def hold(self):
+        return self.q.copy(), 0.0
+
+    def close(self):
+        pass

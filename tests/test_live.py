@@ -1,0 +1,124 @@
+"""Live capture through the digital twin, end to end (real bpy and Cycles, real piper_sdk on a
+virtual CAN bus, real pyrealsense2 software device, real training, through ``api.scan``): the
+views posed from the joints the arm reached, the mask from depth against Blender's silhouette,
+the recording replayed to the same asset bit for bit, and a replay that does not match refused."""
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from auto3r.core.robot.piper import CameraMount, camera_pose
+from auto3r.core.scan.config import ConfigError, ScanConfig
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_torch_thread(one_torch_thread):
+    yield
+
+
+pytestmark = [pytest.mark.blender,
+              pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs the bpy module"),
+              pytest.mark.skipif(importlib.util.find_spec("pyrealsense2") is None, reason="needs pyrealsense2")]
+
+TINY = dict(layout="robot", object_size=0.10, robot_distance=0.35, distance=0.255, quality="preview",
+            resolution=48, samples=4, iterations=200, warmup=50, views=4, candidates=8, eval_views=2,
+            init_points=800, checkpoint_every=0)
+
+
+def _scan(out: Path, **kw) -> dict:
+    import bpy
+    from auto3r.auto3r_addon import api
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    api.scan(ScanConfig(**{**TINY, **kw}), out=out, progress=None)
+    return json.loads((out / "metrics.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def scans(tmp_path_factory):
+    root = tmp_path_factory.mktemp("live")
+    twin = _scan(root / "twin", capture="twin")
+    blender = _scan(root / "blender")
+    return root, twin, blender
+
+
+def _alpha(folder: Path, name: str) -> np.ndarray:
+    from PIL import Image
+    return np.asarray(Image.open(folder / "captures" / "train" / f"{name}.png"))[..., 3] / 255.0
+
+
+def test_twin_scan_poses_views_from_the_joints_reached(scans):
+    root, twin, blender = scans
+    assert twin["completed"] and twin["views"] == blender["views"] == 4
+    log = json.loads((root / "twin" / "recording" / "captures.json").read_text())["captures"]
+    assert len(log) == 4 and len({c["name"] for c in log}) == 4
+    planned = np.array([c["planned"] for c in log])
+    reached = np.array([c["reached"] for c in log])
+    err = np.degrees(np.abs(planned - reached))
+    assert 0 < err.max() < 0.2, err                   # the twin's joints report with noise
+    setup = json.loads((root / "twin" / "metrics.json").read_text())["setup"]["robot"]
+    base = np.array(setup["base_world"])
+    views = json.loads((root / "twin" / "captures" / "train" / "cameras.json").read_text())["views"]
+    cams = {v["name"]: v["camera"] for v in views}
+    mount = CameraMount.parse(TINY.get("robot_mount", "0 0 10 0 0 0"))
+    for c in log:
+        want = base @ camera_pose(np.array(c["reached"]), mount)
+        plan = base @ camera_pose(np.array(c["planned"]), mount)
+        got = np.array(cams[c["name"]]["c2w"])     # world units (metres), as captured
+        assert np.allclose(got[:3, 3], want[:3, 3], atol=1e-6), c["name"]
+        assert not np.allclose(got[:3, 3], plan[:3, 3], atol=1e-7), "posed from the plan, not the arm"
+    assert twin["pose_refinement"]["views"] == 4
+    assert twin["pose_refinement"]["translation_max_mm"] < 10
+
+
+def test_depth_mask_matches_the_silhouette(scans):
+    root, twin, blender = scans
+    for name in [c["name"] for c in json.loads((root / "twin" / "recording" / "captures.json").read_text())["captures"]]:
+        a, b = _alpha(root / "twin", name) > 0.5, _alpha(root / "blender", name) > 0.5
+        iou = (a & b).sum() / max(1, (a | b).sum())
+        assert iou > 0.75, (name, iou)
+
+
+def test_recording_replays_to_the_same_asset_bit_for_bit(scans, tmp_path):
+    root, twin, _ = scans
+    m = _scan(tmp_path / "replay", capture="replay", recording=str(root / "twin" / "recording"))
+    assert (tmp_path / "replay" / "asset.ply").read_bytes() == (root / "twin" / "asset.ply").read_bytes()
+    assert m["psnr_mean"] == twin["psnr_mean"]
+
+
+def test_a_replay_with_other_settings_is_refused(scans, tmp_path):
+    from auto3r.core.scan.protocol import ScanFailed
+    root, _, _ = scans
+    with pytest.raises(ScanFailed, match="replay it with the settings it was recorded with"):
+        _scan(tmp_path / "other", capture="replay", recording=str(root / "twin" / "recording"), views=3)
+
+
+def test_live_capture_needs_the_robot_and_a_recording():
+    with pytest.raises(ConfigError, match="set layout to robot"):
+        ScanConfig(capture="twin").validate()
+    with pytest.raises(ConfigError, match="needs recording"):
+        ScanConfig(layout="robot", capture="replay").validate()
+    with pytest.raises(ConfigError, match="eval_views"):
+        ScanConfig(layout="robot", capture="realsense").validate()
+    with pytest.raises(ConfigError, match="path_frames"):
+        ScanConfig(layout="robot", capture="twin", path_frames=2, mode="active").validate()
+
+
+def test_a_scan_reads_the_calibration_file(tmp_path, capsys):
+    """``auto3r calibrate`` on the twin, then a twin scan with --calibration: the views are posed
+    with the calibrated mount and the object stands where the board's centre was."""
+    from auto3r.auto3r_addon.cli import run
+    from auto3r.core.robot.calibrate import load
+    path = tmp_path / "camera.json"
+    assert run(["calibrate", "--capture", "twin", "--out", str(path), "--views", "15", "--speed", "1"]) == 0
+    capsys.readouterr()
+    cal = load(path)
+    m = _scan(tmp_path / "scan", capture="twin", calibration=str(path), views=3)
+    r = m["setup"]["robot"]
+    assert r["mount"] == str(cal.mount)
+    base = np.array(r["base_world"])
+    centre = np.linalg.inv(base) @ np.append(m["setup"]["center"], 1.0)
+    assert np.allclose(centre[:2], cal.board_center[:2], atol=1e-6), (centre, cal.board_center)
