@@ -14,6 +14,8 @@ minimum range holds for both), evaluated on the same held-out Blender renders:
 - ``twin``: the twin's arm and mount errors on (auto3r_addon/live.py TWIN_ERRORS), poses taken
   as the joints report them, no refinement;
 - ``twin-refine``: the same with per-view pose refinement (the live default);
+- ``twin-cal``: ``auto3r calibrate`` on the twin first (the board where the object stands), then
+  the scan with that calibration and pose refinement: the workflow docs/robot.md gives a user;
 - then the ``twin-refine`` recording replayed (``--capture replay``): the same asset, bit for bit?
 
 Scans are cached in OUT/OBJECT_SEEDxx_ROW (delete to rerun).
@@ -30,7 +32,7 @@ import numpy as np
 
 from common import finish, parse_seeds, resolve_object, write_json
 
-ROWS = ("blender", "twin-exact", "twin", "twin-refine")
+ROWS = ("blender", "twin-exact", "twin", "twin-refine", "twin-cal")
 BASE = dict(layout="robot", object_size=0.10, robot_distance=0.35, distance=0.255, views=12, candidates=24)
 NO_ERRORS = {"mount": "0 0 0 0 0 0", "joint_offsets_deg": (0.0,) * 6, "joint_noise_deg": 0.0}
 
@@ -39,6 +41,7 @@ def row_config(row: str, seed: int, preset: str, recording: str = ""):
     from auto3r.core.scan import ScanConfig
     live = {"blender": {}, "twin-exact": {"capture": "twin", "pose_refine": "off"},
             "twin": {"capture": "twin", "pose_refine": "off"}, "twin-refine": {"capture": "twin"},
+            "twin-cal": {"capture": "twin", "calibration": recording},
             "replay": {"capture": "replay", "recording": recording}}[row]
     return ScanConfig(quality=preset, seed=seed, **BASE, **live)
 
@@ -51,6 +54,16 @@ def scan(obj: str, row: str, seed: int, preset: str, out: Path, recording: str =
     saved = dict(live.TWIN_ERRORS)
     if row == "twin-exact":
         live.TWIN_ERRORS.update(NO_ERRORS)
+    if row == "twin-cal":       # the board where the object will stand: the same cameras as the other rows
+        from auto3r.auto3r_addon.cli import run
+        recording = str(out.parent / f"{out.name}_calibration.json")
+        board_error, live.TWIN_BOARD_ERROR = live.TWIN_BOARD_ERROR, (0.0, 0.0, 0.0)
+        try:
+            if run(["calibrate", "--capture", "twin", "--out", recording, "--board-at",
+                    f"{BASE['robot_distance']} 0 0", "--speed", "1", "--seed", str(seed)]) != 0:
+                raise RuntimeError("the twin's calibration failed")
+        finally:
+            live.TWIN_BOARD_ERROR = board_error
     try:
         t0 = time.perf_counter()
         m = api.scan(row_config(row, seed, preset, recording), object=resolve_object(obj), out=str(out),
