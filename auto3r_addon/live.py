@@ -13,7 +13,9 @@
 - ``replay``: a recorded session: its frames from the recording's file, its joints from its log.
 
 A live session records into ``config.recording`` (default OUT/recording): ``frames.db3`` (what
-the camera streamed, pyrealsense2's recorder) and ``captures.json`` (the joints at each capture).
+the camera streamed, pyrealsense2's recorder: librealsense 2.59 writes ROS 2 .db3 bags, not
+ROS 1 .bag) and ``captures.json`` (the joints at each capture). A resumed session records the
+rest into ``resume_N`` inside it; a replay plays a session recorded in one go.
 Blender's main thread runs every render; the arm's feedback thread is piper_sdk's own.
 """
 from __future__ import annotations
@@ -38,15 +40,15 @@ _channels = itertools.count()
 
 
 def recording_dir(config, out) -> Path:
-    return Path(config.recording) if config.recording else Path(out) / "recording"
-
-
-def scan_mount(config) -> CameraMount:
-    """The camera mount the scan poses views with: the calibration file's, else --robot-mount."""
-    if config.calibration:
-        from ..core.robot.calibrate import load
-        return load(config.calibration).mount
-    return CameraMount.parse(config.robot_mount)
+    """Where a live session records (a resumed one: the next ``resume_N`` inside it, so the part
+    before the stop stays whole); a replay's recording."""
+    rec = Path(config.recording) if config.recording else Path(out) / "recording"
+    if config.capture is not Capture.REPLAY and (rec / "captures.json").exists():
+        k = 1
+        while (rec / f"resume_{k}").exists():
+            k += 1
+        rec = rec / f"resume_{k}"
+    return rec
 
 
 def twin_render(stage, twin_arm, base_world, errors=TWIN_ERRORS, width: int = TWIN_WIDTH, mount=None):
@@ -135,7 +137,8 @@ def live_capture(config, setup, capture, out, say=lambda m: None):
                 camera.record(rec / "frames.db3")
                 log = CaptureLog(path=rec / "captures.json")
                 say(f"live capture ({config.capture.value}): recording into {rec}")
-            lc = LiveCapture(setup, config, arm, camera, scan_mount(config), held_out, log)
+            # the mount the setup planned with: the calibration file's, else --robot-mount
+            lc = LiveCapture(setup, config, arm, camera, setup.robot.mount, held_out, log)
             if config.capture is not Capture.REPLAY:
                 lc.home()
             try:

@@ -50,6 +50,8 @@ SELECTIONS = [("AUTO", "Automatic", "Well-spread views (on the robot, visited in
                                     "picked", 0),
               ("ACTIVE", "Chosen by Method", "The Method chooses each next view from the reconstruction so far", 1),
               ("FIXED", "Well Spread", "The views spread evenly over the layout, no selection", 2)]
+CALIBRATION_SOURCES = [("REALSENSE", "RealSense", "The real Piper arm on the CAN Port and its D435 wrist camera", 0),
+                       ("TWIN", "Digital Twin", "The simulated arm and D435 drawing the board (no hardware)", 1)]
 METHOD_POLICIES = {"AUTO3R": "auto3r", "AUTO3R_PAPER": "auto3r-paper", "COVERAGE": "coverage",
                    "FISHERRF": "fisherrf", "RANDOM": "random"}
 
@@ -61,7 +63,7 @@ SETTING_LABELS = {"views": "View Budget", "candidates": "Candidates", "layout": 
                   "robot_mount": "Camera Mount", "robot_roll": "Roll Limit", "robot_speed": "Arm Speed",
                   "travel": "Travel Weight", "robot_budget": "Robot Budget", "path_frames": "Path Frames",
                   "path_candidates": "Path Candidates", "stop_at": "Stop at PSNR", "stop_gain": "Stop Below Gain",
-                  "estimate": "quality estimate", "mode": "Views"}
+                  "estimate": "quality estimate", "mode": "Views", "calibration": "Calibration File"}
 
 
 # the panel's default method is the ScanConfig default policy (the CLI's and the API's)
@@ -150,6 +152,25 @@ class AUTO3R_PG_settings(bpy.types.PropertyGroup):
                                             "link1..link6 .STL/.obj) to draw the arm with (empty: capsules)")
     robot_report: StringProperty(name="Robot Pool", default="",
                                  description="The arm's reachable pool at the last Place Candidates")
+    # the wrist camera's hand-eye calibration (Calibrate Camera; auto3r calibrate)
+    calibration_file: StringProperty(name="Calibration File", subtype='FILE_PATH', default="//camera_calibration.json",
+                                     description="The camera calibration file Calibrate Camera writes (the mount "
+                                                 "and the board's place) and a robot scan reads (Use Calibration)")
+    calibration_source: EnumProperty(name="Source", items=CALIBRATION_SOURCES, default='REALSENSE',
+                                     description="The arm and camera Calibrate Camera drives")
+    board_at: StringProperty(name="Board At", default="0.3 0 0",
+                             description="Roughly where the board's centre lies in the arm's base frame: 'X Y YAW' "
+                                         "(m, m, degrees); it plans the views, the fit finds the board's true place")
+    calibration_views: IntProperty(name="Views", default=20, min=1, max=99, soft_min=15, soft_max=30,
+                                   description="Views of the board the arm moves the camera through (15 to 30)")
+    can_port: StringProperty(name="CAN Port", default=DEFAULTS.can_port,
+                             description="RealSense: the CAN port of the real arm (e.g. can0)")
+    use_calibration: BoolProperty(name="Use Calibration", default=False,
+                                  description="A robot scan takes the camera mount and the object's place from "
+                                              "the Calibration File instead of Camera Mount, Arm Distance and "
+                                              "Height Above Table")
+    calibration_report: StringProperty(name="Calibration", default="", options={'SKIP_SAVE'},
+                                       description="Calibrate Camera's progress and its last result")
     live_every: IntProperty(name="Live Update", default=300, min=1, soft_max=5000,
                             description="Update the viewport Gaussians every this many iterations")
     # written by the scan (read-only in the UI)
@@ -192,7 +213,17 @@ def robot_settings(s) -> dict:
     return {"robot_distance": _decimal(s.robot_distance), "robot_height": _decimal(s.robot_height),
             "robot_mount": s.robot_mount, "robot_roll": roll, "robot_speed": _decimal(s.robot_speed),
             "travel": _decimal(s.travel), "robot_budget": _decimal(s.robot_budget), "path_frames": s.path_frames,
-            "path_candidates": s.path_candidates}
+            "path_candidates": s.path_candidates, "calibration": calibration_setting(s)}
+
+
+def calibration_setting(s) -> str:
+    """ScanConfig.calibration: the Calibration File as an absolute path with Use Calibration on, else ''."""
+    if not s.use_calibration:
+        return ""
+    if not s.calibration_file.strip():
+        raise ConfigError("Use Calibration needs a Calibration File: choose the file Calibrate Camera wrote, or "
+                          "untick Use Calibration", ())
+    return output_dir(s.calibration_file.strip())
 
 
 def config_from_settings(s) -> tuple[ScanConfig, str]:

@@ -122,3 +122,33 @@ def test_a_scan_reads_the_calibration_file(tmp_path, capsys):
     base = np.array(r["base_world"])
     centre = np.linalg.inv(base) @ np.append(m["setup"]["center"], 1.0)
     assert np.allclose(centre[:2], cal.board_center[:2], atol=1e-6), (centre, cal.board_center)
+
+
+def test_a_lost_camera_stops_with_one_line_and_the_scan_resumes(tmp_path, monkeypatch):
+    """The camera's USB link dies after the second frame: the scan stops with one line naming
+    what to do, keeps the two views, and resumes (the link back) to a finished scan, whose second
+    part is recorded beside the first."""
+    import bpy
+    from auto3r.auto3r_addon import api
+    from auto3r.core.robot.twin_camera import CameraTwin
+    from auto3r.core.scan.protocol import ScanFailed
+    push = CameraTwin.push
+
+    def dying(self):
+        if self.frame_number >= 2:
+            self.unplug()
+        return push(self)
+    monkeypatch.setattr(CameraTwin, "push", dying)
+    out = tmp_path / "scan"
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    with pytest.raises(ScanFailed) as e:
+        api.scan(ScanConfig(**{**TINY, "capture": "twin"}), out=out, progress=None)
+    msg = str(e.value)
+    assert "\n" not in msg and "camera" in msg and "resume" in msg, msg
+    assert len(list((out / "checkpoint_views").glob("cand_*.npz"))) == 2
+    monkeypatch.setattr(CameraTwin, "push", push)
+    m = api.resume(out, progress=None)
+    assert m["completed"] and m["views"] == 4
+    first = json.loads((out / "recording" / "captures.json").read_text())["captures"]
+    rest = json.loads((out / "recording" / "resume_1" / "captures.json").read_text())["captures"]
+    assert len(first) == 2 and len(rest) == 2 and {c["name"] for c in first}.isdisjoint(c["name"] for c in rest)

@@ -211,8 +211,12 @@ class _Streams:
             for (sensor, profile), q in zip((color, depth), self.queues):
                 sensor.open(profile)
                 self.sensors += (sensor,)
+            if playback is not None:   # else the reader starts with the first sensor and the
+                playback.pause()       # other one misses its first frame (1 replay in 8 measured)
             for sensor, q in zip(self.sensors, self.queues):
                 sensor.start(_sink(q, self.closed))
+            if playback is not None:
+                playback.resume()
         except RuntimeError as e:
             self.close()
             raise CameraError(f"the camera's sensors cannot stream ({_one_line(e)}): close whatever streams "

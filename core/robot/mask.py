@@ -23,16 +23,17 @@ def lift(depth_m: np.ndarray, K: np.ndarray, cam_to_base: np.ndarray) -> np.ndar
 
 
 def depth_mask(depth_m, K, cam_to_base, box_min, box_max, table_z: float = 0.0,
-               margin: float = 0.01, min_island: float = 0.02) -> np.ndarray:
-    """The object's mask (H, W) bool: depth inside the padded box, above ``table_z`` + margin,
-    cleaned. ``box_min``/``box_max``/``table_z`` in the base frame (m); islands smaller than
-    ``min_island`` of the largest are dropped."""
+               margin: float = 0.01, table_margin: float = 0.003, min_island: float = 0.02) -> np.ndarray:
+    """The object's mask (H, W) bool: depth inside the box padded by ``margin``, more than
+    ``table_margin`` above ``table_z`` (the D435's depth is good to about a millimetre at 0.3 m:
+    3 mm keeps the table out and the object's foot in), cleaned. ``box_min``/``box_max``/
+    ``table_z`` in the base frame (m); islands smaller than ``min_island`` of the largest are dropped."""
     from scipy import ndimage
     depth_m = np.asarray(depth_m, np.float64)
     p = lift(depth_m, np.asarray(K, np.float64), np.asarray(cam_to_base, np.float64))
     lo = np.asarray(box_min, np.float64) - margin
     hi = np.asarray(box_max, np.float64) + margin
-    inside = (depth_m > 0) & np.all((p >= lo) & (p <= hi), axis=-1) & (p[..., 2] > table_z + margin)
+    inside = (depth_m > 0) & np.all((p >= lo) & (p <= hi), axis=-1) & (p[..., 2] > table_z + table_margin)
     inside = ndimage.binary_opening(inside, iterations=1)
     labels, n = ndimage.label(inside)
     if n == 0:

@@ -14,7 +14,7 @@ VIEWS_DIR = "checkpoint_views"      # the captured views, lossless
 ASSET_FILES = ("asset.ply", "asset.splat", "asset.spz")   # the Gaussians, each in its format's axes
 # what a scan writes into its folder; --overwrite removes these and nothing else
 SCAN_FILES = (*ASSET_FILES, "metrics.json", "compare.png", CHECKPOINT)
-SCAN_FOLDERS = (VIEWS_DIR, "captures/train", "captures/eval", "robot")
+SCAN_FOLDERS = (VIEWS_DIR, "captures/train", "captures/eval", "robot", "recording")   # recording: a live scan's
 CAPTURE_FILES = ("captures/transforms.json",)
 
 
