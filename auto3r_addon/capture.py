@@ -75,7 +75,7 @@ def render_settings(config: ScanConfig) -> "RenderSettings":
         from ..core.robot.piper import d435_intrinsics
         intrinsics = d435_intrinsics(config.resolution)
     return RenderSettings(resolution=config.resolution, samples=config.samples, hdri=config.hdri, seed=config.seed,
-                          intrinsics=intrinsics)
+                          intrinsics=intrinsics, denoise=config.denoise.value == "on")
 
 
 def hdri_path(name: str) -> str:

@@ -64,6 +64,7 @@ class Preset:
     densify_until: float = 0.5   # fraction of the budget with densification (INRIA: 15k of 30k)
     densify: str = "default"     # Densify: how the Gaussians grow
     antialias: bool = False      # Mip-Splatting's filters instead of the fixed dilation
+    denoise: bool = False        # OpenImageDenoise on every capture
 
 
 QUALITY_PRESETS = {
@@ -230,6 +231,9 @@ class ScanConfig:
                              "sampling rates and a 2D mip filter) instead of a fixed 0.3 px^2 dilation, so the asset "
                              "looks the same at any size and in any viewer: auto (the quality preset's: on for "
                              "artist), on or off")
+    denoise: Switch = _opt(Switch.AUTO, "OpenImageDenoise every capture (about a second a view on a CPU): the "
+                           "views, held-out ones included, come out nearer the clean image than 32 samples give "
+                           "(auto: the quality preset's; on or off)")
     warmup: int = _opt(300, "no view is added before this iteration (capped at a quarter of the budget)")
     select_iterations: int = _opt(0, "active: choose the views on a provisional reconstruction of this many "
                                   "iterations, then train a fresh one for --iterations on all of them (0: one "
@@ -263,10 +267,11 @@ class ScanConfig:
         mode = self.auto_mode() if self.mode is ScanMode.AUTO else self.mode
         densify = Densify(p.densify) if self.densify is Densify.AUTO else self.densify
         antialias = (Switch.ON if p.antialias else Switch.OFF) if self.antialias is Switch.AUTO else self.antialias
+        denoise = (Switch.ON if p.denoise else Switch.OFF) if self.denoise is Switch.AUTO else self.denoise
         pose_refine = self.pose_refine
         if pose_refine is Switch.AUTO:
             pose_refine = Switch.OFF if self.capture is Capture.BLENDER else Switch.ON
-        return replace(self, mode=mode, densify=densify, antialias=antialias, pose_refine=pose_refine,
+        return replace(self, mode=mode, densify=densify, antialias=antialias, pose_refine=pose_refine, denoise=denoise,
                        **{k: getattr(p, k) if getattr(self, k) is None else getattr(self, k)
                           for k in ("resolution", "iterations", "samples", "stages")})
 
