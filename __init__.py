@@ -10,9 +10,9 @@ propagate: a half-registered add-on must be visible, not silent.
 
 def classes() -> tuple:
     from .auto3r_addon import settings
-    from .operators import io, scan
+    from .operators import calibrate, io, scan
     from .panels import main
-    return (*settings.CLASSES, *io.CLASSES, *scan.CLASSES, *main.CLASSES)
+    return (*settings.CLASSES, *io.CLASSES, *scan.CLASSES, *calibrate.CLASSES, *main.CLASSES)
 
 
 def register():
@@ -28,9 +28,10 @@ def register():
 
 def unregister():
     import bpy
-    from .auto3r_addon import jobs
+    from .auto3r_addon import calibration_job, jobs
     jobs.cancel_all()
     jobs.forget()
+    calibration_job.cancel_all()
     jobs.remove_handlers()
     del bpy.types.Scene.auto3r
     for cls in reversed(classes()):

@@ -30,7 +30,7 @@ import time
 
 import numpy as np
 
-from common import finish, parse_seeds, resolve_object, write_json
+from common import expand_objects, finish, parse_seeds, resolve_object, write_json
 
 ROWS = ("blender", "twin-exact", "twin", "twin-refine", "twin-cal")
 BASE = dict(layout="robot", object_size=0.10, robot_distance=0.35, distance=0.255, views=12, candidates=24)
@@ -92,7 +92,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default="out/bench/twin.json")
     a = ap.parse_args(argv)
     root, recs = Path(a.out), []
-    for obj in a.objects.split(","):
+    for obj in expand_objects(a.objects):
         for seed in parse_seeds(a.seeds):
             for row in a.rows.split(","):
                 recs.append(scan(obj, row, seed, a.preset, root / f"{obj}_s{seed:02d}_{row}"))

@@ -1,1 +1,2 @@
-"""Blender operators (thin: properties -> config -> auto3r_addon/core)."""
+"""Blender operators (thin: properties -> config -> auto3r_addon/core): io.py, scan.py and
+calibrate.py each list their CLASSES, which the root ``__init__.py`` registers."""

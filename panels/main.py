@@ -1,7 +1,7 @@
 """The Auto3R sidebar panel (View3D > Sidebar > Auto3R)."""
 import bpy
 
-from ..auto3r_addon import jobs
+from ..auto3r_addon import calibration_job, jobs
 from ..auto3r_addon.settings import config_from_settings
 from ..core.scan.config import QUALITY_PRESETS, ConfigError, Quality
 
@@ -58,6 +58,32 @@ def _draw_robot(layout, s):
         layout.label(text=s.robot_report, icon='INFO')
     else:
         layout.label(text="Place Candidates to find the poses the arm reaches", icon='INFO')
+    _draw_calibration(layout.column(align=True), s)
+
+
+def _draw_calibration(col, s):
+    """The wrist camera's calibration (Calibrate Camera): the board, the views, the file, the status."""
+    running = calibration_job.current() is not None
+    col.label(text="Calibration", icon='CAMERA_DATA')
+    sub = col.column(align=True)
+    sub.enabled = not running
+    sub.prop(s, "calibration_source")
+    if s.calibration_source == 'REALSENSE':
+        sub.prop(s, "can_port")
+    sub.prop(s, "board_at")
+    sub.prop(s, "calibration_views")
+    sub.prop(s, "calibration_file")
+    col.prop(s, "use_calibration")
+    row = col.row(align=True)
+    if running:
+        row.operator("auto3r.cancel_calibration", icon='CANCEL')
+    else:
+        row.operator("auto3r.calibrate_camera", icon='PLAY')
+        row.operator("auto3r.save_board_image", icon='IMAGE_DATA')
+    if s.calibration_report:
+        row = col.row()
+        row.alert = s.calibration_report.startswith("Error")
+        row.label(text=s.calibration_report, icon='ERROR' if row.alert else 'INFO')
 
 
 def _auto_views_label(s) -> str:

@@ -39,6 +39,21 @@ def one_torch_thread():
     torch.set_num_threads(n)
 
 
+@pytest.fixture(scope="module")
+def one_kernel_thread():
+    """One numba and one torch thread: the kernels are deterministic for any thread count
+    (test_train.py checks it), and on a shared 2-core machine oversubscribed numba threads make
+    training several times slower."""
+    import numba
+    import torch
+    before = numba.get_num_threads(), torch.get_num_threads()
+    numba.set_num_threads(1)
+    torch.set_num_threads(1)
+    yield
+    numba.set_num_threads(before[0])
+    torch.set_num_threads(before[1])
+
+
 @pytest.hookimpl(trylast=True)
 def pytest_unconfigure(config):
     if "bpy" in sys.modules:

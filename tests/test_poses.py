@@ -21,14 +21,8 @@ RES, DIST, FOV = 48, 3.0, 50.0
 
 
 @pytest.fixture(scope="module", autouse=True)
-def single_thread():
-    import numba
-    before = numba.get_num_threads(), torch.get_num_threads()
-    numba.set_num_threads(1)
-    torch.set_num_threads(1)
+def single_thread(one_kernel_thread):
     yield
-    numba.set_num_threads(before[0])
-    torch.set_num_threads(before[1])
 
 
 def _scene(n=400, seed=5):
@@ -113,8 +107,11 @@ def test_training_recovers_perturbed_poses_and_state_round_trips():
     before = _reprojection_px([v.camera for v in views], truth, s["means"])
 
     def run(refine):
+        # 600 iterations from random Gaussians: the poses start moving at 60 (the default 2 % of a
+        # 3000-iteration scan is 60 too)
         cfg = TrainConfig(iterations=600, reference_iterations=3000, init_points=400, seed=0,
-                          strategy=DefaultStrategy(max_gaussians=1500), pose_refine=refine)
+                          strategy=DefaultStrategy(max_gaussians=1500), pose_refine=refine,
+                          pose=PoseConfig(start=0.1))
         t = Trainer(cfg, [-1.1] * 3, [1.1] * 3, DIST, views)
         t.train(600)
         return t
@@ -137,3 +134,38 @@ def test_training_recovers_perturbed_poses_and_state_round_trips():
     assert t2.poses.delta.keys() == t.poses.delta.keys()
     assert all(np.array_equal(t2.poses.delta[k], t.poses.delta[k]) for k in t.poses.delta)
     assert t.poses.summary()["views"] == 10
+
+
+def test_a_shared_mount_error_is_recovered():
+    """Every view off by the same camera-frame transform (a camera mount 3.7 cm and 0.7 degrees
+    from where it was measured, the object's radius 0.8) plus a little of its own: with the
+    defaults, the shared correction takes most of it, the reprojection error falls by more than
+    half and the held-out views gain more than 2.5 dB."""
+    s = _scene()
+    rng = np.random.default_rng(3)
+    shared = np.concatenate([[0.03, -0.02, 0.01], np.radians([0.5, -0.4, 0.3])])
+    views, truth = [], []
+    for i, d in enumerate(fibonacci_directions(12)):
+        cam = Camera.from_fov(look_at(DIST * d, np.zeros(3)), RES, RES, FOV)
+        v = _view(s, cam, f"v{i}")
+        e = shared + np.concatenate([rng.normal(0, 0.004, 3), np.radians(rng.normal(0, 0.05, 3))])
+        v.camera = replace(cam, c2w=cam.c2w @ np.linalg.inv(correction_matrix(e)))
+        views.append(v)
+        truth.append(cam)
+    held = [Camera.from_fov(look_at(DIST * d, np.zeros(3)), RES, RES, FOV)
+            for d in fibonacci_directions(4, offset=0.25, rotation=1.0)]
+
+    def run(refine):
+        t = Trainer(TrainConfig(iterations=800, reference_iterations=3000, init_points=400, seed=0,
+                                strategy=DefaultStrategy(max_gaussians=1500), pose_refine=refine),
+                    [-1.1] * 3, [1.1] * 3, DIST, views)
+        t.train(800)
+        with torch.no_grad():
+            p = np.mean([-10 * np.log10(((t.render(c).color - _render(s, c).color) ** 2).mean().item()) for c in held])
+        return t, p
+    t, refined = run(True)
+    _, plain = run(False)
+    before = _reprojection_px([v.camera for v in views], truth, s["means"])
+    after = _reprojection_px([t.poses.camera(i, v.camera) for i, v in enumerate(views)], truth, s["means"])
+    assert after < 0.5 * before and refined > plain + 2.5, (before, after, plain, refined)
+    assert t.poses.summary()["shared_rotation_deg"] > 0.3

@@ -36,17 +36,8 @@ ITERS = 200  # pipeline / convergence run
 
 
 @pytest.fixture(scope="module", autouse=True)
-def single_thread():
-    """One numba / torch thread: the kernels are deterministic for any thread count (checked in
-    test_thread_count_does_not_change_results), and on a shared 2-core machine oversubscribed
-    numba threads make training several times slower."""
-    import numba
-    before = numba.get_num_threads(), torch.get_num_threads()
-    numba.set_num_threads(1)
-    torch.set_num_threads(1)
+def single_thread(one_kernel_thread):
     yield
-    numba.set_num_threads(before[0])
-    torch.set_num_threads(before[1])
 
 
 # --- synthetic data set -------------------------------------------------------------------------

@@ -33,7 +33,7 @@ def board_twin_render(twin_arm, board_base, true_mount: CameraMount, joint_offse
     """A :class:`~.twin_camera.CameraTwin` render callback: the board as the camera on the
     simulated arm really sees it (``joint_offsets`` rad: the arm's true kinematics against its
     readings), grey on RGB, with no depth."""
-    K = np.array([[intrinsics.fx, 0, intrinsics.cx], [0, intrinsics.fy, intrinsics.cy], [0, 0, 1.0]])
+    K = intrinsics.matrix()
     size = (intrinsics.width, intrinsics.height)
     calls = [0]
 
@@ -52,7 +52,7 @@ def calibrate(arm, camera, board_base, mount: CameraMount, n: int = 20, board: B
     """Move the arm through ``n`` views of the board at the rough ``board_base``, from the camera on
     the rough ``mount``; grab, detect, and solve. CalibrationError / ArmError / CameraError with one line."""
     intr = camera.intrinsics
-    K = np.array([[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1.0]])
+    K = intr.matrix()
     q0, _ = arm.joints()
     poses = calibration_poses(board_base, n, seed=seed, mount=mount, board=board,
                               intrinsics=(intr.width, intr.height, intr.fx, intr.cx, intr.cy), q_start=q0)

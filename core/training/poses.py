@@ -23,6 +23,8 @@ import torch
 
 from ..cameras import Camera
 
+SHARED = -1     # the shared correction's key in the Adam state
+
 
 def _so3(w: np.ndarray) -> np.ndarray:
     """Rodrigues: rotation matrix of the rotation vector ``w``."""
@@ -44,10 +46,14 @@ def correction_matrix(delta: np.ndarray) -> np.ndarray:
 
 @dataclass
 class PoseConfig:
-    start: float = 0.1          # fraction of the iterations before the poses move (a rough shape first)
+    start: float = 0.02         # fraction of the iterations before the poses move (before the Gaussians
+                                # settle around the wrong poses: 0.02 recovered 4.7 of the 5.6 dB the
+                                # twin's pose errors cost, 0.1 only 3.6; bench/twin.py, suzanne)
     lr_translation: float = 3e-3  # trainer units (the object's radius is 1) per update
     lr_rotation: float = 3e-3   # rad per update
     final_factor: float = 0.1   # the rates decay exponentially to this fraction at the end
+    shared: bool = True         # also one correction shared by every view: the camera mount's error
+    own_factor: float = 1.0     # each view's own correction's rate, x the shared one's
 
 
 class PoseRefiner:
@@ -58,17 +64,24 @@ class PoseRefiner:
         self._v: dict[int, np.ndarray] = {}
         self._n: dict[int, int] = {}
         self._R: dict[int, np.ndarray] = {}   # each view's camera rotation (world from camera)
+        self.shared = np.zeros(6)             # the correction every view shares (the mount's)
 
     def camera(self, i: int, cam: Camera) -> Camera:
         d = self.delta.get(i)
-        return cam if d is None else replace(cam, c2w=cam.c2w @ correction_matrix(d))
+        if d is None and not self.config.shared:
+            return cam
+        return replace(cam, c2w=cam.c2w @ correction_matrix(self.total(i)))
+
+    def total(self, i: int) -> np.ndarray:
+        """View ``i``'s whole correction: the shared part (the mount's) and its own."""
+        return self.shared + self.delta.get(i, np.zeros(6))
 
     def active(self, step: int) -> bool:
         return step >= int(self.config.start * self.iterations)
 
     def update(self, i: int, cam: Camera, means: torch.Tensor, grad: torch.Tensor | None, step: int) -> None:
-        """One Adam step of view ``i``'s correction from the means' gradient of its loss
-        (``cam``: the corrected camera that rendered it)."""
+        """One Adam step of view ``i``'s correction (and the shared one) from the means' gradient
+        of its loss (``cam``: the corrected camera that rendered it)."""
         if grad is None or not self.active(step):
             return
         c = torch.as_tensor(cam.center, dtype=means.dtype, device=means.device)
@@ -79,28 +92,40 @@ class PoseRefiner:
         gr = np.concatenate([R.T @ t_w.double().cpu().numpy(), R.T @ w_w.double().cpu().numpy()])
         if not np.all(np.isfinite(gr)):
             return
-        m = self._m.get(i, np.zeros(6)) * 0.9 + 0.1 * gr
-        v = self._v.get(i, np.zeros(6)) * 0.999 + 0.001 * gr * gr
-        n = self._n.get(i, 0) + 1
-        self._m[i], self._v[i], self._n[i] = m, v, n
         lr = self._rates(step)
-        step_vec = lr * (m / (1 - 0.9 ** n)) / (np.sqrt(v / (1 - 0.999 ** n)) + 1e-12)
-        self.delta[i] = self.delta.get(i, np.zeros(6)) - step_vec
+        self.delta[i] = self.delta.get(i, np.zeros(6)) - self._adam(i, gr, lr * self.config.own_factor)
+        if self.config.shared:
+            self.shared = self.shared - self._adam(SHARED, gr, lr)
         self._R[i] = R
         self._recentre()
 
+    def _adam(self, key: int, gr: np.ndarray, lr: np.ndarray) -> np.ndarray:
+        m = self._m.get(key, np.zeros(6)) * 0.9 + 0.1 * gr
+        v = self._v.get(key, np.zeros(6)) * 0.999 + 0.001 * gr * gr
+        n = self._n.get(key, 0) + 1
+        self._m[key], self._v[key], self._n[key] = m, v, n
+        return lr * (m / (1 - 0.9 ** n)) / (np.sqrt(v / (1 - 0.999 ** n)) + 1e-12)
+
     def _recentre(self) -> None:
-        """Remove the corrections' mean world-frame translation and rotation (the gauge)."""
+        """The views' own corrections hold what differs between views: their mean in the camera
+        frame moves into the shared one (the mount's error), then their mean world-frame
+        translation and rotation and their mean move along the cameras' axes (the scene's place,
+        turn and scale, which nothing in the images fixes) are removed; the shared part's move
+        along the axis is the scale too."""
         if len(self.delta) < 3:
             return
         keys = list(self.delta)
-        R = np.stack([self._R[k] for k in keys])
         d = np.stack([self.delta[k] for k in keys])
+        if self.config.shared:
+            self.shared = self.shared + d.mean(0)
+            d = d - d.mean(0)
+            self.shared[2] = 0.0
+        R = np.stack([self._R[k] for k in keys])
         mt = np.einsum("nij,nj->i", R, d[:, :3]) / len(keys)
         mr = np.einsum("nij,nj->i", R, d[:, 3:]) / len(keys)
-        mz = d[:, 2].mean()   # every camera along its own axis: the scene's scale
-        for k, Rk in zip(keys, R):
-            self.delta[k] = self.delta[k] - np.concatenate([Rk.T @ mt + [0.0, 0.0, mz], Rk.T @ mr])
+        mz = d[:, 2].mean()
+        for k, Rk, dk in zip(keys, R, d):
+            self.delta[k] = dk - np.concatenate([Rk.T @ mt + [0.0, 0.0, mz], Rk.T @ mr])
 
     def _rates(self, step: int) -> np.ndarray:
         c = self.config
@@ -110,22 +135,25 @@ class PoseRefiner:
         return np.array([c.lr_translation] * 3 + [c.lr_rotation] * 3) * f
 
     def summary(self, mm_per_unit: float = 1.0) -> dict:
-        """The corrections learned: mean and largest translation (mm, ``mm_per_unit`` millimetres
-        per trainer unit) and rotation (degrees) over the views."""
+        """The corrections learned: each view's whole correction (mean and largest translation, mm
+        with ``mm_per_unit`` millimetres per trainer unit, and rotation, degrees) and the shared one."""
         if not self.delta:
             return {"views": 0}
-        d = np.stack(list(self.delta.values()))
+        d = np.stack([self.total(k) for k in self.delta])
         t = np.linalg.norm(d[:, :3], axis=1) * mm_per_unit
         r = np.degrees(np.linalg.norm(d[:, 3:], axis=1))
         return {"views": len(d), "translation_mean_mm": float(t.mean()), "translation_max_mm": float(t.max()),
-                "rotation_mean_deg": float(r.mean()), "rotation_max_deg": float(r.max())}
+                "rotation_mean_deg": float(r.mean()), "rotation_max_deg": float(r.max()),
+                "shared_translation_mm": float(np.linalg.norm(self.shared[:3]) * mm_per_unit),
+                "shared_rotation_deg": float(np.degrees(np.linalg.norm(self.shared[3:])))}
 
     def state(self) -> dict:
         return {k: {int(i): a.tolist() for i, a in getattr(self, k).items()}
-                for k in ("delta", "_m", "_v", "_R")} | {"_n": dict(self._n)}
+                for k in ("delta", "_m", "_v", "_R")} | {"_n": dict(self._n), "shared": self.shared.tolist()}
 
     def load(self, st: dict | None) -> None:
         st = st or {}
         for k in ("delta", "_m", "_v", "_R"):
             setattr(self, k, {int(i): np.asarray(a, np.float64) for i, a in st.get(k, {}).items()})
         self._n = {int(i): int(n) for i, n in st.get("_n", {}).items()}
+        self.shared = np.asarray(st.get("shared", np.zeros(6)), np.float64)
