@@ -13,10 +13,10 @@ minimum range holds for both), evaluated on the same held-out Blender renders:
   the camera path itself costs (resampling, depth noise, the depth mask);
 - ``twin``: the twin's arm and mount errors on (auto3r_addon/live.py TWIN_ERRORS), poses taken
   as the joints report them, no refinement;
-- ``twin-refine``: the same with per-view pose refinement (the live default);
+- ``twin-refine``: the same with pose refinement (``--pose-refine on``, experimental);
 - ``twin-cal``: ``auto3r calibrate`` on the twin first (the board where the object stands), then
-  the scan with that calibration and pose refinement: the workflow docs/robot.md gives a user;
-- then the ``twin-refine`` recording replayed (``--capture replay``): the same asset, bit for bit?
+  the scan with that calibration: the workflow docs/robot.md gives a user;
+- then the ``twin-cal`` recording replayed (``--capture replay``): the same asset, bit for bit?
 
 Scans are cached in OUT/OBJECT_SEEDxx_ROW (delete to rerun).
 """
@@ -40,9 +40,11 @@ NO_ERRORS = {"mount": "0 0 0 0 0 0", "joint_offsets_deg": (0.0,) * 6, "joint_noi
 def row_config(row: str, seed: int, preset: str, recording: str = ""):
     from auto3r.core.scan import ScanConfig
     live = {"blender": {}, "twin-exact": {"capture": "twin", "pose_refine": "off"},
-            "twin": {"capture": "twin", "pose_refine": "off"}, "twin-refine": {"capture": "twin"},
-            "twin-cal": {"capture": "twin", "calibration": recording},
-            "replay": {"capture": "replay", "recording": recording}}[row]
+            "twin": {"capture": "twin", "pose_refine": "off"}, "twin-refine": {"capture": "twin", "pose_refine": "on"},
+            "twin-cal": {"capture": "twin", "calibration": recording, "pose_refine": "off"},
+            "replay": {"capture": "replay", "recording": recording,    # with the recorded scan's calibration
+                       "calibration": str(Path(recording).parent.parent / f"{Path(recording).parent.name}_calibration.json")
+                       if recording else ""}}[row]
     return ScanConfig(quality=preset, seed=seed, **BASE, **live)
 
 
@@ -99,8 +101,8 @@ def main(argv=None) -> int:
                 r = recs[-1]
                 print(f"{obj:10s} s{seed} {row:12s} {r['psnr_mean']:.2f} / {r['psnr_worst5']:.2f} dB  "
                       f"{r['wall_seconds']:.0f} s", flush=True)
-            if not a.no_replay and "twin-refine" in a.rows:
-                src = root / f"{obj}_s{seed:02d}_twin-refine"
+            if not a.no_replay and "twin-cal" in a.rows:
+                src = root / f"{obj}_s{seed:02d}_twin-cal"
                 r = scan(obj, "replay", seed, a.preset, root / f"{obj}_s{seed:02d}_replay", str(src / "recording"))
                 r["identical"] = r["asset_sha256"] == json.loads((src / "bench_record.json").read_text())["asset_sha256"]
                 recs.append(r)

@@ -40,7 +40,7 @@ def _scan(out: Path, **kw) -> dict:
 @pytest.fixture(scope="module")
 def scans(tmp_path_factory):
     root = tmp_path_factory.mktemp("live")
-    twin = _scan(root / "twin", capture="twin")
+    twin = _scan(root / "twin", capture="twin", pose_refine="on")     # the experimental refinement too
     blender = _scan(root / "blender")
     return root, twin, blender
 
@@ -84,7 +84,7 @@ def test_depth_mask_matches_the_silhouette(scans):
 
 def test_recording_replays_to_the_same_asset_bit_for_bit(scans, tmp_path):
     root, twin, _ = scans
-    m = _scan(tmp_path / "replay", capture="replay", recording=str(root / "twin" / "recording"))
+    m = _scan(tmp_path / "replay", capture="replay", recording=str(root / "twin" / "recording"), pose_refine="on")
     assert (tmp_path / "replay" / "asset.ply").read_bytes() == (root / "twin" / "asset.ply").read_bytes()
     assert m["psnr_mean"] == twin["psnr_mean"]
 

@@ -76,7 +76,10 @@ QUALITY_PRESETS = {
     # the fine stages (opaque clusters the views could not remove: docs/history.md); MCMC, with a
     # budget that follows the stage, and the anti-aliasing filters do: at 512 px the duck 33.66 dB
     # against 32.53, Suzanne 32.89 against 32.45, 22-27 min under load (docs/results.md, presets)
-    Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.875", densify="mcmc", antialias=True),
+    # Denoised captures (2026-12-24): the duck's asset +0.19 dB against the same clean views, and the
+    # held-out views themselves within 51.5 dB of a 512-sample render (bench/noise_ceiling.py)
+    Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.875", densify="mcmc", antialias=True,
+                           denoise=True),
 }
 
 
@@ -203,11 +206,13 @@ class ScanConfig:
                             "empty: --robot-mount as given)")
     can_port: str = _opt("can0", "realsense: the arm's CAN port")
     pose_refine: Switch = _opt(Switch.AUTO, "learn a small correction of each view's camera pose while training "
-                               "(auto: on for live and replayed captures, whose poses come from the arm's joints)")
+                               "(experimental; auto: off: measured on the digital twin it moved exact poses too, "
+                               "and calibrating the mount helped more; on: try it on a live scan)")
     # how well
     quality: Quality = _opt(Quality.STANDARD, "preset of resolution, iterations and samples: preview "
                             "(64 px, 1000, 8), standard (128 px, 3000, 32), high (256 px, 10000, 64), artist "
-                            "(512 px, 6000, 32, coarse-to-fine; about 12 minutes on 2 CPU cores)")
+                            "(512 px, 6000, 32, coarse-to-fine, MCMC densification, anti-aliasing, denoised "
+                            "captures; about 20 minutes on 2 busy CPU cores)")
     resolution: int | None = _opt(None, "image size in px (default: the quality preset's)")
     iterations: int | None = _opt(None, "training iterations (default: the quality preset's)")
     samples: int | None = _opt(None, "Cycles samples per pixel (default: the quality preset's)")
@@ -262,15 +267,15 @@ class ScanConfig:
     def resolved(self) -> "ScanConfig":
         """A copy with resolution, iterations, samples, stages, densify and antialias taken from the
         preset where unset (or auto), mode auto made concrete (:meth:`auto_mode`) and pose_refine
-        on for a live or replayed capture."""
+        off unless asked for."""
         p = self.preset
         mode = self.auto_mode() if self.mode is ScanMode.AUTO else self.mode
         densify = Densify(p.densify) if self.densify is Densify.AUTO else self.densify
         antialias = (Switch.ON if p.antialias else Switch.OFF) if self.antialias is Switch.AUTO else self.antialias
         denoise = (Switch.ON if p.denoise else Switch.OFF) if self.denoise is Switch.AUTO else self.denoise
-        pose_refine = self.pose_refine
-        if pose_refine is Switch.AUTO:
-            pose_refine = Switch.OFF if self.capture is Capture.BLENDER else Switch.ON
+        # measured on the twin (docs/results.md): the refinement moves exact poses too, and on the
+        # duck it cost more than the pose errors it corrects; calibration is what helps: opt-in
+        pose_refine = Switch.OFF if self.pose_refine is Switch.AUTO else self.pose_refine
         return replace(self, mode=mode, densify=densify, antialias=antialias, pose_refine=pose_refine, denoise=denoise,
                        **{k: getattr(p, k) if getattr(self, k) is None else getattr(self, k)
                           for k in ("resolution", "iterations", "samples", "stages")})

@@ -4,9 +4,12 @@ A live capture is posed from the joints the arm reports and a calibrated mount: 
 millimetres, which at 640x480 is several pixels. ``PoseRefiner`` learns a small correction of
 each training view's camera (a translation and a rotation in the camera's own frame) with the
 Gaussians, from the gradient training computes anyway: moving the camera by ``t`` renders what
-moving every Gaussian by ``-t`` renders, so dL/dt = -sum(dL/dmean), and turning it by ``w``
-about its centre gives dL/dw = sum(dL/dmean x (mean - centre)) (the Gaussians' own orientation
-and view-dependent colour left out: they move the image far less than the means do). Each
+moving every Gaussian by ``-t`` renders, so dL/dt = -sum(dL/dmean); turning it by ``w`` about
+its centre renders what turning the Gaussians by ``-w`` about it renders: their means, so
+dL/dw = sum(dL/dmean x (mean - centre)), and their orientations, through the quaternions'
+gradient (left out, the rotation's gradient is biased and the poses drift where they were
+right: 2.5 mm and 0.4 degrees on the twin with exact poses, -0.9 dB). The view-dependent
+colour's part is left out (the SH are not turned: a small bias). Each
 correction has its own Adam state; the rates decay to a tenth by the end of training. The
 Gaussians and all cameras could drift together (nothing in the images fixes where the whole scene
 sits, nor its scale), so after each step the corrections are re-centred: their mean translation
@@ -36,6 +39,15 @@ def _so3(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * K @ K
 
 
+def orientation_gradient(q: torch.Tensor, gq: torch.Tensor) -> torch.Tensor:
+    """dL/dw (3,) of turning every Gaussian's orientation by -w (q' = (1, -w/2) * q): from the
+    quaternions (N, 4, w x y z) and their gradient. d q'/d w_k = -1/2 (0, e_k) * q, and
+    (0, v) * (s, u) = (-v.u, s v + v x u), so dL/dw = -1/2 sum(-g_s u + s g_u + u x g_u)."""
+    s, u = q[:, :1], q[:, 1:]
+    g_s, g_u = gq[:, :1], gq[:, 1:]
+    return -0.5 * (-g_s * u + s * g_u + torch.linalg.cross(u, g_u)).sum(0)
+
+
 def correction_matrix(delta: np.ndarray) -> np.ndarray:
     """(6,) [translation, rotation vector] in the camera frame -> 4x4 right factor of c2w."""
     T = np.eye(4)
@@ -54,6 +66,7 @@ class PoseConfig:
     final_factor: float = 0.1   # the rates decay exponentially to this fraction at the end
     shared: bool = True         # also one correction shared by every view: the camera mount's error
     own_factor: float = 1.0     # each view's own correction's rate, x the shared one's
+    beta1: float = 0.9          # Adam's momentum: higher averages the gradient's noise out longer
 
 
 class PoseRefiner:
@@ -79,15 +92,18 @@ class PoseRefiner:
     def active(self, step: int) -> bool:
         return step >= int(self.config.start * self.iterations)
 
-    def update(self, i: int, cam: Camera, means: torch.Tensor, grad: torch.Tensor | None, step: int) -> None:
-        """One Adam step of view ``i``'s correction (and the shared one) from the means' gradient
-        of its loss (``cam``: the corrected camera that rendered it)."""
+    def update(self, i: int, cam: Camera, means: torch.Tensor, grad: torch.Tensor | None, step: int,
+               quats: torch.Tensor | None = None, quats_grad: torch.Tensor | None = None) -> None:
+        """One Adam step of view ``i``'s correction (and the shared one) from the means' and the
+        quaternions' gradients of its loss (``cam``: the corrected camera that rendered it)."""
         if grad is None or not self.active(step):
             return
         c = torch.as_tensor(cam.center, dtype=means.dtype, device=means.device)
         g = grad.detach()
         t_w = -g.sum(0)
         w_w = torch.linalg.cross(g, means.detach() - c).sum(0)
+        if quats is not None and quats_grad is not None:
+            w_w = w_w + orientation_gradient(quats.detach(), quats_grad.detach())
         R = cam.c2w[:3, :3]
         gr = np.concatenate([R.T @ t_w.double().cpu().numpy(), R.T @ w_w.double().cpu().numpy()])
         if not np.all(np.isfinite(gr)):
@@ -100,11 +116,12 @@ class PoseRefiner:
         self._recentre()
 
     def _adam(self, key: int, gr: np.ndarray, lr: np.ndarray) -> np.ndarray:
-        m = self._m.get(key, np.zeros(6)) * 0.9 + 0.1 * gr
+        b1 = self.config.beta1
+        m = self._m.get(key, np.zeros(6)) * b1 + (1 - b1) * gr
         v = self._v.get(key, np.zeros(6)) * 0.999 + 0.001 * gr * gr
         n = self._n.get(key, 0) + 1
         self._m[key], self._v[key], self._n[key] = m, v, n
-        return lr * (m / (1 - 0.9 ** n)) / (np.sqrt(v / (1 - 0.999 ** n)) + 1e-12)
+        return lr * (m / (1 - b1 ** n)) / (np.sqrt(v / (1 - 0.999 ** n)) + 1e-12)
 
     def _recentre(self) -> None:
         """The views' own corrections hold what differs between views: their mean in the camera

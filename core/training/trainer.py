@@ -260,8 +260,8 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.poses is not None:
-            means = self.gaussians.params["means"]
-            self.poses.update(i, cam, means, means.grad, self.step)
+            p = self.gaussians.params
+            self.poses.update(i, cam, p["means"], p["means"].grad, self.step, p["quats"], p["quats"].grad)
         info = {} if mcmc else self.strategy.step_post_backward(self.gaussians, self.optimizer, self.sstate,
                                                                 self.step, res, cam.width, cam.height, self.extent,
                                                                 self.gen, self._grad_scale(cam))
