@@ -264,7 +264,7 @@ def test_scan_help_lists_the_five_policies():
     assert "auto3r-photo" not in policy and "auto3r-seen" not in policy and "(default auto3r)" in policy
     top = subprocess.run([sys.executable, "-m", "auto3r.auto3r_addon.cli", "--help"], capture_output=True,
                          text=True, timeout=120).stdout
-    assert "{scan,batch}" in top and "uq-" not in top and "SUPPRESS" not in top and "batch-worker" not in top
+    assert "{scan,batch,calibrate}" in top and "uq-" not in top and "SUPPRESS" not in top and "batch-worker" not in top
 
 
 # --- policy contract ------------------------------------------------------------------------

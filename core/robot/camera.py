@@ -171,6 +171,9 @@ class _Pipeline:
 
     def pair(self, timeout_s: float):
         deadline = time.monotonic() + timeout_s
+        for _ in range(64):   # frames queued before this call (during the arm's move) are dropped first
+            if not self.pipe.poll_for_frames():
+                break
         while True:
             ok, fs = self.pipe.try_wait_for_frames(max(1, int(max(0.0, deadline - time.monotonic()) * 1000)))
             if ok:

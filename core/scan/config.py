@@ -150,8 +150,8 @@ class ScanConfig:
                           "(the sphere and hemisphere layouts: well-spread views measured as good as chosen ones "
                           "in half the time) and a planned tour on the robot (as good as chosen poses, in fewer "
                           "robot seconds); active for a stop target, a policy other than the default, "
-                          "--uq-weights, --travel, --robot-budget or --path-frames; active: the policy chooses each next view; fixed: train "
-                          "on the views of the layout with no selection")
+                          "--uq-weights, --travel, --robot-budget or --path-frames; active: the policy chooses "
+                          "each next view; fixed: train on the views of the layout with no selection")
     policy: str = _opt(DEFAULT_POLICY, "next-best-view policy: auto3r (the default: the data-driven uncertainty "
                        "model where no captured view saw the surface, times how much the captured images disagree "
                        "with the render where they did), auto3r-paper (the paper's score alone), coverage (the "
@@ -202,8 +202,9 @@ class ScanConfig:
                             "session recorded by a live scan, --recording)")
     recording: str = _opt("", "live capture: the folder a live scan records its frames and joints into "
                           "(default OUT/recording); replay: the recording to replay")
-    calibration: str = _opt("", "live capture: the calibration file auto3r calibrate wrote (the camera mount; "
-                            "empty: --robot-mount as given)")
+    calibration: str = _opt("", "robot: the calibration file auto3r calibrate wrote: the camera mount, and the "
+                            "object where the board's centre was (empty: --robot-mount, --robot-distance and "
+                            "--robot-height as given)")
     can_port: str = _opt("can0", "realsense: the arm's CAN port")
     pose_refine: Switch = _opt(Switch.AUTO, "learn a small correction of each view's camera pose while training "
                                "(experimental; auto: off: measured on the digital twin it moved exact poses too, "
@@ -265,8 +266,8 @@ class ScanConfig:
         return QUALITY_PRESETS[self.quality]
 
     def resolved(self) -> "ScanConfig":
-        """A copy with resolution, iterations, samples, stages, densify and antialias taken from the
-        preset where unset (or auto), mode auto made concrete (:meth:`auto_mode`) and pose_refine
+        """A copy with resolution, iterations, samples, stages, densify, antialias and denoise taken
+        from the preset where unset (or auto), mode auto made concrete (:meth:`auto_mode`) and pose_refine
         off unless asked for."""
         p = self.preset
         mode = self.auto_mode() if self.mode is ScanMode.AUTO else self.mode
@@ -276,7 +277,8 @@ class ScanConfig:
         # measured on the twin (docs/results.md): the refinement moves exact poses too, and on the
         # duck it cost more than the pose errors it corrects; calibration is what helps: opt-in
         pose_refine = Switch.OFF if self.pose_refine is Switch.AUTO else self.pose_refine
-        return replace(self, mode=mode, densify=densify, antialias=antialias, pose_refine=pose_refine, denoise=denoise,
+        return replace(self, mode=mode, densify=densify, antialias=antialias, pose_refine=pose_refine,
+                       denoise=denoise,
                        **{k: getattr(p, k) if getattr(self, k) is None else getattr(self, k)
                           for k in ("resolution", "iterations", "samples", "stages")})
 
@@ -429,7 +431,8 @@ class ScanConfig:
             raise ConfigError("{path_frames} needs Blender captures (frames taken while the arm moves are not "
                               "supported live yet): leave it 0", ("path_frames", "capture"))
         if c.capture is Capture.REPLAY and not c.recording:
-            raise ConfigError("{capture} replay needs {recording}: the folder a live scan recorded", ("capture", "recording"))
+            raise ConfigError("{capture} replay needs {recording}: the folder a live scan recorded",
+                              ("capture", "recording"))
         if c.capture is Capture.REALSENSE and c.eval_views:
             raise ConfigError("a real camera has no ground truth for held-out views: set {eval_views} to 0 "
                               "(the scan's own estimate still reports its quality)", ("eval_views", "capture"))

@@ -1,20 +1,20 @@
-"""Per-view camera pose refinement during training (no bpy).
+"""Camera pose refinement during training (no bpy; experimental, ``--pose-refine on``).
 
 A live capture is posed from the joints the arm reports and a calibrated mount: right to a few
 millimetres, which at 640x480 is several pixels. ``PoseRefiner`` learns a small correction of
-each training view's camera (a translation and a rotation in the camera's own frame) with the
-Gaussians, from the gradient training computes anyway: moving the camera by ``t`` renders what
-moving every Gaussian by ``-t`` renders, so dL/dt = -sum(dL/dmean); turning it by ``w`` about
-its centre renders what turning the Gaussians by ``-w`` about it renders: their means, so
-dL/dw = sum(dL/dmean x (mean - centre)), and their orientations, through the quaternions'
-gradient (left out, the rotation's gradient is biased and the poses drift where they were
-right: 2.5 mm and 0.4 degrees on the twin with exact poses, -0.9 dB). The view-dependent
-colour's part is left out (the SH are not turned: a small bias). Each
-correction has its own Adam state; the rates decay to a tenth by the end of training. The
-Gaussians and all cameras could drift together (nothing in the images fixes where the whole scene
-sits, nor its scale), so after each step the corrections are re-centred: their mean translation
-and rotation in the world frame, and their mean move along the cameras' axes, are removed (the arm's errors scatter about the true poses; the scene stays where
-the arm's kinematics put it).
+each training view's camera (a translation and a rotation in the camera's own frame), and one
+shared by every view (the mount's error), with the Gaussians, from the gradients training
+computes anyway: moving the camera by ``t`` renders what moving every Gaussian by ``-t``
+renders, so dL/dt = -sum(dL/dmean); turning it by ``w`` about its centre renders what turning
+the Gaussians by ``-w`` about it renders, so dL/dw = sum(dL/dmean x (mean - centre)) plus the
+quaternions' part (:func:`orientation_gradient`); the view-dependent colour's part is left out
+(the SH are not turned). Each correction has its own Adam state; the rates decay to a tenth by
+the end of training. Nothing in the images fixes where the whole scene sits, how it is turned,
+nor its scale, so after each step the corrections are re-centred (:meth:`PoseRefiner._recentre`).
+
+Measured on the digital twin (docs/results.md): it recovers part of what a mis-measured mount
+costs, but it also moves exact poses by about 2 mm / 0.3 degrees, so it is off by default;
+``auto3r calibrate`` is the fix for the mount.
 """
 from __future__ import annotations
 
