@@ -18,7 +18,9 @@ minimum range holds for both), evaluated on the same held-out Blender renders:
   the scan with that calibration: the workflow docs/robot.md gives a user;
 - then the ``twin-cal`` recording replayed (``--capture replay``): the same asset, bit for bit?
 
-Scans are cached in OUT/OBJECT_SEEDxx_ROW (delete to rerun).
+Scans are cached in OUT/OBJECT_SEEDxx_ROW (delete to rerun). Variants of the refinement:
+``--pose-opt start=0.1 --pose-opt shared=false`` (core/training/poses.py PoseConfig fields) and
+``--no-errors`` (the twin without pose errors for every row), each into its own --out.
 """
 from __future__ import annotations
 
@@ -83,6 +85,19 @@ def scan(obj: str, row: str, seed: int, preset: str, out: Path, recording: str =
     return rec
 
 
+def pose_variant(opts: dict) -> None:
+    """Refined rows train with PoseConfig(**opts) (the benchmark's variants; the product's is the default)."""
+    from dataclasses import replace
+    from auto3r.core.scan import loop
+    from auto3r.core.training.poses import PoseConfig
+    base = loop.train_config
+
+    def train_config(config, iterations=None):
+        t = base(config, iterations)
+        return replace(t, pose=PoseConfig(**opts)) if t.pose_refine else t
+    loop.train_config = train_config
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--objects", default="suzanne,duck,bunny")
@@ -90,9 +105,16 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="standard")
     ap.add_argument("--rows", default=",".join(ROWS))
     ap.add_argument("--no-replay", action="store_true")
+    ap.add_argument("--pose-opt", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--no-errors", action="store_true", help="the twin without pose errors in every row")
     ap.add_argument("--out", default="out/bench/twin")
     ap.add_argument("--json", default="out/bench/twin.json")
     a = ap.parse_args(argv)
+    if a.pose_opt:
+        pose_variant({k: json.loads(v) for k, v in (kv.split("=", 1) for kv in a.pose_opt)})
+    if a.no_errors:
+        from auto3r.auto3r_addon import live
+        live.TWIN_ERRORS.update(NO_ERRORS)
     root, recs = Path(a.out), []
     for obj in expand_objects(a.objects):
         for seed in parse_seeds(a.seeds):

@@ -58,9 +58,9 @@ def correction_matrix(delta: np.ndarray) -> np.ndarray:
 
 @dataclass
 class PoseConfig:
-    start: float = 0.02         # fraction of the iterations before the poses move (before the Gaussians
-                                # settle around the wrong poses: 0.02 recovered 4.7 of the 5.6 dB the
-                                # twin's pose errors cost, 0.1 only 3.6; bench/twin.py, suzanne)
+    start: float = 0.02         # fraction of the iterations before the poses move: before the Gaussians
+                                # settle around wrong poses (on the twin's suzanne 2 % recovered more
+                                # than 10 %: bench/twin.py --pose-opt start=0.1, docs/history.md)
     lr_translation: float = 3e-3  # trainer units (the object's radius is 1) per update
     lr_rotation: float = 3e-3   # rad per update
     final_factor: float = 0.1   # the rates decay exponentially to this fraction at the end
