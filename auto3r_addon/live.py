@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.cameras import Camera
-from ..core.robot.piper import CameraMount, camera_pose, flange_pose
+from ..core.robot.piper import CameraMount, camera_pose
 from ..core.scan.config import Capture
 
 # what the twin's arm and camera really are, against what the scan is told (mm and degrees)
@@ -51,13 +51,13 @@ def recording_dir(config, out) -> Path:
     return rec
 
 
-def twin_render(stage, twin_arm, base_world, errors=TWIN_ERRORS, width: int = TWIN_WIDTH, mount=None):
-    """The camera twin's render callback: Cycles from where the simulated arm really is."""
+def twin_render(stage, twin_arm, base_world, true_mount: CameraMount, width: int = TWIN_WIDTH):
+    """The camera twin's render callback: Cycles from where the simulated arm really is (its
+    joints off by TWIN_ERRORS' offsets, its camera on ``true_mount``)."""
     from ..core.robot.piper import d435_intrinsics
     from ..core.robot.twin_table import on_table
     w, h, f, cx, cy = d435_intrinsics(width)
-    true_mount = CameraMount.parse(errors["mount"]) if mount is None else mount
-    offsets = np.radians(errors["joint_offsets_deg"])
+    offsets = np.radians(TWIN_ERRORS["joint_offsets_deg"])
 
     def render():
         q = twin_arm.true_joints() + offsets
@@ -90,7 +90,7 @@ def _twin(config, setup, stage, seed: int):
         arm = stack.enter_context(PiperArm(channel, bustype="virtual", speed=config.robot_speed))
         arm.connect()
         arm.enable()
-        cam_twin = CameraTwin(twin_render(stage, arm_twin, setup.robot.base_world, mount=true_mount),
+        cam_twin = CameraTwin(twin_render(stage, arm_twin, setup.robot.base_world, true_mount),
                               width=TWIN_WIDTH, seed=seed)
         camera = stack.enter_context(RealSenseCamera.open_twin(cam_twin))
         yield arm, camera
@@ -116,7 +116,7 @@ def live_capture(config, setup, capture, out, say=lambda m: None):
     from ..core.robot.arm import ArmError
     from ..core.robot.camera import CameraError, RealSenseCamera
     from ..core.robot.live import CaptureLog, LiveCapture, ReplayArm
-    from ..core.scan.protocol import Pool, view_name
+    from ..core.scan.protocol import CaptureFailed, view_name
     rec = recording_dir(config, out)
     stage = capture.stage
     held_out = None
@@ -139,13 +139,14 @@ def live_capture(config, setup, capture, out, say=lambda m: None):
                 say(f"live capture ({config.capture.value}): recording into {rec}")
             # the mount the setup planned with: the calibration file's, else --robot-mount
             lc = LiveCapture(setup, config, arm, camera, setup.robot.mount, held_out, log)
+            lc.out = out
             if config.capture is not Capture.REPLAY:
                 lc.home()
             try:
                 yield lc
             finally:
                 arm.hold()
-    except (ArmError, CameraError) as e:
+    except (ArmError, CameraError, CaptureFailed) as e:   # connecting or the first move home
         raise ValueError(str(e)) from None
 
 

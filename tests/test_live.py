@@ -144,7 +144,7 @@ def test_a_lost_camera_stops_with_one_line_and_the_scan_resumes(tmp_path, monkey
     with pytest.raises(ScanFailed) as e:
         api.scan(ScanConfig(**{**TINY, "capture": "twin"}), out=out, progress=None)
     msg = str(e.value)
-    assert "\n" not in msg and "camera" in msg and "resume" in msg, msg
+    assert "\n" not in msg and "camera" in msg and f"auto3r scan --resume {out}" in msg, msg
     assert len(list((out / "checkpoint_views").glob("cand_*.npz"))) == 2
     monkeypatch.setattr(CameraTwin, "push", push)
     m = api.resume(out, progress=None)

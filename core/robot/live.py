@@ -100,6 +100,7 @@ class LiveCapture:
         self.setup, self.robot, self.arm, self.camera, self.mount = setup, r, arm, camera, mount
         self.held_out, self.log = held_out, log if log is not None else CaptureLog()
         self.settle_tol, self.settle_timeout = settle_tol, settle_timeout
+        self.out = None          # the scan's folder, for the messages (the front end sets it)
         self.planner = Planner(r.obstacles, mount, config.robot_speed, config.robot_roll,
                                nodes=np.concatenate([r.home[None], r.joints]))
 
@@ -120,8 +121,9 @@ class LiveCapture:
             self.go(target)
             q, _ = self.arm.settle(target, self.settle_tol, self.settle_timeout)
             frame = self.camera.grab()
-        except (ArmError, CameraError) as e:
-            raise CaptureFailed(str(e)) from None
+        except (ArmError, CameraError) as e:   # their "--resume OUT" made the scan's own folder
+            msg = str(e).replace("--resume OUT", f"--resume {self.out}") if self.out else str(e)
+            raise CaptureFailed(msg) from None
         self.log.add(name, target, q, frame)
         return live_view(frame, q, self.mount, self.robot, self.setup.world_camera(pool, i), name)
 
