@@ -107,14 +107,17 @@ def test_live_capture_needs_the_robot_and_a_recording():
         ScanConfig(layout="robot", capture="twin", path_frames=2, mode="active").validate()
 
 
-def test_a_scan_reads_the_calibration_file(tmp_path, capsys):
-    """``auto3r calibrate`` on the twin, then a twin scan with --calibration: the views are posed
-    with the calibrated mount and the object stands where the board's centre was."""
-    from auto3r.auto3r_addon.cli import run
-    from auto3r.core.robot.calibrate import load
-    path = tmp_path / "camera.json"
-    assert run(["calibrate", "--capture", "twin", "--out", str(path), "--views", "15", "--speed", "1"]) == 0
-    capsys.readouterr()
+def test_a_scan_reads_the_calibration_file(tmp_path):
+    """A twin scan with --calibration: the views are posed with the calibrated mount and the object
+    stands where the board's centre was (the file as auto3r calibrate writes it; the calibration
+    itself is tested on the twin in test_calibration_run.py)."""
+    from auto3r.core.robot.calibrate import Calibration, load, save
+    from auto3r.core.robot.calibration_run import board_on_table
+    from auto3r.core.robot.piper import d435_intrinsics
+    mount = CameraMount(2.05, -1.33, 10.45, 0.31, -0.24, 0.24)
+    cal = Calibration(mount, board_on_table(0.34, 0.012, 8.0), np.full(15, 0.2), np.full(15, 0.05), list(range(15)),
+                      0.4, "PARK")
+    path = save(tmp_path / "camera.json", cal, d435_intrinsics(640))
     cal = load(path)
     m = _scan(tmp_path / "scan", capture="twin", calibration=str(path), views=3)
     r = m["setup"]["robot"]
@@ -122,6 +125,7 @@ def test_a_scan_reads_the_calibration_file(tmp_path, capsys):
     base = np.array(r["base_world"])
     centre = np.linalg.inv(base) @ np.append(m["setup"]["center"], 1.0)
     assert np.allclose(centre[:2], cal.board_center[:2], atol=1e-6), (centre, cal.board_center)
+    assert abs(cal.board_center[1] - 0.012) < 1e-9       # off the arm's axis: the lateral place is used
 
 
 def test_a_lost_camera_stops_with_one_line_and_the_scan_resumes(tmp_path, monkeypatch):
