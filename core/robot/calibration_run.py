@@ -14,7 +14,8 @@ import numpy as np
 
 from .calibrate import Board, Calibration, calibration_poses, detect, hand_eye, render_board
 from .collision import Obstacles
-from .piper import JOINT_MAX, JOINT_MIN, CameraMount, camera_pose, flange_pose
+from .live import stream_move
+from .piper import CameraMount, camera_pose, flange_pose
 from .planning import Planner
 
 
@@ -62,11 +63,7 @@ def calibrate(arm, camera, board_base, mount: CameraMount, n: int = 20, board: B
     flanges, dets = [], []
     for k, target in enumerate(poses):
         q_now, _ = arm.joints()
-        move = planner.plan(q_now, target)
-        m = max(1, int(math.ceil(move.duration / 0.01)))
-        if move.duration > 0:
-            arm.follow(np.clip(move.joints(np.arange(1, m + 1) * move.duration / m), JOINT_MIN, JOINT_MAX),
-                       move.duration / m)
+        stream_move(arm, planner.plan(q_now, target))
         q, _ = arm.settle(target, settle_tol, timeout)
         frame = camera.grab()
         grey = frame.rgb.mean(-1).round().astype(np.uint8)

@@ -86,6 +86,17 @@ def live_view(frame, joints, mount: CameraMount, robot, planned: Camera, name: s
     return View(cam, np.clip(rgb, 0, 1) * (a[..., None] > 0), a, np.where(a > 0, depth, 0.0), name)
 
 
+def stream_move(arm, move) -> None:
+    """Send a planned ``move`` to ``arm`` as joint samples every STREAM_DT (none when it is
+    already there)."""
+    if move.duration <= 0.0:
+        return
+    n = max(1, int(np.ceil(move.duration / STREAM_DT)))
+    q = move.joints(np.arange(1, n + 1) * (move.duration / n))
+    # a plan is within the limits up to rounding (the rest pose sits on joint 3's)
+    arm.follow(np.clip(q, JOINT_MIN, JOINT_MAX), move.duration / n)
+
+
 class LiveCapture:
     """The capture callback of a scan on ``arm`` and ``camera``. ``setup``: the scan's setup (world
     units; its ``robot`` the arm's side); ``mount``: the calibrated camera mount; ``held_out``:
@@ -135,12 +146,7 @@ class LiveCapture:
         except PlanningError as e:
             raise CaptureFailed(f"no collision-free move from the arm's pose to the next view ({e}): "
                                 f"move the arm to its rest pose and resume") from None
-        if move.duration <= 0.0:    # already there
-            return
-        n = max(1, int(np.ceil(move.duration / STREAM_DT)))
-        q = move.joints(np.arange(1, n + 1) * (move.duration / n))
-        # a plan is within the limits up to rounding (the rest pose sits on joint 3's)
-        self.arm.follow(np.clip(q, JOINT_MIN, JOINT_MAX), move.duration / n)
+        stream_move(self.arm, move)
 
     def home(self) -> None:
         """To the rest pose the scan's plan starts from (before the first view)."""
