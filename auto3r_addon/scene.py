@@ -13,7 +13,7 @@ import bpy
 import numpy as np
 
 from . import compat
-from ..core.assets.meshfiles import SUPPORTED_MESH_EXTENSIONS, split_blend_object
+from ..core.assets.meshfiles import SUPPORTED_MESH_EXTENSIONS, read_off, split_blend_object
 from ..core.assets.meshfiles import check_mesh_path as _check_file
 from ..core.scan.setup import ObjectGeometry
 
@@ -141,8 +141,20 @@ def _import_file(path: Path, blend_object: str | None = None) -> None:
         bpy.ops.wm.stl_import(filepath=fp)
     elif ext == ".fbx":
         compat.import_fbx(fp)
+    elif ext == ".off":
+        _import_off(path)
     else:  # pragma: no cover - checked by the caller
         raise AssertionError(ext)
+
+
+def _import_off(path: Path) -> None:
+    """An OFF mesh as one object (Blender has no OFF importer); its coordinates as they are."""
+    verts, faces = read_off(path)
+    me = bpy.data.meshes.new(path.stem)
+    me.from_pydata(verts.tolist(), [], faces)
+    me.validate()
+    me.update()
+    bpy.context.scene.collection.objects.link(bpy.data.objects.new(path.stem, me))
 
 
 def _append_blend(fp: str, name: str | None) -> None:

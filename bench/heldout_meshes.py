@@ -77,6 +77,18 @@ OBJECTS = {
 }
 
 
+#: CGAL's meshes for the uncertainty networks' training data (``--train-meshes DIR``, then
+#: ``python -m auto3r.research uq-data --meshes DIR``): scanned and modelled real meshes, none of
+#: them a heldout2 object or a variant of one, and not CGAL's bunny (the benchmark's bunny).
+TRAIN_MESHES = (
+    "refined_elephant", "diplodocus", "man", "bear", "mannequin-devil", "ChineseDragon-10kv", "lion-head",
+    "lion", "bull", "mech-holes-shark", "dino", "homer", "femur", "cow", "triceratops", "mushroom", "bones",
+    "elk", "head", "hand", "cactus", "pig", "helmet", "boeing",                     # organic and modelled
+    "fandisk", "blade", "cheese", "turbine", "b9_mesh", "anchor_dense", "rotor_small", "couplingdown",
+    "pinion", "spool", "knot1", "knot2", "handle", "dragknob", "eight", "blobby")   # CAD and abstract
+assert not {Path(f).stem for o in OBJECTS.values() for f in o["files"]} & {*TRAIN_MESHES, "bunny00"}
+
+
 class FetchError(SystemExit):
     """A download or extraction failed; the message is one line saying what to do."""
 
@@ -178,16 +190,12 @@ def extract(name: str, archive: Path, dest: Path) -> Path:
 
 
 def read_off(path: Path):
-    """(vertices N x 3, faces: a list of index lists) of an ASCII OFF file."""
-    import numpy as np
-    lines = [t for t in (ln.split("#")[0].split() for ln in path.read_text().splitlines()) if t]
-    if not lines or not lines[0][0].upper().endswith("OFF"):
-        raise FetchError(f"{path.name}: not an ASCII OFF file; delete {path.parent} and run again")
-    head, body = (lines[0][1:], lines[1:]) if len(lines[0]) > 1 else (lines[1], lines[2:])
-    nv, nf = int(head[0]), int(head[1])
-    verts = np.array([[float(x) for x in t[:3]] for t in body[:nv]], dtype=np.float64).reshape(-1, 3)
-    faces = [[int(x) for x in t[1:1 + int(t[0])]] for t in body[nv:nv + nf]]
-    return verts, faces
+    """The product's OFF reader (core/assets/meshfiles.py), failing as this script does."""
+    from auto3r.core.assets.meshfiles import read_off as read
+    try:
+        return read(path)
+    except ValueError as e:
+        raise FetchError(f"{e}; delete {path.parent} and run again")
 
 
 def _mesh_from(name, verts, faces):
@@ -274,6 +282,20 @@ def build(name: str, src: Path):
     return obj
 
 
+def write_train_meshes(dest: Path, cache: Path) -> None:
+    """TRAIN_MESHES from the pinned libcgal-demo package, as DIR/NAME.off (checked readable)."""
+    tar = _deb_data(download("libcgal-demo", cache))
+    inner = tarfile.open(fileobj=io.BytesIO(_tar_member(tar, CGAL_DATA, "libcgal-demo")))
+    dest.mkdir(parents=True, exist_ok=True)
+    for n in TRAIN_MESHES:
+        path = dest / f"{n}.off"
+        tmp = dest / f".{n}.tmp.off"
+        tmp.write_bytes(_tar_member(inner, f"data/meshes/{n}.off", CGAL_DATA))
+        read_off(tmp)
+        tmp.replace(path)
+    print(f"{len(TRAIN_MESHES)} training meshes in {dest}")
+
+
 def mesh_stats(obj) -> dict:
     """Triangles, vertices, size; ``open_edges``: edges of one face only once coincident vertices
     are welded (an importer's split normals and UV seams are not holes): 0 for a closed mesh."""
@@ -308,7 +330,11 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="out/heldout2")
     ap.add_argument("--names", default=",".join(OBJECTS), help=f"a comma list of {', '.join(OBJECTS)}")
+    ap.add_argument("--train-meshes", metavar="DIR", default=None,
+                    help="instead: write the networks' training meshes (TRAIN_MESHES) to DIR/NAME.off")
     args = ap.parse_args(argv)
+    if args.train_meshes:
+        return write_train_meshes(Path(args.train_meshes), Path(args.out) / "downloads")
     names = [n for n in args.names.split(",") if n]
     for n in names:
         if n not in OBJECTS:

@@ -22,7 +22,9 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("uq-data", help="generate training data for the uncertainty networks (resumable)")
     d.add_argument("--out", required=True, help="data folder (outside git); rerun to resume")
-    d.add_argument("--objects", type=int, required=True, help="procedural objects to generate")
+    d.add_argument("--objects", type=int, default=0, help="procedural objects to generate (with --meshes: at most)")
+    d.add_argument("--meshes", default="", metavar="DIR",
+                   help="real meshes instead: one object per mesh file of DIR (bench/heldout_meshes.py --train-meshes)")
     d.add_argument("--start", type=int, default=0, help="index of the first object")
     d.add_argument("--resolution", type=int, default=64)
     d.add_argument("--views", type=int, default=60, help="random views per object (default 60)")
@@ -63,7 +65,7 @@ def _uq_data(args) -> int:
     its = args.iterations or (2000 if args.mode == "active" else 1500)
     cfg = UQDataConfig(resolution=args.resolution, views=args.views, subsets=args.subsets,
                        iterations=its, seed=args.seed, mode=args.mode, eval_per_snapshot=args.eval_per_snapshot,
-                       parts=args.parts, snapshots=[max(1, its // 10), max(1, its // 3), its])
+                       parts=args.parts, meshes=args.meshes, snapshots=[max(1, its // 10), max(1, its // 3), its])
     n = generate.generate(args.out, args.objects, cfg, start=args.start)
     print(f"[auto3r] uq-data: {n} new objects in {args.out}", flush=True)
     return 0

@@ -61,6 +61,7 @@ class UQDataConfig:
     final_views: int = 20
     warmup: int = 300               # active mode: as ScanConfig.warmup
     parts: str = "base"             # procedural part set: "base", or "thin" (also rods, frames, grilles)
+    meshes: str = ""                # instead of procedural objects: the mesh files of this folder, sorted
 
     def validate(self):
         if self.mode not in MODES:

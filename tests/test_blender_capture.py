@@ -202,7 +202,7 @@ def _box(center=(1.0, 2.0, 3.0), extents=(1.0, 2.0, 3.0)):
     return box
 
 
-@pytest.mark.parametrize("ext", ["obj", "stl", "ply"])
+@pytest.mark.parametrize("ext", ["obj", "stl", "ply", "off"])
 def test_import_mesh_formats(blender, tmp_path, ext):
     bpy = blender
     scene_mod, _ = _modules()
@@ -214,7 +214,7 @@ def test_import_mesh_formats(blender, tmp_path, ext):
     assert len(obj.data.vertices) >= 8 and len(obj.data.polygons) >= 6
     center, radius = scene_mod.object_bounds(obj)
     assert radius == pytest.approx(np.sqrt(0.5 ** 2 + 1 ** 2 + 1.5 ** 2), rel=1e-5)
-    # OBJ is Y-up: Blender's importer turns (x, y, z) into (x, -z, y); STL/PLY keep axes
+    # OBJ is Y-up: Blender's importer turns (x, y, z) into (x, -z, y); STL/PLY/OFF keep axes
     expected = [1.0, -3.0, 2.0] if ext == "obj" else [1.0, 2.0, 3.0]
     np.testing.assert_allclose(center, expected, atol=1e-5)
 
@@ -296,6 +296,15 @@ def test_import_errors(blender, tmp_path):
     (tmp_path / "broken.ply").write_text("this is not a ply file\n")
     with pytest.raises(ValueError, match="could not import 'broken.ply'"):
         scene_mod.import_mesh(tmp_path / "broken.ply")
+    (tmp_path / "short.off").write_text("OFF\n4 2 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 1 2\n")
+    with pytest.raises(ValueError, match="'short.off' is cut short.*1 of 2 faces"):
+        scene_mod.import_mesh(tmp_path / "short.off")
+    (tmp_path / "bad.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n")
+    with pytest.raises(ValueError, match="face index out of range"):
+        scene_mod.import_mesh(tmp_path / "bad.off")
+    (tmp_path / "notoff.off").write_text("ply\nformat ascii 1.0\n")
+    with pytest.raises(ValueError, match="does not start with an OFF header"):
+        scene_mod.import_mesh(tmp_path / "notoff.off")
     # failed imports leave nothing behind
     assert len(bpy.context.scene.objects) == 0
     assert len(bpy.data.meshes) == 0

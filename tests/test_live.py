@@ -26,7 +26,7 @@ pytestmark = [pytest.mark.blender,
 
 TINY = dict(layout="robot", object_size=0.10, robot_distance=0.35, distance=0.255, quality="preview",
             resolution=48, samples=4, iterations=200, warmup=50, views=4, candidates=8, eval_views=2,
-            init_points=800, checkpoint_every=0)
+            init_points=800, checkpoint_every=0, robot_speed=1.0)   # the arm at full speed: quicker
 
 
 def _scan(out: Path, **kw) -> dict:

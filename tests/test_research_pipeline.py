@@ -166,3 +166,29 @@ def test_generator_active_mode_replays_the_scan_schedule(blender, tmp_path):
     ds = uqtrain.load_dataset(root, "train")
     assert ds["groups"] == 2 and ds["group"].tolist() == [0] * 3 + [1] * 3
     assert torch.allclose(ds["lam2"][3:], torch.full((3,), 60 * 30000 / 60 / 40000))
+
+
+def test_real_meshes_become_training_objects(blender, tmp_path):
+    """--meshes: mesh k of the folder (sorted) is object MESH_START + k, at about a procedural
+    object's size; --start and --objects count meshes; an empty folder is refused."""
+    import trimesh
+    from auto3r.research import generate as uqdata
+    from auto3r.research import data as U
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    trimesh.creation.icosphere(subdivisions=2, radius=40.0).export(meshes / "a_ball.off")
+    trimesh.creation.box(extents=(30.0, 10.0, 5.0)).export(meshes / "b_plank.off")
+    (meshes / "notes.txt").write_text("not a mesh")
+    cfg = _tiny_cfg()
+    cfg.meshes = str(meshes)
+    root = tmp_path / "uqm"
+    said = []
+    assert uqdata.generate(str(root), 5, cfg, start=1, say=said.append) == 1     # only b_plank is left
+    assert [f.name for f in U.list_objects(root)] == [f"obj_{uqdata.MESH_START + 1:05d}.npz"]
+    assert "(b_plank.off)" in said[0]
+    z = U.load_object(U.object_path(root, uqdata.MESH_START + 1))
+    assert 0.55 < float(z["radius"]) < 0.65 and (z["gt_alpha"] > 127).any()
+    (meshes / "a_ball.off").unlink()
+    (meshes / "b_plank.off").unlink()
+    with pytest.raises(ValueError, match="no mesh files in"):
+        uqdata.generate(str(tmp_path / "uqe"), 1, cfg, say=lambda m: None)

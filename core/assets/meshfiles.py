@@ -17,6 +17,7 @@ SUPPORTED_MESH_EXTENSIONS = {
     ".ply": "PLY mesh",
     ".stl": "STL",
     ".fbx": "FBX",
+    ".off": "OFF (Geomview; CGAL's and Princeton's meshes)",
     ".blend": "Blender file (file.blend:Object names one object)",
 }
 
@@ -42,3 +43,30 @@ def check_mesh_path(path: str | os.PathLike) -> Path:
     if path.stat().st_size == 0:  # importers differ on an empty file (5.3's OBJ reader cannot mmap it)
         raise ValueError(f"{path.name!r} is empty (0 bytes): it contains no mesh; export the model again")
     return path
+
+
+def read_off(path: str | os.PathLike):
+    """(vertices N x 3 float64, faces: a list of index lists) of an ASCII OFF file (also COFF and
+    NOFF: colours and normals after a vertex's coordinates or a face's indices are skipped).
+    ValueError, saying what is wrong, for anything else."""
+    import numpy as np
+    path = Path(path)
+    try:
+        text = path.read_text(errors="strict")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path.name!r} is not an ASCII OFF file (binary OFF is not read); "
+                         f"save it as ASCII OFF, OBJ or PLY") from None
+    lines = [t for t in (ln.split("#")[0].split() for ln in text.splitlines()) if t]
+    if not lines or not lines[0][0].upper().endswith("OFF"):
+        raise ValueError(f"{path.name!r} does not start with an OFF header; check the file is an OFF mesh")
+    head, body = (lines[0][1:], lines[1:]) if len(lines[0]) > 1 else ((lines[1], lines[2:]) if len(lines) > 1 else ([], []))
+    try:
+        nv, nf = int(head[0]), int(head[1])
+        verts = np.array([[float(x) for x in t[:3]] for t in body[:nv]], dtype=np.float64).reshape(-1, 3)
+        faces = [[int(x) for x in t[1:1 + int(t[0])]] for t in body[nv:nv + nf]]
+    except (ValueError, IndexError):
+        raise ValueError(f"{path.name!r}: a malformed OFF header, vertex or face; check the file") from None
+    if len(verts) != nv or len(faces) != nf or any(i < 0 or i >= nv for f in faces for i in f):
+        raise ValueError(f"{path.name!r} is cut short or has a face index out of range "
+                         f"({len(verts)} of {nv} vertices, {len(faces)} of {nf} faces read); check the file")
+    return verts, faces
