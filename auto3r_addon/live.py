@@ -24,6 +24,7 @@ from contextlib import ExitStack, contextmanager
 import itertools
 import math
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -91,7 +92,7 @@ def _twin(config, setup, stage, seed: int):
         arm.connect()
         arm.enable()
         cam_twin = CameraTwin(twin_render(stage, arm_twin, setup.robot.base_world, true_mount),
-                              width=TWIN_WIDTH, seed=seed)
+                              width=TWIN_WIDTH, seed=seed, clock=time.time)   # global time, as a D435
         camera = stack.enter_context(RealSenseCamera.open_twin(cam_twin))
         yield arm, camera
 

@@ -109,6 +109,40 @@ def test_joints_at_interpolates_the_recorded_feedback(rig):
         arm.joints_at(ts[-1] + 1.0)
 
 
+def test_a_move_streamed_from_a_thread_is_posed_at_any_moment_and_aborts(rig):
+    """Path mode's use: follow() on a worker thread while another samples the true joints at
+    moments of its own; joints_at() of those moments is close to the truth;
+    abort() ends the stream early, the arm holding where it is."""
+    import threading
+    twin, arm = rig()
+    arm.connect()
+    arm.enable()
+    samples, _ = planned(Q0, Q0 + DQ)
+    worker = threading.Thread(target=arm.follow, args=(samples, DT))
+    worker.start()
+    truth = []
+    while worker.is_alive():
+        time.sleep(0.013)
+        truth.append((time.monotonic(), twin.true_joints()))
+        arm.joints()                        # as the path's poller does
+    worker.join()
+    # within what the arm covers in 40 ms (8 feedback periods: the SDK's reading thread lags on
+    # a loaded 2-core machine; typically within 2), against 0.5 rad travelled
+    speed = np.abs(np.diff(samples, axis=0)).max() / DT                   # rad/s at most
+    for t, q in truth[1:-1]:
+        assert np.abs(arm.joints_at(t) - q).max() < 0.04 * speed
+    worker = threading.Thread(target=arm.follow, args=(samples[::-1], DT))
+    worker.start()
+    time.sleep(0.3 * len(samples) * DT)
+    arm.abort()
+    worker.join(2.0)
+    assert not worker.is_alive()
+    q_stop = arm.joints()[0]
+    time.sleep(0.3)
+    assert np.abs(arm.joints()[0] - q_stop).max() < np.radians(0.5)       # held, not at the end
+    assert np.abs(q_stop - samples[0]).max() > np.radians(1.0)
+
+
 def test_samples_outside_the_limits_are_refused_before_anything_is_sent(rig):
     twin, arm = rig()
     arm.connect()

@@ -96,6 +96,34 @@ def test_a_replay_with_other_settings_is_refused(scans, tmp_path):
         _scan(tmp_path / "other", capture="replay", recording=str(root / "twin" / "recording"), views=3)
 
 
+def test_path_mode_grabs_frames_while_the_arm_moves_and_replays(tmp_path):
+    """Path mode live: a path's frames on the way are grabbed while the arm streams its move and
+    posed from the joint feedback at each frame's own timestamp (the first is due a third of the
+    way: the arm is neither where it set off nor at the candidate); the recording replays bit for
+    bit. (The twin's Cycles render takes long on a busy machine, so a later frame may come late:
+    it is posed where the arm then was.)"""
+    out = tmp_path / "path"
+    kw = dict(path_frames=3, views=2, initial_views=1, robot_speed=0.3)
+    m = _scan(out, capture="twin", **kw)
+    assert m["completed"]
+    log = json.loads((out / "recording" / "captures.json").read_text())["captures"]
+    assert [c["name"][:5] for c in log] == ["cand_", "path_", "path_", "cand_"]
+    views = json.loads((out / "captures" / "train" / "cameras.json").read_text())["views"]
+    cams = {v["name"]: np.array(v["camera"]["c2w"]) for v in views}
+    base = np.array(m["setup"]["robot"]["base_world"])
+    mount = CameraMount.parse("0 0 10 0 0 0")
+    for c in log:
+        assert np.allclose(cams[c["name"]][:3, 3], (base @ camera_pose(np.array(c["reached"]), mount))[:3, 3],
+                           atol=1e-6), c["name"]
+    start, first, end = (np.array(log[k]["reached"]) for k in (0, 1, 3))
+    assert np.degrees(min(np.abs(first - start).max(), np.abs(first - end).max())) > 1.0    # moving
+    assert np.abs(first - np.array(log[1]["planned"])).max() < 0.5 * np.abs(end - start).max()  # near its plan
+    assert [c["timestamp"] for c in log] == sorted(c["timestamp"] for c in log)
+    r = _scan(tmp_path / "replay", capture="replay", recording=str(out / "recording"), **kw)
+    assert (tmp_path / "replay" / "asset.ply").read_bytes() == (out / "asset.ply").read_bytes()
+    assert r["psnr_mean"] == m["psnr_mean"]
+
+
 def test_live_capture_needs_the_robot_and_a_recording():
     with pytest.raises(ConfigError, match="set layout to robot"):
         ScanConfig(capture="twin").validate()
@@ -103,8 +131,7 @@ def test_live_capture_needs_the_robot_and_a_recording():
         ScanConfig(layout="robot", capture="replay").validate()
     with pytest.raises(ConfigError, match="eval_views"):
         ScanConfig(layout="robot", capture="realsense").validate()
-    with pytest.raises(ConfigError, match="path_frames"):
-        ScanConfig(layout="robot", capture="twin", path_frames=2, mode="active").validate()
+    ScanConfig(layout="robot", capture="twin", path_frames=2, mode="active").validate()   # path mode live
 
 
 def test_a_scan_reads_the_calibration_file(tmp_path):

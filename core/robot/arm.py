@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections import deque
 import math
+import threading
 import time
 import warnings
 
@@ -53,6 +54,8 @@ class PiperArm:
         self.settle_tol_rad, self.settle_s, self.timeout_s = float(settle_tol_rad), float(settle_s), float(timeout_s)
         self._piper = None
         self._history: deque = deque(maxlen=int(history_len))
+        self._lock = threading.Lock()         # the history: a path's move streams from a worker thread
+        self._abort = threading.Event()       # stops a follow() in flight (close, or the scan stopping)
 
     @property
     def speed_pct(self) -> int:
@@ -129,8 +132,13 @@ class PiperArm:
                                f"power and emergency stop, and that nothing else drives it (teach mode, another program)")
             time.sleep(0.01)
 
+    def abort(self) -> None:
+        """End a follow() streaming in another thread at its next sample (the arm holds there)."""
+        self._abort.set()
+
     def close(self) -> None:
         """Stop reading the port. The arm stays enabled and holds its last target (disabling drops it)."""
+        self._abort.set()
         piper, self._piper = self._piper, None
         if piper is None:
             return
@@ -162,18 +170,21 @@ class PiperArm:
             raise ArmError(f"the arm stopped answering on CAN port {self.can_name!r} (no joint feedback {since}): "
                            f"check the cable and power, then resume the scan with auto3r scan --resume OUT")
         t = now - age
-        if self._history and t - self._history[-1][0] < SET_GAP_S:
-            if t > self._history[-1][0]:        # the same 3-frame set, completed since: keep the newest
-                self._history[-1] = (t, q)
-        else:
-            self._history.append((t, q))
+        with self._lock:
+            if self._history and t - self._history[-1][0] < SET_GAP_S:
+                if t > self._history[-1][0]:        # the same 3-frame set, completed since: keep the newest
+                    self._history[-1] = (t, q)
+            else:
+                self._history.append((t, q))
         return q, t
 
     def history(self) -> tuple[np.ndarray, np.ndarray]:
         """The recorded feedback: times (N,) monotonic s, increasing, and joints (N, 6) rad."""
-        if not self._history:
+        with self._lock:
+            h = list(self._history)
+        if not h:
             return np.zeros(0), np.zeros((0, 6))
-        return np.array([h[0] for h in self._history]), np.array([h[1] for h in self._history])
+        return np.array([e[0] for e in h]), np.array([e[1] for e in h])
 
     def joints_at(self, t: float) -> np.ndarray:
         """The joints at monotonic time ``t``, interpolated linearly between recorded feedback."""
@@ -222,8 +233,11 @@ class PiperArm:
         if not float(dt) > 0.0:
             raise ArmError(f"the sample period dt must be positive, not {dt!r}: nothing was sent")
         _ = self.sdk                            # ArmError when not connected
+        self._abort.clear()
         t0 = clock()
         for i, row in enumerate(q):
+            if self._abort.is_set():
+                return self.hold()
             due, now = t0 + i * dt, clock()
             if now < due:
                 sleep(due - now)

@@ -92,12 +92,15 @@ class Intrinsics:
 class Frame:
     """One colour/depth pair. ``rgb`` (H, W, 3) uint8; ``depth`` (H, W) float32 metres aligned to
     the colour image, 0 = no depth; ``timestamp`` the frame's own time in seconds (microsecond
-    resolution, as recordings keep it); ``index`` its frame number."""
+    resolution, as recordings keep it); ``index`` its frame number; ``host_time`` when it was
+    exposed on the host's monotonic clock (the arm's feedback clock), from a global-time stamp,
+    or None when the camera's clock is its own (hardware_clock: enable its global time)."""
     rgb: np.ndarray
     depth: np.ndarray
     timestamp: float
     index: int
     intrinsics: Intrinsics
+    host_time: float | None = None
 
 
 def _rgb(rs, frame) -> np.ndarray:
@@ -118,8 +121,12 @@ def _frame(rs, color, depth, scale: float, intrinsics: Intrinsics) -> Frame:
     if z.shape != rgb.shape[:2]:
         raise CameraError(f"the depth image is {z.shape[1]}x{z.shape[0]} and the colour image "
                           f"{rgb.shape[1]}x{rgb.shape[0]}: the depth was not aligned to colour")
-    return Frame(rgb, z.astype(np.float32) * np.float32(scale), round(color.get_timestamp() * 1e3) / 1e6,
-                 int(color.get_frame_number()), intrinsics)
+    stamp = round(color.get_timestamp() * 1e3) / 1e6
+    host = None
+    if color.get_frame_timestamp_domain() in (rs.timestamp_domain.global_time, rs.timestamp_domain.system_time):
+        host = stamp - (time.time() - time.monotonic())     # the epoch's seconds on the monotonic clock
+    return Frame(rgb, z.astype(np.float32) * np.float32(scale), stamp, int(color.get_frame_number()), intrinsics,
+                 host)
 
 
 def _already_aligned(depth_profile, color_profile) -> bool:

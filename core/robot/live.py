@@ -11,6 +11,12 @@ Blender render otherwise, so the same policies, checkpoints, resume and outputs 
 4. log the capture (planned and reached joints, the frame's number and time) so a recorded
    session replays to the same scan.
 
+In path mode the scan calls :meth:`LiveCapture.begin_path` with the chosen path; its move then
+streams from a worker thread while each of the path's frames is grabbed as the arm passes it
+(at its planned share of the move) and posed from the joint feedback interpolated at the frame's
+own timestamp (the camera's global time on the host's clock); the path's last view is taken
+settled, as any other.
+
 Held-out views come from ``held_out`` (the digital twin renders them in Blender; a real arm has
 no ground truth to evaluate against).
 """
@@ -19,6 +25,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 import json
 from pathlib import Path
+import threading
+import time
 from typing import Callable
 
 import numpy as np
@@ -97,6 +105,57 @@ def stream_move(arm, move) -> None:
     arm.follow(np.clip(q, JOINT_MIN, JOINT_MAX), move.duration / n)
 
 
+class _PathMove:
+    """A path's move, streamed by a worker thread while the scan grabs its frames; ``fractions``:
+    when each frame is due, as shares of the move's duration; ``planned``: their planned joints."""
+
+    def __init__(self, arm, move, fractions, planned):
+        self.arm, self.move, self.k, self.error = arm, move, 0, None
+        self.fractions, self.planned = [float(f) for f in fractions], np.asarray(planned, np.float64)
+        self.replay = isinstance(arm, ReplayArm)        # a recording: its frames come as they were taken
+        self.t0, self.done = time.monotonic(), threading.Event()
+        self.thread = threading.Thread(target=self._run, name="auto3r-path-move", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        """Stream the move, then keep reading the feedback (a late frame is posed from it too)."""
+        try:
+            stream_move(self.arm, self.move)
+            while not self.done.wait(0.005):
+                self.arm.joints()
+        except BaseException as e:      # raised on the scan's thread, at its next frame
+            self.error = e
+
+    def _raise(self) -> None:
+        if self.error is not None:
+            e, self.error = self.error, None
+            raise e
+
+    def next_frame(self) -> np.ndarray:
+        """Wait until the arm is due at the next frame; that frame's planned joints."""
+        if self.k >= len(self.fractions):
+            raise CaptureFailed(f"the path has {len(self.fractions)} frames on the way, not more: "
+                                f"resume the scan (its path is taken again)")
+        due = self.t0 + self.fractions[self.k] * self.move.duration
+        while not self.replay and self.thread.is_alive() and (left := due - time.monotonic()) > 0:
+            time.sleep(min(left, 0.002))
+        self._raise()
+        self.k += 1
+        return self.planned[self.k - 1]
+
+    def finish(self) -> None:
+        self.done.set()
+        self.thread.join()
+        self._raise()
+
+    def stop(self) -> None:
+        """The scan stopped mid-path: end the stream, the arm holding where it is."""
+        self.done.set()
+        if self.thread.is_alive():
+            self.arm.abort()
+            self.thread.join(5.0)
+
+
 class LiveCapture:
     """The capture callback of a scan on ``arm`` and ``camera``. ``setup``: the scan's setup (world
     units; its ``robot`` the arm's side); ``mount``: the calibrated camera mount; ``held_out``:
@@ -112,6 +171,7 @@ class LiveCapture:
         self.held_out, self.log = held_out, log if log is not None else CaptureLog()
         self.settle_tol, self.settle_timeout = settle_tol, settle_timeout
         self.out = None          # the scan's folder, for the messages (the front end sets it)
+        self._path: _PathMove | None = None
         self.planner = Planner(r.obstacles, mount, config.robot_speed, config.robot_roll,
                                nodes=np.concatenate([r.home[None], r.joints]))
 
@@ -122,31 +182,70 @@ class LiveCapture:
                 raise CaptureFailed("a live scan has no held-out views to evaluate against: run it with "
                                     "--eval-views 0")
             return self.held_out(pool, i)
-        if pool is not Pool.CANDIDATE:
-            raise CaptureFailed("path mode (--path-frames) is not supported with a live camera yet: "
-                                "scan with one view per move")
         from .arm import ArmError
         from .camera import CameraError
-        target = self.robot.joints[i]
         try:
-            self.go(target)
-            q, _ = self.arm.settle(target, self.settle_tol, self.settle_timeout)
-            frame = self.camera.grab()
+            if pool is Pool.PATH:
+                target, q, frame = self._path_frame()
+            else:
+                target = self.robot.joints[i]
+                path, self._path = self._path, None
+                if path is not None:
+                    path.finish()           # the path's move ends at its candidate
+                else:
+                    self.go(target)
+                q, _ = self.arm.settle(target, self.settle_tol, self.settle_timeout)
+                frame = self.camera.grab()
         except (ArmError, CameraError) as e:   # their "--resume OUT" made the scan's own folder
+            self.end_path()
             msg = str(e).replace("--resume OUT", f"--resume {self.out}") if self.out else str(e)
             raise CaptureFailed(msg) from None
+        except BaseException:
+            self.end_path()
+            raise
         self.log.add(name, target, q, frame)
         return live_view(frame, q, self.mount, self.robot, self.setup.world_camera(pool, i), name)
 
-    def go(self, target) -> None:
-        """Plan from where the arm is to ``target`` and stream the move."""
+    # --- path mode -------------------------------------------------------------------------------
+    def begin_path(self, target, fractions, planned) -> None:
+        """Start the move to ``target`` (a candidate's joints) whose frames on the way are due at
+        ``fractions`` of it and were planned at joints ``planned`` (N, 6); the scan then asks for
+        them in order (Pool.PATH) and for the candidate itself last."""
+        self.end_path()
+        self._path = _PathMove(self.arm, self.plan(target), fractions, planned)
+
+    def end_path(self) -> None:
+        path, self._path = self._path, None
+        if path is not None:
+            path.stop()
+
+    def _path_frame(self):
+        """The next frame on the path's way: (planned joints, the joints at its timestamp, frame)."""
+        if self._path is None:
+            raise CaptureFailed("a path frame was asked for with no path under way: resume the scan")
+        planned = self._path.next_frame()
+        frame = self.camera.grab()
+        if isinstance(self.arm, ReplayArm):
+            return planned, self.arm.frame_joints(frame, planned), frame
+        if frame.host_time is None:
+            from .camera import CameraError
+            raise CameraError("the camera stamps frames with its own clock, so frames taken while the arm "
+                              "moves cannot be posed: enable its global time (rs.option.global_time_enabled), "
+                              "or scan with one view per move (--path-frames 0)")
+        return planned, self.arm.joints_at(frame.host_time), frame
+
+    def plan(self, target):
+        """The move from where the arm is to ``target``."""
         q0, _ = self.arm.joints()
         try:
-            move = self.planner.plan(q0, target)
+            return self.planner.plan(q0, target)
         except PlanningError as e:
             raise CaptureFailed(f"no collision-free move from the arm's pose to the next view ({e}): "
                                 f"move the arm to its rest pose and resume") from None
-        stream_move(self.arm, move)
+
+    def go(self, target) -> None:
+        """Plan from where the arm is to ``target`` and stream the move."""
+        stream_move(self.arm, self.plan(target))
 
     def home(self) -> None:
         """To the rest pose the scan's plan starts from (before the first view)."""
@@ -186,8 +285,23 @@ class ReplayArm:
         self.q = np.asarray(e["reached"], np.float64)
         return self.q.copy(), float(e["timestamp"])
 
+    def frame_joints(self, frame, planned):
+        """The joints recorded for a path frame taken on the way: the next capture of the log,
+        which must be this frame, planned at ``planned``."""
+        from .arm import ArmError
+        e = self.entries[self.k] if self.k < len(self.entries) else None
+        if e is None or e["frame"] != frame.index or not np.allclose(e["planned"], planned, atol=1e-9):
+            got = "nothing more" if e is None else f"{e['name']} (frame {e['frame']})"
+            raise ArmError(f"capture {self.k + 1} of the recording is {got}, not this path frame: replay it "
+                           f"with the settings it was recorded with (its metrics.json)")
+        self.k += 1
+        return np.asarray(e["reached"], np.float64)
+
     def hold(self):
         return self.q.copy(), 0.0
+
+    def abort(self):
+        pass
 
     def close(self):
         pass

@@ -37,11 +37,14 @@ How frames flow, in pyrealsense2 2.59 (all checked):
 - ``rs.option_range(min, max, step, default)`` swaps step and default in 2.59's binding: the
   colour options' ranges are set by attribute.
 
-Timestamps: a frame's time is ``clock()`` seconds (inject any callable), in whole microseconds;
-by default a synthetic clock, frame_number / fps, so recordings are deterministic.
+Timestamps: a frame's time is ``clock()`` seconds (inject any callable), in whole microseconds,
+read just before the render callback, i.e. when the scene is posed; by default a synthetic clock,
+frame_number / fps, so recordings are deterministic. ``clock=time.time`` stamps frames in the
+host's global time as a D435 does (``global_time`` domain), which a moving arm's feedback maps to.
 """
 from __future__ import annotations
 
+import time
 from typing import Callable
 
 import numpy as np
@@ -107,7 +110,7 @@ class CameraTwin:
         identity = rs.extrinsics()
         identity.rotation, identity.translation = [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], [0.0, 0.0, 0.0]
         self.depth_profile.register_extrinsics_to(self.color_profile, identity)
-        self._domain = rs.timestamp_domain.hardware_clock
+        self._domain = rs.timestamp_domain.global_time if self.clock is time.time else rs.timestamp_domain.hardware_clock
         self._software_frame = rs.software_video_frame
 
     def _stream(self, rs, kind, fmt, bpp: int, uid: int, intr):
@@ -157,10 +160,10 @@ class CameraTwin:
         """Render one pair and stream it; its frame number (None when unplugged)."""
         if not self.connected:
             return None
-        rgb, depth = self._check(*self.render())
-        z16 = self.depth_units(depth)
         n = self.frame_number
         t_ms = round((self.clock() if self.clock is not None else n / self.fps) * 1e6) / 1e3   # whole us
+        rgb, depth = self._check(*self.render())
+        z16 = self.depth_units(depth)
         try:
             self._send(self.color_sensor, self.color_profile, rgb, 3, n, t_ms)
             self._send(self.depth_sensor, self.depth_profile, z16, 2, n, t_ms)

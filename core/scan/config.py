@@ -421,15 +421,12 @@ class ScanConfig:
 
     @staticmethod
     def _check_capture(c: "ScanConfig", robot: bool) -> None:
-        """A live or replayed capture: the robot layout, one view per move, a recording to replay."""
+        """A live or replayed capture: the robot layout, a recording to replay."""
         if c.capture is Capture.BLENDER:
             return
         if not robot:
             raise ConfigError(f"{{capture}} {c.capture.value} drives the arm: set {{layout}} to robot",
                               ("capture", "layout"))
-        if c.path_frames:
-            raise ConfigError("{path_frames} needs Blender captures (frames taken while the arm moves are not "
-                              "supported live yet): leave it 0", ("path_frames", "capture"))
         if c.capture is Capture.REPLAY and not c.recording:
             raise ConfigError("{capture} replay needs {recording}: the folder a live scan recorded",
                               ("capture", "recording"))

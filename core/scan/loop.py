@@ -475,7 +475,7 @@ class _ScanLoop:
         # what the scan has seen: the captured views and the frames taken along earlier paths
         cams = frames + [setup.candidates[j] for j in self.captured] + list(setup.path_cameras)
         fctx = SelectionContext(tr, cams, np.arange(len(frames)), list(range(len(frames), len(cams))), tr.step,
-                                ctx.step, self.rng, setup.center, self.should_stop, setup.radius)
+                                ctx.step, self.rng, setup.center, self.should_stop, setup.radius, sequence=n_frames)
         _, fscores, dt = select(self.policy, fctx)
         path_scores = np.array([np.mean(fscores[k * n_frames:(k + 1) * n_frames]) for k in range(len(options))])
         if self.robot.travel > 0:
@@ -492,6 +492,10 @@ class _ScanLoop:
         n_blind = len(self.blind)
         self._waiting(True)
         try:
+            begin = getattr(self.capture, "begin_path", None)   # a live arm: the frames are grabbed as it moves
+            if begin is not None:
+                begin(self.robot.robot.joints[idx], [t / max(best["seconds"], 1e-9) for t in best["times"][:-1]],
+                      best["joints"][:-1])
             for k, cam in enumerate(best["cameras"]):
                 if k == n_frames - 1:           # the last frame is the candidate itself (None: it sees nothing,
                     v = self._capture(idx, robot_move=False, step=ctx.step)   # the frames on the way are kept)

@@ -121,7 +121,7 @@ class RobotScan:
                 cams.append(Camera(like.width, like.height, like.fx, like.fy, like.cx, like.cy, c2w,
                                    like.near, like.far))
             out.append({"index": idx, "move": move, "offsets": offsets, "cameras": cams, "joints": q,
-                        "seconds": move.duration})
+                        "times": times, "seconds": move.duration})
         return out
 
     def take_path(self, option: dict, names: list[str]) -> None:

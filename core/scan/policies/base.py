@@ -28,6 +28,8 @@ class SelectionContext:
     should_stop: Callable[[], bool] = field(default=lambda: False)  # the scan's cancel flag
     radius: float = 1.0             # object radius (scan units; the depth tolerance of visibility tests)
     cache: dict = field(default_factory=dict)  # per-step scratch a policy may fill (renders reused)
+    sequence: int = 0               # 0: independent views; N: the candidates come in consecutive sequences
+                                    # of N frames (path mode: each path's frames in travel order)
 
     def check_stop(self) -> None:
         """Policies call this between candidates: a cancelled scan stops within one candidate."""
