@@ -90,7 +90,7 @@ bench-calibration: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
 	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r-paper,coverage --seeds 0-2 --preset quick --out out/bench/cal_quick
 	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r-paper --seeds 0 --preset standard --out out/bench/cal_standard
-	$(BIN)/python -m auto3r.research calibrate --runs out/bench/cal_quick,out/bench/cal_standard --write core/weights/auto3r_uq_calibration.json
+	$(BIN)/python -m auto3r.research calibrate --runs out/bench/cal_quick,out/bench/cal_standard --write core/weights/estimate_uq_calibration.json
 	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r-paper --seeds 0-2 --preset quick --scan-opt stop_gain=0.3 --out out/bench/stop_quick
 	$(BIN)/python -m auto3r.research calibrate --runs out/bench/cal_quick,out/bench/cal_standard --stop out/bench/stop_quick:out/bench/cal_quick
 
@@ -103,9 +103,17 @@ bench-uq: $(STAMP)
 	$(BIN)/python bench/uq_correlation.py --objects holdout --methods auto3r,auto3r-paper,auto3r-seen,fisherrf,coverage \
 		--json out/bench/uq_corr_holdout.json
 
-## Regenerate the uncertainty model: training data (resumable, outside git), then the weights
+## Regenerate the uncertainty model: training data (resumable, outside git), then the weights:
+## the procedural networks (estimate_uq.pt, the quality estimate's), fine-tuned with 40 real
+## CGAL meshes into the policies' auto3r_uq.pt (core/weights/MODEL_CARD.md)
 uq-model: $(STAMP)
 	$(BIN)/python -m auto3r.research uq-data --out data/uq --objects 34
 	$(BIN)/python -m auto3r.research uq-data --out data/uq --objects 12 --start 1000
 	$(BIN)/python -m auto3r.research uq-data --out data/uq_thin --parts thin --objects 40 --start 5000
-	$(BIN)/python -m auto3r.research uq-train --data data/uq,data/uq_thin --out core/weights/auto3r_uq.pt --epochs 12
+	$(BIN)/python -m auto3r.research uq-train --data data/uq,data/uq_thin --out core/weights/estimate_uq.pt --epochs 12
+	$(BIN)/python bench/heldout_meshes.py --train-meshes out/train_meshes
+	$(BIN)/python -m auto3r.research uq-data --out data/uq_real --meshes out/train_meshes
+	$(BIN)/python -m auto3r.research uq-data --out data/ft_base --objects 12
+	$(BIN)/python -m auto3r.research uq-data --out data/ft_thin --parts thin --objects 8 --start 5000
+	$(BIN)/python -m auto3r.research uq-train --data data/ft_base,data/ft_thin,data/uq_real \
+		--init core/weights/estimate_uq.pt --out core/weights/auto3r_uq.pt --epochs 6 --lr 3e-4

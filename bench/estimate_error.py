@@ -3,7 +3,7 @@
 
 Each group is a bench/active.py --out folder (or several, comma-separated). For the final state
 of every run (what metrics.json reports) it predicts the held-out PSNR with the shipped
-calibration (core/weights/auto3r_uq_calibration.json) and prints the mean absolute error and
+calibration (core/weights/estimate_uq_calibration.json) and prints the mean absolute error and
 the bias (predicted minus true), with whether the calibration's domain covers the group (layout,
 resolution, view budget). ``--refit GROUPS`` also fits the calibration's features on those
 groups' states (every selection step and the final one) and reports it on every group, so a

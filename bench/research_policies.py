@@ -17,7 +17,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from auto3r.core.scan.policies.auto3r import SPACING_DEG, Auto3R, nonneg, unit_dirs
+import os
+
+import torch
+
+from auto3r.core.scan.policies.auto3r import SPACING_DEG, Auto3R, Auto3RPaper, nonneg, unit_dirs
 from auto3r.core.scan.policies.registry import register
 
 
@@ -100,11 +104,53 @@ VARIANTS = [
 ]
 
 
+VIDEO_WEIGHTS_ENV = "AUTO3R_VIDEO_WEIGHTS"   # the video net's weights for auto3r-video (default: shipped)
+
+
+class Auto3RVideo(Auto3RPaper):
+    """``auto3r-video``: auto3r-paper whose U maps come from the video uncertainty network
+    (research/video_net.py) when the candidates come in sequences (``ctx.sequence`` > 0, path
+    mode: each path's frames in travel order), and from the image net otherwise. The depth net,
+    the score and the spacing factor are auto3r-paper's, so the two isolate the temporal network.
+    ``video_weights`` None: $AUTO3R_VIDEO_WEIGHTS, else core/weights/auto3r_video.pt."""
+    name = "auto3r-video"
+
+    def __init__(self, weights: str | None = None, resolution: int = 64, batch: int = 32,
+                 iteration_scale: bool = True, spacing_deg: float = SPACING_DEG, tta: int = 1,
+                 video_weights: str | None = None):
+        from auto3r.research.video_net import cached_video_model
+        super().__init__(weights, resolution, batch, iteration_scale, spacing_deg, tta)
+        self.video_weights = video_weights or os.environ.get(VIDEO_WEIGHTS_ENV) or None
+        cached_video_model(self.video_weights)      # fail early with a clear error if the weights are bad
+
+    def maps(self, ctx, idx, renders: list | None = None):
+        seq = int(getattr(ctx, "sequence", 0) or 0)
+        if seq <= 0 or len(idx) % seq:
+            return super().maps(ctx, idx, renders)
+        from auto3r.core.uncertainty.network import cached_model
+        from auto3r.research.video_net import cached_video_model
+        model = cached_model(self.weights, ctx.trainer.device)
+        video = cached_video_model(self.video_weights, ctx.trainer.device)
+        step = max(1, self.batch // seq) * seq           # whole sequences per batch
+        out = []
+        for i in range(0, len(idx), step):
+            ctx.check_stop()
+            cams = [ctx.candidates[j] for j in idx[i:i + step]]
+            r = self.render_candidates(ctx.trainer, cams)
+            if renders is not None:
+                renders.append((cams, *r))
+            _, d, dn = model.predict(*r, batch=self.batch, tta=self.tta)
+            rgb = r[0]
+            u = video.predict(rgb.reshape(-1, seq, *rgb.shape[1:])).reshape(len(cams), *rgb.shape[1:3])
+            out.append((u, d, dn))
+        return tuple(torch.cat(m) for m in zip(*out))
+
+
 def register_all() -> list[str]:
     """Register every variant with the product's policy registry; their names."""
-    for cls in VARIANTS:
+    for cls in VARIANTS + [Auto3RVideo]:
         register(cls.name)(cls)
-    return [cls.name for cls in VARIANTS]
+    return [cls.name for cls in VARIANTS + [Auto3RVideo]]
 
 
 def cover_set(centers, captured, center, frac: float) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Calibrate the scan's quality estimate: predicted against true held-out PSNR.
 
     .venv/bin/python -m auto3r.research calibrate --runs out/bench/cal_quick,out/bench/cal_standard \
-        --write core/weights/auto3r_uq_calibration.json --json out/bench/uq_calibration.json
+        --write core/weights/estimate_uq_calibration.json --json out/bench/uq_calibration.json
 
 Reads bench/active.py's cached runs (every selection step records the estimate's features,
 core/uncertainty/estimate.py: the probes' mean log10 U, the training views' measured PSNR and

@@ -12,7 +12,7 @@ from auto3r.core.scan import ConfigError, Pool, ScanConfig, ScanSetup, run_scan
 from auto3r.core.scan.checkpoint import ScanStore
 from auto3r.core.scan.loop import stop_reason
 from auto3r.core.scan.outputs import write_outputs
-from auto3r.core.uncertainty.estimate import (Calibration, QualityEstimator, calibration_path, features,
+from auto3r.core.uncertainty.estimate import (ESTIMATE_WEIGHTS, Calibration, QualityEstimator, calibration_path, features,
                                               probe_cameras, weights_sha)
 from auto3r.core.uncertainty.network import DEFAULT_WEIGHTS
 from auto3r.core.assets.captures import load_views
@@ -37,8 +37,8 @@ def wide(tmp_path_factory):
     """The shipped weights with the shipped calibration declared for 16-512 px (the replayed pools
     are 32 px, which the shipped calibration does not cover): the stop rule's mechanics."""
     d = tmp_path_factory.mktemp("wide")
-    w = d / "auto3r_uq.pt"
-    shutil.copy(DEFAULT_WEIGHTS, w)
+    w = d / "estimate_uq.pt"
+    shutil.copy(ESTIMATE_WEIGHTS, w)
     cal = Calibration.load()
     Calibration(cal.intercept, cal.coef, cal.weights_sha256, "test: the shipped fit, any size",
                 {"layouts": ["sphere"], "resolutions": [16, 512]}).save(calibration_path(w))
@@ -58,7 +58,7 @@ def _scan(replay, store=None, resume=None, should_stop=None, **kw):
 def test_shipped_weights_have_their_calibration():
     cal = Calibration.load()
     assert cal is not None, f"{calibration_path()} is missing: run python -m auto3r.research calibrate --write"
-    assert cal.weights_sha256 == weights_sha(DEFAULT_WEIGHTS)
+    assert cal.weights_sha256 == weights_sha(ESTIMATE_WEIGHTS)
     assert cal.coef["log10_u"] < 0           # more predicted error on the probes, lower PSNR
     # other weights (a copy of the file, changed) get no calibration, not the shipped one
     assert Calibration.load(DATA / "no_such.pt") is None
@@ -66,7 +66,7 @@ def test_shipped_weights_have_their_calibration():
 
 def test_calibration_belongs_to_its_weights(tmp_path):
     w = tmp_path / "mine.pt"
-    shutil.copy(DEFAULT_WEIGHTS, w)
+    shutil.copy(ESTIMATE_WEIGHTS, w)
     Calibration(10.0, {"log10_u": -15.0, "log2_res": 1.0, "train_psnr": 0.5}, weights_sha(w), "test").save(
         calibration_path(w))
     cal = Calibration.load(w)

@@ -122,7 +122,7 @@ def test_zip_contents(built_zip, other_line_zip):
                 ("Makefile", "pyproject.toml", "requirements.txt", "requirements-dev.txt")]
     assert not unwanted, unwanted
     # the research pipeline stays out: the add-on only loads the weights and the calibration
-    assert {"core/weights/auto3r_uq.pt", "core/weights/auto3r_uq_calibration.json"} <= names
+    assert {"core/weights/auto3r_uq.pt", "core/weights/estimate_uq.pt", "core/weights/estimate_uq_calibration.json"} <= names
     assert not [n for n in names if "procedural" in n or "uqdata" in n or n.endswith(("/data.py", "/training.py"))]
     manifest = _manifest(built_zip)
     assert manifest["id"] == "auto3r" and manifest["version"] == "0.1.0"

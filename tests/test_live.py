@@ -103,7 +103,7 @@ def test_path_mode_grabs_frames_while_the_arm_moves_and_replays(tmp_path):
     bit. (The twin's Cycles render takes long on a busy machine, so a later frame may come late:
     it is posed where the arm then was.)"""
     out = tmp_path / "path"
-    kw = dict(path_frames=3, views=2, initial_views=1, robot_speed=0.3)
+    kw = dict(path_frames=3, views=2, initial_views=1)
     m = _scan(out, capture="twin", **kw)
     assert m["completed"]
     log = json.loads((out / "recording" / "captures.json").read_text())["captures"]

@@ -13,9 +13,12 @@ on scans of the development objects combines these features linearly:
 (log10 U: the mean over views of each view's mean U; PSNR_train: the mean over up to 8 training
 views; views: the training views so far, whose product with PSNR_train lets few views that fit
 their own captures too well count for less; [robot], [hemisphere]: 1 on that layout, else 0). ``predicted_psnr_mean`` estimates ``psnr_mean``; ``predicted_ssim_mean`` is 1 - mean U of
-the probes (the network's own scale, uncalibrated). The calibration (``auto3r_uq_calibration.json``
+the probes (the network's own scale, uncalibrated). The calibration (``estimate_uq_calibration.json``
 beside the weights, written by research/calibration.py) belongs to one weights file, named by its
-SHA-256; other weights get no PSNR estimate until calibrated.
+SHA-256; other weights get no PSNR estimate until calibrated. The estimate's network is
+``estimate_uq.pt`` (ESTIMATE_WEIGHTS), the one the shipped calibration was fitted with: the
+policies' ``auto3r_uq.pt`` has been retrained since (core/weights/MODEL_CARD.md), and a new fit
+for it is a ``make bench-calibration`` away.
 """
 from __future__ import annotations
 
@@ -33,18 +36,21 @@ from ..cameras import Camera
 from .network import DEFAULT_WEIGHTS, cached_model
 from .renders import render_views
 
+#: the colour network the shipped calibration was fitted with (the policies' may be newer)
+ESTIMATE_WEIGHTS = DEFAULT_WEIGHTS.with_name("estimate_uq.pt")
+
 PROBE_TURN = math.pi * (3 - math.sqrt(5)) / 2   # half the golden angle: off every lattice point
 U_FLOOR = 1e-4
 
 
 def calibration_path(weights=None) -> Path:
-    w = Path(weights or DEFAULT_WEIGHTS)
+    w = Path(weights or ESTIMATE_WEIGHTS)
     return w.with_name(w.stem + "_calibration.json")
 
 
 def weights_sha(weights=None) -> str:
     h = hashlib.sha256()
-    with open(weights or DEFAULT_WEIGHTS, "rb") as f:
+    with open(weights or ESTIMATE_WEIGHTS, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
@@ -119,7 +125,7 @@ class Calibration:
                 return None
         except (OSError, ValueError, TypeError, AttributeError):   # unreadable or another format: no estimate
             return None
-        if cal.weights_sha256 and cal.weights_sha256 != _sha_cached(os.fspath(weights or DEFAULT_WEIGHTS)):
+        if cal.weights_sha256 and cal.weights_sha256 != _sha_cached(os.fspath(weights or ESTIMATE_WEIGHTS)):
             return None
         return cal
 
@@ -159,9 +165,10 @@ class QualityEstimator:
     """Predicted held-out quality of a trainer's current Gaussians (see the module docstring)."""
 
     def __init__(self, weights=None, resolution: int = 64, probes: int = 32, batch: int = 32):
-        self.weights, self.resolution, self.n_probes, self.batch = weights, resolution, probes, batch
-        cached_model(weights)   # bad weights fail here, with the policy's message
-        self.calibration = Calibration.load(weights)
+        self.weights = weights or ESTIMATE_WEIGHTS
+        self.resolution, self.n_probes, self.batch = resolution, probes, batch
+        cached_model(self.weights)   # bad weights fail here, with the policy's message
+        self.calibration = Calibration.load(self.weights)
 
     def view_u(self, trainer, cams: list[Camera]) -> np.ndarray:
         """Mean predicted U of each camera's render."""

@@ -86,6 +86,11 @@ class LightUNet(nn.Module):
         nn.init.constant_(self.head.bias, HEAD_BIAS)
 
     def forward(self, x):
+        return self.decode(self.encode(x), x.shape[-2:])
+
+    def encode(self, x) -> list:
+        """The encoder's features per level, finest first (the input padded to a multiple of the
+        deepest stride); the last is the bottleneck. ``decode`` turns them into the output."""
         h, wd = x.shape[-2:]
         m = 2 ** (len(self.widths) - 1)
         ph, pw = (-h) % m, (-wd) % m
@@ -94,11 +99,16 @@ class LightUNet(nn.Module):
         skips = [self.stem(x)]
         for d in self.down:
             skips.append(d(F.max_pool2d(skips[-1], 2)))
+        return skips
+
+    def decode(self, skips: list, size) -> torch.Tensor:
+        """``encode``'s features -> the output (B, 1, H, W) for an input of ``size`` (H, W)."""
+        skips = list(skips)
         y = skips.pop()
         for u in self.up:
             s = skips.pop()
             y = u(torch.cat([F.interpolate(y, size=s.shape[-2:], mode="bilinear", align_corners=False), s], 1))
-        return torch.sigmoid(self.head(y))[..., :h, :wd]
+        return torch.sigmoid(self.head(y))[..., :size[0], :size[1]]
 
 
 # --- ResNet-50 (the paper's backbone) ----------------------------------------------------------
