@@ -15,10 +15,9 @@ by default, plus the cover set, spread and gain scores below. Every option can b
 """
 from __future__ import annotations
 
-import numpy as np
-
 import os
 
+import numpy as np
 import torch
 
 from auto3r.core.scan.policies.auto3r import SPACING_DEG, Auto3R, Auto3RPaper, nonneg, unit_dirs
