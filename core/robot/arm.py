@@ -146,10 +146,13 @@ class PiperArm:
             piper.DisconnectPort()
         except Exception:
             pass
-        # DisconnectPort leaves the SDK's 20 Hz CAN monitor thread running; stop it where it exists
+        # DisconnectPort leaves the SDK's 20 Hz CAN monitor and 10 Hz FPS threads running; stop them
         stop = getattr(piper, "_C_PiperInterface_V2__can_monitor_stop_event", None)
         if stop is not None:
             stop.set()
+        fps = getattr(piper, "_C_PiperInterface_V2__fps_counter", None)
+        if fps is not None and hasattr(fps, "stop"):
+            fps.stop()
 
     def __enter__(self) -> "PiperArm":
         return self.connect()

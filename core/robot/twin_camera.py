@@ -39,8 +39,9 @@ How frames flow, in pyrealsense2 2.59 (all checked):
 
 Timestamps: a frame's time is ``clock()`` seconds (inject any callable), in whole microseconds,
 read just before the render callback, i.e. when the scene is posed; by default a synthetic clock,
-frame_number / fps, so recordings are deterministic. ``clock=time.time`` stamps frames in the
-host's global time as a D435 does (``global_time`` domain), which a moving arm's feedback maps to.
+frame_number / fps, so recordings are deterministic. ``clock=time.time`` stamps frames on the
+host's clock (``system_time`` domain), as a D435's global time is, which a moving arm's feedback
+maps to.
 """
 from __future__ import annotations
 
@@ -110,7 +111,8 @@ class CameraTwin:
         identity = rs.extrinsics()
         identity.rotation, identity.translation = [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], [0.0, 0.0, 0.0]
         self.depth_profile.register_extrinsics_to(self.color_profile, identity)
-        self._domain = rs.timestamp_domain.global_time if self.clock is time.time else rs.timestamp_domain.hardware_clock
+        # clock=time.time: the host's own clock, as a D435's global time maps to it (system_time)
+        self._domain = rs.timestamp_domain.system_time if self.clock is time.time else rs.timestamp_domain.hardware_clock
         self._software_frame = rs.software_video_frame
 
     def _stream(self, rs, kind, fmt, bpp: int, uid: int, intr):
