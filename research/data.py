@@ -187,15 +187,20 @@ def object_samples(views: list[View], box_min, box_max, extent: float, radius: f
                     return None
                 tr.train_step()
             _snapshot(tr, views, rng.choice(rest, cfg.eval_per_snapshot, replace=False), radius, rows, meta, sub)
+    return pack(rows, meta, radius)
+
+
+def pack(rows: dict, meta: dict, radius: float) -> dict:
+    """One object's arrays: the samples stacked, their metadata, the object's radius."""
     out = {k: np.stack(v) for k, v in rows.items()}
     out.update({k: np.asarray(v) for k, v in meta.items()})
     out["radius"] = np.float32(radius)
     return out
 
 
-def save_object(path: Path, arrays: dict) -> Path:
+def save_object(path: Path, arrays: dict, version: int = FORMAT_VERSION) -> Path:
     buf = io.BytesIO()
-    np.savez_compressed(buf, format_version=FORMAT_VERSION, **arrays)
+    np.savez_compressed(buf, format_version=version, **arrays)
     return atomic_write_bytes(path, buf.getvalue())
 
 

@@ -20,7 +20,6 @@ disk. Every 8th object index is validation (research/data.py's is_validation).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-import io
 import json
 from pathlib import Path
 import time
@@ -28,7 +27,7 @@ import time
 import numpy as np
 import torch
 
-from ..core.fileio import atomic_write_bytes, atomic_write_text
+from ..core.fileio import atomic_write_text
 from ..core.training.trainer import Trainer, TrainConfig
 from . import data as UD
 
@@ -136,16 +135,11 @@ def object_sequences(views: list, path_views: list[list], ends: list[int], box_m
                     return None
                 tr.train_step()
             _snapshot(tr, path_views, rows, meta, sub)
-    out = {k: np.stack(v) for k, v in rows.items()}
-    out.update({k: np.asarray(v) for k, v in meta.items()})
-    out["radius"] = np.float32(radius)
-    return out
+    return UD.pack(rows, meta, radius)
 
 
 def save_object(path: Path, arrays: dict) -> Path:
-    buf = io.BytesIO()
-    np.savez_compressed(buf, format_version=FORMAT_VERSION, **arrays)
-    return atomic_write_bytes(path, buf.getvalue())
+    return UD.save_object(path, arrays, FORMAT_VERSION)
 
 
 def load_object(path: Path) -> dict:

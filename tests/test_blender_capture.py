@@ -296,15 +296,13 @@ def test_import_errors(blender, tmp_path):
     (tmp_path / "broken.ply").write_text("this is not a ply file\n")
     with pytest.raises(ValueError, match="could not import 'broken.ply'"):
         scene_mod.import_mesh(tmp_path / "broken.ply")
-    (tmp_path / "short.off").write_text("OFF\n4 2 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 1 2\n")
-    with pytest.raises(ValueError, match="'short.off' is cut short.*1 of 2 faces"):
-        scene_mod.import_mesh(tmp_path / "short.off")
-    (tmp_path / "bad.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n")
-    with pytest.raises(ValueError, match="face index out of range"):
-        scene_mod.import_mesh(tmp_path / "bad.off")
-    (tmp_path / "notoff.off").write_text("ply\nformat ascii 1.0\n")
-    with pytest.raises(ValueError, match="does not start with an OFF header"):
-        scene_mod.import_mesh(tmp_path / "notoff.off")
+    for name, text, match in (
+            ("short.off", "OFF\n4 2 0\n0 0 0\n1 0 0\n0 1 0\n0 0 1\n3 0 1 2\n", "'short.off' is cut short.*1 of 2 faces"),
+            ("bad.off", "OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n", "face index out of range"),
+            ("notoff.off", "ply\nformat ascii 1.0\n", "does not start with an OFF header")):
+        (tmp_path / name).write_text(text)
+        with pytest.raises(ValueError, match=match):
+            scene_mod.import_mesh(tmp_path / name)
     # failed imports leave nothing behind
     assert len(bpy.context.scene.objects) == 0
     assert len(bpy.data.meshes) == 0
