@@ -351,6 +351,37 @@ def make_policy(policy: str, cands, weights=None, **opts):
     return get_policy(policy, **policy_kwargs(policy, weights, **opts))
 
 
+def render_asset(asset, camera) -> np.ndarray:
+    """An asset (GaussianAsset) drawn by the rasterizer at ``camera`` over white, (H, W, 3) in [0, 1]."""
+    import torch
+    from auto3r.core.render import render
+    from auto3r.core.training.gaussians import Gaussians
+    g = Gaussians.from_asset(asset)
+    with torch.no_grad():
+        r = render(g.means, g.quats, g.scales, g.opacities, camera, sh=g.sh, sh_degree=asset.sh_degree,
+                   background=(1, 1, 1))
+    return r.color.clamp(0, 1).numpy()
+
+
+def score_asset(asset_path, views, lpips: bool = True) -> dict:
+    """PSNR, SSIM and (``lpips``) LPIPS-Alex of an asset file against held-out ``views`` (their
+    cameras and images: e.g. another scan's captures/eval), means over the views."""
+    from auto3r.core.assets.formats import read_ply
+    from auto3r.core.metrics import psnr, ssim
+    a = read_ply(asset_path)
+    rows = []
+    for v in views:
+        img, gt = render_asset(a, v.camera), v.composite((1, 1, 1))
+        row = [psnr(img, gt), ssim(img, gt)]
+        if lpips:
+            import perceptual
+            row.append(perceptual.lpips(img, gt))
+        rows.append(row)
+    m = np.mean(rows, 0)
+    return {"psnr_mean": float(m[0]), "ssim_mean": float(m[1]), **({"lpips_mean": float(m[2])} if lpips else {}),
+            "views": len(views), "resolution": int(views[0].camera.width)}
+
+
 def write_json(path, obj) -> Path:
     from auto3r.core.fileio import atomic_write_text
     path = Path(path)

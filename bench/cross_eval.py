@@ -5,7 +5,7 @@
         --json out/bench/cross_eval.json
 
 Each asset (SCAN/asset.ply) is rendered at the held-out cameras of --truth (its captures/eval)
-and compared with those views: e.g. assets trained on noisy captures against denoised held-out
+and compared with those views (PSNR, SSIM, LPIPS-Alex): e.g. assets trained on noisy captures against denoised held-out
 views of the same cameras (docs/results.md, the quality presets). Prints a table, writes JSON.
 """
 from __future__ import annotations
@@ -13,29 +13,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
-from common import finish, write_json
-
-
-def score(asset_dir: Path, views) -> dict:
-    import torch
-    from auto3r.core.assets.formats import read_ply
-    from auto3r.core.metrics import psnr, ssim
-    from auto3r.core.render import render
-    from auto3r.core.training.gaussians import Gaussians
-    a = read_ply(asset_dir / "asset.ply")
-    g = Gaussians.from_asset(a)
-    ps, ss = [], []
-    for v in views:
-        with torch.no_grad():
-            r = render(g.means, g.quats, g.scales, g.opacities, v.camera, sh=g.sh, sh_degree=a.sh_degree,
-                       background=(1, 1, 1))
-        img, gt = r.color.clamp(0, 1).numpy(), v.composite((1, 1, 1))
-        ps.append(psnr(img, gt))
-        ss.append(ssim(img, gt))
-    return {"asset": str(asset_dir), "psnr_mean": float(np.mean(ps)), "ssim_mean": float(np.mean(ss)),
-            "views": len(views)}
+from common import finish, score_asset, write_json
 
 
 def main(argv=None) -> int:
@@ -46,10 +24,10 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     from auto3r.core.assets.captures import load_views
     views = load_views(Path(a.truth) / "captures" / "eval")
-    rows = [score(Path(p), views) for p in a.assets.split(",") if p]
-    print(f"\n| asset | PSNR | SSIM |\n|---|---:|---:|")
+    rows = [{"asset": p, **score_asset(Path(p) / "asset.ply", views)} for p in a.assets.split(",") if p]
+    print(f"\n| asset | PSNR | SSIM | LPIPS |\n|---|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['asset']} | {r['psnr_mean']:.2f} | {r['ssim_mean']:.4f} |")
+        print(f"| {r['asset']} | {r['psnr_mean']:.2f} | {r['ssim_mean']:.4f} | {r['lpips_mean']:.4f} |")
     write_json(Path(a.json), {"benchmark": "cross_eval", "truth": a.truth, "records": rows})
     return 0
 

@@ -202,6 +202,14 @@ def test_scan_settings_reach_the_trainer_and_are_checked():
     # 6000 of 30k iterations; coarse to fine, refinement runs through half of the last (512 px) stage
     assert (s.refine_from, s.refine_until, s.refine_every) == (100, 5625, 20)
     assert s.budget(s.initialize_state(tc.init_points), 512 * 512) == 32768
+    # hero: the artist recipe at 1024 px, one stage further (8000 iterations, refinement to 7600)
+    hero = ScanConfig(quality="hero").validate().resolved()
+    assert (hero.resolution, hero.iterations, hero.samples) == (1024, 8000, 16)
+    assert hero.denoise.value == "on" and hero.stages == "128@0,256@0.4,512@0.7,1024@0.9"
+    tc = train_config(hero)
+    s = tc.scaled_strategy()
+    assert tc.densify == "mcmc" and tc.antialias and (s.refine_from, s.refine_until, s.refine_every) == (133, 7600, 27)
+    assert [s.budget(s.initialize_state(tc.init_points), 1024 ** 2, px ** 2) for px in (512, 1024)] == [32768, 131072]
     tc = train_config(ScanConfig(densify="MCMC", cap_max=9000).validate().resolved())
     assert tc.scaled_strategy().cap_max == 9000
     for kw, match in [(dict(densify="mcmc", cap_max=100), "cap_max must be at least init_points"),

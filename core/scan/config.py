@@ -53,6 +53,7 @@ class Quality(str, Enum):
     STANDARD = "standard"
     HIGH = "high"
     ARTIST = "artist"
+    HERO = "hero"
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,10 @@ QUALITY_PRESETS = {
     # held-out views themselves within 51.5 dB of a 512-sample render (bench/noise_ceiling.py)
     Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.875", densify="mcmc", antialias=True,
                            denoise=True),
+    # 1024 px, an asset seen close up: the artist recipe one stage further, with 16 samples (denoised)
+    # so that a 1024 px capture costs about two 512 px ones at 32 rather than four
+    Quality.HERO: Preset(1024, 8000, 16, "128@0,256@0.4,512@0.7,1024@0.9", densify="mcmc", antialias=True,
+                         denoise=True),
 }
 
 
@@ -213,19 +218,21 @@ class ScanConfig:
     quality: Quality = _opt(Quality.STANDARD, "preset of resolution, iterations and samples: preview "
                             "(64 px, 1000, 8), standard (128 px, 3000, 32), high (256 px, 10000, 64), artist "
                             "(512 px, 6000, 32, coarse-to-fine, MCMC densification, anti-aliasing, denoised "
-                            "captures; about 20 minutes on 2 busy CPU cores)")
+                            "captures; about 20 minutes on 2 busy CPU cores), hero (1024 px, 8000, 16, the same "
+                            "recipe one stage further)")
     resolution: int | None = _opt(None, "image size in px (default: the quality preset's)")
     iterations: int | None = _opt(None, "training iterations (default: the quality preset's)")
     samples: int | None = _opt(None, "Cycles samples per pixel (default: the quality preset's)")
     stages: str | None = _opt(None, "coarse-to-fine training, 'PX@FRACTION,...': from that fraction of the "
                               "iterations on, train at that size (e.g. 128@0,256@0.55,512@0.8); none: the capture "
-                              "size throughout (default: the quality preset's; artist: 128@0,256@0.55,512@0.875)",
+                              "size throughout (default: the quality preset's; artist: 128@0,256@0.55,512@0.875, hero: "
+                              "128@0,256@0.4,512@0.7,1024@0.9)",
                               type=str)
     hdri: str = _opt("courtyard", "Blender world HDRI: city courtyard forest interior night studio "
                      "sunrise sunset")
     init_points: int = _opt(5000, "random initial Gaussians inside the object's bounds")
     max_gaussians: int = _opt(200_000, "densification stops at this many Gaussians (densify default)")
-    densify: Densify = _opt(Densify.AUTO, "how the Gaussians grow: auto (the quality preset's: mcmc for artist, "
+    densify: Densify = _opt(Densify.AUTO, "how the Gaussians grow: auto (the quality preset's: mcmc for artist and hero, "
                             "else default), default (INRIA's clone, split and prune on screen gradients, up to "
                             "max_gaussians) or mcmc (3DGS as Markov chain Monte Carlo: nearly transparent Gaussians "
                             "moved onto opaque ones and a twentieth more added every refinement up to cap_max, with "
@@ -236,7 +243,7 @@ class ScanConfig:
     antialias: Switch = _opt(Switch.AUTO, "Mip-Splatting's anti-aliasing (a 3D smoothing filter from the views' "
                              "sampling rates and a 2D mip filter) instead of a fixed 0.3 px^2 dilation, so the asset "
                              "looks the same at any size and in any viewer: auto (the quality preset's: on for "
-                             "artist), on or off")
+                             "artist and hero), on or off")
     denoise: Switch = _opt(Switch.AUTO, "OpenImageDenoise every capture (about a second a view on a CPU): the "
                            "views, held-out ones included, come out nearer the clean image than 32 samples give "
                            "(auto: the quality preset's; on or off)")
