@@ -387,7 +387,7 @@ def worker(cfg: dict) -> dict:
     wc = torch.tensor(rng.normal(size=(H, W, 3)), dtype=torch.float32)
     wd = torch.tensor(rng.normal(size=(H, W)) * 0.1, dtype=torch.float32)
     wa = torch.tensor(rng.normal(size=(H, W)), dtype=torch.float32)
-    bk = Backend.TORCH if backend == "torch" else Backend.CPU
+    bk = {"torch": Backend.TORCH, "tiled": Backend.TILED}.get(backend, Backend.CPU)
     rec = {"backend": backend, "nn_spacing": spacing}
     baseline = load_baseline(cfg["baseline"]) if cfg.get("baseline") else None
     if backend == "cpu-baseline":  # the baseline revision's render(), end to end
@@ -429,6 +429,8 @@ def worker(cfg: dict) -> dict:
         warmup = 1 if est_s < 5 else 0
         repeats = cfg["ref_repeats"]
         budget = cfg["ref_budget_s"]
+    elif backend == "tiled":   # the CUDA path (plain torch, tiled, checkpointed), here on the CPU
+        warmup, repeats, budget = 1, cfg["ref_repeats"], cfg["ref_budget_s"]
     else:
         warmup, repeats, budget = 3, cfg["cpu_repeats"], cfg["cpu_budget_s"]
         if backend == "cpu" and cfg.get("profile", True):
@@ -493,6 +495,8 @@ def main(argv=None):
     ap.add_argument("--ref-max-gb", type=float, default=None,
                     help="skip the reference above this memory estimate (default: half the available RAM, <= 8)")
     ap.add_argument("--no-ref", action="store_true", help="CPU path only")
+    ap.add_argument("--tiled", action="store_true", help="also time the tiled torch rasterizer (the CUDA "
+                    "path) on the CPU: its time and peak memory beside the dense reference's")
     ap.add_argument("--no-profile", action="store_true", help="skip the per-stage profile")
     ap.add_argument("--baseline", default=BASELINE_REV,
                     help="git revision whose core/render is the baseline (default: %(default)s)")
@@ -542,9 +546,15 @@ def main(argv=None):
                 if ref.get("peak_mem_mb"):
                     bp = ref["peak_mem_mb"] * 2 ** 20 / ref["ref_pairs"]
                     b_per_pair = bp if b_per_pair == REF_BYTES_PER_PAIR else max(b_per_pair, bp)
+        tiled = run_worker(dict(base, backend="tiled")) if args.tiled else None
         rec = {"config": f"{w}x{h}@{n}", "width": w, "height": h, "n_gaussians": n,
                "headline": (w, h, n) == HEADLINE, "sh_degree": 3, "threads": args.threads,
-               "cpu": cpu, "cpu_baseline": old, "reference": ref}
+               "cpu": cpu, "cpu_baseline": old, "reference": ref, "tiled": tiled}
+        if tiled and "fwd_bwd_ms" in tiled:
+            print(f"{'':>14}  tiled torch (the CUDA path, on this CPU): fwd+bwd {tiled['fwd_bwd_ms']['median']:.0f} ms, "
+                  f"peak {tiled['peak_mem_mb']:.0f} MB" + (f"; dense reference {ref['peak_mem_mb']:.0f} MB measured"
+                  if ref and ref.get("peak_mem_mb") else f"; dense reference est. {ref['ref_est_gb']:.1f} GB"
+                  if ref and ref.get("ref_est_gb") else ""), flush=True)
         if old and "fwd_bwd_ms" in old and "fwd_bwd_ms" in cpu:
             rec["new_over_baseline_median"] = cpu["fwd_bwd_ms"]["median"] / old["fwd_bwd_ms"]["median"]
             rec["new_over_baseline_min"] = cpu["fwd_bwd_ms"]["min"] / old["fwd_bwd_ms"]["min"]

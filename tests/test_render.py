@@ -718,3 +718,47 @@ def test_mip_filter_keeps_a_small_gaussians_energy(antialias):
         assert abs(ratio - 1) < 0.03, ratio
     else:
         assert ratio > 1.8, ratio
+
+
+# ------------------------------------------------------------------------------------------
+# the tiled torch rasterizer (the CUDA path) against the dense reference, both float64
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("case", CASES, ids=CASE_IDS)
+def test_tiled_torch_matches_the_dense_reference(case):
+    """The same function as the dense reference: images and gradients agree to float64 rounding
+    (the tiles only skip pairs the skip rules zero anyway)."""
+    scene, cam, _, (rr, gr) = _case_results(case)
+    rt, gt = run(scene, cam, Backend.TILED, case[3], loss_weights(cam.height, cam.width, case[4]))
+    assert torch.equal(rt.radii, rr.radii)
+    for name in ("color", "depth", "alpha"):
+        assert (getattr(rt, name) - getattr(rr, name)).abs().max() < 1e-10, name
+    for k in scene:
+        assert rel_err(gt[k], gr[k]) < 1e-9, (k, rel_err(gt[k], gr[k]))
+
+
+@pytest.mark.parametrize("tile,chunk", [(16, 1 << 22), (8, 300), (12, 1)])
+def test_tiled_chunks_and_tile_sizes_give_the_same_image(tile, chunk):
+    """Chunking (down to one tile a chunk, each under checkpointing) and the tile size change only
+    how the work is split."""
+    from auto3r.core.render import rasterize_tiled, rasterize_torch
+    g = torch.Generator().manual_seed(3)
+    n, w, h = 300, 45, 31
+    means2d = (torch.rand(n, 2, generator=g, dtype=torch.float64) * torch.tensor([w, h])).requires_grad_()
+    sx = torch.rand(n, generator=g, dtype=torch.float64) * 3 + 0.5
+    conics = torch.stack([1 / sx ** 2, 0.1 / sx ** 2, 1 / (0.7 * sx) ** 2], 1).requires_grad_()
+    ops = (torch.rand(n, generator=g, dtype=torch.float64) * 0.95 + 0.02).requires_grad_()
+    cols = torch.rand(n, 3, generator=g, dtype=torch.float64).requires_grad_()
+    deps = (torch.rand(n, generator=g, dtype=torch.float64) + 1).requires_grad_()
+    radii = torch.full((n,), 12, dtype=torch.int32)
+    wts = loss_weights(h, w, 4)
+    out = []
+    for fn, kw in ((rasterize_torch, {}), (rasterize_tiled, dict(tile=tile, chunk_pairs=chunk))):
+        for p in (means2d, conics, ops, cols, deps):
+            p.grad = None
+        c, d, a = fn(means2d, conics, ops, cols, deps, radii, w, h, **kw)
+        ((c * wts[0]).sum() + (d * wts[1]).sum() + (a * wts[2]).sum()).backward()
+        out.append([c, d, a] + [p.grad.clone() for p in (means2d, conics, ops, cols, deps)])
+    assert out[1][2].max() > 0.5                      # something is drawn
+    for x, y in zip(*out):
+        assert (x - y).abs().max() < 1e-10

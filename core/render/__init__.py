@@ -4,8 +4,10 @@ Stages: spherical harmonics -> colour, EWA projection to 2D Gaussians (the 2D fi
 Mip-Splatting's mip filter with opacity compensation, or INRIA's fixed dilation with
 ``antialias=False``), 2D rasterization, compositing over the background. On the CPU one
 ``torch.autograd.Function`` runs them all as numba kernels with hand-written backwards (the
-per-Gaussian stages fused into one pass each way); elsewhere (CUDA) the plain-torch reference
-(``eval_sh``, ``project_torch``, ``rasterize_torch``), which the tests differentiate with autograd.
+per-Gaussian stages fused into one pass each way); elsewhere (CUDA) plain torch: ``eval_sh`` and
+``project_torch``, then the tiled rasterizer (``rasterize_tiled``: work and memory follow the
+pixel-Gaussian pairs of each tile). The dense ``rasterize_torch`` is the reference the tests
+differentiate with autograd.
 """
 from __future__ import annotations
 
@@ -22,13 +24,15 @@ kernel_cache.install()   # before the kernel modules: one compiled copy per user
 from . import project_cpu  # noqa: E402
 from .project_cpu import COV2D_BLUR, MIP_FILTER_2D, MIP_RATIO_MIN, SH_C0, SH_C1, SH_C2, SH_C3
 from .raster_cpu import ALPHA_MIN, CpuRasterizer
+from .raster_tiled import rasterize_tiled
 from .raster_torch import rasterize_torch
 
 
 class Backend(enum.Enum):
-    AUTO = "auto"        # numba kernel for CPU tensors, torch reference on CUDA
+    AUTO = "auto"        # numba kernel for CPU tensors, the tiled torch rasterizer on CUDA
     CPU = "cpu"          # numba kernel
-    TORCH = "torch"      # plain-torch reference (any device, any dtype)
+    TILED = "tiled"      # plain torch, tiled and checkpointed (raster_tiled.py): any device, any dtype
+    TORCH = "torch"      # plain-torch dense reference (any device, any dtype): the tests' brute force
 
 
 @dataclass
@@ -216,9 +220,11 @@ def rasterize(means2d, conics, opacities, colors, depths, radii, width: int, hei
               backend: Backend = Backend.AUTO, tile: int = 16):
     """2D stage only: (color premultiplied (H,W,3), depth (H,W), alpha (H,W))."""
     if backend is Backend.AUTO:
-        backend = Backend.CPU if means2d.device.type == "cpu" else Backend.TORCH
+        backend = Backend.CPU if means2d.device.type == "cpu" else Backend.TILED
     if backend is Backend.CPU:
         return _RasterizeCPU.apply(means2d, conics, opacities, colors, depths, radii, width, height, tile)
+    if backend is Backend.TILED:
+        return rasterize_tiled(means2d, conics, opacities, colors, depths, radii, width, height, tile)
     return rasterize_torch(means2d, conics, opacities, colors, depths, radii, width, height)
 
 
@@ -248,7 +254,7 @@ def render(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opaci
     _check("opacities", opacities, (n,))
     dev, dt = means.device, means.dtype
     if backend is Backend.AUTO:
-        backend = Backend.CPU if dev.type == "cpu" else Backend.TORCH
+        backend = Backend.CPU if dev.type == "cpu" else Backend.TILED
     if colors is None:
         if sh is None:
             raise ValueError("render: pass sh (N,K,3) or colors (N,3)")
@@ -281,8 +287,12 @@ def render(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opaci
         means2d.retain_grad()
     if antialias:
         opacities = opacities * comps
-    color, depth, alpha = rasterize_torch(means2d, conics, opacities, colors, depths, radii,
-                                          camera.width, camera.height)
+    if backend is Backend.TILED:
+        color, depth, alpha = rasterize_tiled(means2d, conics, opacities, colors, depths, radii,
+                                              camera.width, camera.height, tile)
+    else:
+        color, depth, alpha = rasterize_torch(means2d, conics, opacities, colors, depths, radii,
+                                              camera.width, camera.height)
     bg = torch.as_tensor(background, device=dev, dtype=dt)
     color = color + (1 - alpha)[..., None] * bg
     return RenderResult(color, depth, alpha, means2d, radii, conics)
