@@ -78,8 +78,9 @@ QUALITY_PRESETS = {
     # budget that follows the stage, and the anti-aliasing filters do: at 512 px the duck 33.66 dB
     # against 32.53, Suzanne 32.89 against 32.45, 22-27 min under load (docs/results.md, presets)
     # Denoised captures (2026-12-24): the duck's asset +0.19 dB against the same clean views, and the
-    # held-out views themselves within 51.5 dB of a 512-sample render (bench/noise_ceiling.py)
-    Quality.ARTIST: Preset(512, 6000, 32, "128@0,256@0.55,512@0.875", densify="mcmc", antialias=True,
+    # held-out views themselves within 51.5 dB of a 512-sample render (bench/noise_ceiling.py); 16
+    # samples denoised are still within 48.7 dB of it, in half the time a capture (6.1 s, not 12.1)
+    Quality.ARTIST: Preset(512, 6000, 16, "128@0,256@0.55,512@0.875", densify="mcmc", antialias=True,
                            denoise=True),
     # 1024 px, an asset seen close up: the artist recipe one stage further, with 16 samples (denoised)
     # so that a 1024 px capture costs about two 512 px ones at 32 rather than four
@@ -217,7 +218,7 @@ class ScanConfig:
     # how well
     quality: Quality = _opt(Quality.STANDARD, "preset of resolution, iterations and samples: preview "
                             "(64 px, 1000, 8), standard (128 px, 3000, 32), high (256 px, 10000, 64), artist "
-                            "(512 px, 6000, 32, coarse-to-fine, MCMC densification, anti-aliasing, denoised "
+                            "(512 px, 6000, 16, coarse-to-fine, MCMC densification, anti-aliasing, denoised "
                             "captures; about 20 minutes on 2 busy CPU cores), hero (1024 px, 8000, 16, the same "
                             "recipe one stage further)")
     resolution: int | None = _opt(None, "image size in px (default: the quality preset's)")
