@@ -155,6 +155,28 @@ def test_default_object_has_colour(blender, tmp_path):
             assert (dominant == ch).mean() > 0.03, (ch, np.bincount(dominant, minlength=3))
 
 
+def test_denoised_captures_come_nearer_the_clean_render(blender):
+    """denoise on: OpenImageDenoise with its guides denoised together, deterministic, and nearer a
+    many-sample render than the same samples without it."""
+    bpy = blender
+    scene_mod, cap = _modules()
+    from auto3r.core.cameras import look_at
+    from auto3r.core.metrics import psnr
+    obj = scene_mod.build_default_object()
+    center, _ = scene_mod.object_bounds(obj)
+    shots = {}
+    for samples, denoise in ((128, True), (8, False), (8, True)):
+        with cap.BlenderCapturer(bpy.context.scene, cap.RenderSettings(resolution=48, samples=samples,
+                                                                      denoise=denoise)) as c:
+            cy = c.scene.cycles
+            assert cy.use_denoising == denoise and (not denoise or cy.denoising_prefilter == "FAST")
+            cam = c.camera(look_at(center + np.array([0.0, -4.5, 0.5]), center))
+            shots[samples, denoise] = [c.capture(cam).composite((1, 1, 1)) for _ in range(2 if denoise else 1)]
+    clean = shots[128, True][0]
+    np.testing.assert_array_equal(*shots[8, True])
+    assert psnr(shots[8, True][0], clean) > psnr(shots[8, False][0], clean) + 2
+
+
 def test_render_settings_and_camera_errors(blender):
     bpy = blender
     _, cap = _modules()
