@@ -100,7 +100,7 @@ def rasterize(asset: GaussianAsset, cam) -> np.ndarray:
     return r.color.clamp(0, 1).numpy().astype(np.float64)
 
 
-def cycles_render(bpy, cam, path, samples=32) -> tuple[np.ndarray, float]:
+def cycles_render(bpy, cam, path, samples=32, denoise=False) -> tuple[np.ndarray, float]:
     """Cycles (CPU) at ``cam``: Standard view transform, transparent film composited over white."""
     from mathutils import Matrix
     from PIL import Image
@@ -108,7 +108,7 @@ def cycles_render(bpy, cam, path, samples=32) -> tuple[np.ndarray, float]:
     s.render.engine = 'CYCLES'
     s.cycles.device = 'CPU'
     s.cycles.samples = samples
-    s.cycles.use_denoising = False
+    s.cycles.use_denoising = denoise
     s.cycles.seed = 0
     s.render.film_transparent = True
     s.view_settings.view_transform = 'Standard'
