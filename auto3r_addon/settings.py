@@ -33,8 +33,8 @@ def _preset_item(q: Quality, label: str, note: str, number: int):
 QUALITY = [_preset_item(Quality.PREVIEW, "Preview", ": a quick look (~20 s on 2 cores)", 0),
            _preset_item(Quality.STANDARD, "Standard", " (~1.5 min on 2 cores)", 1),
            _preset_item(Quality.HIGH, "High", " (a GPU or patience)", 2),
-           _preset_item(Quality.ARTIST, "Artist", ", coarse-to-fine, MCMC, anti-aliased, denoised (~20 min on 2 cores)", 4),
-           _preset_item(Quality.HERO, "Hero", ", the artist recipe at 1024 px for close-ups (~45 min on 2 cores)", 5),
+           _preset_item(Quality.ARTIST, "Artist", ", coarse-to-fine, MCMC, anti-aliased, denoised (~8 min on 2 cores)", 4),
+           _preset_item(Quality.HERO, "Hero", ", the artist recipe at 1024 px for close-ups (~35 min on 2 cores)", 5),
            ("CUSTOM", "Custom", "Set resolution, iterations and samples yourself", 3)]
 
 # The five shipped policies (core/scan/policies/registry.py SHIPPED). Stable numbers: the .blend

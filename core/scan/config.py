@@ -76,7 +76,7 @@ QUALITY_PRESETS = {
     # iterations than a fifth cost 0.05-0.07 dB). The default densification could not grow into
     # the fine stages (opaque clusters the views could not remove: docs/history.md); MCMC, with a
     # budget that follows the stage, and the anti-aliasing filters do: at 512 px the duck 33.66 dB
-    # against 32.53, Suzanne 32.89 against 32.45, 22-27 min under load (docs/results.md, presets)
+    # against 32.53, Suzanne 32.89 against 32.45 (docs/results.md, presets)
     # Denoised captures (2026-12-24): the duck's asset +0.19 dB against the same clean views, and the
     # held-out views themselves within 51.5 dB of a 512-sample render (bench/noise_ceiling.py); 16
     # samples denoised are still within 48.7 dB of it, in half the time a capture (6.1 s, not 12.1)
@@ -219,8 +219,8 @@ class ScanConfig:
     quality: Quality = _opt(Quality.STANDARD, "preset of resolution, iterations and samples: preview "
                             "(64 px, 1000, 8), standard (128 px, 3000, 32), high (256 px, 10000, 64), artist "
                             "(512 px, 6000, 16, coarse-to-fine, MCMC densification, anti-aliasing, denoised "
-                            "captures; about 20 minutes on 2 busy CPU cores), hero (1024 px, 8000, 16, the same "
-                            "recipe one stage further)")
+                            "captures; about 8 minutes on 2 quiet CPU cores), hero (1024 px, 8000, 16, the same "
+                            "recipe one stage further; about 35 minutes)")
     resolution: int | None = _opt(None, "image size in px (default: the quality preset's)")
     iterations: int | None = _opt(None, "training iterations (default: the quality preset's)")
     samples: int | None = _opt(None, "Cycles samples per pixel (default: the quality preset's)")
