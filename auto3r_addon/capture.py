@@ -50,7 +50,7 @@ class RenderSettings:
     lens_mm: float = 50.0
     sensor_mm: float = 36.0
     seed: int = 0
-    denoise: bool = False          # OpenImageDenoise (fast prefilter): ~+0.4 s per 512 px view on 2 cores
+    denoise: bool = False          # OpenImageDenoise (fast prefilter): ~+0.6 s per 512 px view on 2 cores
     max_bounces: int = 4           # total light bounces (Cycles' default is 12)
     filter_width: float = 1.5      # Blackman-Harris pixel filter width in pixels (Cycles default)
     quiet: bool = True             # hide Blender's per-render log lines
@@ -308,7 +308,7 @@ class BlenderCapturer:
         if st.denoise:
             cy.denoiser = "OPENIMAGEDENOISE"
             # the albedo and normal guides denoised with the colour, not first on their own: a 1024 px
-            # capture at 16 samples 11 s instead of 22, within 49.9 dB of a 64-sample render (47.7 at
+            # capture at 16 samples 9.6 s instead of 20.7, within 49.9 dB of a 64-sample render (47.7 at
             # 512 px; ACCURATE 52.7 / 49.9): far above any asset's error (docs/results.md, presets)
             cy.denoising_prefilter = "FAST"
         if hasattr(cy, "use_light_tree"):

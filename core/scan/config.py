@@ -79,7 +79,8 @@ QUALITY_PRESETS = {
     # against 32.53, Suzanne 32.89 against 32.45 (docs/results.md, presets)
     # Denoised captures (2026-12-24): the duck's asset +0.19 dB against the same clean views, and the
     # held-out views themselves within 51.5 dB of a 512-sample render (bench/noise_ceiling.py); 16
-    # samples denoised are still within 48.7 dB of it, in half the time a capture (6.1 s, not 12.1)
+    # samples with the guides denoised with the colour (capture.py) are within 47.7 dB of a
+    # 64-sample render at 2.3 s a capture (bench/denoise_settings.py): the duck 8.3 min, not 13.4
     Quality.ARTIST: Preset(512, 6000, 16, "128@0,256@0.55,512@0.875", densify="mcmc", antialias=True,
                            denoise=True),
     # 1024 px, an asset seen close up: the artist recipe one stage further, with 16 samples (denoised)
