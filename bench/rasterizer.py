@@ -183,7 +183,8 @@ def _time_iters(fn, warmup: int, repeats: int, budget_s: float):
 def load_baseline(rev: str):
     """The package core/render at git revision ``rev``, imported as auto3r.core.render_<rev>
     (from a per-revision folder under the temp dir added to auto3r.core's path, so that its
-    relative imports find this tree's auto3r.core; numba caches its kernels there)."""
+    relative imports find this tree's auto3r.core; numba caches its kernels there, never in the
+    shared per-user folder)."""
     import importlib
     import tempfile
     import auto3r.core
@@ -204,7 +205,17 @@ def load_baseline(rev: str):
                 path.write_text(src)
     if str(root) not in auto3r.core.__path__:
         auto3r.core.__path__.append(str(root))
-    return importlib.import_module(f"auto3r.core.{name}")
+    # its own kernel_cache must not share the per-user folder: that revision's sources have the
+    # digest of a tree at that revision, whose processes would load entries naming this module
+    env = os.environ.get("AUTO3R_KERNEL_CACHE")
+    os.environ["AUTO3R_KERNEL_CACHE"] = os.path.join(os.devnull, "none")   # unwritable: no shared folder
+    try:
+        return importlib.import_module(f"auto3r.core.{name}")
+    finally:
+        if env is None:
+            os.environ.pop("AUTO3R_KERNEL_CACHE")
+        else:
+            os.environ["AUTO3R_KERNEL_CACHE"] = env
 
 
 def _new_stages(P, R, tm, m, q, s, o, sh, cam_args, W, H, tile, gc, gd, ga, n):

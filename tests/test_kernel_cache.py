@@ -9,6 +9,7 @@ import shutil
 import subprocess
 import sys
 import time
+import types
 
 import pytest
 
@@ -74,6 +75,10 @@ def test_numba_cache_dir_wins_and_other_files_are_left_to_numba(monkeypatch):
         pytest.skip("no writable user cache folder here")
     assert kernel_cache.SharedKernelLocator.from_function(fn, file) is not None
     assert kernel_cache.SharedKernelLocator.from_function(fn, str(REPO / "core" / "mathutil.py")) is None
+    # the same sources imported as another package (bench/rasterizer.py's baseline): not shared
+    other = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__)
+    other.__module__ = "auto3r.core.render_0123456789ab.raster_cpu"
+    assert kernel_cache.SharedKernelLocator.from_function(other, file) is None
     monkeypatch.setattr(kernel_cache.config, "CACHE_DIR", "/somewhere")   # NUMBA_CACHE_DIR, as numba documents
     assert kernel_cache.SharedKernelLocator.from_function(fn, file) is None
 

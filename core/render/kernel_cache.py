@@ -4,7 +4,7 @@ numba caches a ``cache=True`` kernel next to its source file (``__pycache__``), 
 the sources compiles again: the Blender extension, the CLI's venv, an updated extension whose
 kernels did not change. Compiling them all takes about a minute on 2 cores. Here the kernels
 of this folder are cached in one per-user folder named by the hash of their sources (and the
-numba version): any copy of the same sources finds them, a changed file gets a new folder.
+numba version; simd.py's vector intrinsics included): any copy of the same sources finds them, a changed file gets a new folder.
 numba checks each entry against its source's content hash and the machine's CPU as usual.
 
 Where: ``AUTO3R_KERNEL_CACHE`` if set, else the user cache folder (``~/.cache/auto3r/kernels``
@@ -24,6 +24,7 @@ from numba.core import caching, config
 
 HERE = Path(__file__).resolve().parent
 KERNEL_FILES = ("fisher.py", "project_cpu.py", "raster_cpu.py")   # the modules with cache=True kernels
+DIGEST_FILES = KERNEL_FILES + ("simd.py",)   # and what their code depends on (simd's vector intrinsics)
 STALE_DAYS = 30
 # numba 0.68's names (older releases had them with a leading underscore)
 _IMPL = getattr(caching, "CacheImpl", None) or getattr(caching, "_CacheImpl")
@@ -40,7 +41,7 @@ def cache_root() -> Path:
 
 def sources_digest(folder: Path = HERE) -> str:
     h = hashlib.sha256()
-    for name in KERNEL_FILES:
+    for name in DIGEST_FILES:
         h.update(name.encode() + b"\0" + (folder / name).read_bytes() + b"\0")
     return h.hexdigest()[:16]
 
@@ -68,6 +69,9 @@ class SharedKernelLocator(_USER_WIDE):
     def from_function(cls, py_func, py_file):
         if cls.folder is None or config.CACHE_DIR or Path(py_file).name not in KERNEL_FILES:
             return None
+        if py_func.__module__.split(".")[-2:-1] != ["render"]:
+            return None     # the same sources imported under another name (a benchmark's baseline
+            #                 copy): its entries would name a module other processes cannot import
         try:
             if sources_digest(Path(py_file).resolve().parent) != cls.folder.name.split("-")[0]:
                 return None     # another copy with other sources: numba's own locations
