@@ -762,3 +762,30 @@ def test_tiled_chunks_and_tile_sizes_give_the_same_image(tile, chunk):
     assert out[1][2].max() > 0.5                      # something is drawn
     for x, y in zip(*out):
         assert (x - y).abs().max() < 1e-10
+
+
+# ------------------------------------------------------------------------------------------
+# CUDA (skipped without a GPU; tools/gpu_check.sh runs these on a GPU machine)
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.parametrize("case", CASES, ids=CASE_IDS)
+def test_cuda_render_matches_the_reference(case):
+    """render() on a CUDA device (Backend.AUTO: the tiled torch rasterizer) gives the float64
+    reference's images and gradients, and in float32 the CPU kernels' within their tolerances."""
+    scene, cam, _, (rr, gr) = _case_results(case)
+    cuda = {k: v.cuda() for k, v in scene.items()}
+    wts = tuple(w.cuda() for w in loss_weights(cam.height, cam.width, case[4]))
+    r64, g64 = run(cuda, cam, Backend.AUTO, case[3], wts)
+    assert r64.color.device.type == "cuda" and torch.equal(r64.radii.cpu(), rr.radii)
+    for name in ("color", "depth", "alpha"):
+        assert (getattr(r64, name).cpu() - getattr(rr, name)).abs().max() < 1e-9, name
+    for k in scene:
+        assert rel_err(g64[k].cpu(), gr[k]) < 1e-8, (k, rel_err(g64[k].cpu(), gr[k]))
+    r32, g32 = run({k: v.float() for k, v in cuda.items()}, cam, Backend.AUTO, case[3],
+                   tuple(w.float() for w in wts))
+    to64 = lambda r: type(r)(*(x.cpu().double() if x.is_floating_point() else x.cpu() for x in
+                               (r.color, r.depth, r.alpha, r.means2d, r.radii, r.conics)))
+    assert_images_close(to64(r32), rr, depth_scale=float(np.linalg.norm(EYE)) + 2.0)
+    for k in scene:
+        assert rel_err(g32[k].cpu().double(), gr[k]) < 1e-3, (k, rel_err(g32[k].cpu().double(), gr[k]))
