@@ -151,18 +151,24 @@ def select(typingctx, m, a, b):
     return Vec(k)(m, a, b), codegen
 
 
-@intrinsic
-def pack4(typingctx, a, b, c, d):
-    """The float64 vector (a, b, c, d) of four numbers."""
-    if not all(isinstance(t, types.Number) for t in (a, b, c, d)):
-        return None
+def _packer(kind, accepts):
+    """An intrinsic making a 4-lane vector of ``kind`` from four scalars that ``accepts``."""
+    @intrinsic
+    def pack(typingctx, a, b, c, d):
+        if not all(accepts(t) for t in (a, b, c, d)):
+            return None
 
-    def codegen(context, builder, sig, args):
-        v = ir.Constant(_LL["d"], ir.Undefined)
-        for i, (t, x) in enumerate(zip(sig.args, args)):
-            v = builder.insert_element(v, context.cast(builder, x, t, types.float64), ir.Constant(_I32, i))
-        return v
-    return D4(a, b, c, d), codegen
+        def codegen(context, builder, sig, args):
+            v, scalar = ir.Constant(_LL[kind], ir.Undefined), _KINDS[kind][2]
+            for i, (t, x) in enumerate(zip(sig.args, args)):
+                v = builder.insert_element(v, context.cast(builder, x, t, scalar) if scalar else x, ir.Constant(_I32, i))
+            return v
+        return Vec(kind)(a, b, c, d), codegen
+    return pack
+
+
+pack4 = _packer("d", lambda t: isinstance(t, types.Number))     # the float64 vector (a, b, c, d)
+mask4 = _packer("n", lambda t: isinstance(t, types.Boolean))    # its mask (a, b, c, d) of booleans
 
 
 @intrinsic
@@ -172,20 +178,6 @@ def lane(typingctx, v, i):
         return None
     res = _KINDS[v.kind][2] or types.boolean
     return res(v, i), lambda context, builder, sig, args: builder.extract_element(args[0], args[1])
-
-
-@intrinsic
-def mask4(typingctx, a, b, c, d):
-    """The float64 vectors' mask (a, b, c, d) of four booleans."""
-    if not all(isinstance(t, types.Boolean) for t in (a, b, c, d)):
-        return None
-
-    def codegen(context, builder, sig, args):
-        v = ir.Constant(_LL["n"], ir.Undefined)
-        for i, x in enumerate(args):
-            v = builder.insert_element(v, x, ir.Constant(_I32, i))
-        return v
-    return N4(a, b, c, d), codegen
 
 
 def _halves(context, builder, arrty, arr, i, j, kind):
