@@ -48,6 +48,10 @@ BASELINE_REV = "3ecc7f6"
 PER_GAUSSIAN = ("render_fwd", "render_bwd")
 PER_PAIR = ("raster_fwd", "raster_bwd")
 
+# iterations per block for the best-block median (the median of the quietest BLOCK consecutive
+# iterations): this machine is shared, and the same tree's median moves 7-13 ms within minutes
+BLOCK = 10
+
 # Initial guesses for the reference cost model (refined from each reference run of this
 # invocation): seconds and bytes per evaluated pixel-Gaussian pair, forward+backward.
 REF_S_PER_PAIR = 100e-9
@@ -177,7 +181,26 @@ def _time_iters(fn, warmup: int, repeats: int, budget_s: float):
         if time.perf_counter() - t_start > budget_s:
             break
     ms = lambda xs: {"median": 1e3 * statistics.median(xs), "min": 1e3 * min(xs)}
-    return {"fwd_ms": ms(fw), "bwd_ms": ms(bw), "fwd_bwd_ms": ms(tot), "repeats": len(tot)}
+    out = {"fwd_ms": ms(fw), "bwd_ms": ms(bw), "fwd_bwd_ms": ms(tot), "repeats": len(tot)}
+    if len(tot) >= 2 * BLOCK:   # other tenants only add time: the quietest block estimates a quiet machine
+        out["fwd_bwd_ms"]["best_block_median"] = 1e3 * min(
+            statistics.median(tot[i:i + BLOCK]) for i in range(0, len(tot) - BLOCK + 1, BLOCK))
+    return out
+
+
+def _interleaved(new, old, repeats: int, budget_s: float) -> dict:
+    """new() and old() -> seconds, alternating (the machine's load hits both alike): medians in ms
+    and their ratio."""
+    for _ in range(3):
+        new(); old()
+    a, b, t_start = [], [], time.perf_counter()
+    for _ in range(repeats):
+        a.append(new()); b.append(old())
+        if time.perf_counter() - t_start > budget_s:
+            break
+    na, nb_ = 1e3 * statistics.median(a), 1e3 * statistics.median(b)
+    return {"new_ms": na, "baseline_ms": nb_, "ratio": na / nb_, "new_min_ms": 1e3 * min(a),
+            "baseline_min_ms": 1e3 * min(b), "repeats": len(a)}
 
 
 def load_baseline(rev: str):
@@ -407,7 +430,7 @@ def worker(cfg: dict) -> dict:
 
     params = {k: v.clone().requires_grad_() for k, v in scene.items()}
 
-    def it():
+    def it(render=render, bk=bk):
         for v in params.values():
             v.grad = None
         t0 = time.perf_counter()
@@ -451,6 +474,9 @@ def worker(cfg: dict) -> dict:
     rec.update(_time_iters(it, warmup, repeats, budget))
     rec["peak_mem_mb"] = pm.stop() / 2 ** 20
     rec["peak_mem_method"] = pm.method
+    if backend == "cpu" and baseline is not None:   # A/B in this process, iterations alternating
+        rec["interleaved"] = _interleaved(lambda: it()[2], lambda: it(baseline.render, baseline.Backend.CPU)[2],
+                                          repeats, 2 * budget)
     rec["numba_threads"] = numba.get_num_threads()
     rec["torch_threads"] = torch.get_num_threads()
     if backend != "torch":
@@ -569,6 +595,9 @@ def main(argv=None):
         if old and "fwd_bwd_ms" in old and "fwd_bwd_ms" in cpu:
             rec["new_over_baseline_median"] = cpu["fwd_bwd_ms"]["median"] / old["fwd_bwd_ms"]["median"]
             rec["new_over_baseline_min"] = cpu["fwd_bwd_ms"]["min"] / old["fwd_bwd_ms"]["min"]
+            if "best_block_median" in cpu["fwd_bwd_ms"] and "best_block_median" in old["fwd_bwd_ms"]:
+                rec["new_over_baseline_best_block"] = (cpu["fwd_bwd_ms"]["best_block_median"]
+                                                       / old["fwd_bwd_ms"]["best_block_median"])
         if ref and "fwd_bwd_ms" in ref and "fwd_bwd_ms" in cpu:
             rec["speedup_fwd_bwd_median"] = ref["fwd_bwd_ms"]["median"] / cpu["fwd_bwd_ms"]["median"]
             rec["speedup_fwd_bwd_min"] = ref["fwd_bwd_ms"]["min"] / cpu["fwd_bwd_ms"]["min"]
@@ -608,8 +637,15 @@ def _print_row(rec, header=False):
         return
     rs = (f"ref fwd+bwd {r['fwd_bwd_ms']['median']:.0f} ms ({r['repeats']}x)" if "fwd_bwd_ms" in r
           else f"ref skipped: {r.get('skipped') or r.get('error', 'not run')}")
-    bs = f"baseline {b['fwd_bwd_ms']['median']:.1f} ms  | " if "fwd_bwd_ms" in b else ""
+    bbb = (b.get("fwd_bwd_ms") or {}).get("best_block_median")
+    bs = (f"baseline {b['fwd_bwd_ms']['median']:.1f} ms" + (f" (best block {bbb:.1f})" if bbb else "") + "  | "
+          if "fwd_bwd_ms" in b else "")
+    bb = c["fwd_bwd_ms"].get("best_block_median")
+    il = c.get("interleaved")
+    if il:
+        bs += (f"interleaved {il['new_ms']:.1f} / {il['baseline_ms']:.1f} ms = {il['ratio']:.2f}x  | ")
     print(f"{rec['config']:>14}: cpu fwd+bwd median {c['fwd_bwd_ms']['median']:.1f} ms  min {c['fwd_bwd_ms']['min']:.1f}"
+          + (f"  best {BLOCK}-block median {bb:.1f}" if bb else "") +
           f"  | {bs}{rs}  | load {c['loadavg_before'][0]:.2f}", flush=True)
 
 
