@@ -11,7 +11,7 @@ below 1e-4. These rules do not depend on the tiling, so the plain-torch referenc
 (core/render/raster_torch.py) computes exactly the same function.
 
 Work is split by 16x16 tiles across threads (numba prange); within a tile the per-pixel work
-runs on 8-pixel vectors (AVX2-width LLVM vector code, see the vector section). Gradients are
+runs on 8-pixel vectors (AVX2-width LLVM vector code, core/render/simd.py). Gradients are
 accumulated per (tile, Gaussian) instance, each owned by one tile, then reduced serially: no
 atomics, and the result is deterministic whatever the thread count.
 """
