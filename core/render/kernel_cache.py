@@ -3,9 +3,10 @@
 numba caches a ``cache=True`` kernel next to its source file (``__pycache__``), so every copy of
 the sources compiles again: the Blender extension, the CLI's venv, an updated extension whose
 kernels did not change. Compiling them all takes about a minute on 2 cores. Here the kernels
-of this folder are cached in one per-user folder named by the hash of their sources (and the
-numba version; simd.py's vector intrinsics included): any copy of the same sources finds them, a changed file gets a new folder.
-numba checks each entry against its source's content hash and the machine's CPU as usual.
+of this folder are cached in one per-user folder named by the hash of their sources (simd.py's
+vector intrinsics included) and the numba version: any copy of the same sources finds them, a
+changed file gets a new folder. numba checks each entry against its source's content hash and
+the machine's CPU as usual.
 
 Where: ``AUTO3R_KERNEL_CACHE`` if set, else the user cache folder (``~/.cache/auto3r/kernels``
 on Linux). ``NUMBA_CACHE_DIR``, when set, wins as numba documents; an unwritable folder falls

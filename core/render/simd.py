@@ -161,7 +161,8 @@ def _packer(kind, accepts):
         def codegen(context, builder, sig, args):
             v, scalar = ir.Constant(_LL[kind], ir.Undefined), _KINDS[kind][2]
             for i, (t, x) in enumerate(zip(sig.args, args)):
-                v = builder.insert_element(v, context.cast(builder, x, t, scalar) if scalar else x, ir.Constant(_I32, i))
+                x = context.cast(builder, x, t, scalar) if scalar else x
+                v = builder.insert_element(v, x, ir.Constant(_I32, i))
             return v
         return Vec(kind)(a, b, c, d), codegen
     return pack
