@@ -104,7 +104,9 @@ def open_target(config: ScanConfig, object=DEFAULT_OBJECT, say: Callable[[str], 
         views = (f"candidates, {config.views} views chosen by {config.policy}" if config.mode.value == "active"
                  else "well-spread views (fixed mode)")
         say(f"object {obj.name!r}: radius {setup.world_radius:.4g}, camera distance {setup.world_distance:.4g}; "
-            f"{len(setup.candidates)} {views}, {config.eval_views} held-out views, {config.resolution}px")
+            f"{len(setup.candidates)} {views}, {config.eval_views} held-out views"
+            + (f", {len(setup.validation_cameras)} validation views (the quality estimate)"
+               if setup.validation_cameras else "") + f", {config.resolution}px")
         if setup.robot is not None:
             r = setup.robot
             say(f"robot: {r.reachable} of {r.lattice} lattice poses reachable without collisions; "
@@ -117,7 +119,8 @@ def _check_same_target(saved: ScanSetup, now: ScanSetup, obj) -> None:
     a, b = saved.frame, now.frame
     same = (math.isclose(a.scale, b.scale, rel_tol=1e-5)
             and np.allclose(a.center, b.center, rtol=0, atol=1e-5 * a.scale)
-            and len(saved.candidates) == len(now.candidates) and len(saved.test_cameras) == len(now.test_cameras))
+            and len(saved.candidates) == len(now.candidates) and len(saved.test_cameras) == len(now.test_cameras)
+            and len(saved.validation_cameras) in (0, len(now.validation_cameras)))   # 0: saved before they existed
     if not same:
         raise ResumeError(f"{obj.name!r} is not the object this scan started with (its size or place "
                           f"changed); rerun the scan with --overwrite")
@@ -221,6 +224,8 @@ def _run(config, out, object, progress, should_stop, policy, store, resume_state
         say(f"stopped at iteration {metrics['iterations']} with {metrics['views']} views; wrote {out}")
         return metrics
     rough = ", rough: " + metrics["estimate_rough"] if metrics.get("estimate_rough") else ""
+    if metrics.get("estimate_source") == "validation":
+        rough = f", measured on {metrics['validation_views']} validation views"
     pred = (f" (predicted {metrics['predicted_psnr_mean']:.2f}{rough})" if metrics.get("predicted_psnr_mean") is not None
             else "")
     say(f"PSNR {metrics['psnr_mean']:.2f} dB{pred} (worst 5% {metrics['psnr_worst5']:.2f}), SSIM "

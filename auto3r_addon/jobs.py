@@ -221,6 +221,8 @@ class ScanJob:
             raise ScanError(f"capture failed: {e}") from None
         if pool is Pool.TEST:
             self.eval_views.append(view)
+        elif pool is Pool.VALIDATION:   # the scan's own estimate reads it: neither trained on nor shown
+            pass
         elif pool is Pool.PATH:   # a frame along a robot move: trained on, not a candidate
             self.path_views.append(view)
             self.train_views.append(view)
@@ -521,10 +523,12 @@ class ScanJob:
             self._post("progress", {"step": int(info["step"]) + 1, "iteration": int(info["iteration"]),
                                     "views": int(info["views"]) + 1, "psnr": info.get("psnr_mean"),
                                     "predicted_psnr": info.get("predicted_psnr_mean"),
-                                    "estimate_rough": info.get("estimate_rough")})
+                                    "estimate_rough": info.get("estimate_rough"),
+                                    "validation_views": info.get("validation_views")})
         elif stage == "stop":   # the stop rule: no more views, the rest of the budget trains
             self._post("progress", {"psnr": info.get("psnr_mean"), "predicted_psnr": info.get("predicted_psnr_mean"),
-                                    "stopped": info["stopped"]})
+                                    "validation_views": info.get("validation_views"),
+                                    "estimate_rough": info.get("estimate_rough"), "stopped": info["stopped"]})
         elif stage == "train":
             self._post("progress", {"iteration": int(info["step"]), "views": int(info["views"]),
                                     "gaussians": int(info["gaussians"]), "loss": info.get("loss")})

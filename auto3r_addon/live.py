@@ -121,7 +121,7 @@ def live_capture(config, setup, capture, out, say=lambda m: None):
     rec = recording_dir(config, out)
     stage = capture.stage
     held_out = None
-    if config.eval_views:
+    if config.eval_views or config.validation_count:
         def held_out(pool, i):
             return stage.capture(setup.world_camera(pool, i), view_name(pool, i))
     try:

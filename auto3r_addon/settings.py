@@ -14,7 +14,7 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
-from ..core.scan.config import QUALITY_PRESETS, ConfigError, Layout, Quality, ScanConfig
+from ..core.scan.config import AUTO_VALIDATION_VIEWS, QUALITY_PRESETS, ConfigError, Layout, Quality, ScanConfig
 
 DEFAULTS = ScanConfig()
 STANDARD = QUALITY_PRESETS[Quality.STANDARD]
@@ -58,7 +58,7 @@ METHOD_POLICIES = {"AUTO3R": "auto3r", "AUTO3R_PAPER": "auto3r-paper", "COVERAGE
 
 # ScanConfig field -> the panel's name for it (ConfigError.render)
 SETTING_LABELS = {"views": "View Budget", "candidates": "Candidates", "layout": "Layout", "distance": "Radius",
-                  "eval_views": "Held-out Views", "resolution": "Resolution", "iterations": "Iterations",
+                  "eval_views": "Held-out Views", "validation_views": "Validation Views", "resolution": "Resolution", "iterations": "Iterations",
                   "samples": "Samples", "seed": "Seed", "policy": "Method", "initial_views": "initial views", "first_view": "first view",
                   "quality": "Quality", "robot_distance": "Arm Distance", "robot_height": "Height Above Table",
                   "robot_mount": "Camera Mount", "robot_roll": "Roll Limit", "robot_speed": "Arm Speed",
@@ -117,6 +117,10 @@ class AUTO3R_PG_settings(bpy.types.PropertyGroup):
     seed: IntProperty(name="Seed", default=DEFAULTS.seed, min=0, description="Random seed")
     eval_views: IntProperty(name="Held-out Views", default=DEFAULTS.eval_views, min=0, soft_max=200,
                             description="Extra views, never trained on, to measure the result (0: none)")
+    validation_views: IntProperty(name="Validation Views", default=AUTO_VALIDATION_VIEWS, min=0, soft_max=64,
+                                  description="Views the scan renders for its own quality estimate and Stop at PSNR, "
+                                              "never trained on (0: the uncertainty model predicts the quality; "
+                                              "a real camera needs 0)")
     # the robot arm (Layout: Robot Arm; scene units are metres)
     robot_distance: FloatProperty(name="Arm Distance", default=DEFAULTS.robot_distance, min=0.0, soft_max=0.6,
                                   unit='LENGTH', precision=3,
@@ -233,7 +237,8 @@ def config_from_settings(s) -> tuple[ScanConfig, str]:
     policy = METHOD_POLICIES[s.method]
     custom = s.quality == 'CUSTOM'
     config = ScanConfig(views=s.views, candidates=s.candidates, layout=Layout[s.layout],
-                        distance=0.0 if s.auto_radius else s.radius, eval_views=s.eval_views, seed=s.seed,
+                        distance=0.0 if s.auto_radius else s.radius, eval_views=s.eval_views,
+                        validation_views=s.validation_views, seed=s.seed,
                         policy=policy, mode=s.selection.lower(), quality=Quality.STANDARD if custom else Quality[s.quality],
                         resolution=s.resolution if custom else None, iterations=s.iterations if custom else None,
                         samples=s.samples if custom else None, stop_at=_decimal(s.stop_at),

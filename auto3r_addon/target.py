@@ -97,7 +97,7 @@ def robot_key(obj, config: ScanConfig, make_camera=None) -> str:
     return json.dumps({"target": obj.name, "center": [float(v) for v in g.center], "radius": float(g.radius),
                        "vert_min": [float(v) for v in g.vert_min], "vert_max": [float(v) for v in g.vert_max],
                        "camera": _intrinsics(cam), "pool": config.pool_size, "distance": float(config.distance),
-                       "eval_views": config.eval_views,
+                       "eval_views": config.eval_views, "validation_views": config.validation_count,
                        **{k: getattr(config, k) for k in ROBOT_FIELDS}}, sort_keys=True)
 
 

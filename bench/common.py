@@ -115,9 +115,9 @@ def object_tag(name: str) -> str:
 
 @dataclass
 class Pools:
-    """An object's rendered candidate and test pools (as stored: 8-bit PNG) and its ScanSetup.
-    ``cands`` / ``tests`` are in the scan frame (as a trainer sees them); ``capture`` replays
-    the stored (world) views, as a renderer would deliver them to run_scan."""
+    """An object's rendered candidate, test and validation pools (as stored: 8-bit PNG) and its
+    ScanSetup. ``cands`` / ``tests`` are in the scan frame (as a trainer sees them); ``capture``
+    replays the stored (world) views, as a renderer would deliver them to run_scan."""
     cands: list
     tests: list
     meta: dict
@@ -129,21 +129,31 @@ class Pools:
 
 
 def capture_pools(name: str, preset: dict, cache: Path) -> Pools:
-    """Render (once) the candidate and test pools of one object; cached as image sets."""
+    """Render (once) the candidate, test and validation pools of one object; cached as image
+    sets. A cache from before the validation views gets them rendered beside it."""
     from auto3r.core.assets.captures import save_views
+    from auto3r.core.fileio import atomic_write_text
     from auto3r.core.scan import Pool
     meta_path = cache / "meta.json"
-    if not (meta_path.exists() and json.loads(meta_path.read_text())["preset"] == preset):
+    config = preset_config(preset)
+    fresh = not (meta_path.exists() and json.loads(meta_path.read_text())["preset"] == preset)
+    want_val = config.validation_count and not (cache / "validation").is_dir()
+    if fresh or want_val:
         from auto3r.auto3r_addon import api
         t0 = time.perf_counter()
-        with api.open_target(preset_config(preset), resolve_object(name)) as (setup, capture):
-            cands = [capture(Pool.CANDIDATE, i) for i in range(len(setup.candidates))]
-            tests = [capture(Pool.TEST, i) for i in range(len(setup.test_cameras))]
-        save_views(cands, cache / "candidates")
-        save_views(tests, cache / "test")
-        meta = {"preset": preset, **setup.summary(), "capture_seconds": time.perf_counter() - t0,
+        with api.open_target(config, resolve_object(name)) as (setup, capture):
+            if fresh:
+                save_views([capture(Pool.CANDIDATE, i) for i in range(len(setup.candidates))], cache / "candidates")
+                save_views([capture(Pool.TEST, i) for i in range(len(setup.test_cameras))], cache / "test")
+            if setup.validation_cameras:   # whole or not at all
+                save_views([capture(Pool.VALIDATION, i) for i in range(len(setup.validation_cameras))],
+                           cache / "validation.tmp")
+                os.replace(cache / "validation.tmp", cache / "validation")
+        meta = json.loads(meta_path.read_text()) if not fresh else {}
+        meta = {**meta, "preset": preset, **setup.summary(),
+                "capture_seconds": meta.get("capture_seconds", 0.0) + time.perf_counter() - t0,
                 "object": resolve_object(name), "object_name": name}
-        meta_path.write_text(json.dumps(meta, indent=1))
+        atomic_write_text(meta_path, json.dumps(meta, indent=1))
     # every run sees the pools as stored (8-bit PNG), also the runs of the call that rendered them
     return load_pools(cache)
 
@@ -153,10 +163,11 @@ def load_pools(cache: Path) -> Pools:
     from auto3r.core.scan import ScanSetup
     meta = json.loads((cache / "meta.json").read_text())
     cands, tests = load_views(cache / "candidates"), load_views(cache / "test")
-    setup = ScanSetup.from_summary(meta, [v.camera for v in cands], [v.camera for v in tests])
+    vals = load_views(cache / "validation") if (cache / "validation").is_dir() else []
+    setup = ScanSetup.from_summary(meta, [v.camera for v in cands], [v.camera for v in tests], [v.camera for v in vals])
     local = setup.frame.view_to_local
     return Pools([local(v) for v in cands], [local(v) for v in tests], meta, setup,
-                 {"cand": cands, "eval": tests})
+                 {"cand": cands, "eval": tests, "val": vals})
 
 
 def run_pooled(pools: Pools, preset: dict, seed: int, policy, **settings):

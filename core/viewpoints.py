@@ -62,3 +62,8 @@ def candidate_directions(n: int, layout: str = "sphere") -> np.ndarray:
 def test_directions(n: int, layout: str = "sphere") -> np.ndarray:
     """The separate test pool: a rotated, shifted lattice that never coincides with candidates."""
     return fibonacci_directions(n, hemisphere=(layout == "hemisphere"), offset=0.25, rotation=1.0)
+
+
+def validation_directions(n: int, layout: str = "sphere") -> np.ndarray:
+    """The validation pool (the scan's own held-out views): a third lattice, apart from both."""
+    return fibonacci_directions(n, hemisphere=(layout == "hemisphere"), offset=0.75, rotation=2.0)

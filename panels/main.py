@@ -120,6 +120,7 @@ def _draw_scan_settings(layout, s):
     col.prop(s, "overwrite")
     col = layout.column(align=True)
     col.prop(s, "eval_views")
+    col.prop(s, "validation_views")
     col.prop(s, "live_every")
     col.prop(s, "seed")
 
@@ -134,8 +135,11 @@ def _draw_progress(layout, job):
     if p.get("psnr") is not None:
         col.label(text=f"Held-out PSNR {p['psnr']:.2f} dB")
     if p.get("predicted_psnr") is not None:
-        rough = " (rough: not calibrated for this layout, size or view count)" if p.get("estimate_rough") else ""
-        col.label(text=f"Predicted PSNR {p['predicted_psnr']:.2f} dB{rough}")
+        if p.get("validation_views"):
+            col.label(text=f"Estimated PSNR {p['predicted_psnr']:.2f} dB (on {p['validation_views']} validation views)")
+        else:
+            rough = " (rough: not calibrated for this layout, size or view count)" if p.get("estimate_rough") else ""
+            col.label(text=f"Predicted PSNR {p['predicted_psnr']:.2f} dB{rough}")
     if p.get("stopped"):
         col.label(text=f"Views stopped: {p['stopped']}", icon='INFO')
     if job.message:

@@ -114,8 +114,10 @@ def test_pools_are_disjoint_and_shaped():
         t = VP.test_directions(256, layout)
         assert c.shape == t.shape == (256, 3)
         assert np.allclose(np.linalg.norm(c, axis=1), 1)
-        # no test direction coincides with a candidate
+        # no test direction coincides with a candidate, nor a validation one with either
         assert (c @ t.T).max() < 1 - 1e-6
+        v = VP.validation_directions(8, layout)
+        assert (v @ c.T).max() < 1 - 1e-6 and (v @ t.T).max() < 1 - 1e-6
         if layout == "hemisphere":
             assert c[:, 2].min() >= 0 and t[:, 2].min() >= 0
 

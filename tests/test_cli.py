@@ -15,7 +15,8 @@ import pytest
 pytestmark = [pytest.mark.blender,
               pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs the bpy module")]
 
-TINY = ["--views", "4", "--eval-views", "2", "--resolution", "32", "--iterations", "60", "--samples", "4"]
+TINY = ["--views", "4", "--eval-views", "2", "--validation-views", "2", "--resolution", "32", "--iterations", "60",
+        "--samples", "4"]
 OUTPUTS = ("asset.ply", "asset.splat", "asset.spz", "captures/train/cameras.json", "captures/eval/cameras.json",
            "captures/transforms.json", "metrics.json", "compare.png")
 
@@ -183,7 +184,8 @@ def test_old_policy_names_warn_in_one_line_and_research_variants_are_refused(tmp
 
 
 def test_a_stop_rule_off_the_calibration_is_refused_before_any_work(tmp_path):
-    r = auto3r("scan", "--out", tmp_path / "scan", "--stop-at", "30", *TINY, cwd=tmp_path)     # 32 px
+    r = auto3r("scan", "--out", tmp_path / "scan", "--stop-at", "30", *TINY, "--validation-views", "0",
+               cwd=tmp_path)     # 32 px, the uncertainty model's estimate
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and "calibrated for 64-128 px views only, not 32 px" in lines[0]
     assert "[auto3r] object" not in r.stdout and not (tmp_path / "scan").exists()

@@ -180,7 +180,7 @@ def test_the_stop_rule_refuses_a_case_the_calibration_did_not_see(replay, wide):
     assert cal.covers("sphere", 128) is None and "robot" in cal.covers("robot", 128)
     assert cal.covers("sphere", 128, 20) is None and "not 40" in cal.covers("sphere", 128, 40)
     with pytest.raises(ValueError, match="calibrated for scans of 20 views only, not 30"):
-        make_estimator(ScanConfig(resolution=128, views=30, stop_gain=0.3))
+        make_estimator(ScanConfig(resolution=128, views=30, stop_gain=0.3, validation_views=0))
     assert "512 px" in cal.covers("sphere", 512) and "hemisphere" in cal.covers("hemisphere", 64)
     # the shipped calibration saw 64-128 px sphere scans: a 32 px stop rule is refused, in one line
     with pytest.raises(ValueError, match=r"calibrated for 64-128 px views only, not 32 px, so --stop-at / "
@@ -189,8 +189,8 @@ def test_the_stop_rule_refuses_a_case_the_calibration_did_not_see(replay, wide):
     assert "\n" not in str(e.value)
     for layout in ("robot", "hemisphere"):
         with pytest.raises(ValueError, match=f"calibrated for the sphere layout only, not {layout}"):
-            make_estimator(ScanConfig(layout=layout, stop_gain=0.3))
-    assert make_estimator(ScanConfig(resolution=128, stop_gain=0.3)) is not None
+            make_estimator(ScanConfig(layout=layout, stop_gain=0.3, validation_views=0))
+    assert make_estimator(ScanConfig(resolution=128, stop_gain=0.3, validation_views=0)) is not None
     # without a stop rule the scan goes on and says the estimate is rough
     res = _scan(replay, views=4)
     assert "not 32 px" in res.metrics["estimate_rough"] and "not 32 px" in res.steps[0]["estimate_rough"]
@@ -212,3 +212,86 @@ def test_a_scan_the_rule_stopped_resumes_stopped(replay, tmp_path, wide):
     res = _scan(replay, store=store, resume=state, stop_at=1.0, uq_weights=wide)
     assert res.metrics["completed"] and res.metrics["views"] == 3
     assert res.metrics["stopped_early"] == first.metrics["stopped_early"]
+
+
+# --- the measured estimate: validation views ----------------------------------------------------
+
+def _split(replay):
+    """The replayed held-out views split in two: test views (the report) and validation views (the
+    scan's own estimate), so each set is real Cycles renders and neither is trained on."""
+    cands, tests, meta = replay
+    k = len(tests) // 2
+    setup = ScanSetup.from_summary(meta, [v.camera for v in cands], [v.camera for v in tests[:k]],
+                                   [v.camera for v in tests[k:]])
+    return setup, {Pool.CANDIDATE: cands, Pool.TEST: tests[:k], Pool.VALIDATION: tests[k:]}
+
+
+def _val_scan(replay, calls, store=None, resume=None, should_stop=None, **kw):
+    setup, pools = _split(replay)
+
+    def capture(pool, i):
+        calls.append((pool, i))
+        return pools[pool][i]
+    config = ScanConfig(**{**dict(mode="active", candidates=len(pools[Pool.CANDIDATE]), eval_views=len(pools[Pool.TEST]),
+                                  initial_views=3, views=8, iterations=240, init_points=800, policy="coverage",
+                                  resolution=len(pools[Pool.CANDIDATE][0].rgb)), **kw})
+    return run_scan(config, setup, capture, store=store, resume=resume, should_stop=should_stop), pools
+
+
+def test_validation_views_measure_the_estimate(replay):
+    from auto3r.core.scan.evaluation import evaluate
+    calls = []
+    res, pools = _val_scan(replay, calls)
+    m, vals = res.metrics, pools[Pool.VALIDATION]
+    assert m["estimate_source"] == "validation" and m["validation_views"] == len(vals)
+    assert "estimate_rough" not in m and "predicted_log10_u" not in m    # no network, no calibration
+    assert m["predicted_psnr_mean"] == pytest.approx(evaluate(res.trainer, vals)[0]["psnr_mean"])
+    assert m["predicted_psnr_mean"] != pytest.approx(m["psnr_mean"])   # the report stays on the test views
+    assert all(s["estimate_source"] == "validation" for s in res.steps)
+    # captured once each, before any training view; never trained on or offered
+    assert sorted(i for p, i in calls if p is Pool.VALIDATION) == list(range(len(vals)))
+    assert max(k for k, (p, _) in enumerate(calls) if p is not Pool.CANDIDATE) < \
+        min(k for k, (p, _) in enumerate(calls) if p is Pool.CANDIDATE)
+    trained = np.stack([v.camera.center for v in res.trainer.views])
+    assert all(np.linalg.norm(trained - v.camera.center, axis=1).min() > 1e-6 for v in vals)
+    assert all(int(i) < len(pools[Pool.CANDIDATE]) for s in res.steps for i in s["scores"])
+
+
+def test_validation_views_stop_any_case_without_a_calibration(replay):
+    from auto3r.core.scan.evaluation import MeasuredEstimate
+    from auto3r.core.scan.loop import make_estimator
+    # the case the calibration refuses (32 px) stops on the measured estimate, in one line
+    res, _ = _val_scan(replay, [], stop_at=1.0)
+    assert res.metrics["views"] == 3 and "reached the target 1 dB" in res.metrics["stopped_early"]
+    for layout in ("robot", "hemisphere"):
+        assert isinstance(make_estimator(ScanConfig(layout=layout, stop_gain=0.3).resolved()), MeasuredEstimate)
+    assert isinstance(make_estimator(ScanConfig(resolution=512, views=40, stop_gain=0.3)), MeasuredEstimate)
+    with pytest.raises(ValueError, match="calibrated for the sphere layout only"):   # without them: as before
+        make_estimator(ScanConfig(layout="hemisphere", stop_gain=0.3, validation_views=0))
+
+
+def test_validation_views_are_kept_on_a_resume(replay, tmp_path):
+    (tmp_path / "scan").mkdir()
+    store = ScanStore(tmp_path / "scan")
+    n = {"k": 0}
+
+    def interrupt():
+        n["k"] += 1
+        return n["k"] > 120
+    first, pools = _val_scan(replay, [], store=store, should_stop=interrupt)
+    assert first.cancelled
+    calls = []
+    res, _ = _val_scan(replay, calls, store=store, resume=store.load())
+    assert res.metrics["completed"] and res.metrics["estimate_source"] == "validation"
+    assert not [c for c in calls if c[0] is Pool.VALIDATION]        # read back from the scan folder
+    assert sorted((tmp_path / "scan").rglob("val_000*")), "the validation views are stored with the scan"
+
+
+def test_validation_views_setting():
+    assert ScanConfig().validation_count == 8
+    assert ScanConfig(validation_views=0).validation_count == 0
+    assert ScanConfig(layout="robot", capture="realsense", eval_views=0).validate().validation_count == 0
+    with pytest.raises(ConfigError, match="validation_views"):
+        ScanConfig(layout="robot", capture="realsense", eval_views=0, validation_views=4).validate()
+    with pytest.raises(ConfigError, match="validation_views"):
+        ScanConfig(validation_views=-2).validate()

@@ -30,7 +30,7 @@ def small(bpy, out, **kw):
     s = bpy.context.scene.auto3r
     s.quality = 'CUSTOM'
     s.resolution, s.iterations, s.samples = 32, 60, 4
-    s.views, s.candidates, s.eval_views, s.live_every = 6, 8, 2, 20
+    s.views, s.candidates, s.eval_views, s.validation_views, s.live_every = 6, 8, 2, 2, 20
     s.method = 'RANDOM'
     s.output_dir = str(out)
     for k, v in kw.items():
@@ -350,7 +350,9 @@ def test_panel_shows_the_estimate_and_why_the_views_stopped(addon, tmp_path):
     pump_until(job, lambda: job.progress.get("stopped") or not job.running)
     assert job.running, "the scan ended before the panel could show the stop"
     log = draw_panel(bpy)
-    assert any(k == "label" and t.startswith("Predicted PSNR") and t.endswith(" dB") for k, t in log)
+    assert ("prop", "validation_views") in log
+    assert any(k == "label" and t.startswith("Estimated PSNR") and t.endswith(" dB (on 2 validation views)")
+               for k, t in log), log
     assert any(k == "label" and t.startswith("Views stopped: the predicted PSNR") for k, t in log)
     pump_until(job, lambda: not job.running)
     assert job.state == "DONE", job.message
@@ -359,12 +361,14 @@ def test_panel_shows_the_estimate_and_why_the_views_stopped(addon, tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["views"] == 4 and m["iterations"] == 400 and "reached the target 1 dB" in m["stopped_early"]
     assert m["predicted_psnr_mean"] > 1.0
-    # at 32 px the estimate is rough: the stop rule is refused with one line, and without it the
-    # panel says so beside the number
-    small(bpy, tmp_path / "rough", iterations=200, method='COVERAGE', stop_at=1.0)
+    assert m["estimate_source"] == "validation" and m["validation_views"] == 2
+    # without validation views the uncertainty model predicts: at 32 px its estimate is rough, so the
+    # stop rule is refused with one line, and without it the panel says so beside the number
+    small(bpy, tmp_path / "rough", iterations=200, method='COVERAGE', stop_at=1.0, validation_views=0)
     with pytest.raises(RuntimeError, match="calibrated for 64-128 px views only, not 32 px"):
         bpy.ops.auto3r.start_scan(mode='BLOCKING')
-    small(bpy, tmp_path / "rough", iterations=200, method='COVERAGE', stop_at=0.0, views=5, overwrite=True)
+    small(bpy, tmp_path / "rough", iterations=200, method='COVERAGE', stop_at=0.0, views=5, overwrite=True,
+          validation_views=0)
     bpy.ops.auto3r.start_scan(mode='BACKGROUND')
     job = jobs.current()
     pump_until(job, lambda: job.progress.get("predicted_psnr") is not None or not job.running)

@@ -177,10 +177,10 @@ class LiveCapture:
 
     def __call__(self, pool: Pool, i: int):
         name = view_name(pool, i)
-        if pool is Pool.TEST:
+        if pool in (Pool.TEST, Pool.VALIDATION):   # simulated views (the twin's renders), off the arm's reach
             if self.held_out is None:
-                raise CaptureFailed("a live scan has no held-out views to evaluate against: run it with "
-                                    "--eval-views 0")
+                flag = "--eval-views" if pool is Pool.TEST else "--validation-views"
+                raise CaptureFailed(f"a live scan has no held-out views to evaluate against: run it with {flag} 0")
             return self.held_out(pool, i)
         from .arm import ArmError
         from .camera import CameraError

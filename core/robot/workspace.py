@@ -152,13 +152,14 @@ def robot_candidates(center, radius: float, vert_min, vert_max, camera_distance:
     return [base @ T for T in camera_pose(joints[idx], mount)], robot
 
 
-def test_poses(center, camera_distance: float, n: int, table_z: float) -> list[np.ndarray]:
+def test_poses(center, camera_distance: float, n: int, table_z: float,
+               validation: bool = False) -> list[np.ndarray]:
     """Held-out camera poses (scene) on the upper hemisphere, above the table: simulated views
-    for evaluation, not necessarily reachable by the arm."""
-    from ..viewpoints import test_directions
+    for evaluation (``validation``: the scan's own held-out set), not necessarily reachable by the arm."""
+    from ..viewpoints import test_directions, validation_directions
     c = np.asarray(center, np.float64)
     out = []
-    for d in test_directions(n, "hemisphere"):
+    for d in (validation_directions if validation else test_directions)(n, "hemisphere"):
         eye = c + camera_distance * d
         eye[2] = max(eye[2], table_z + 0.02)
         out.append(look_at(eye, c))

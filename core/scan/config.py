@@ -120,6 +120,7 @@ MAX_SAMPLES = 4096
 MAX_CANDIDATES = 4096
 MAX_VIEWS = 1024
 MAX_GAUSSIANS = 10_000_000
+AUTO_VALIDATION_VIEWS = 8   # validation_views -1 on a Blender capture (docs/results.md §5: the estimate's error)
 
 DEFAULT_OBJECT = "suzanne"   # the built-in target (a textured, subdivided Suzanne)
 
@@ -170,8 +171,12 @@ class ScanConfig:
     first_view: int = _opt(0, "the candidate the first views spread from (-1: one drawn from the seed, so every "
                            "seed, also of a policy without randomness, starts elsewhere)")
     # knowing when to stop (core/uncertainty/estimate.py)
-    estimate: bool = _opt(True, "estimate the held-out quality from the uncertainty model at every selection "
-                          "and at the end (predicted_psnr_mean in metrics.json; about a second each on a CPU)")
+    estimate: bool = _opt(True, "estimate the held-out quality at every selection and at the end "
+                          "(predicted_psnr_mean in metrics.json): measured on the validation views, or without "
+                          "them predicted by the uncertainty model (about a second each on a CPU)")
+    validation_views: int = _opt(-1, "held-out views the scan captures for its own quality estimate and stop "
+                                 "rule, never trained on, offered or reported (-1: 8 where a capture is a Blender "
+                                 "render, 0 on a live camera; 0: the uncertainty model predicts the quality)")
     stop_at: float = _opt(0.0, "active: add no more views once the predicted held-out PSNR reaches this "
                           "many dB (0: never)")
     stop_gain: float = _opt(0.0, "active: add no more views once the last two views added less than this many "
@@ -306,6 +311,13 @@ class ScanConfig:
         return ScanMode.FIXED
 
     @property
+    def validation_count(self) -> int:
+        """The validation views this scan captures (``validation_views`` -1 resolved)."""
+        if self.validation_views >= 0:
+            return self.validation_views
+        return AUTO_VALIDATION_VIEWS if self.capture is Capture.BLENDER else 0
+
+    @property
     def pool_size(self) -> int:
         """Cameras of the layout: the candidates, or in fixed mode the training views themselves."""
         c = self.resolved()
@@ -318,6 +330,8 @@ class ScanConfig:
         active = c.mode is ScanMode.ACTIVE
         checks = [(c.views >= 1, "{views} must be at least 1", ("views",)),
                   (c.eval_views >= 0, "{eval_views} must be at least 0", ("eval_views",)),
+                  (-1 <= c.validation_views <= MAX_VIEWS, f"{{validation_views}} must be -1 (auto), 0 or up to "
+                   f"{MAX_VIEWS}", ("validation_views",)),
                   (c.resolution >= 16, "{resolution} must be at least 16 px", ("resolution",)),
                   (c.resolution <= MAX_RESOLUTION, f"{{resolution}} must be at most {MAX_RESOLUTION} px (every "
                    f"view is held in memory: {MAX_RESOLUTION} px takes 320 MB a view, and Cycles on the CPU takes "
@@ -442,6 +456,10 @@ class ScanConfig:
         if c.capture is Capture.REALSENSE and c.eval_views:
             raise ConfigError("a real camera has no ground truth for held-out views: set {eval_views} to 0 "
                               "(the scan's own estimate still reports its quality)", ("eval_views", "capture"))
+        if c.capture is Capture.REALSENSE and c.validation_count:
+            raise ConfigError("a real camera cannot capture the validation views (they are not poses the arm "
+                              "reaches): set {validation_views} to 0 or -1 (the uncertainty model then estimates "
+                              "the quality)", ("validation_views", "capture"))
 
     def _check_types(self) -> None:
         for f in fields(self):

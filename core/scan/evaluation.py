@@ -35,6 +35,19 @@ def evaluate(trainer: Trainer, eval_views: list[View]) -> tuple[dict, list[np.nd
     return out, imgs
 
 
+class MeasuredEstimate:
+    """The scan's quality estimate measured on its validation views (captured like the test views,
+    never trained on, offered or reported): no calibration, so it holds on any layout, size or
+    object, within the sampling error of a few views (docs/results.md §5)."""
+    calibration = None   # nothing fitted: never rough
+
+    def estimate(self, trainer: Trainer, views: list[View]) -> dict:
+        m, _ = evaluate(trainer, views)
+        return {"predicted_psnr_mean": m["psnr_mean"], "predicted_ssim_mean": m["ssim_mean"],
+                "predicted_psnr_min": float(min(m["psnr_per_view"])), "estimate_source": "validation",
+                "validation_views": len(views)}
+
+
 def compare_image(eval_views: list[View], renders: list[np.ndarray], background=(1, 1, 1),
                   max_rows: int = 8) -> np.ndarray:
     """Grid: one row per held-out view, columns GT | reconstruction | |error| x4 (uint8 RGB)."""

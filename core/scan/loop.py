@@ -23,7 +23,7 @@ from ..training.trainer import Trainer, TrainConfig
 from ..viewpoints import farthest_point_order
 from .checkpoint import ScanStore
 from .config import ScanConfig, ScanMode, Switch
-from .evaluation import evaluate
+from .evaluation import MeasuredEstimate, evaluate
 from .protocol import FG_MIN, CaptureCancelled, CaptureFailed, Pool, view_name
 from .policies import Policy, SelectionCancelled, SelectionContext, get_policy, select
 from .schedule import view_schedule
@@ -155,10 +155,13 @@ def _named(names: list[str]) -> str:
 
 
 def make_estimator(config: ScanConfig):
-    """The quality estimator (None when config.estimate is off); a stop rule without a
-    calibrated uncertainty model fails here, with what to do."""
+    """The quality estimator (None when config.estimate is off): measured on the validation views
+    where the scan captures them, else the uncertainty model's prediction, where a stop rule
+    without a calibration for the case fails here, with what to do."""
     if not config.estimate:
         return None
+    if config.validation_count:
+        return MeasuredEstimate()
     stop = bool(config.stop_at or config.stop_gain)
     try:
         from ..uncertainty.estimate import QualityEstimator, calibration_path
@@ -181,8 +184,10 @@ def make_estimator(config: ScanConfig):
 def estimate_rough(est, config: ScanConfig) -> str | None:
     """Why the estimate is only rough for this scan (no calibration, or one fitted on other
     cases), or None."""
-    if est is None or est.calibration is None:
-        return "the quality estimate has no calibration" if est is not None else None
+    if est is None or isinstance(est, MeasuredEstimate):
+        return None
+    if est.calibration is None:
+        return "the quality estimate has no calibration"
     c = config.resolved()
     return est.calibration.covers(c.layout.value, c.resolution, c.views)
 
@@ -237,10 +242,13 @@ class _ScanLoop:
         if setup.robot is not None:
             from .robot_scan import RobotScan
             self.robot = RobotScan(config, setup)
+        if config.validation_count and not setup.validation_cameras:   # a setup made without them (resumed)
+            config = self.config = replace(config, validation_views=0)
         self.estimator = make_estimator(config)
         self.estimate_rough = estimate_rough(self.estimator, config)   # the panel says so beside the number
+        self.val_views: list[View] = []
         self.probes = []
-        if self.estimator is not None:
+        if self.estimator is not None and not isinstance(self.estimator, MeasuredEstimate):
             from ..uncertainty.estimate import probe_cameras
             self.probes = probe_cameras(setup.candidates, setup.center)
         self.estimate_seconds = 0.0
@@ -358,7 +366,7 @@ class _ScanLoop:
 
     def _restore(self, st: dict) -> bool:
         """Continue from a saved state; False when it saved no training (start over, views reused)."""
-        self.test_views = [self._view(Pool.TEST, i) for i in range(len(self.setup.test_cameras))]
+        self._held_out()
         ts = st.get("trainer")
         if ts is None:
             return False
@@ -406,8 +414,11 @@ class _ScanLoop:
         if self.estimator is None or self.trainer is None:
             return {}
         t0 = time.perf_counter()
-        est = self.estimator.estimate(self.trainer, self.probes, self.config.resolution,
-                                      self.config.layout.value)
+        if isinstance(self.estimator, MeasuredEstimate):
+            est = self.estimator.estimate(self.trainer, self.val_views)
+        else:
+            est = self.estimator.estimate(self.trainer, self.probes, self.config.resolution,
+                                          self.config.layout.value)
         self.estimate_seconds += time.perf_counter() - t0
         return {**est, "estimate_rough": self.estimate_rough} if self.estimate_rough else est
 
@@ -608,12 +619,9 @@ class _ScanLoop:
 
     def _start(self) -> None:
         """A fresh scan: the held-out views, the first views, a new trainer."""
-        self.test_views, self.captured, self.blind = [], [], []
+        self.captured, self.blind = [], []
         self._save()                    # a scan killed from here on can be resumed
-        for i in range(len(self.setup.test_cameras)):
-            if self.should_stop():
-                raise CaptureCancelled()
-            self.test_views.append(self._view(Pool.TEST, i))
+        self._held_out()
         views, want = [], self.config.initial_views if self.active else len(self.setup.candidates)
         for i in self.initial_indices():   # views that see nothing are skipped (a flat object edge-on)
             if len(views) >= want:
@@ -631,6 +639,17 @@ class _ScanLoop:
             raise CaptureCancelled()
         self.trainer = Trainer(train_config(self.config, self.budget), self.setup.box_min, self.setup.box_max,
                                self.setup.extent, views)
+
+    def _held_out(self) -> None:
+        """Capture (or load) the test views and, for a measured estimate, the validation views."""
+        self.test_views, self.val_views = [], []
+        n_val = len(self.setup.validation_cameras) if isinstance(self.estimator, MeasuredEstimate) else 0
+        for pool, n, out in ((Pool.TEST, len(self.setup.test_cameras), self.test_views),
+                             (Pool.VALIDATION, n_val, self.val_views)):
+            for i in range(n):
+                if self.should_stop():
+                    raise CaptureCancelled()
+                out.append(self._view(pool, i))
 
     def run(self, resume: dict | None = None) -> ScanResult:
         cancelled, error = False, None

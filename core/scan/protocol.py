@@ -10,6 +10,7 @@ FG_MIN = 0.5  # a captured candidate must have some pixel at least this opaque
 class Pool(str, Enum):
     CANDIDATE = "cand"
     TEST = "eval"
+    VALIDATION = "val"  # held-out views for the scan's own estimate and stop rule (never trained on)
     PATH = "path"       # frames a robot captures along a move (path mode)
 
 

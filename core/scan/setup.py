@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from ..cameras import Camera, look_at
-from ..viewpoints import candidate_directions, fit_distance, test_directions
+from ..viewpoints import candidate_directions, fit_distance, test_directions, validation_directions
 from .config import Capture, Layout, ScanConfig
 from .frame import Frame
 from .protocol import Pool
@@ -53,6 +53,9 @@ class ScanSetup:
     frame: Frame = field(default_factory=Frame)
     robot: "RobotSetup | None" = None   # the arm's side of a robot-layout scan (world units, m)
     path_cameras: list[Camera] = field(default_factory=list)  # path mode's frames, as they are taken
+    # the scan's own held-out views: its quality estimate and stop rule read them; never trained
+    # on, offered or reported (the test views stay the report's)
+    validation_cameras: list[Camera] = field(default_factory=list)
 
     @property
     def extent(self) -> float:
@@ -72,6 +75,7 @@ class ScanSetup:
         center = np.asarray(geometry.center, np.float64)
         radius = float(geometry.radius)
         robot = None
+        n_val = config.validation_count
         if distance is None and candidates is None:
             cam = make_camera(np.eye(4))
             distance = config.distance or fit_distance(radius, math.degrees(min(cam.fov_x, cam.fov_y)))
@@ -86,8 +90,11 @@ class ScanSetup:
                                             config.pool_size, place[0], place[2], mount, config.robot_roll,
                                             config.robot_speed, lateral=place[1])
             candidates = [make_camera(T) for T in poses]
-            tests = [make_camera(T) for T in test_poses(center, distance, config.eval_views,
-                                                        float(robot.base_world[2, 3]))]
+            table = float(robot.base_world[2, 3])
+            tests = [make_camera(T) for T in test_poses(center, distance, config.eval_views, table)] \
+                if config.eval_views else []
+            vals = [make_camera(T) for T in test_poses(center, distance, n_val, table, validation=True)] \
+                if n_val else []
         else:
             if candidates is None:
                 candidates = [make_camera(look_at(center + distance * d, center))
@@ -96,9 +103,9 @@ class ScanSetup:
                 distance = float(np.median([np.linalg.norm(c.center - center) for c in candidates]))
             tests = [make_camera(look_at(center + distance * d, center))
                      for d in test_directions(config.eval_views, config.layout)] if config.eval_views else []
-        if not config.eval_views:
-            tests = []
-        for c in list(candidates) + tests:
+            vals = [make_camera(look_at(center + distance * d, center))
+                    for d in validation_directions(n_val, config.layout)] if n_val else []
+        for c in list(candidates) + tests + vals:
             check_outside(c.center, center, radius)
         frame = Frame.around(center, radius)
         box_min, box_max = padded_box(geometry)
@@ -108,11 +115,12 @@ class ScanSetup:
 
         return cls([local(c) for c in candidates], [local(c) for c in tests],
                    np.zeros(3), 1.0, frame.point_to_local(box_min), frame.point_to_local(box_max),
-                   float(distance) / frame.scale, frame, robot)
+                   float(distance) / frame.scale, frame, robot, validation_cameras=[local(c) for c in vals])
 
     def world_camera(self, pool: Pool, index: int) -> Camera:
         """The camera a renderer uses for view ``index`` of ``pool``."""
-        cams = {Pool.TEST: self.test_cameras, Pool.PATH: self.path_cameras}.get(pool, self.candidates)
+        cams = {Pool.TEST: self.test_cameras, Pool.PATH: self.path_cameras,
+                Pool.VALIDATION: self.validation_cameras}.get(pool, self.candidates)
         return self.frame.camera_to_world(cams[index])
 
     @property
@@ -124,14 +132,20 @@ class ScanSetup:
         return self.distance * self.frame.scale
 
     def check(self) -> None:
-        """ValueError if a held-out camera coincides with a candidate (it would be trained on)."""
-        if not self.candidates or not self.test_cameras:
-            return
-        cand = np.stack([c.center for c in self.candidates])
-        for t in self.test_cameras:
-            if np.linalg.norm(cand - t.center, axis=1).min() <= 1e-9 * max(1.0, self.distance):
-                raise ValueError("evaluation views overlap the training views: a held-out camera is also "
-                                 "a candidate")
+        """ValueError if a held-out camera coincides with a candidate (it would be trained on) or a
+        validation camera with a test one (the estimate would see the report's views)."""
+        tol = 1e-9 * max(1.0, self.distance)
+        for held, others, what in ((self.test_cameras + self.validation_cameras, self.candidates,
+                                    "evaluation views overlap the training views: a held-out camera is also "
+                                    "a candidate"),
+                                   (self.validation_cameras, self.test_cameras,
+                                    "validation views overlap the evaluation views: a validation camera is also "
+                                    "a test camera")):
+            if not held or not others:
+                continue
+            pos = np.stack([c.center for c in others])
+            if any(np.linalg.norm(pos - t.center, axis=1).min() <= tol for t in held):
+                raise ValueError(what)
 
     def summary(self) -> dict:
         """The setup without its cameras (those are in the captures' cameras.json), in world
@@ -140,13 +154,15 @@ class ScanSetup:
         return {"center": f.point_to_world(self.center).tolist(), "radius": self.world_radius,
                 "distance": self.world_distance, "extent": self.extent,
                 "box_min": f.point_to_world(self.box_min).tolist(), "box_max": f.point_to_world(self.box_max).tolist(),
-                "candidates": len(self.candidates), "test_views": len(self.test_cameras), "frame": f.to_dict(),
+                "candidates": len(self.candidates), "test_views": len(self.test_cameras),
+                "validation_views": len(self.validation_cameras), "frame": f.to_dict(),
                 **({"robot": self.robot.state()} if self.robot is not None else {})}
 
     def state(self) -> dict:
         """Everything, exactly (scan frame), for a checkpoint; :meth:`from_state` inverts it."""
         return {"candidates": [c.to_dict() for c in self.candidates],
-                "test_cameras": [c.to_dict() for c in self.test_cameras], "center": self.center.tolist(),
+                "test_cameras": [c.to_dict() for c in self.test_cameras],
+                "validation_cameras": [c.to_dict() for c in self.validation_cameras], "center": self.center.tolist(),
                 "radius": self.radius, "box_min": self.box_min.tolist(), "box_max": self.box_max.tolist(),
                 "distance": self.distance, "frame": self.frame.to_dict(),
                 "robot": self.robot.state() if self.robot is not None else None}
@@ -157,17 +173,20 @@ class ScanSetup:
         return cls([Camera.from_dict(c) for c in d["candidates"]], [Camera.from_dict(c) for c in d["test_cameras"]],
                    np.array(d["center"], np.float64), float(d["radius"]), np.array(d["box_min"], np.float64),
                    np.array(d["box_max"], np.float64), float(d["distance"]), Frame.from_dict(d["frame"]),
-                   RobotSetup.from_state(d.get("robot")))
+                   RobotSetup.from_state(d.get("robot")),
+                   validation_cameras=[Camera.from_dict(c) for c in d.get("validation_cameras", [])])
 
     @classmethod
-    def from_summary(cls, d: dict, candidates: list[Camera], test_cameras: list[Camera]) -> "ScanSetup":
+    def from_summary(cls, d: dict, candidates: list[Camera], test_cameras: list[Camera],
+                     validation_cameras: list[Camera] = ()) -> "ScanSetup":
         """Inverse of :meth:`summary`, with the cameras in world units (as cameras.json stores them)."""
         from ..robot.workspace import RobotSetup
         f = Frame.from_dict(d.get("frame"))
         loc = f.point_to_local
         return cls([f.camera_to_local(c) for c in candidates], [f.camera_to_local(c) for c in test_cameras],
                    loc(d["center"]), float(d["radius"]) / f.scale, loc(d["box_min"]), loc(d["box_max"]),
-                   float(d["distance"]) / f.scale, f, RobotSetup.from_state(d.get("robot")))
+                   float(d["distance"]) / f.scale, f, RobotSetup.from_state(d.get("robot")),
+                   validation_cameras=[f.camera_to_local(c) for c in validation_cameras])
 
 
 def robot_place(config: ScanConfig):
