@@ -86,14 +86,15 @@ bench-presets: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
 	cd bench && ../$(BIN)/python presets.py --objects suzanne,duck --qualities standard,high,artist --out ../out/bench/presets --json ../out/bench/presets.json
 
-## The quality estimate: scans on the quick and standard presets, the calibration fit (written to
-## core/weights/), then the stop rule against the full 20-view budget (about 1 hour, resumable)
+## The uncertainty model's quality estimate (scans without validation views): scans on the quick and
+## standard presets, the calibration fit (written to core/weights/), then the stop rule against the
+## full 20-view budget (about 1 hour, resumable)
 bench-calibration: $(STAMP)
 	PYTHONNOUSERSITE=1 $(BIN)/python -m pip install -q pybullet==3.2.7
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r-paper,coverage --seeds 0-2 --preset quick --out out/bench/cal_quick
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r-paper --seeds 0 --preset standard --out out/bench/cal_standard
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r-paper,coverage --seeds 0-2 --preset quick --scan-opt validation_views=0 --out out/bench/cal_quick
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r-paper --seeds 0 --preset standard --scan-opt validation_views=0 --out out/bench/cal_standard
 	$(BIN)/python -m auto3r.research calibrate --runs out/bench/cal_quick,out/bench/cal_standard --write core/weights/estimate_uq_calibration.json
-	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r-paper --seeds 0-2 --preset quick --scan-opt stop_gain=0.3 --out out/bench/stop_quick
+	$(BIN)/python bench/active.py --objects suzanne,duck,bunny --policies auto3r-paper --seeds 0-2 --preset quick --scan-opt validation_views=0 --scan-opt stop_gain=0.3 --out out/bench/stop_quick
 	$(BIN)/python -m auto3r.research calibrate --runs out/bench/cal_quick,out/bench/cal_standard --stop out/bench/stop_quick:out/bench/cal_quick
 
 ## Uncertainty quality (Spearman vs true view error) and selection speed

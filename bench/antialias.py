@@ -49,7 +49,7 @@ def main():
     from test_gaussian_display import cycles_render   # the display test's Cycles set-up
 
     config = ScanConfig(mode=ScanMode.FIXED, views=args.views, eval_views=args.eval_views, resolution=128,
-                        iterations=args.iterations, seed=args.seed)
+                        iterations=args.iterations, seed=args.seed, validation_views=0)
     t0 = time.perf_counter()
     with api.open_target(config) as (setup, capture):
         views = {Pool.CANDIDATE: [capture(Pool.CANDIDATE, i) for i in range(len(setup.candidates))],

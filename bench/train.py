@@ -30,7 +30,8 @@ def main():
     from auto3r.core.scan import Pool, ScanConfig, ScanMode, run_scan
     budgets = [3000] if args.quick else [int(b) for b in args.budgets.split(",")]
     seeds = [int(s) for s in args.seeds.split(",")]
-    base = ScanConfig(mode=ScanMode.FIXED, views=args.views, eval_views=args.eval_views, resolution=args.resolution)
+    base = ScanConfig(mode=ScanMode.FIXED, views=args.views, eval_views=args.eval_views, resolution=args.resolution,
+                      validation_views=0)   # training only: no estimate
     t0 = time.perf_counter()
     with api.open_target(base) as (setup, capture):
         views = {Pool.CANDIDATE: [capture(Pool.CANDIDATE, i) for i in range(len(setup.candidates))],

@@ -232,8 +232,8 @@ def _val_scan(replay, calls, store=None, resume=None, should_stop=None, **kw):
     def capture(pool, i):
         calls.append((pool, i))
         return pools[pool][i]
-    config = ScanConfig(**{**dict(mode="active", candidates=len(pools[Pool.CANDIDATE]), eval_views=len(pools[Pool.TEST]),
-                                  initial_views=3, views=8, iterations=240, init_points=800, policy="coverage",
+    config = ScanConfig(**{**dict(mode="active", candidates=len(pools[Pool.CANDIDATE]),
+                                  eval_views=len(pools[Pool.TEST]), initial_views=3, views=8, iterations=240, init_points=800, policy="coverage",
                                   resolution=len(pools[Pool.CANDIDATE][0].rgb)), **kw})
     return run_scan(config, setup, capture, store=store, resume=resume, should_stop=should_stop), pools
 
