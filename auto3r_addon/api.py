@@ -225,7 +225,9 @@ def _run(config, out, object, progress, should_stop, policy, store, resume_state
         return metrics
     rough = ", rough: " + metrics["estimate_rough"] if metrics.get("estimate_rough") else ""
     if metrics.get("estimate_source") == "validation":
-        rough = f", measured on {metrics['validation_views']} validation views"
+        se = metrics.get("predicted_psnr_se")
+        rough = ((f" ± {se:.2f}" if se is not None else "")
+                 + f", measured on {metrics['validation_views']} validation views")
     pred = (f" (predicted {metrics['predicted_psnr_mean']:.2f}{rough})" if metrics.get("predicted_psnr_mean") is not None
             else "")
     say(f"PSNR {metrics['psnr_mean']:.2f} dB{pred} (worst 5% {metrics['psnr_worst5']:.2f}), SSIM "

@@ -524,10 +524,12 @@ class ScanJob:
                                     "views": int(info["views"]) + 1, "psnr": info.get("psnr_mean"),
                                     "predicted_psnr": info.get("predicted_psnr_mean"),
                                     "estimate_rough": info.get("estimate_rough"),
-                                    "validation_views": info.get("validation_views")})
+                                    "validation_views": info.get("validation_views"),
+                                    "predicted_psnr_se": info.get("predicted_psnr_se")})
         elif stage == "stop":   # the stop rule: no more views, the rest of the budget trains
             self._post("progress", {"psnr": info.get("psnr_mean"), "predicted_psnr": info.get("predicted_psnr_mean"),
                                     "validation_views": info.get("validation_views"),
+                                    "predicted_psnr_se": info.get("predicted_psnr_se"),
                                     "estimate_rough": info.get("estimate_rough"), "stopped": info["stopped"]})
         elif stage == "train":
             self._post("progress", {"iteration": int(info["step"]), "views": int(info["views"]),

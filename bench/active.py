@@ -73,7 +73,7 @@ def run_one(obj, policy, seed, preset, pools, settings=None) -> dict:
     robot = {k: m[k] for k in ("robot_seconds", "moves", "frames") if k in m}
     est = {k: m.get(k) for k in ("predicted_psnr_mean", "predicted_ssim_mean", "predicted_log10_u", "train_psnr",
                                  "train_log10_u", "stopped_early", "estimate_seconds", "estimate_source",
-                                 "validation_views", "predicted_psnr_min")}
+                                 "validation_views", "predicted_psnr_min", "predicted_psnr_se")}
     return {"object": obj, "policy": policy, "seed": seed, **robot, **est, "notes": m.get("notes", []),
             **{k: m[k] for k in ("psnr_mean", "psnr_worst5", "ssim_mean", "ssim_worst5", "gaussians",
                                  "seconds", "selection_seconds", "train_seconds")},

@@ -136,7 +136,8 @@ def _draw_progress(layout, job):
         col.label(text=f"Held-out PSNR {p['psnr']:.2f} dB")
     if p.get("predicted_psnr") is not None:
         if p.get("validation_views"):
-            col.label(text=f"Estimated PSNR {p['predicted_psnr']:.2f} dB (on {p['validation_views']} validation views)")
+            se = f" ± {p['predicted_psnr_se']:.2f}" if p.get("predicted_psnr_se") is not None else ""
+            col.label(text=f"Estimated PSNR {p['predicted_psnr']:.2f}{se} dB (on {p['validation_views']} validation views)")
         else:
             rough = " (rough: not calibrated for this layout, size or view count)" if p.get("estimate_rough") else ""
             col.label(text=f"Predicted PSNR {p['predicted_psnr']:.2f} dB{rough}")

@@ -245,7 +245,10 @@ def test_validation_views_measure_the_estimate(replay):
     m, vals = res.metrics, pools[Pool.VALIDATION]
     assert m["estimate_source"] == "validation" and m["validation_views"] == len(vals)
     assert "estimate_rough" not in m and "predicted_log10_u" not in m    # no network, no calibration
-    assert m["predicted_psnr_mean"] == pytest.approx(evaluate(res.trainer, vals)[0]["psnr_mean"])
+    per_view = evaluate(res.trainer, vals)[0]["psnr_per_view"]
+    assert m["predicted_psnr_mean"] == pytest.approx(np.mean(per_view))
+    assert m["predicted_psnr_se"] == pytest.approx(np.std(per_view, ddof=1) / np.sqrt(len(vals)))
+    assert m["predicted_psnr_min"] == pytest.approx(min(per_view))
     assert m["predicted_psnr_mean"] != pytest.approx(m["psnr_mean"])   # the report stays on the test views
     assert all(s["estimate_source"] == "validation" for s in res.steps)
     # captured once each, before any training view; never trained on or offered

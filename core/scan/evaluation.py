@@ -43,9 +43,10 @@ class MeasuredEstimate:
 
     def estimate(self, trainer: Trainer, views: list[View]) -> dict:
         m, _ = evaluate(trainer, views)
-        return {"predicted_psnr_mean": m["psnr_mean"], "predicted_ssim_mean": m["ssim_mean"],
-                "predicted_psnr_min": float(min(m["psnr_per_view"])), "estimate_source": "validation",
-                "validation_views": len(views)}
+        ps = np.asarray(m["psnr_per_view"], np.float64)
+        se = float(ps.std(ddof=1) / math.sqrt(len(ps))) if len(ps) > 1 else None   # the sampling error
+        return {"predicted_psnr_mean": m["psnr_mean"], "predicted_psnr_se": se, "predicted_ssim_mean": m["ssim_mean"],
+                "predicted_psnr_min": float(ps.min()), "estimate_source": "validation", "validation_views": len(views)}
 
 
 def compare_image(eval_views: list[View], renders: list[np.ndarray], background=(1, 1, 1),
