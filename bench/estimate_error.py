@@ -62,7 +62,8 @@ def measured_table(groups: dict) -> list[dict]:
     for name, dirs in groups.items():
         final, steps, n_val = [], [], set()
         for d in dirs.split(","):
-            for f in sorted((Path(d) / "runs").glob("*.json")):
+            runs = Path(d) / "runs" if (Path(d) / "runs").is_dir() else Path(d)   # or a folder of run records
+            for f in sorted(runs.glob("*.json")):
                 r = json.loads(f.read_text())
                 if r.get("estimate_source") != "validation":
                     continue

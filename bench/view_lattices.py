@@ -1,0 +1,59 @@
+# Run: .venv/bin/python bench/view_lattices.py [--json bench/results/view_lattices.json]
+"""How representative the held-out view sets are: the mean angle (degrees) from each held-out view
+to its nearest training view, for the test lattice, the validation lattice and the uniform sphere
+(3000 directions: what any held-out view would see on average), in the fixed-mode scans the
+product and the benchmarks run (the training views are the layout's lattice of that many views).
+
+A held-out set nearer the training views than uniform reports a higher PSNR than the asset has
+from a random direction, a farther one a lower. The validation estimate and the test PSNR differ
+by both sets' offsets (docs/results.md §5). Geometry only: no render, a second.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+import sys
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from auto3r.core import viewpoints as VP  # noqa: E402
+from auto3r.core.fileio import atomic_write_text  # noqa: E402
+from auto3r.core.scan.config import AUTO_VALIDATION_VIEWS  # noqa: E402
+
+# (layout, training views, test views): the product's default scan, the benchmarks' presets
+CASES = [("sphere", 20, 16), ("sphere", 40, 16), ("sphere", 8, 32), ("sphere", 12, 32), ("sphere", 20, 32),
+         ("sphere", 40, 32), ("hemisphere", 12, 32), ("hemisphere", 20, 16), ("hemisphere", 20, 32)]
+
+
+def mean_nearest(held: np.ndarray, train: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((held @ train.T).max(1), -1, 1))).mean())
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    rows = []
+    for layout, views, tests in CASES:
+        train = VP.candidate_directions(views, layout)
+        uniform = VP.fibonacci_directions(3000, hemisphere=layout == "hemisphere", rotation=0.123)
+        rows.append({"layout": layout, "views": views, "test_views": tests,
+                     "test": mean_nearest(VP.test_directions(tests, layout), train),
+                     "validation": mean_nearest(VP.validation_directions(AUTO_VALIDATION_VIEWS, layout), train),
+                     "uniform": mean_nearest(uniform, train)})
+    print(f"| layout | training views | test views | test: deg (vs uniform) | {AUTO_VALIDATION_VIEWS} validation views: "
+          f"deg (vs uniform) | uniform deg |\n|---|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['layout']} | {r['views']} | {r['test_views']} | {r['test']:.2f} ({r['test'] / r['uniform'] - 1:+.0%}) "
+              f"| {r['validation']:.2f} ({r['validation'] / r['uniform'] - 1:+.0%}) | {r['uniform']:.2f} |")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(args.json, json.dumps(rows, indent=1))
+        print(f"\nwrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
