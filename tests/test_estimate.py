@@ -298,3 +298,22 @@ def test_validation_views_setting():
         ScanConfig(layout="robot", capture="realsense", eval_views=0, validation_views=4).validate()
     with pytest.raises(ConfigError, match="validation_views"):
         ScanConfig(validation_views=-2).validate()
+
+
+def test_a_validation_view_that_sees_nothing_is_left_out(replay):
+    """A validation view of the background alone would score near the PSNR ceiling: it is left out
+    of the estimate, and the scan says so."""
+    from dataclasses import replace as dc_replace
+    from auto3r.core.scan.evaluation import evaluate
+    setup, pools = _split(replay)
+    vals = list(pools[Pool.VALIDATION])
+    vals[0] = dc_replace(vals[0], rgb=np.ones_like(vals[0].rgb), alpha=np.zeros_like(vals[0].alpha))
+    pools[Pool.VALIDATION] = vals
+    config = ScanConfig(mode="active", candidates=len(pools[Pool.CANDIDATE]), eval_views=len(pools[Pool.TEST]),
+                        initial_views=3, views=5, iterations=200, init_points=800, policy="coverage",
+                        resolution=len(vals[0].rgb))
+    res = run_scan(config, setup, lambda pool, i: pools[pool][i])
+    m = res.metrics
+    assert m["validation_views"] == len(vals) - 1
+    assert m["predicted_psnr_mean"] == pytest.approx(evaluate(res.trainer, vals[1:])[0]["psnr_mean"])
+    assert any("1 validation view(s) see nothing" in n for n in m["notes"])

@@ -42,6 +42,9 @@ class MeasuredEstimate:
     calibration = None   # nothing fitted: never rough
 
     def estimate(self, trainer: Trainer, views: list[View]) -> dict:
+        if not views:   # none of them sees the object
+            return {"predicted_psnr_mean": None, "predicted_ssim_mean": None, "estimate_source": "validation",
+                    "validation_views": 0}
         m, _ = evaluate(trainer, views)
         ps = np.asarray(m["psnr_per_view"], np.float64)
         se = float(ps.std(ddof=1) / math.sqrt(len(ps))) if len(ps) > 1 else None   # the sampling error

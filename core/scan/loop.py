@@ -650,6 +650,16 @@ class _ScanLoop:
                 if self.should_stop():
                     raise CaptureCancelled()
                 out.append(self._view(pool, i))
+        # a validation view that sees nothing would score the background alone (near the PSNR
+        # ceiling) and lift the estimate: it is left out, and said
+        blind = [v.name or view_name(Pool.VALIDATION, i) for i, v in enumerate(self.val_views)
+                 if v.alpha.max() < FG_MIN]
+        if blind:
+            self.val_views = [v for v in self.val_views if v.alpha.max() >= FG_MIN]
+            note = (f"{len(blind)} validation view(s) see nothing of the object and are left out of the estimate: "
+                    f"{_named(blind)}")
+            if note not in self.notes:
+                self.notes.append(note)
 
     def run(self, resume: dict | None = None) -> ScanResult:
         cancelled, error = False, None
