@@ -58,7 +58,8 @@ METHOD_POLICIES = {"AUTO3R": "auto3r", "AUTO3R_PAPER": "auto3r-paper", "COVERAGE
 
 # ScanConfig field -> the panel's name for it (ConfigError.render)
 SETTING_LABELS = {"views": "View Budget", "candidates": "Candidates", "layout": "Layout", "distance": "Radius",
-                  "eval_views": "Held-out Views", "validation_views": "Validation Views", "resolution": "Resolution", "iterations": "Iterations",
+                  "eval_views": "Held-out Views", "validation_views": "Validation Views",
+                  "resolution": "Resolution", "iterations": "Iterations",
                   "samples": "Samples", "seed": "Seed", "policy": "Method", "initial_views": "initial views", "first_view": "first view",
                   "quality": "Quality", "robot_distance": "Arm Distance", "robot_height": "Height Above Table",
                   "robot_mount": "Camera Mount", "robot_roll": "Roll Limit", "robot_speed": "Arm Speed",
