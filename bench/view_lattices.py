@@ -2,7 +2,10 @@
 """How representative the held-out view sets are: the mean angle (degrees) from each held-out view
 to its nearest training view, for the test lattice, the validation lattice and the uniform sphere
 (3000 directions: what any held-out view would see on average), in the fixed-mode scans the
-product and the benchmarks run (the training views are the layout's lattice of that many views).
+product and the benchmarks run (the training views are the layout's lattice of that many views;
+64 and 128: an active scan's candidate pools). The validation lattice is turned at setup to sit
+as near the training views as a random direction (core/viewpoints.py validation_directions); the
+test lattice is not.
 
 A held-out set nearer the training views than uniform reports a higher PSNR than the asset has
 from a random direction, a farther one a lower. The validation estimate and the test PSNR differ
@@ -25,11 +28,12 @@ from auto3r.core.scan.config import AUTO_VALIDATION_VIEWS  # noqa: E402
 
 # (layout, training views, test views): the product's default scan, the benchmarks' presets
 CASES = [("sphere", 20, 16), ("sphere", 40, 16), ("sphere", 8, 32), ("sphere", 12, 32), ("sphere", 20, 32),
-         ("sphere", 40, 32), ("hemisphere", 12, 32), ("hemisphere", 20, 16), ("hemisphere", 20, 32)]
+         ("sphere", 40, 32), ("sphere", 64, 16), ("sphere", 128, 32), ("hemisphere", 12, 32), ("hemisphere", 20, 16),
+         ("hemisphere", 20, 32)]
 
 
 def mean_nearest(held: np.ndarray, train: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((held @ train.T).max(1), -1, 1))).mean())
+    return float(VP.nearest_degrees(held, train).mean())
 
 
 def main(argv=None):
@@ -40,10 +44,10 @@ def main(argv=None):
     for layout, views, tests in CASES:
         train = VP.candidate_directions(views, layout)
         uniform = VP.fibonacci_directions(3000, hemisphere=layout == "hemisphere", rotation=0.123)
-        rows.append({"layout": layout, "views": views, "test_views": tests,
-                     "test": mean_nearest(VP.test_directions(tests, layout), train),
-                     "validation": mean_nearest(VP.validation_directions(AUTO_VALIDATION_VIEWS, layout), train),
-                     "uniform": mean_nearest(uniform, train)})
+        test = VP.test_directions(tests, layout)
+        val = VP.validation_directions(AUTO_VALIDATION_VIEWS, layout, train, test)   # as ScanSetup.around
+        rows.append({"layout": layout, "views": views, "test_views": tests, "test": mean_nearest(test, train),
+                     "validation": mean_nearest(val, train), "uniform": mean_nearest(uniform, train)})
     print(f"| layout | training views | test views | test: deg (vs uniform) | {AUTO_VALIDATION_VIEWS} validation views: "
           f"deg (vs uniform) | uniform deg |\n|---|---:|---:|---:|---:|---:|")
     for r in rows:

@@ -64,6 +64,34 @@ def test_directions(n: int, layout: str = "sphere") -> np.ndarray:
     return fibonacci_directions(n, hemisphere=(layout == "hemisphere"), offset=0.25, rotation=1.0)
 
 
-def validation_directions(n: int, layout: str = "sphere") -> np.ndarray:
-    """The validation pool (the scan's own held-out views): a third lattice, apart from both."""
-    return fibonacci_directions(n, hemisphere=(layout == "hemisphere"), offset=0.75, rotation=2.0)
+VALIDATION_ROTATIONS = 48   # the validation lattice's turns about z tried at setup
+MIN_APART_DEG = 3.0         # ... each of its views at least this far from every other camera
+
+
+def validation_directions(n: int, layout: str = "sphere", train=None, apart=None) -> np.ndarray:
+    """The validation pool (the scan's own held-out views): a z-symmetric lattice turned about z so
+    that its views lie as near the training directions ``train`` (unit vectors; the layout's
+    candidates) as a random direction does on average, each at least MIN_APART_DEG from ``train``
+    and ``apart`` (the test views); without ``train``, the first turn. A lattice nearer the training
+    views than random would read high, a farther one low (bench/view_lattices.py)."""
+    hemi = layout == "hemisphere"
+    turns = np.arange(VALIDATION_ROTATIONS) * (2 * math.pi / VALIDATION_ROTATIONS) + 2.0
+    if train is None or not len(train):
+        return fibonacci_directions(n, hemisphere=hemi, rotation=float(turns[0]))
+    train = np.asarray(train, np.float64)
+    others = np.concatenate([train] + ([np.asarray(apart, np.float64)] if apart is not None and len(apart) else []))
+    random = nearest_degrees(fibonacci_directions(2000, hemisphere=hemi, rotation=0.123), train).mean()
+    best = None
+    for t in turns:
+        d = fibonacci_directions(n, hemisphere=hemi, rotation=float(t))
+        sep = nearest_degrees(d, others).min()
+        off = abs(nearest_degrees(d, train).mean() / random - 1)
+        key = (0, off) if sep >= MIN_APART_DEG else (1, -sep)   # else the one farthest from the rest
+        if best is None or key < best[0]:
+            best = (key, d)
+    return best[1]
+
+
+def nearest_degrees(held: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """Each of ``held``'s directions' angle (degrees) to the nearest of ``others``."""
+    return np.degrees(np.arccos(np.clip((held @ np.asarray(others).T).max(1), -1.0, 1.0)))

@@ -153,13 +153,14 @@ def robot_candidates(center, radius: float, vert_min, vert_max, camera_distance:
 
 
 def test_poses(center, camera_distance: float, n: int, table_z: float,
-               validation: bool = False) -> list[np.ndarray]:
+               directions: np.ndarray | None = None) -> list[np.ndarray]:
     """Held-out camera poses (scene) on the upper hemisphere, above the table: simulated views
-    for evaluation (``validation``: the scan's own held-out set), not necessarily reachable by the arm."""
-    from ..viewpoints import test_directions, validation_directions
+    for evaluation, not necessarily reachable by the arm (``directions``: others than the test
+    lattice's, e.g. the validation views')."""
+    from ..viewpoints import test_directions
     c = np.asarray(center, np.float64)
     out = []
-    for d in (validation_directions if validation else test_directions)(n, "hemisphere"):
+    for d in (test_directions(n, "hemisphere") if directions is None else directions):
         eye = c + camera_distance * d
         eye[2] = max(eye[2], table_z + 0.02)
         out.append(look_at(eye, c))

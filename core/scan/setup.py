@@ -26,6 +26,14 @@ EXTENT_FACTOR = 1.1     # 3DGS scene extent (learning rate and densification sca
 NEAR, FAR = 0.01, 1000.0  # every camera's clip range, in object radii (the scan frame's units)
 
 
+def _directions(cameras: list[Camera], center: np.ndarray) -> np.ndarray:
+    """Unit vectors from ``center`` to each camera."""
+    if not cameras:
+        return np.zeros((0, 3))
+    d = np.stack([c.center for c in cameras]) - center
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
 class SetupError(ValueError):
     """The cameras cannot see the object as configured; the message says what to change."""
 
@@ -93,8 +101,9 @@ class ScanSetup:
             table = float(robot.base_world[2, 3])
             tests = [make_camera(T) for T in test_poses(center, distance, config.eval_views, table)] \
                 if config.eval_views else []
-            vals = [make_camera(T) for T in test_poses(center, distance, n_val, table, validation=True)] \
-                if n_val else []
+            dirs = validation_directions(n_val, "hemisphere", _directions(candidates, center),
+                                         _directions(tests, center)) if n_val else []
+            vals = [make_camera(T) for T in test_poses(center, distance, n_val, table, dirs)] if n_val else []
         else:
             if candidates is None:
                 candidates = [make_camera(look_at(center + distance * d, center))
@@ -104,7 +113,8 @@ class ScanSetup:
             tests = [make_camera(look_at(center + distance * d, center))
                      for d in test_directions(config.eval_views, config.layout)] if config.eval_views else []
             vals = [make_camera(look_at(center + distance * d, center))
-                    for d in validation_directions(n_val, config.layout)] if n_val else []
+                    for d in validation_directions(n_val, config.layout, _directions(candidates, center),
+                                                   _directions(tests, center))] if n_val else []
         for c in list(candidates) + tests + vals:
             check_outside(c.center, center, radius)
         frame = Frame.around(center, radius)
