@@ -143,7 +143,8 @@ def capture_pools(name: str, preset: dict, cache: Path) -> Pools:
         t0 = time.perf_counter()
         with api.open_target(config, resolve_object(name)) as (setup, capture):
             if fresh:
-                save_views([capture(Pool.CANDIDATE, i) for i in range(len(setup.candidates))], cache / "candidates")
+                save_views([capture(Pool.CANDIDATE, i) for i in range(len(setup.candidates))],
+                           cache / "candidates")
                 save_views([capture(Pool.TEST, i) for i in range(len(setup.test_cameras))], cache / "test")
             if setup.validation_cameras:   # whole or not at all
                 save_views([capture(Pool.VALIDATION, i) for i in range(len(setup.validation_cameras))],
@@ -164,7 +165,8 @@ def load_pools(cache: Path) -> Pools:
     meta = json.loads((cache / "meta.json").read_text())
     cands, tests = load_views(cache / "candidates"), load_views(cache / "test")
     vals = load_views(cache / "validation") if (cache / "validation").is_dir() else []
-    setup = ScanSetup.from_summary(meta, [v.camera for v in cands], [v.camera for v in tests], [v.camera for v in vals])
+    setup = ScanSetup.from_summary(meta, [v.camera for v in cands], [v.camera for v in tests],
+                                   [v.camera for v in vals])
     local = setup.frame.view_to_local
     return Pools([local(v) for v in cands], [local(v) for v in tests], meta, setup,
                  {"cand": cands, "eval": tests, "val": vals})
