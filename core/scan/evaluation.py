@@ -38,8 +38,7 @@ def evaluate(trainer: Trainer, eval_views: list[View]) -> tuple[dict, list[np.nd
 class MeasuredEstimate:
     """The scan's quality estimate measured on its validation views (captured like the test views,
     never trained on, offered or reported): no calibration, so it holds on any layout, size or
-    object, within the sampling error of a few views (docs/results.md §5)."""
-    calibration = None   # nothing fitted: never rough
+    object, within the sampling error of a few views (docs/results.md §5); never rough."""
 
     def estimate(self, trainer: Trainer, views: list[View]) -> dict:
         if not views:   # none of them sees the object

@@ -245,10 +245,11 @@ class _ScanLoop:
         if config.validation_count and not setup.validation_cameras:   # a setup made without them (resumed)
             config = self.config = replace(config, validation_views=0)
         self.estimator = make_estimator(config)
+        self.measured = isinstance(self.estimator, MeasuredEstimate)   # on the validation views
         self.estimate_rough = estimate_rough(self.estimator, config)   # the panel says so beside the number
         self.val_views: list[View] = []
         self.probes = []
-        if self.estimator is not None and not isinstance(self.estimator, MeasuredEstimate):
+        if self.estimator is not None and not self.measured:
             from ..uncertainty.estimate import probe_cameras
             self.probes = probe_cameras(setup.candidates, setup.center)
         self.estimate_seconds = 0.0
@@ -414,7 +415,7 @@ class _ScanLoop:
         if self.estimator is None or self.trainer is None:
             return {}
         t0 = time.perf_counter()
-        if isinstance(self.estimator, MeasuredEstimate):
+        if self.measured:
             est = self.estimator.estimate(self.trainer, self.val_views)
         else:
             est = self.estimator.estimate(self.trainer, self.probes, self.config.resolution,
@@ -643,7 +644,7 @@ class _ScanLoop:
     def _held_out(self) -> None:
         """Capture (or load) the test views and, for a measured estimate, the validation views."""
         self.test_views, self.val_views = [], []
-        n_val = len(self.setup.validation_cameras) if isinstance(self.estimator, MeasuredEstimate) else 0
+        n_val = len(self.setup.validation_cameras) if self.measured else 0
         for pool, n, out in ((Pool.TEST, len(self.setup.test_cameras), self.test_views),
                              (Pool.VALIDATION, n_val, self.val_views)):
             for i in range(n):

@@ -34,6 +34,13 @@ def _directions(cameras: list[Camera], center: np.ndarray) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
+def _validation(n: int, layout: str, candidates: list[Camera], tests: list[Camera], center) -> np.ndarray:
+    """The ``n`` validation directions for these candidates and test cameras (none for 0)."""
+    if not n:
+        return np.zeros((0, 3))
+    return validation_directions(n, layout, _directions(candidates, center), _directions(tests, center))
+
+
 class SetupError(ValueError):
     """The cameras cannot see the object as configured; the message says what to change."""
 
@@ -101,8 +108,7 @@ class ScanSetup:
             table = float(robot.base_world[2, 3])
             tests = [make_camera(T) for T in test_poses(center, distance, config.eval_views, table)] \
                 if config.eval_views else []
-            dirs = validation_directions(n_val, "hemisphere", _directions(candidates, center),
-                                         _directions(tests, center)) if n_val else []
+            dirs = _validation(n_val, "hemisphere", candidates, tests, center)
             vals = [make_camera(T) for T in test_poses(center, distance, n_val, table, dirs)] if n_val else []
         else:
             if candidates is None:
@@ -113,8 +119,7 @@ class ScanSetup:
             tests = [make_camera(look_at(center + distance * d, center))
                      for d in test_directions(config.eval_views, config.layout)] if config.eval_views else []
             vals = [make_camera(look_at(center + distance * d, center))
-                    for d in validation_directions(n_val, config.layout, _directions(candidates, center),
-                                                   _directions(tests, center))] if n_val else []
+                    for d in _validation(n_val, config.layout, candidates, tests, center)]
         for c in list(candidates) + tests + vals:
             check_outside(c.center, center, radius)
         frame = Frame.around(center, radius)
