@@ -120,8 +120,8 @@ class AUTO3R_PG_settings(bpy.types.PropertyGroup):
                             description="Extra views, never trained on, to measure the result (0: none)")
     validation_views: IntProperty(name="Validation Views", default=AUTO_VALIDATION_VIEWS, min=0, soft_max=64,
                                   description="Views the scan renders for its own quality estimate and Stop at PSNR, "
-                                              "never trained on (0: the uncertainty model predicts the quality; "
-                                              "a real camera needs 0)")
+                                              "never trained on or offered (0: the uncertainty model predicts the "
+                                              "quality, roughly)")
     # the robot arm (Layout: Robot Arm; scene units are metres)
     robot_distance: FloatProperty(name="Arm Distance", default=DEFAULTS.robot_distance, min=0.0, soft_max=0.6,
                                   unit='LENGTH', precision=3,

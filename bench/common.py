@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 import json
 import os
+import shutil
 from pathlib import Path
 import sys
 import time
@@ -130,28 +131,35 @@ class Pools:
 
 def capture_pools(name: str, preset: dict, cache: Path) -> Pools:
     """Render (once) the candidate, test and validation pools of one object; cached as image
-    sets. A cache from before the validation views gets them rendered beside it."""
+    sets. A cache from before the validation views gets them rendered beside it, one from before
+    the turned test lattice (core/viewpoints.py TEST_LATTICE) its test and validation views anew."""
     from auto3r.core.assets.captures import save_views
     from auto3r.core.fileio import atomic_write_text
     from auto3r.core.scan import Pool
+    from auto3r.core.viewpoints import TEST_LATTICE
     meta_path = cache / "meta.json"
     config = preset_config(preset)
-    fresh = not (meta_path.exists() and json.loads(meta_path.read_text())["preset"] == preset)
-    want_val = config.validation_count and not (cache / "validation").is_dir()
-    if fresh or want_val:
+    old = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    fresh = old.get("preset") != preset
+    held = fresh or old.get("test_lattice", 1) != TEST_LATTICE   # the test views (and so the validation ones)
+    want_val = config.validation_count and (held or not (cache / "validation").is_dir())
+    if held or want_val:
         from auto3r.auto3r_addon import api
         t0 = time.perf_counter()
         with api.open_target(config, resolve_object(name)) as (setup, capture):
             if fresh:
                 save_views([capture(Pool.CANDIDATE, i) for i in range(len(setup.candidates))],
                            cache / "candidates")
-                save_views([capture(Pool.TEST, i) for i in range(len(setup.test_cameras))], cache / "test")
-            if setup.validation_cameras:   # whole or not at all
-                save_views([capture(Pool.VALIDATION, i) for i in range(len(setup.validation_cameras))],
-                           cache / "validation.tmp")
-                os.replace(cache / "validation.tmp", cache / "validation")
-        meta = json.loads(meta_path.read_text()) if not fresh else {}
-        meta = {**meta, "preset": preset, **setup.summary(),
+            if held:
+                shutil.rmtree(cache / "validation", ignore_errors=True)   # it was placed beside the old tests
+            sets = [(Pool.TEST, len(setup.test_cameras), "test")] if held else []
+            for pool, n, folder in sets + [(Pool.VALIDATION, len(setup.validation_cameras), "validation")]:
+                if n:   # each set whole or not at all
+                    save_views([capture(pool, i) for i in range(n)], cache / f"{folder}.tmp")
+                    shutil.rmtree(cache / folder, ignore_errors=True)
+                    os.replace(cache / f"{folder}.tmp", cache / folder)
+        meta = {} if fresh else old
+        meta = {**meta, "preset": preset, **setup.summary(), "test_lattice": TEST_LATTICE,
                 "capture_seconds": meta.get("capture_seconds", 0.0) + time.perf_counter() - t0,
                 "object": resolve_object(name), "object_name": name}
         atomic_write_text(meta_path, json.dumps(meta, indent=1))

@@ -18,7 +18,9 @@ minimum range holds for both), evaluated on the same held-out Blender renders:
   the scan with that calibration: the workflow docs/robot.md gives a user;
 - then the ``twin-cal`` recording replayed (``--capture replay``): the same asset, bit for bit?
 
-Scans are cached in OUT/OBJECT_SEEDxx_ROW (delete to rerun). Variants of the refinement:
+Scans are cached in OUT/OBJECT_SEEDxx_ROW (delete to rerun). ``--validation-views N``: the
+scans' own estimate measured on N validation views (on the twin, poses the arm visits first);
+the table then gives its error against the held-out Blender renders. Variants of the refinement:
 ``--pose-opt start=0.1 --pose-opt shared=false`` (core/training/poses.py PoseConfig fields) and
 ``--no-errors`` (the twin without pose errors for every row), each into its own --out.
 """
@@ -39,7 +41,7 @@ BASE = dict(layout="robot", object_size=0.10, robot_distance=0.35, distance=0.25
 NO_ERRORS = {"mount": "0 0 0 0 0 0", "joint_offsets_deg": (0.0,) * 6, "joint_noise_deg": 0.0}
 
 
-def row_config(row: str, seed: int, preset: str, recording: str = ""):
+def row_config(row: str, seed: int, preset: str, recording: str = "", validation: int = -1):
     from auto3r.core.scan import ScanConfig
     live = {"blender": {}, "twin-exact": {"capture": "twin", "pose_refine": "off"},
             "twin": {"capture": "twin", "pose_refine": "off"}, "twin-refine": {"capture": "twin", "pose_refine": "on"},
@@ -47,10 +49,10 @@ def row_config(row: str, seed: int, preset: str, recording: str = ""):
             "replay": {"capture": "replay", "recording": recording,    # with the recorded scan's calibration
                        "calibration": str(Path(recording).parent.parent / f"{Path(recording).parent.name}_calibration.json")
                        if recording else ""}}[row]
-    return ScanConfig(quality=preset, seed=seed, **BASE, **live)
+    return ScanConfig(quality=preset, seed=seed, validation_views=validation, **BASE, **live)
 
 
-def scan(obj: str, row: str, seed: int, preset: str, out: Path, recording: str = "") -> dict:
+def scan(obj: str, row: str, seed: int, preset: str, out: Path, recording: str = "", validation: int = -1) -> dict:
     from auto3r.auto3r_addon import api, live
     done = out / "bench_record.json"
     if done.exists():
@@ -70,7 +72,7 @@ def scan(obj: str, row: str, seed: int, preset: str, out: Path, recording: str =
             live.TWIN_BOARD_ERROR = board_error
     try:
         t0 = time.perf_counter()
-        m = api.scan(row_config(row, seed, preset, recording), object=resolve_object(obj), out=str(out),
+        m = api.scan(row_config(row, seed, preset, recording, validation), object=resolve_object(obj), out=str(out),
                      overwrite=True, progress=None)
         wall = time.perf_counter() - t0
     finally:
@@ -79,7 +81,8 @@ def scan(obj: str, row: str, seed: int, preset: str, out: Path, recording: str =
     ply = out / "asset.ply"
     rec = {"object": obj, "row": row, "seed": seed, "preset": preset, "wall_seconds": wall,
            **{k: m.get(k) for k in ("psnr_mean", "psnr_worst5", "ssim_mean", "gaussians", "views",
-                                    "robot_seconds", "pose_refinement")},
+                                    "robot_seconds", "pose_refinement", "predicted_psnr_mean", "predicted_psnr_se",
+                                    "estimate_source", "validation_views", "validation_seconds")},
            "asset_sha256": hashlib.sha256(ply.read_bytes()).hexdigest() if ply.exists() else None}
     write_json(done, rec)
     return rec
@@ -107,6 +110,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-replay", action="store_true")
     ap.add_argument("--pose-opt", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--no-errors", action="store_true", help="the twin without pose errors in every row")
+    ap.add_argument("--validation-views", type=int, default=-1,
+                    help="each scan's validation views (-1: the product's auto; on the twin poses the arm reaches)")
     ap.add_argument("--out", default="out/bench/twin")
     ap.add_argument("--json", default="out/bench/twin.json")
     a = ap.parse_args(argv)
@@ -119,13 +124,15 @@ def main(argv=None) -> int:
     for obj in expand_objects(a.objects):
         for seed in parse_seeds(a.seeds):
             for row in a.rows.split(","):
-                recs.append(scan(obj, row, seed, a.preset, root / f"{obj}_s{seed:02d}_{row}"))
+                recs.append(scan(obj, row, seed, a.preset, root / f"{obj}_s{seed:02d}_{row}",
+                                 validation=a.validation_views))
                 r = recs[-1]
                 print(f"{obj:10s} s{seed} {row:12s} {r['psnr_mean']:.2f} / {r['psnr_worst5']:.2f} dB  "
                       f"{r['wall_seconds']:.0f} s", flush=True)
             if not a.no_replay and "twin-cal" in a.rows:
                 src = root / f"{obj}_s{seed:02d}_twin-cal"
-                r = scan(obj, "replay", seed, a.preset, root / f"{obj}_s{seed:02d}_replay", str(src / "recording"))
+                r = scan(obj, "replay", seed, a.preset, root / f"{obj}_s{seed:02d}_replay", str(src / "recording"),
+                         a.validation_views)
                 r["identical"] = r["asset_sha256"] == json.loads((src / "bench_record.json").read_text())["asset_sha256"]
                 recs.append(r)
                 print(f"{obj:10s} s{seed} replay       identical asset: {r['identical']}", flush=True)
@@ -139,14 +146,20 @@ def table(recs: list[dict]) -> None:
     for r in recs:
         by.setdefault(r["row"], []).append(r)
     ref = {(r["object"], r["seed"]): r["psnr_mean"] for r in by.get("blender", [])}
-    print(f"\n| row | runs | PSNR mean / worst 5 % | minus blender (paired) |\n|---|---:|---:|---:|")
+    print(f"\n| row | runs | PSNR mean / worst 5 % | minus blender (paired) | estimate: source, MAE / bias (dB) "
+          f"| robot s (validation) |\n|---|---:|---:|---:|---:|---:|")
     for row, rs in by.items():
         if row == "replay":
             continue
         d = [r["psnr_mean"] - ref[(r["object"], r["seed"])] for r in rs if (r["object"], r["seed"]) in ref]
         se = np.std(d, ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")
+        err = [r["predicted_psnr_mean"] - r["psnr_mean"] for r in rs if r.get("predicted_psnr_mean") is not None]
+        src = ",".join(sorted({str(r.get("estimate_source")) for r in rs}))
+        est = f"{src}, {np.mean(np.abs(err)):.2f} / {np.mean(err):+.2f}" if err else "-"
+        val_s = np.mean([r.get("validation_seconds") or 0 for r in rs])
+        robot = f"{np.mean([r['robot_seconds'] or 0 for r in rs]):.1f} ({val_s:.1f})"
         print(f"| {row} | {len(rs)} | {np.mean([r['psnr_mean'] for r in rs]):.2f} / "
-              f"{np.mean([r['psnr_worst5'] for r in rs]):.2f} | {np.mean(d):+.2f} ± {se:.2f} |")
+              f"{np.mean([r['psnr_worst5'] for r in rs]):.2f} | {np.mean(d):+.2f} ± {se:.2f} | {est} | {robot} |")
 
 
 if __name__ == "__main__":

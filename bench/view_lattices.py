@@ -44,14 +44,19 @@ def main(argv=None):
     for layout, views, tests in CASES:
         train = VP.candidate_directions(views, layout)
         uniform = VP.fibonacci_directions(3000, hemisphere=layout == "hemisphere", rotation=0.123)
-        test = VP.test_directions(tests, layout)
+        old = VP.test_directions(tests, layout)   # TEST_LATTICE 1
+        test = VP.test_directions(tests, layout, train)
         val = VP.validation_directions(AUTO_VALIDATION_VIEWS, layout, train, test)   # as ScanSetup.around
         rows.append({"layout": layout, "views": views, "test_views": tests, "test": mean_nearest(test, train),
+                     "test_fixed": mean_nearest(old, train), "test_apart": float(VP.nearest_degrees(test, train).min()),
                      "validation": mean_nearest(val, train), "uniform": mean_nearest(uniform, train)})
-    print(f"| layout | training views | test views | test: deg (vs uniform) | {AUTO_VALIDATION_VIEWS} validation views: "
-          f"deg (vs uniform) | uniform deg |\n|---|---:|---:|---:|---:|---:|")
+    print(f"| layout | training views | test views | fixed test lattice: deg (vs uniform) | test: deg (vs uniform) "
+          f"| nearest test deg | {AUTO_VALIDATION_VIEWS} validation views: deg (vs uniform) | uniform deg |\n"
+          f"|---|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['layout']} | {r['views']} | {r['test_views']} | {r['test']:.2f} ({r['test'] / r['uniform'] - 1:+.0%}) "
+        rel = lambda k: f"{r[k]:.2f} ({r[k] / r['uniform'] - 1:+.0%})"  # noqa: E731
+        print(f"| {r['layout']} | {r['views']} | {r['test_views']} | {rel('test_fixed')} | {rel('test')} "
+              f"| {r['test_apart']:.1f} "
               f"| {r['validation']:.2f} ({r['validation'] / r['uniform'] - 1:+.0%}) | {r['uniform']:.2f} |")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

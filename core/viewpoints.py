@@ -59,34 +59,44 @@ def candidate_directions(n: int, layout: str = "sphere") -> np.ndarray:
     return fibonacci_directions(n, hemisphere=(layout == "hemisphere"))
 
 
-def test_directions(n: int, layout: str = "sphere") -> np.ndarray:
-    """The separate test pool: a rotated, shifted lattice that never coincides with candidates."""
-    return fibonacci_directions(n, hemisphere=(layout == "hemisphere"), offset=0.25, rotation=1.0)
+LATTICE_TURNS = 48     # the held-out lattices' turns about z tried at setup
+MIN_APART_DEG = 3.0    # ... each of their views at least this far from every other camera
+TEST_LATTICE = 2       # 1: the fixed test lattice (records before 2026-12-24); 2: turned at setup
 
 
-VALIDATION_ROTATIONS = 48   # the validation lattice's turns about z tried at setup
-MIN_APART_DEG = 3.0         # ... each of its views at least this far from every other camera
+def test_directions(n: int, layout: str = "sphere", train=None) -> np.ndarray:
+    """The separate test pool: a shifted lattice (never a candidate's) turned about z so that its
+    views lie as near the training directions ``train`` (the layout's candidates; fixed mode: the
+    views) as a random direction does, each at least MIN_APART_DEG from them; without ``train``,
+    the first turn."""
+    return _turned(n, layout, train, None, offset=0.25, first=1.0)
 
 
 def validation_directions(n: int, layout: str = "sphere", train=None, apart=None) -> np.ndarray:
-    """The validation pool (the scan's own held-out views): a z-symmetric lattice turned about z so
-    that its views lie as near the training directions ``train`` (unit vectors; the layout's
-    candidates) as a random direction does on average, each at least MIN_APART_DEG from ``train``
-    and ``apart`` (the test views); without ``train``, the first turn. A lattice nearer the training
-    views than random would read high, a farther one low (bench/view_lattices.py)."""
+    """The validation pool (the scan's own held-out views): a z-symmetric lattice turned like the
+    test lattice, each view also at least MIN_APART_DEG from ``apart`` (the test views)."""
+    return _turned(n, layout, train, apart, offset=0.5, first=2.0)
+
+
+def _turned(n: int, layout: str, train, apart, offset: float, first: float) -> np.ndarray:
+    """A Fibonacci lattice of ``n`` views turned about z (LATTICE_TURNS turns from ``first``) to
+    lie as near ``train`` as a random direction does on average, every view at least
+    MIN_APART_DEG from ``train`` and ``apart`` (where no turn is, the one farthest from them). A
+    held-out set nearer the training views than random reads high, a farther one low
+    (bench/view_lattices.py)."""
     hemi = layout == "hemisphere"
-    turns = np.arange(VALIDATION_ROTATIONS) * (2 * math.pi / VALIDATION_ROTATIONS) + 2.0
+    turns = np.arange(LATTICE_TURNS) * (2 * math.pi / LATTICE_TURNS) + first
     if train is None or not len(train):
-        return fibonacci_directions(n, hemisphere=hemi, rotation=float(turns[0]))
+        return fibonacci_directions(n, hemisphere=hemi, offset=offset, rotation=float(turns[0]))
     train = np.asarray(train, np.float64)
     others = np.concatenate([train] + ([np.asarray(apart, np.float64)] if apart is not None and len(apart) else []))
     random = nearest_degrees(fibonacci_directions(2000, hemisphere=hemi, rotation=0.123), train).mean()
     best = None
     for t in turns:
-        d = fibonacci_directions(n, hemisphere=hemi, rotation=float(t))
+        d = fibonacci_directions(n, hemisphere=hemi, offset=offset, rotation=float(t))
         sep = nearest_degrees(d, others).min()
         off = abs(nearest_degrees(d, train).mean() / random - 1)
-        key = (0, off) if sep >= MIN_APART_DEG else (1, -sep)   # else the one farthest from the rest
+        key = (0, off) if sep >= MIN_APART_DEG else (1, -sep)
         if best is None or key < best[0]:
             best = (key, d)
     return best[1]

@@ -122,18 +122,25 @@ def test_pools_are_disjoint_and_shaped():
             assert c[:, 2].min() >= 0 and t[:, 2].min() >= 0
 
 
-def test_validation_views_sit_as_near_the_training_views_as_a_random_direction():
-    """The validation lattice is turned at setup so it reads neither high nor low: its mean angle
-    to the nearest training view within 5 % of a random direction's, every view 3 degrees clear."""
+def test_held_out_views_sit_as_near_the_training_views_as_a_random_direction():
+    """The test and validation lattices are turned at setup so they read neither high nor low:
+    each one's mean angle to the nearest training view within 5 % of a random direction's, every
+    view 3 degrees clear of the others' (the test lattice's among 128 candidates: apart at all).
+    The fixed test lattice read 40 % near in the default scan (20 views, 16 test views)."""
     for layout in ("sphere", "hemisphere"):
         uniform = VP.fibonacci_directions(3000, hemisphere=layout == "hemisphere", rotation=0.123)
         for views, tests in ((8, 32), (12, 32), (20, 16), (20, 32), (40, 32), (64, 16), (128, 32)):
-            train, test = VP.candidate_directions(views, layout), VP.test_directions(tests, layout)
+            train = VP.candidate_directions(views, layout)
+            test = VP.test_directions(tests, layout, train)
             v = VP.validation_directions(8, layout, train, test)
-            assert v.shape == (8, 3) and np.allclose(np.linalg.norm(v, axis=1), 1)
-            ratio = VP.nearest_degrees(v, train).mean() / VP.nearest_degrees(uniform, train).mean()
-            assert abs(ratio - 1) < 0.05, (layout, views, tests, ratio)
+            assert test.shape == (tests, 3) and v.shape == (8, 3) and np.allclose(np.linalg.norm(v, axis=1), 1)
+            for held in (test, v):
+                ratio = VP.nearest_degrees(held, train).mean() / VP.nearest_degrees(uniform, train).mean()
+                assert abs(ratio - 1) < 0.05, (layout, views, tests, ratio)
             assert VP.nearest_degrees(v, np.concatenate([train, test])).min() >= VP.MIN_APART_DEG
+            assert VP.nearest_degrees(test, train).min() >= (VP.MIN_APART_DEG if views < 128 else 1.0)
+    old = VP.test_directions(16, "sphere")     # without training views: the first turn, as before
+    assert np.allclose(old, VP.fibonacci_directions(16, offset=0.25, rotation=1.0))
 
 
 # --- the loop -------------------------------------------------------------------------------

@@ -17,8 +17,9 @@ streams from a worker thread while each of the path's frames is grabbed as the a
 own timestamp (the camera's global time on the host's clock); the path's last view is taken
 settled, as any other.
 
-Held-out views come from ``held_out`` (the digital twin renders them in Blender; a real arm has
-no ground truth to evaluate against).
+Test views come from ``held_out`` (the digital twin renders them in Blender; a real arm has no
+ground truth to evaluate against). Validation views (the scan's own quality estimate) are taken
+by the arm at reachable poses kept out of the candidates, as the candidates are.
 """
 from __future__ import annotations
 
@@ -173,11 +174,12 @@ class LiveCapture:
         self.out = None          # the scan's folder, for the messages (the front end sets it)
         self._path: _PathMove | None = None
         self.planner = Planner(r.obstacles, mount, config.robot_speed, config.robot_roll,
-                               nodes=np.concatenate([r.home[None], r.joints]))
+                               nodes=r.nodes)
 
     def __call__(self, pool: Pool, i: int):
         name = view_name(pool, i)
-        if pool in (Pool.TEST, Pool.VALIDATION):   # simulated views (the twin's renders), off the arm's reach
+        arm_val = pool is Pool.VALIDATION and bool(len(self.robot.validation_joints))   # poses the arm reaches
+        if pool is Pool.TEST or (pool is Pool.VALIDATION and not arm_val):   # the twin's renders, off the reach
             if self.held_out is None:
                 flag = "--eval-views" if pool is Pool.TEST else "--validation-views"
                 raise CaptureFailed(f"a live scan has no held-out views to evaluate against: run it with {flag} 0")
@@ -188,7 +190,7 @@ class LiveCapture:
             if pool is Pool.PATH:
                 target, q, frame = self._path_frame()
             else:
-                target = self.robot.joints[i]
+                target = (self.robot.validation_joints if arm_val else self.robot.joints)[i]
                 path, self._path = self._path, None
                 if path is not None:
                     path.finish()           # the path's move ends at its candidate

@@ -34,11 +34,40 @@ def _directions(cameras: list[Camera], center: np.ndarray) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def _validation(n: int, layout: str, candidates: list[Camera], tests: list[Camera], center) -> np.ndarray:
-    """The ``n`` validation directions for these candidates and test cameras (none for 0)."""
-    if not n:
-        return np.zeros((0, 3))
-    return validation_directions(n, layout, _directions(candidates, center), _directions(tests, center))
+def _held_out(config: ScanConfig, layout: str, candidates: list[Camera], center,
+              validation: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The test and (unless not ``validation``) the validation directions (unit vectors from
+    ``center``) for these candidates."""
+    train = _directions(candidates, center)
+    n_test, n_val = config.eval_views, config.validation_count if validation else 0
+    tests = test_directions(n_test, layout, train) if n_test else np.zeros((0, 3))
+    return tests, (validation_directions(n_val, layout, train, tests) if n_val else np.zeros((0, 3)))
+
+
+def _robot_cameras(config: ScanConfig, geometry: "ObjectGeometry", make_camera, distance: float):
+    """The robot layout's candidates (the poses the arm reaches), test and validation cameras (world
+    units), its :class:`~..robot.workspace.RobotSetup` and the camera distance. The held-out views
+    are simulated poses above the table, except a live camera's validation views: reachable poses
+    kept out of the candidates, which the arm visits first."""
+    from ..robot.piper import D435_MIN_DEPTH, camera_pose
+    from ..robot.workspace import robot_candidates, test_poses
+    center, radius = np.asarray(geometry.center, np.float64), float(geometry.radius)
+    live = config.capture is not Capture.BLENDER
+    if live and not config.distance:
+        # a live camera's depth (the object's mask) needs the near side past its minimum range
+        distance = max(distance, D435_MIN_DEPTH + 1.1 * radius)
+    mount, place = robot_place(config)
+    poses, robot = robot_candidates(center, radius, geometry.vert_min, geometry.vert_max, distance,
+                                    config.pool_size, place[0], place[2], mount, config.robot_roll,
+                                    config.robot_speed, lateral=place[1],
+                                    n_validation=config.validation_count if live else 0)
+    candidates = [make_camera(T) for T in poses]
+    table = float(robot.base_world[2, 3])
+    tests, vals = ([make_camera(T) for T in test_poses(center, distance, table, d)]
+                   for d in _held_out(config, "hemisphere", candidates, center, not live))
+    if live:
+        vals = [make_camera(robot.base_world @ T) for T in camera_pose(robot.validation_joints, mount)]
+    return candidates, tests, vals, robot, distance
 
 
 class SetupError(ValueError):
@@ -90,36 +119,19 @@ class ScanSetup:
         center = np.asarray(geometry.center, np.float64)
         radius = float(geometry.radius)
         robot = None
-        n_val = config.validation_count
         if distance is None and candidates is None:
             cam = make_camera(np.eye(4))
             distance = config.distance or fit_distance(radius, math.degrees(min(cam.fov_x, cam.fov_y)))
         if candidates is None and config.layout is Layout.ROBOT:
-            from ..robot.workspace import robot_candidates, test_poses
-            from ..robot.piper import D435_MIN_DEPTH
-            if config.capture is not Capture.BLENDER and not config.distance:
-                # a live camera's depth (the object's mask) needs the near side past its minimum range
-                distance = max(distance, D435_MIN_DEPTH + 1.1 * radius)
-            mount, place = robot_place(config)
-            poses, robot = robot_candidates(center, radius, geometry.vert_min, geometry.vert_max, distance,
-                                            config.pool_size, place[0], place[2], mount, config.robot_roll,
-                                            config.robot_speed, lateral=place[1])
-            candidates = [make_camera(T) for T in poses]
-            table = float(robot.base_world[2, 3])
-            tests = [make_camera(T) for T in test_poses(center, distance, config.eval_views, table)] \
-                if config.eval_views else []
-            dirs = _validation(n_val, "hemisphere", candidates, tests, center)
-            vals = [make_camera(T) for T in test_poses(center, distance, n_val, table, dirs)] if n_val else []
+            candidates, tests, vals, robot, distance = _robot_cameras(config, geometry, make_camera, distance)
         else:
             if candidates is None:
                 candidates = [make_camera(look_at(center + distance * d, center))
                               for d in candidate_directions(config.pool_size, config.layout)]
             elif distance is None:
                 distance = float(np.median([np.linalg.norm(c.center - center) for c in candidates]))
-            tests = [make_camera(look_at(center + distance * d, center))
-                     for d in test_directions(config.eval_views, config.layout)] if config.eval_views else []
-            vals = [make_camera(look_at(center + distance * d, center))
-                    for d in _validation(n_val, config.layout, candidates, tests, center)]
+            tests, vals = ([make_camera(look_at(center + distance * d, center)) for d in dirs]
+                           for dirs in _held_out(config, config.layout, candidates, center))
         for c in list(candidates) + tests + vals:
             check_outside(c.center, center, radius)
         frame = Frame.around(center, radius)
