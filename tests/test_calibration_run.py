@@ -33,7 +33,7 @@ def test_twin_calibration_recovers_the_true_mount_and_board(tmp_path, capsys):
     from auto3r.core.robot.calibrate import load
     from auto3r.core.robot.calibration_run import board_on_table
     from auto3r.core.robot.piper import CameraMount
-    path = tmp_path / "camera.json"
+    path = tmp_path / "new" / "camera.json"           # a folder not there yet is made
     code, out, err = _run(["calibrate", "--capture", "twin", "--out", str(path), "--views", "15", "--speed", "1",
                            "--board-at", "0.3 0.02 10"], capsys)
     assert code == 0, err
@@ -77,6 +77,9 @@ def test_calibrate_arguments_are_checked_first(tmp_path, capsys):
     code, _, err = _run(["calibrate", "--capture", "twin", "--out", str(tmp_path / "c.json"), "--board-at", "a b"],
                         capsys)
     assert code == 2 and "--board-at must be" in err
+    (tmp_path / "a_file").write_text("")
+    code, _, err = _run(["calibrate", "--capture", "twin", "--out", str(tmp_path / "a_file" / "c.json")], capsys)
+    assert code == 2 and err.count("\n") == 1 and "cannot make the folder for --out" in err, err
     code, out, _ = _run(["calibrate", "--board-image", str(tmp_path / "board.png")], capsys)
     from PIL import Image
     assert code == 0 and Image.open(tmp_path / "board.png").size[0] > 2000
