@@ -19,8 +19,8 @@ minimum range holds for both), evaluated on the same held-out Blender renders:
 - then the ``twin-cal`` recording replayed (``--capture replay``): the same asset, bit for bit?
 
 Scans are cached in OUT/OBJECT_SEEDxx_ROW (delete to rerun). ``--validation-views N``: the
-scans' own estimate measured on N validation views (on the twin, poses the arm visits first);
-the table then gives its error against the held-out Blender renders. Variants of the refinement:
+scans' own estimate measured on N validation views (the twin's Blender renders, as the test
+views); the table gives each row's estimate error against the test views. Variants of the refinement:
 ``--pose-opt start=0.1 --pose-opt shared=false`` (core/training/poses.py PoseConfig fields) and
 ``--no-errors`` (the twin without pose errors for every row), each into its own --out.
 """
@@ -82,7 +82,7 @@ def scan(obj: str, row: str, seed: int, preset: str, out: Path, recording: str =
     rec = {"object": obj, "row": row, "seed": seed, "preset": preset, "wall_seconds": wall,
            **{k: m.get(k) for k in ("psnr_mean", "psnr_worst5", "ssim_mean", "gaussians", "views",
                                     "robot_seconds", "pose_refinement", "predicted_psnr_mean", "predicted_psnr_se",
-                                    "estimate_source", "validation_views", "validation_seconds")},
+                                    "estimate_source", "validation_views")},
            "asset_sha256": hashlib.sha256(ply.read_bytes()).hexdigest() if ply.exists() else None}
     write_json(done, rec)
     return rec
@@ -111,7 +111,7 @@ def main(argv=None) -> int:
     ap.add_argument("--pose-opt", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--no-errors", action="store_true", help="the twin without pose errors in every row")
     ap.add_argument("--validation-views", type=int, default=-1,
-                    help="each scan's validation views (-1: the product's auto; on the twin poses the arm reaches)")
+                    help="each scan's validation views (-1: the product's auto)")
     ap.add_argument("--out", default="out/bench/twin")
     ap.add_argument("--json", default="out/bench/twin.json")
     a = ap.parse_args(argv)
@@ -147,7 +147,7 @@ def table(recs: list[dict]) -> None:
         by.setdefault(r["row"], []).append(r)
     ref = {(r["object"], r["seed"]): r["psnr_mean"] for r in by.get("blender", [])}
     print(f"\n| row | runs | PSNR mean / worst 5 % | minus blender (paired) | estimate: source, MAE / bias (dB) "
-          f"| robot s (validation) |\n|---|---:|---:|---:|---:|---:|")
+          f"|\n|---|---:|---:|---:|---:|")
     for row, rs in by.items():
         if row == "replay":
             continue
@@ -156,10 +156,8 @@ def table(recs: list[dict]) -> None:
         err = [r["predicted_psnr_mean"] - r["psnr_mean"] for r in rs if r.get("predicted_psnr_mean") is not None]
         src = ",".join(sorted({str(r.get("estimate_source")) for r in rs}))
         est = f"{src}, {np.mean(np.abs(err)):.2f} / {np.mean(err):+.2f}" if err else "-"
-        val_s = np.mean([r.get("validation_seconds") or 0 for r in rs])
-        robot = f"{np.mean([r['robot_seconds'] or 0 for r in rs]):.1f} ({val_s:.1f})"
         print(f"| {row} | {len(rs)} | {np.mean([r['psnr_mean'] for r in rs]):.2f} / "
-              f"{np.mean([r['psnr_worst5'] for r in rs]):.2f} | {np.mean(d):+.2f} ± {se:.2f} | {est} | {robot} |")
+              f"{np.mean([r['psnr_worst5'] for r in rs]):.2f} | {np.mean(d):+.2f} ± {se:.2f} | {est} |")
 
 
 if __name__ == "__main__":

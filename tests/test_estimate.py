@@ -11,7 +11,6 @@ import pytest
 from auto3r.core.scan import ConfigError, Pool, ScanConfig, ScanSetup, run_scan
 from auto3r.core.scan.checkpoint import ScanStore
 from auto3r.core.scan.loop import stop_reason
-from auto3r.core.scan.config import AUTO_LIVE_VALIDATION_VIEWS
 from auto3r.core.scan.outputs import write_outputs
 from auto3r.core.uncertainty.estimate import (ESTIMATE_WEIGHTS, Calibration, QualityEstimator, calibration_path, features,
                                               probe_cameras, weights_sha)
@@ -294,10 +293,9 @@ def test_validation_views_are_kept_on_a_resume(replay, tmp_path):
 def test_validation_views_setting():
     assert ScanConfig().validation_count == 8
     assert ScanConfig(validation_views=0).validation_count == 0
-    live = dict(layout="robot", capture="realsense", eval_views=0)
-    assert ScanConfig(**live).validate().validation_count == 0          # each one costs the arm a move
-    assert ScanConfig(**live, stop_gain=0.3).validate().validation_count == AUTO_LIVE_VALIDATION_VIEWS
-    assert ScanConfig(**live, validation_views=3).validate().validation_count == 3
+    assert ScanConfig(layout="robot", capture="realsense", eval_views=0).validate().validation_count == 0
+    with pytest.raises(ConfigError, match="validation_views"):
+        ScanConfig(layout="robot", capture="realsense", eval_views=0, validation_views=4).validate()
     with pytest.raises(ConfigError, match="validation_views"):
         ScanConfig(validation_views=-2).validate()
 

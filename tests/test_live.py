@@ -40,16 +40,9 @@ def _scan(out: Path, **kw) -> dict:
 @pytest.fixture(scope="module")
 def scans(tmp_path_factory):
     root = tmp_path_factory.mktemp("live")
-    # the experimental refinement too, and two validation poses the arm visits first
-    twin = _scan(root / "twin", capture="twin", pose_refine="on", validation_views=2)
+    twin = _scan(root / "twin", capture="twin", pose_refine="on")     # the experimental refinement too
     blender = _scan(root / "blender")
     return root, twin, blender
-
-
-def _log(root: Path, validation: bool = False) -> list[dict]:
-    """The twin scan's captures, its training views' (or its validation views')."""
-    log = json.loads((root / "twin" / "recording" / "captures.json").read_text())["captures"]
-    return [c for c in log if c["name"].startswith("val_") == validation]
 
 
 def _alpha(folder: Path, name: str) -> np.ndarray:
@@ -60,7 +53,7 @@ def _alpha(folder: Path, name: str) -> np.ndarray:
 def test_twin_scan_poses_views_from_the_joints_reached(scans):
     root, twin, blender = scans
     assert twin["completed"] and twin["views"] == blender["views"] == 4
-    log = _log(root)
+    log = json.loads((root / "twin" / "recording" / "captures.json").read_text())["captures"]
     assert len(log) == 4 and len({c["name"] for c in log}) == 4
     planned = np.array([c["planned"] for c in log])
     reached = np.array([c["reached"] for c in log])
@@ -83,32 +76,17 @@ def test_twin_scan_poses_views_from_the_joints_reached(scans):
 
 def test_depth_mask_matches_the_silhouette(scans):
     root, twin, blender = scans
-    for name in [c["name"] for c in _log(root)]:
+    for name in [c["name"] for c in json.loads((root / "twin" / "recording" / "captures.json").read_text())["captures"]]:
         a, b = _alpha(root / "twin", name) > 0.5, _alpha(root / "blender", name) > 0.5
         iou = (a & b).sum() / max(1, (a | b).sum())
         assert iou > 0.75, (name, iou)
 
 
-def test_a_live_scan_measures_its_estimate_at_poses_the_arm_reaches(scans):
-    """A live camera's validation views are reachable poses kept out of the candidates: the arm
-    visits them first (planned, timed, recorded), and the estimate is measured on them."""
-    root, twin, _ = scans
-    full = json.loads((root / "twin" / "recording" / "captures.json").read_text())["captures"]
-    assert [c["name"] for c in full[:2]] == ["val_000", "val_001"]          # before the first training view
-    val, train = np.array([c["planned"] for c in _log(root, True)]), np.array([c["planned"] for c in _log(root)])
-    assert np.abs(val[:, None] - train[None]).max(-1).min() > 1e-3          # no candidate's pose
-    assert twin["estimate_source"] == "validation" and twin["validation_views"] == 2
-    assert twin["setup"]["robot"]["validation_poses"] == 2 and twin["setup"]["validation_views"] == 2
-    assert 0 < twin["validation_seconds"] < twin["robot_seconds"] and twin["moves"] == 6
-    assert np.isfinite(twin["predicted_psnr_mean"]) and abs(twin["predicted_psnr_mean"] - twin["psnr_mean"]) < 6
-
-
 def test_recording_replays_to_the_same_asset_bit_for_bit(scans, tmp_path):
     root, twin, _ = scans
-    m = _scan(tmp_path / "replay", capture="replay", recording=str(root / "twin" / "recording"), pose_refine="on",
-              validation_views=2)
+    m = _scan(tmp_path / "replay", capture="replay", recording=str(root / "twin" / "recording"), pose_refine="on")
     assert (tmp_path / "replay" / "asset.ply").read_bytes() == (root / "twin" / "asset.ply").read_bytes()
-    assert m["psnr_mean"] == twin["psnr_mean"] and m["predicted_psnr_mean"] == twin["predicted_psnr_mean"]
+    assert m["psnr_mean"] == twin["psnr_mean"]
 
 
 def test_a_replay_with_other_settings_is_refused(scans, tmp_path):

@@ -17,9 +17,8 @@ streams from a worker thread while each of the path's frames is grabbed as the a
 own timestamp (the camera's global time on the host's clock); the path's last view is taken
 settled, as any other.
 
-Test views come from ``held_out`` (the digital twin renders them in Blender; a real arm has no
-ground truth to evaluate against). Validation views (the scan's own quality estimate) are taken
-by the arm at reachable poses kept out of the candidates, as the candidates are.
+Held-out views come from ``held_out`` (the digital twin renders them in Blender; a real arm has
+no ground truth to evaluate against).
 """
 from __future__ import annotations
 
@@ -174,12 +173,11 @@ class LiveCapture:
         self.out = None          # the scan's folder, for the messages (the front end sets it)
         self._path: _PathMove | None = None
         self.planner = Planner(r.obstacles, mount, config.robot_speed, config.robot_roll,
-                               nodes=r.nodes)
+                               nodes=np.concatenate([r.home[None], r.joints]))
 
     def __call__(self, pool: Pool, i: int):
         name = view_name(pool, i)
-        arm_val = pool is Pool.VALIDATION and bool(len(self.robot.validation_joints))   # poses the arm reaches
-        if pool is Pool.TEST or (pool is Pool.VALIDATION and not arm_val):   # the twin's renders, off the reach
+        if pool in (Pool.TEST, Pool.VALIDATION):   # simulated views (the twin's renders), off the arm's reach
             if self.held_out is None:
                 flag = "--eval-views" if pool is Pool.TEST else "--validation-views"
                 raise CaptureFailed(f"a live scan has no held-out views to evaluate against: run it with {flag} 0")
@@ -190,7 +188,7 @@ class LiveCapture:
             if pool is Pool.PATH:
                 target, q, frame = self._path_frame()
             else:
-                target = (self.robot.validation_joints if arm_val else self.robot.joints)[i]
+                target = self.robot.joints[i]
                 path, self._path = self._path, None
                 if path is not None:
                     path.finish()           # the path's move ends at its candidate

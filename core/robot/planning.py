@@ -169,34 +169,6 @@ class Planner:
         except PlanningError:
             return math.inf
 
-    def tour(self, start, joints) -> list[int]:
-        """The order (indices into ``joints``) that visits them fastest from ``start``: nearest
-        neighbour by planned move time, then 2-opt until no reversal shortens it. Poses no move
-        reaches go last, in their order."""
-        q = np.concatenate([np.asarray(start, np.float64)[None], np.asarray(joints, np.float64).reshape(-1, 6)])
-        n = len(q)
-        t = np.array([[0.0 if a == b else self.move_time(q[a], q[b]) for b in range(n)] for a in range(n)])
-        order, left = [0], set(range(1, n))
-        while left:
-            nxt = min(left, key=lambda b: (t[order[-1], b], b))
-            if not math.isfinite(t[order[-1], nxt]):
-                break
-            order.append(nxt)
-            left.discard(nxt)
-
-        def cost(o):
-            return sum(t[a, b] for a, b in zip(o[:-1], o[1:]))
-        best, improved = cost(order), True
-        while improved:                                 # 2-opt on the open path from the start
-            improved = False
-            for i in range(1, len(order) - 1):
-                for j in range(i + 1, len(order)):
-                    trial = order[:i] + order[i:j + 1][::-1] + order[j + 1:]
-                    c = cost(trial)
-                    if c < best - 1e-9:                 # strictly shorter: it ends
-                        order, best, improved = trial, c, True
-        return [k - 1 for k in order[1:]] + [k - 1 for k in sorted(left)]
-
     def _plan(self, q0, q1) -> Move:
         free = self.obstacles.free(np.stack([q0, q1]), self.mount)
         if not free.all():

@@ -34,8 +34,7 @@ class WorkspaceError(ValueError):
 @dataclass
 class RobotSetup:
     """The arm's side of a robot-layout scan: where it stands, its camera mount, and the
-    joints of every candidate (in the pool's order) and, on a live camera, of the validation
-    poses (reachable poses kept out of the candidates, in the order the arm visits them)."""
+    joints of every candidate (in the pool's order)."""
     base_world: np.ndarray                 # the base frame in the scene (4x4)
     mount: CameraMount
     joints: np.ndarray                     # (N, 6) rad, candidate i's pose
@@ -46,16 +45,10 @@ class RobotSetup:
     speed: float = 0.5
     lattice: int = 0                       # lattice poses tried
     reachable: int = 0                     # of them, reachable without collisions from the rest pose
-    validation_joints: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))   # (M, 6) rad
 
     @property
     def obstacles(self) -> Obstacles:
         return Obstacles(self.box_min, self.box_max, 0.0)
-
-    @property
-    def nodes(self) -> np.ndarray:
-        """Every pose the scan may move to (the planner's roadmap): rest, candidates, validation."""
-        return np.concatenate([self.home[None], self.joints, self.validation_joints])
 
     def to_base(self, T_world) -> np.ndarray:
         return np.linalg.inv(self.base_world) @ T_world
@@ -63,12 +56,11 @@ class RobotSetup:
     def summary(self) -> dict:
         return {"base_world": self.base_world.tolist(), "mount": str(self.mount), "lattice": self.lattice,
                 "reachable": self.reachable, "candidates": len(self.joints), "speed": self.speed,
-                "roll_limit_deg": self.roll_limit_deg, "validation_poses": len(self.validation_joints)}
+                "roll_limit_deg": self.roll_limit_deg}
 
     def state(self) -> dict:
         return {**self.summary(), "joints": self.joints.tolist(), "box_min": list(map(float, self.box_min)),
-                "box_max": list(map(float, self.box_max)), "home": self.home.tolist(),
-                "validation_joints": self.validation_joints.tolist()}
+                "box_max": list(map(float, self.box_max)), "home": self.home.tolist()}
 
     @classmethod
     def from_state(cls, d: dict | None) -> "RobotSetup | None":
@@ -76,8 +68,7 @@ class RobotSetup:
             return None
         return cls(np.array(d["base_world"]), CameraMount.parse(d["mount"]), np.array(d["joints"]).reshape(-1, 6),
                    np.array(d["box_min"]), np.array(d["box_max"]), np.array(d["home"]), float(d["roll_limit_deg"]),
-                   float(d["speed"]), int(d["lattice"]), int(d["reachable"]),
-                   np.array(d.get("validation_joints", []), np.float64).reshape(-1, 6))
+                   float(d["speed"]), int(d["lattice"]), int(d["reachable"]))
 
 
 def place_base(center, vert_min, vert_max, distance: float, height: float, lateral: float = 0.0) -> np.ndarray:
@@ -108,14 +99,12 @@ def lattice_directions(n: int) -> np.ndarray:
 
 def robot_candidates(center, radius: float, vert_min, vert_max, camera_distance: float, n_candidates: int,
                      distance: float, height: float, mount: CameraMount, roll_limit_deg: float = 180.0,
-                     speed: float = 0.5, lattice: int = 0, lateral: float = 0.0,
-                     n_validation: int = 0) -> tuple[list[np.ndarray], RobotSetup]:
+                     speed: float = 0.5, lattice: int = 0, lateral: float = 0.0) -> tuple[list[np.ndarray], RobotSetup]:
     """Candidate camera poses (OpenCV camera-to-world, scene units = m) the arm reaches, and the
     :class:`RobotSetup`. At most ``n_candidates``, well spread (farthest points) over those of a
     lattice of ``lattice`` directions (default 4 x n_candidates) on spheres at :data:`SHELLS` x
     ``camera_distance`` that the arm
-    reaches with every link and the camera clear of the object's box and the table; and up to
-    ``n_validation`` validation poses among the rest (:func:`validation_poses`)."""
+    reaches with every link and the camera clear of the object's box and the table."""
     from ..viewpoints import farthest_point_order
     mount.check()
     if radius > MAX_RADIUS:
@@ -157,35 +146,10 @@ def robot_candidates(center, radius: float, vert_min, vert_max, camera_distance:
                              f"reach; move it closer (distance) or make it smaller")
     cams = camera_pose(joints[idx], mount)
     keep = farthest_point_order(cams[:, :3, 3], first=0, k=min(int(n_candidates), len(idx)))
-    rest = np.setdiff1d(idx, idx[keep])
     idx = idx[keep]
     robot = RobotSetup(base, mount, joints[idx], box_min, box_max, HOME.copy(), float(roll_limit_deg),
                        float(speed), n_lattice, int(reach.sum()))
-    if n_validation:
-        robot.validation_joints = validation_poses(robot, joints[rest], c, int(n_validation))
     return [base @ T for T in camera_pose(joints[idx], mount)], robot
-
-
-def validation_poses(robot: RobotSetup, spare: np.ndarray, center, n: int) -> np.ndarray:
-    """Up to ``n`` of the reachable poses ``spare`` (joints; not candidates) for a live scan's
-    validation views: those looking from at least MIN_APART_DEG away from every candidate (a pose
-    on another shell in a candidate's direction would see what it sees), well spread (farthest
-    points), in the order a planned tour from the rest pose visits them (fewer where fewer qualify)."""
-    from ..viewpoints import MIN_APART_DEG, farthest_point_order, nearest_degrees
-    from .planning import Planner
-    if not len(spare):
-        return np.zeros((0, 6))
-
-    def directions(q):
-        d = camera_pose(q, robot.mount)[:, :3, 3] - center
-        return d / np.linalg.norm(d, axis=1, keepdims=True)
-    spare = spare[nearest_degrees(directions(spare), directions(robot.joints)) >= MIN_APART_DEG]
-    if not len(spare):
-        return np.zeros((0, 6))
-    spare = spare[farthest_point_order(directions(spare), first=0, k=n)]
-    planner = Planner(robot.obstacles, robot.mount, robot.speed, robot.roll_limit_deg,
-                      nodes=np.concatenate([robot.nodes, spare]))
-    return spare[planner.tour(robot.home, spare)]
 
 
 def test_poses(center, camera_distance: float, table_z: float, directions: np.ndarray) -> list[np.ndarray]:

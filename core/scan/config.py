@@ -121,7 +121,6 @@ MAX_CANDIDATES = 4096
 MAX_VIEWS = 1024
 MAX_GAUSSIANS = 10_000_000
 AUTO_VALIDATION_VIEWS = 8   # validation_views -1 on a Blender capture (docs/results.md §5: the estimate's error)
-AUTO_LIVE_VALIDATION_VIEWS = 4   # ... on a live camera with a stop rule (each one a move of the arm)
 
 DEFAULT_OBJECT = "suzanne"   # the built-in target (a textured, subdivided Suzanne)
 
@@ -176,10 +175,8 @@ class ScanConfig:
                           "(predicted_psnr_mean in metrics.json): measured on the validation views, or without "
                           "them predicted by the uncertainty model (about a second each on a CPU)")
     validation_views: int = _opt(-1, "held-out views the scan captures for its own quality estimate and stop "
-                                 "rule, never trained on, offered or reported; on a live camera poses the arm "
-                                 "reaches, kept out of the candidates (-1: 8 where a capture is a Blender render; "
-                                 "on a live camera 4 with a stop rule, else 0; 0: the uncertainty model predicts "
-                                 "the quality)")
+                                 "rule, never trained on, offered or reported (-1: 8 where a capture is a Blender "
+                                 "render, 0 on a live camera; 0: the uncertainty model predicts the quality)")
     stop_at: float = _opt(0.0, "active: add no more views once the predicted held-out PSNR reaches this "
                           "many dB (0: never)")
     stop_gain: float = _opt(0.0, "active: add no more views once the last two views added less than this many "
@@ -318,9 +315,7 @@ class ScanConfig:
         """The validation views this scan captures (``validation_views`` -1 resolved)."""
         if self.validation_views >= 0:
             return self.validation_views
-        if self.capture is Capture.BLENDER:
-            return AUTO_VALIDATION_VIEWS
-        return AUTO_LIVE_VALIDATION_VIEWS if self.stop_at or self.stop_gain else 0
+        return AUTO_VALIDATION_VIEWS if self.capture is Capture.BLENDER else 0
 
     @property
     def pool_size(self) -> int:
@@ -461,6 +456,11 @@ class ScanConfig:
         if c.capture is Capture.REALSENSE and c.eval_views:
             raise ConfigError("a real camera has no ground truth for held-out views: set {eval_views} to 0 "
                               "(the scan's own estimate still reports its quality)", ("eval_views", "capture"))
+        if c.capture is Capture.REALSENSE and c.validation_count:
+            raise ConfigError("a real camera cannot capture the validation views (they look from all around; "
+                              "the poses the arm reaches see its side only, and read 9-12 dB high on the twin): "
+                              "set {validation_views} to 0 or -1 (the uncertainty model then estimates the "
+                              "quality)", ("validation_views", "capture"))
 
     def _check_types(self) -> None:
         for f in fields(self):

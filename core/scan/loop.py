@@ -22,7 +22,7 @@ from ..training.mcmc import MCMCStrategy
 from ..training.trainer import Trainer, TrainConfig
 from ..viewpoints import farthest_point_order
 from .checkpoint import ScanStore
-from .config import AUTO_LIVE_VALIDATION_VIEWS, ScanConfig, ScanMode, Switch
+from .config import ScanConfig, ScanMode, Switch
 from .evaluation import MeasuredEstimate, evaluate
 from .protocol import FG_MIN, CaptureCancelled, CaptureFailed, Pool, view_name
 from .policies import Policy, SelectionCancelled, SelectionContext, get_policy, select
@@ -176,9 +176,8 @@ def make_estimator(config: ScanConfig):
                          f"fit one with 'python -m auto3r.research calibrate', or scan without --stop-at / --stop-gain")
     rough = estimate_rough(est, config)
     if rough and stop:   # off its calibration the estimate is too far off to stop on (docs/results.md)
-        raise ValueError(f"{rough}, so --stop-at / --stop-gain would end the views at the wrong time: measure it "
-                         f"on held-out views (--validation-views {AUTO_LIVE_VALIDATION_VIEWS}), scan without them, or "
-                         f"fit a calibration for this case ('python -m auto3r.research calibrate')")
+        raise ValueError(f"{rough}, so --stop-at / --stop-gain would end the views at the wrong time: scan "
+                         f"without them, or fit a calibration for this case ('python -m auto3r.research calibrate')")
     return est
 
 
@@ -237,7 +236,7 @@ class _ScanLoop:
         self.t0 = time.perf_counter()
         self._setup_state = setup.state() if store is not None else None  # fixed for the whole scan
         self.view_names: list[str] = []     # the trainer's views in order (path mode adds frames)
-        self.robot_log: list[list] = []     # the arm's moves: ["go", idx] / ["val", idx] / ["path", idx, names]
+        self.robot_log: list[list] = []     # the arm's moves: ["go", idx] / ["path", idx, names]
         self.notes: list[str] = []
         self.robot = None
         if setup.robot is not None:
@@ -396,8 +395,6 @@ class _ScanLoop:
         for entry in log:
             if entry[0] == "go":
                 self.robot.go(int(entry[1]), view_name(Pool.CANDIDATE, int(entry[1])))
-            elif entry[0] == "val":
-                self.robot.go_validation(int(entry[1]), view_name(Pool.VALIDATION, int(entry[1])))
             else:
                 _, idx, names = entry
                 opt = next(o for o in self.robot.path_options([int(idx)], self.setup.candidates[0], self.setup.frame))
@@ -626,10 +623,6 @@ class _ScanLoop:
         self.captured, self.blind = [], []
         self._save()                    # a scan killed from here on can be resumed
         self._held_out()
-        if self.robot is not None and self.measured:   # a live scan's validation poses: the arm went there first
-            for i in range(len(self.setup.robot.validation_joints)):
-                self.robot.go_validation(i, view_name(Pool.VALIDATION, i))
-                self.robot_log.append(["val", i])
         views, want = [], self.config.initial_views if self.active else len(self.setup.candidates)
         for i in self.initial_indices():   # views that see nothing are skipped (a flat object edge-on)
             if len(views) >= want:

@@ -31,11 +31,10 @@ class RobotScan:
         r = setup.robot
         self.setup, self.robot = setup, r
         self.planner = Planner(r.obstacles, r.mount, config.robot_speed, config.robot_roll,
-                               nodes=r.nodes)
+                               nodes=np.concatenate([r.home[None], r.joints]))
         self.builder = TrajectoryBuilder(r.home, r.mount, r.base_world)
         self.travel, self.budget = float(config.travel), float(config.robot_budget)
         self.path_frames, self.path_candidates = int(config.path_frames), int(config.path_candidates)
-        self.validation_seconds = 0.0   # of ``seconds``: the moves to the validation poses and their captures
 
     # --- moves ---------------------------------------------------------------------------------
     @property
@@ -48,24 +47,37 @@ class RobotScan:
 
     def go(self, idx: int, name: str) -> None:
         """Move to candidate ``idx`` and hold there for its capture."""
-        self._visit(self.robot.joints[idx], name)
-
-    def go_validation(self, idx: int, name: str) -> None:
-        """Move to validation pose ``idx`` (a live scan's) and hold there for its capture."""
-        t0 = self.seconds
-        self._visit(self.robot.validation_joints[idx], name)
-        self.validation_seconds += self.seconds - t0
-
-    def _visit(self, q, name: str) -> None:
-        move = self.planner.plan(self.builder.q, q)
+        move = self.planner.plan(self.builder.q, self.robot.joints[idx])
         self.builder.add_move(move, name)
         self.builder.capture_here(name)
 
     def tour(self, indices) -> list[int]:
         """``indices`` in the order the arm visits them fastest from home (a planned tour, the
-        fixed-mode baseline of the robot layout; :meth:`~..robot.planning.Planner.tour`)."""
+        fixed-mode baseline of the robot layout): nearest neighbour by planned move time, then
+        2-opt until no reversal shortens it. Unreachable views go last, in their order."""
         idx = [int(i) for i in indices]
-        return [idx[k] for k in self.planner.tour(self.robot.home, self.robot.joints[idx])]
+        q = np.concatenate([self.robot.home[None], self.robot.joints[idx]])
+        n = len(idx) + 1
+        t = np.array([[0.0 if a == b else self.planner.move_time(q[a], q[b]) for b in range(n)] for a in range(n)])
+        order, left = [0], set(range(1, n))
+        while left:
+            nxt = min(left, key=lambda b: (t[order[-1], b], b))
+            if not math.isfinite(t[order[-1], nxt]):
+                break
+            order.append(nxt)
+            left.discard(nxt)
+        def cost(o):
+            return sum(t[a, b] for a, b in zip(o[:-1], o[1:]))
+        best, improved = cost(order), True
+        while improved:                                 # 2-opt on the open path from home
+            improved = False
+            for i in range(1, len(order) - 1):
+                for j in range(i + 1, len(order)):
+                    trial = order[:i] + order[i:j + 1][::-1] + order[j + 1:]
+                    c = cost(trial)
+                    if c < best - 1e-9:                 # strictly shorter: it ends
+                        order, best, improved = trial, c, True
+        return [idx[k - 1] for k in order[1:]] + [idx[k - 1] for k in sorted(left)]
 
     # --- selection ------------------------------------------------------------------------------
     def adjust(self, available, scores, rec: dict) -> np.ndarray:
@@ -126,8 +138,7 @@ class RobotScan:
         b = self.builder
         return {"robot_seconds": b.time, "moves": len(b.moves),
                 "move_seconds": [m.duration for m in b.moves],
-                "reachable": self.robot.reachable, "lattice": self.robot.lattice,
-                "validation_poses": len(self.robot.validation_joints), "validation_seconds": self.validation_seconds}
+                "reachable": self.robot.reachable, "lattice": self.robot.lattice}
 
 
 __all__ = ["RobotScan", "PlanningError"]

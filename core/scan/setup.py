@@ -34,39 +34,32 @@ def _directions(cameras: list[Camera], center: np.ndarray) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def _held_out(config: ScanConfig, layout: str, candidates: list[Camera], center,
-              validation: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """The test and (unless not ``validation``) the validation directions (unit vectors from
-    ``center``) for these candidates."""
+def _held_out(config: ScanConfig, layout: str, candidates: list[Camera], center) -> tuple[np.ndarray, np.ndarray]:
+    """The test and validation directions (unit vectors from ``center``) for these candidates."""
     train = _directions(candidates, center)
-    n_test, n_val = config.eval_views, config.validation_count if validation else 0
+    n_test, n_val = config.eval_views, config.validation_count
     tests = test_directions(n_test, layout, train) if n_test else np.zeros((0, 3))
     return tests, (validation_directions(n_val, layout, train, tests) if n_val else np.zeros((0, 3)))
 
 
 def _robot_cameras(config: ScanConfig, geometry: "ObjectGeometry", make_camera, distance: float):
     """The robot layout's candidates (the poses the arm reaches), test and validation cameras (world
-    units), its :class:`~..robot.workspace.RobotSetup` and the camera distance. The held-out views
-    are simulated poses above the table, except a live camera's validation views: reachable poses
-    kept out of the candidates, which the arm visits first."""
-    from ..robot.piper import D435_MIN_DEPTH, camera_pose
+    units; the held-out ones simulated poses above the table), its
+    :class:`~..robot.workspace.RobotSetup` and the camera distance."""
+    from ..robot.piper import D435_MIN_DEPTH
     from ..robot.workspace import robot_candidates, test_poses
     center, radius = np.asarray(geometry.center, np.float64), float(geometry.radius)
-    live = config.capture is not Capture.BLENDER
-    if live and not config.distance:
+    if config.capture is not Capture.BLENDER and not config.distance:
         # a live camera's depth (the object's mask) needs the near side past its minimum range
         distance = max(distance, D435_MIN_DEPTH + 1.1 * radius)
     mount, place = robot_place(config)
     poses, robot = robot_candidates(center, radius, geometry.vert_min, geometry.vert_max, distance,
                                     config.pool_size, place[0], place[2], mount, config.robot_roll,
-                                    config.robot_speed, lateral=place[1],
-                                    n_validation=config.validation_count if live else 0)
+                                    config.robot_speed, lateral=place[1])
     candidates = [make_camera(T) for T in poses]
     table = float(robot.base_world[2, 3])
     tests, vals = ([make_camera(T) for T in test_poses(center, distance, table, d)]
-                   for d in _held_out(config, "hemisphere", candidates, center, not live))
-    if live:
-        vals = [make_camera(robot.base_world @ T) for T in camera_pose(robot.validation_joints, mount)]
+                   for d in _held_out(config, "hemisphere", candidates, center))
     return candidates, tests, vals, robot, distance
 
 
