@@ -617,6 +617,33 @@ def test_coarse_to_fine_stages(data):
     assert ScanConfig(quality="artist", stages="none").validate().resolved().stages == "none"
 
 
+# --- the SSIM loss on the CPU (core/render/blur_cpu.py, core/training/losses.py) ----------------
+
+def test_ssim_on_the_cpu_is_the_convolutions_ssim_with_its_gradient():
+    """The numba blur against torch's two depthwise convolutions (odd sizes, an image smaller
+    than the window), and the SSIM map with its written-out gradient against autograd through
+    them, for the rendered image and the target: float64 to 1e-10, float32 to 1e-5; gradcheck."""
+    from auto3r.core.training import losses as L
+    gen = torch.Generator().manual_seed(0)
+    for dtype, tol in ((torch.float64, 1e-10), (torch.float32, 1e-5)):
+        g = L._window_1d(11, 1.5, dtype, "cpu")
+        for shape in ((1, 15, 37, 53), (1, 3, 5, 9)):
+            x = torch.rand(shape, dtype=dtype, generator=gen)
+            torch.testing.assert_close(L._blur(x, g), L._blur_conv(x, g), atol=tol, rtol=0)
+        for h, w in ((24, 20), (7, 5)):
+            img = torch.rand(h, w, 3, dtype=dtype, generator=gen).requires_grad_(True)
+            gt = torch.rand(h, w, 3, dtype=dtype, generator=gen).requires_grad_(True)
+            up = torch.rand(h, w, 3, dtype=dtype, generator=gen)
+            got, ref = L.ssim_map(img, gt), L.ssim_map_reference(img, gt)
+            torch.testing.assert_close(got, ref, atol=tol, rtol=0)
+            for a, b in zip(torch.autograd.grad((got * up).sum(), (img, gt)),
+                            torch.autograd.grad((ref * up).sum(), (img, gt))):
+                torch.testing.assert_close(a, b, atol=tol, rtol=tol)
+    img = torch.rand(9, 8, 3, dtype=torch.float64, generator=gen).requires_grad_(True)
+    gt = torch.rand(9, 8, 3, dtype=torch.float64, generator=gen)
+    assert torch.autograd.gradcheck(lambda t: L.ssim_map(t, gt), (img,))
+
+
 # --- anti-aliasing: Mip-Splatting's 3D filter (core/training/filters.py) ------------------------
 
 def test_filter3d_definitions():
