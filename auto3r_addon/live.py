@@ -213,7 +213,8 @@ def run_calibration(args) -> int:
     try:   # before the arm moves: a folder that cannot be made would lose its minute of views
         Path(args.out).expanduser().parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise ValueError(f"cannot make the folder for --out {args.out} ({e.strerror}): choose a writable place") from None
+        raise ValueError(f"cannot make the folder for --out {args.out} ({e.strerror}): choose a writable "
+                         f"place") from None
     if not 15 <= args.views <= 30:
         raise ValueError(f"--views must be 15 to 30, not {args.views}")
     x, y, yaw = _parse_board_at(args.board_at)

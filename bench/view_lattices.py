@@ -3,9 +3,10 @@
 to its nearest training view, for the test lattice, the validation lattice and the uniform sphere
 (3000 directions: what any held-out view would see on average), in the fixed-mode scans the
 product and the benchmarks run (the training views are the layout's lattice of that many views;
-64 and 128: an active scan's candidate pools). The validation lattice is turned at setup to sit
-as near the training views as a random direction (core/viewpoints.py validation_directions); the
-test lattice is not.
+64 and 128: an active scan's candidate pools). The test and validation lattices are turned at
+setup to sit as near the training views as a random direction (core/viewpoints.py
+test_directions, validation_directions); beside them the fixed test lattice of the records
+before 2026-12-24 (late).
 
 A held-out set nearer the training views than uniform reports a higher PSNR than the asset has
 from a random direction, a farther one a lower. The validation estimate and the test PSNR differ

@@ -1,6 +1,6 @@
 """The separable blur of the SSIM loss on the CPU (numba): a (C, H, W) image filtered along H,
 then along W, with a 1-D window and zero padding, as torch's two depthwise convolutions
-compute it, 10-12x faster than them on 2 cores (`bench/blur.py`).
+compute it, 8-10x faster than them on 2 cores (`bench/blur.py`).
 
 The operator is its own adjoint when the window is symmetric (both 1-D filters are symmetric
 Toeplitz matrices, acting on different axes), so the backward pass is the same blur of the

@@ -24,7 +24,7 @@ import numba
 from numba.core import caching, config
 
 HERE = Path(__file__).resolve().parent
-KERNEL_FILES = ("blur_cpu.py", "fisher.py", "project_cpu.py", "raster_cpu.py")   # the modules with cache=True kernels
+KERNEL_FILES = ("blur_cpu.py", "fisher.py", "project_cpu.py", "raster_cpu.py")   # with cache=True kernels
 DIGEST_FILES = KERNEL_FILES + ("simd.py",)   # and what their code depends on (simd's vector intrinsics)
 STALE_DAYS = 30
 # numba 0.68's names (older releases had them with a leading underscore)

@@ -23,8 +23,8 @@ def _blur_conv(x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
 
 
 def _blur(x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-    """The blur (no autograd): on the CPU the numba kernel (core/render/blur_cpu.py), 10x faster
-    than the convolutions (bench/blur.py)."""
+    """The blur (no autograd): on the CPU the numba kernel (core/render/blur_cpu.py), 8-10x
+    faster than the convolutions (bench/blur.py)."""
     if x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64):
         from ..render.blur_cpu import separable_blur
         return torch.from_numpy(separable_blur(x.detach()[0].numpy(), g.numpy()))[None]
