@@ -2,9 +2,9 @@
 """The SSIM loss on the CPU, forward + backward, one (H, W, 3) float32 image at the sizes the
 presets train at:
 
-- ``product``: the written-out SSIM gradient with the numba blur (core/training/losses.py,
+- ``product``: SSIM and its written-out gradient in numba kernels (core/training/losses.py,
   core/render/blur_cpu.py);
-- ``fused+conv``: the same gradient with torch's depthwise convolutions (the GPU's path);
+- ``fused+conv``: the same gradient in torch, with its depthwise convolutions (the GPU's path);
 - ``autograd+conv``: autograd through the convolutions (the loss before 2026-12-24,
   ``ssim_map_reference``);
 
@@ -40,11 +40,11 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     import torch
     from auto3r.core import threads
+    from auto3r.core.render.blur_cpu import separable_blur
     from auto3r.core.training import losses as L
     if a.threads:
         threads.set_threads(a.threads)
     gen = torch.Generator().manual_seed(0)
-    numba_blur = L._blur
     loss = {"product": lambda i, t: 1 - L.ssim_map(i, t).mean(),
             "fused+conv": lambda i, t: 1 - L.ssim_map(i, t).mean(),
             "autograd+conv": lambda i, t: 1 - L.ssim_map_reference(i, t).mean()}
@@ -53,22 +53,22 @@ def main(argv=None) -> int:
         for n in (int(s) for s in a.sizes.split(",")):
             img = torch.rand(n, n, 3, generator=gen).requires_grad_(True)
             gt = torch.rand(n, n, 3, generator=gen)
-            stats = torch.rand(1, 15, n, n, generator=gen)
+            stats = torch.rand(1, 15, n, n, generator=gen)       # SSIM's five statistics, 3 channels
             g = L._window_1d(11, 1.5, torch.float32, "cpu")
             reps = max(3, a.repeats * 128 // n)
             row = {"size": n}
-            for _ in range(2):
-                for name, blur in (("numba", numba_blur), ("conv", L._blur_conv)):
-                    b = _median_ms(lambda: blur(stats, g), reps)
+            for _ in range(2):               # alternating, twice
+                for name, blur in (("numba", lambda: separable_blur(stats[0].numpy(), g.numpy())),
+                                   ("conv", lambda: L._blur_conv(stats, g))):
+                    b = _median_ms(blur, reps)
                     row[f"blur_{name}_ms"] = min(b, row.get(f"blur_{name}_ms", b))
                 for name, f in loss.items():
-                    L._blur = L._blur_conv if name == "fused+conv" else numba_blur
+                    L._cpu_kernels = name == "product"
                     t = _median_ms(lambda: torch.autograd.grad(f(img, gt), img), reps)
                     row[f"ssim_{name}_ms"] = min(t, row.get(f"ssim_{name}_ms", t))
-            L._blur = numba_blur
             rows.append(row)
     finally:
-        L._blur = numba_blur
+        L._cpu_kernels = True
     print("| px | blur (forward): numba / conv ms | SSIM fwd+bwd: product / fused+conv / autograd+conv ms "
           "| product vs before |\n|---:|---:|---:|---:|")
     for r in rows:

@@ -619,17 +619,22 @@ def test_coarse_to_fine_stages(data):
 
 # --- the SSIM loss on the CPU (core/render/blur_cpu.py, core/training/losses.py) ----------------
 
-def test_ssim_on_the_cpu_is_the_convolutions_ssim_with_its_gradient():
+@pytest.mark.parametrize("kernels", [True, False], ids=["numba", "torch"])
+def test_ssim_with_its_written_out_gradient_is_autograd_through_the_convolutions(monkeypatch, kernels):
     """The numba blur against torch's two depthwise convolutions (odd sizes, an image smaller
-    than the window), and the SSIM map with its written-out gradient against autograd through
-    them, for the rendered image and the target: float64 to 1e-10, float32 to 1e-5; gradcheck."""
+    than the window), and the SSIM map with its written-out gradient (the CPU's numba kernels, or
+    the torch path a GPU runs) against autograd through the convolutions, for the rendered image
+    and the target: float64 to 1e-10, float32 to 1e-5; gradcheck."""
+    from auto3r.core.render.blur_cpu import separable_blur
     from auto3r.core.training import losses as L
+    monkeypatch.setattr(L, "_cpu_kernels", kernels)
     gen = torch.Generator().manual_seed(0)
     for dtype, tol in ((torch.float64, 1e-10), (torch.float32, 1e-5)):
         g = L._window_1d(11, 1.5, dtype, "cpu")
-        for shape in ((1, 15, 37, 53), (1, 3, 5, 9)):
+        for shape in ((15, 37, 53), (3, 5, 9)):
             x = torch.rand(shape, dtype=dtype, generator=gen)
-            torch.testing.assert_close(L._blur(x, g), L._blur_conv(x, g), atol=tol, rtol=0)
+            torch.testing.assert_close(torch.from_numpy(separable_blur(x.numpy(), g.numpy())),
+                                       L._blur_conv(x[None], g)[0], atol=tol, rtol=0)
         for h, w in ((24, 20), (7, 5)):
             img = torch.rand(h, w, 3, dtype=dtype, generator=gen).requires_grad_(True)
             gt = torch.rand(h, w, 3, dtype=dtype, generator=gen).requires_grad_(True)
@@ -639,6 +644,9 @@ def test_ssim_on_the_cpu_is_the_convolutions_ssim_with_its_gradient():
             for a, b in zip(torch.autograd.grad((got * up).sum(), (img, gt)),
                             torch.autograd.grad((ref * up).sum(), (img, gt))):
                 torch.testing.assert_close(a, b, atol=tol, rtol=tol)
+            (a,) = torch.autograd.grad((L.ssim_map(img, gt.detach()) * up).sum(), img)   # the target fixed
+            want = torch.autograd.grad((L.ssim_map_reference(img, gt) * up).sum(), img)[0]
+            torch.testing.assert_close(a, want, atol=tol, rtol=tol)
     img = torch.rand(9, 8, 3, dtype=torch.float64, generator=gen).requires_grad_(True)
     gt = torch.rand(9, 8, 3, dtype=torch.float64, generator=gen)
     assert torch.autograd.gradcheck(lambda t: L.ssim_map(t, gt), (img,))

@@ -54,3 +54,96 @@ def separable_blur(x: np.ndarray, g: np.ndarray) -> np.ndarray:
     out = np.empty_like(x)
     _blur(x, np.ascontiguousarray(g, dtype=x.dtype), out)
     return out
+
+
+# --- SSIM's per-pixel parts around the blurs (core/training/losses.py _SSIM) ---------------------
+
+@nb.njit(parallel=True, fastmath=FAST, **_jit)
+def _stack(x, y, out):
+    """out (5C, H, W) = x, y, x*x, y*y, x*y: what the blur turns into SSIM's local statistics."""
+    C, H, W = x.shape
+    for c in nb.prange(C):
+        for i in range(H):
+            for j in range(W):
+                a, b = x[c, i, j], y[c, i, j]
+                out[c, i, j] = a
+                out[C + c, i, j] = b
+                out[2 * C + c, i, j] = a * a
+                out[3 * C + c, i, j] = b * b
+                out[4 * C + c, i, j] = a * b
+
+
+@nb.njit(inline="always", fastmath=FAST, **_jit)
+def _terms(st, C, c, i, j, c1, c2):
+    mx, my = st[c, i, j], st[C + c, i, j]
+    exx, eyy, exy = st[2 * C + c, i, j], st[3 * C + c, i, j], st[4 * C + c, i, j]
+    a1, a2 = 2 * mx * my + c1, 2 * (exy - mx * my) + c2
+    b1, b2 = mx * mx + my * my + c1, (exx - mx * mx) + (eyy - my * my) + c2
+    return mx, my, a1, a2, b1, b2
+
+
+@nb.njit(parallel=True, fastmath=FAST, **_jit)
+def _ssim(st, c1, c2, out):
+    """out (C, H, W): SSIM from the blurred statistics st (5C, H, W)."""
+    C, H, W = out.shape
+    for c in nb.prange(C):
+        for i in range(H):
+            for j in range(W):
+                _, _, a1, a2, b1, b2 = _terms(st, C, c, i, j, c1, c2)
+                out[c, i, j] = (a1 * a2) / (b1 * b2)
+
+
+@nb.njit(parallel=True, fastmath=FAST, **_jit)
+def _ssim_grad_maps(st, grad, c1, c2, out):
+    """out (3C or 4C, H, W): dL/dmu_x, dL/de_xx (= dL/de_yy), dL/de_xy and, with 4C, dL/dmu_y,
+    for the upstream gradient ``grad`` (C, H, W) of the SSIM map."""
+    C, H, W = grad.shape
+    want_y = out.shape[0] == 4 * C
+    for c in nb.prange(C):
+        for i in range(H):
+            for j in range(W):
+                mx, my, a1, a2, b1, b2 = _terms(st, C, c, i, j, c1, c2)
+                t = grad[c, i, j] * (a1 * a2) / (b1 * b2)
+                out[c, i, j] = 2 * t * (my / a1 - my / a2 - mx / b1 + mx / b2)
+                out[C + c, i, j] = -t / b2
+                out[2 * C + c, i, j] = 2 * t / a2
+                if want_y:
+                    out[3 * C + c, i, j] = 2 * t * (mx / a1 - mx / a2 - my / b1 + my / b2)
+
+
+@nb.njit(parallel=True, fastmath=FAST, **_jit)
+def _ssim_grad(bl, u, v, first, out):
+    """out (C, H, W) = bl[first] + 2 u bl[C] + v bl[2C] (per channel block of C): the gradient of
+    the image u (x, or y with first = 3C) from the blurred maps bl."""
+    C, H, W = out.shape
+    for c in nb.prange(C):
+        for i in range(H):
+            for j in range(W):
+                out[c, i, j] = bl[first + c, i, j] + 2 * u[c, i, j] * bl[C + c, i, j] + v[c, i, j] * bl[2 * C + c, i, j]
+
+
+def ssim_forward(x: np.ndarray, y: np.ndarray, g: np.ndarray, c1: float, c2: float):
+    """Per-pixel SSIM of x against y ((C, H, W) each, one dtype) with the window g: (map, the
+    blurred statistics for :func:`ssim_backward`)."""
+    st = np.empty((5 * x.shape[0],) + x.shape[1:], x.dtype)
+    _stack(np.ascontiguousarray(x), np.ascontiguousarray(y), st)
+    st = separable_blur(st, g)
+    out = np.empty_like(x)
+    _ssim(st, x.dtype.type(c1), x.dtype.type(c2), out)
+    return out, st
+
+
+def ssim_backward(st, x, y, grad, g, c1: float, c2: float, want_y: bool):
+    """The gradients (of x, and of y or None) of the SSIM map for its upstream gradient ``grad``:
+    dL/dx = B(dL/dmu_x) + 2 x B(dL/de_xx) + y B(dL/de_xy), B the blur (its own adjoint)."""
+    C = x.shape[0]
+    maps = np.empty(((4 if want_y else 3) * C,) + x.shape[1:], x.dtype)
+    _ssim_grad_maps(st, np.ascontiguousarray(grad, dtype=x.dtype), x.dtype.type(c1), x.dtype.type(c2), maps)
+    bl = separable_blur(maps, g)
+    gx = np.empty_like(x)
+    _ssim_grad(bl, x, y, 0, gx)
+    if not want_y:
+        return gx, None
+    gy = np.empty_like(y)
+    _ssim_grad(bl, y, x, 3 * C, gy)
+    return gx, gy

@@ -22,49 +22,57 @@ def _blur_conv(x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
     return F.conv2d(x, g.view(1, 1, 1, k).expand(c, 1, 1, k), padding=(0, k // 2), groups=c)
 
 
-def _blur(x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-    """The blur (no autograd): on the CPU the numba kernel (core/render/blur_cpu.py), 8-10x
-    faster than the convolutions (bench/blur.py)."""
-    if x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64):
-        from ..render.blur_cpu import separable_blur
-        return torch.from_numpy(separable_blur(x.detach()[0].numpy(), g.numpy()))[None]
-    return _blur_conv(x, g)
-
-
 C1, C2 = 0.01 ** 2, 0.03 ** 2
+_cpu_kernels = True   # False: the torch path on the CPU too (the GPU's; tests and bench/blur.py)
+
+
+def _numba(x: torch.Tensor) -> bool:
+    return _cpu_kernels and x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64)
+
+
+def _terms(st: torch.Tensor, c: int):
+    mx, my, exx, eyy, exy = st.split(c, 1)
+    a1, a2 = 2 * mx * my + C1, 2 * (exy - mx * my) + C2
+    b1, b2 = mx * mx + my * my + C1, (exx - mx * mx) + (eyy - my * my) + C2
+    return mx, my, a1, a2, b1, b2
 
 
 class _SSIM(torch.autograd.Function):
     """Per-pixel SSIM of x against y, (1, C, H, W) each, with its gradient written out: with the
     local means mu, second moments e and the blur B (its own adjoint: a symmetric window, zero
-    padding), dL/dx = B(dL/dmu_x) + 2 x B(dL/de_xx) + y B(dL/de_xy). Three blurs instead of the
-    autograd graph of some twenty image-sized operations."""
+    padding), dL/dx = B(dL/dmu_x) + 2 x B(dL/de_xx) + y B(dL/de_xy). Two blurs instead of the
+    autograd graph of some twenty image-sized operations; on the CPU numba kernels
+    (core/render/blur_cpu.py), elsewhere torch's."""
 
     @staticmethod
     def forward(ctx, x, y, g):
-        c = x.shape[1]
-        mx, my, exx, eyy, exy = _blur(torch.cat([x, y, x * x, y * y, x * y], 1), g).split(c, 1)
-        a1, a2 = 2 * mx * my + C1, 2 * (exy - mx * my) + C2
-        b1, b2 = mx * mx + my * my + C1, (exx - mx * mx) + (eyy - my * my) + C2
-        s = (a1 * a2) / (b1 * b2)
-        ctx.save_for_backward(x, y, mx, my, a1, a2, b1, b2, s)
         ctx.g = g
-        return s
+        ctx.save_for_backward(x, y)
+        if _numba(x):
+            from ..render.blur_cpu import ssim_forward
+            s, ctx.st = ssim_forward(x[0].numpy(), y[0].numpy(), g.numpy(), C1, C2)
+            return torch.from_numpy(s)[None]
+        ctx.st = _blur_conv(torch.cat([x, y, x * x, y * y, x * y], 1), g)
+        _, _, a1, a2, b1, b2 = _terms(ctx.st, x.shape[1])
+        return (a1 * a2) / (b1 * b2)
 
     @staticmethod
     def backward(ctx, grad):
-        x, y, mx, my, a1, a2, b1, b2, s = ctx.saved_tensors
-        t = grad * s
-        d_exy = 2 * t / a2
-        out = []
-        for u, v, mu, mv, want in ((x, y, mx, my, ctx.needs_input_grad[0]), (y, x, my, mx, ctx.needs_input_grad[1])):
-            if not want:
-                out.append(None)
-                continue
-            d_mu = 2 * t * (mv / a1 - mv / a2 - mu / b1 + mu / b2)
-            b_mu, b_e, b_exy = _blur(torch.cat([d_mu, -t / b2, d_exy], 1).contiguous(), ctx.g).split(u.shape[1], 1)
-            out.append(b_mu + 2 * u * b_e + v * b_exy)
-        return out[0], out[1], None
+        x, y = ctx.saved_tensors
+        want_y = ctx.needs_input_grad[1]
+        if _numba(x):
+            from ..render.blur_cpu import ssim_backward
+            gx, gy = ssim_backward(ctx.st, x[0].numpy(), y[0].numpy(), grad[0].numpy(), ctx.g.numpy(), C1, C2, want_y)
+            return torch.from_numpy(gx)[None], (torch.from_numpy(gy)[None] if want_y else None), None
+        c = x.shape[1]
+        mx, my, a1, a2, b1, b2 = _terms(ctx.st, c)
+        t = grad * (a1 * a2) / (b1 * b2)
+        maps = [2 * t * (my / a1 - my / a2 - mx / b1 + mx / b2), -t / b2, 2 * t / a2]
+        if want_y:
+            maps.append(2 * t * (mx / a1 - mx / a2 - my / b1 + my / b2))
+        bl = _blur_conv(torch.cat(maps, 1), ctx.g).split(c, 1)
+        gx = bl[0] + 2 * x * bl[1] + y * bl[2]
+        return gx, (bl[3] + 2 * y * bl[1] + x * bl[2]) if want_y else None, None
 
 
 def ssim_map(img: torch.Tensor, gt: torch.Tensor, size: int = 11, sigma: float = 1.5) -> torch.Tensor:
