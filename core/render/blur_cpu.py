@@ -1,11 +1,11 @@
-"""The separable blur of the SSIM loss on the CPU (numba): a (C, H, W) image filtered along H,
-then along W, with a 1-D window and zero padding, as torch's two depthwise convolutions
-compute it, 8-10x faster than them on 2 cores (`bench/blur.py`).
+"""The SSIM loss on the CPU (numba). The separable blur: a (C, H, W) image filtered along H,
+then along W, with a 1-D window and zero padding, as torch's two depthwise convolutions compute
+it, 8-10x faster than them on 2 cores (`bench/blur.py`); and SSIM's per-pixel parts around it,
+forward and backward (core/training/losses.py ``_SSIM``).
 
-The operator is its own adjoint when the window is symmetric (both 1-D filters are symmetric
-Toeplitz matrices, acting on different axes), so the backward pass is the same blur of the
-gradient (core/training/losses.py). Each channel is one thread's, so the result does not depend
-on the thread count.
+The blur is its own adjoint when the window is symmetric (both 1-D filters are symmetric
+Toeplitz matrices, acting on different axes), so the backward pass blurs the gradient's maps.
+Each channel is one thread's, so the result does not depend on the thread count.
 """
 from __future__ import annotations
 
