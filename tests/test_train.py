@@ -652,6 +652,20 @@ def test_ssim_with_its_written_out_gradient_is_autograd_through_the_convolutions
     assert torch.autograd.gradcheck(lambda t: L.ssim_map(t, gt), (img,))
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_ssim_on_cuda_is_autograd_through_the_convolutions():
+    """The torch path of the written-out SSIM gradient on the GPU (tools/gpu_check.sh runs it)."""
+    from auto3r.core.training import losses as L
+    gen = torch.Generator().manual_seed(1)
+    for dtype, tol in ((torch.float64, 1e-10), (torch.float32, 1e-5)):
+        img = torch.rand(64, 48, 3, dtype=dtype, generator=gen).cuda().requires_grad_(True)
+        gt = torch.rand(64, 48, 3, dtype=dtype, generator=gen).cuda()
+        got, ref = L.ssim_map(img, gt), L.ssim_map_reference(img, gt)
+        torch.testing.assert_close(got, ref, atol=tol, rtol=0)
+        torch.testing.assert_close(torch.autograd.grad(got.sum(), img)[0], torch.autograd.grad(ref.sum(), img)[0],
+                                   atol=tol, rtol=tol)
+
+
 # --- anti-aliasing: Mip-Splatting's 3D filter (core/training/filters.py) ------------------------
 
 def test_filter3d_definitions():
