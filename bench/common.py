@@ -150,13 +150,11 @@ def capture_pools(name: str, preset: dict, cache: Path) -> Pools:
             if fresh:
                 save_views([capture(Pool.CANDIDATE, i) for i in range(len(setup.candidates))],
                            cache / "candidates")
-            if held:
-                shutil.rmtree(cache / "validation", ignore_errors=True)   # it was placed beside the old tests
             sets = [(Pool.TEST, len(setup.test_cameras), "test")] if held else []
             for pool, n, folder in sets + [(Pool.VALIDATION, len(setup.validation_cameras), "validation")]:
+                shutil.rmtree(cache / folder, ignore_errors=True)   # stale (placed by the old tests) or absent
                 if n:   # each set whole or not at all
                     save_views([capture(pool, i) for i in range(n)], cache / f"{folder}.tmp")
-                    shutil.rmtree(cache / folder, ignore_errors=True)
                     os.replace(cache / f"{folder}.tmp", cache / folder)
         meta = {} if fresh else old
         meta = {**meta, "preset": preset, **setup.summary(), "test_lattice": TEST_LATTICE,
