@@ -54,6 +54,8 @@ def variant_settings(policy: str, obj: str, seed: int, runs: Path, preset_name: 
 def run_one(obj, policy, seed, preset, pools, settings=None) -> dict:
     base = policy.partition("+")[0]
     settings = {**SCAN_OPTS, **(settings or {})}
+    if "initial_views" in settings:   # the views before the first selection (the rest are chosen)
+        preset = {**preset, "initial_views": settings.pop("initial_views")}
     if "views" in settings:   # as many views as the pool and the schedule allow (the budget binds)
         from auto3r.core.scan.config import ScanConfig
         from auto3r.core.scan.schedule import view_schedule

@@ -652,6 +652,31 @@ def test_ssim_with_its_written_out_gradient_is_autograd_through_the_convolutions
     assert torch.autograd.gradcheck(lambda t: L.ssim_map(t, gt), (img,))
 
 
+
+def test_ssim_gradient_is_finite_where_the_covariance_term_is_zero():
+    """Where 2 sigma_xy + C2 is exactly 0 (anti-correlated images; it happened in a scan at one
+    pixel and the blur spread the NaN over 11x11 pixels and 406 Gaussians) SSIM's gradient is
+    finite: both paths' per-pixel maps equal autograd through SSIM's formula in the statistics."""
+    from auto3r.core.render.blur_cpu import _ssim_grad_maps
+    from auto3r.core.training import losses as L
+    c1, c2 = L.C1, L.C2
+    # per pixel (mu_x, mu_y, e_xx, e_yy, e_xy): a2 = 0 exactly; a1 = 0 nearly; an ordinary pixel
+    stats = torch.tensor([[0.0, 0.0, 0.01, 0.02, -c2 / 2], [0.01, -c1 / 0.02, 0.03, 0.01, 0.0],
+                          [0.4, 0.5, 0.2, 0.3, 0.21]], dtype=torch.float64)
+    grad = torch.tensor([0.7, -1.3, 0.4], dtype=torch.float64)
+    st = stats.T.reshape(5, 1, 3).clone().requires_grad_(True)     # (5C, H, W) with C = 1, H = 1
+    mx, my, a1, a2, b1, b2 = L._terms(st[None], 1)
+    assert a2[0, 0, 0, 0] == 0
+    (g,) = torch.autograd.grad(((a1 * a2) / (b1 * b2))[0, 0, 0] @ grad, st)
+    want = torch.stack([g[0], g[2], g[4], g[1]])    # dmu_x, de_xx, de_xy, dmu_y
+    torch.testing.assert_close(g[3], g[2], atol=1e-15, rtol=0)         # e_yy enters as e_xx does
+    torch_maps = torch.cat(L._grad_maps(st.detach()[None], grad.view(1, 1, 1, 3), 1, True), 1)[0]
+    numba_maps = np.empty((4, 1, 3))
+    _ssim_grad_maps(st.detach().numpy(), grad.view(1, 1, 3).numpy(), c1, c2, numba_maps)
+    for maps in (torch_maps, torch.from_numpy(numba_maps)):
+        assert torch.isfinite(maps).all()
+        torch.testing.assert_close(maps, want, atol=1e-12, rtol=1e-10)
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_ssim_on_cuda_is_autograd_through_the_convolutions():
     """The torch path of the written-out SSIM gradient on the GPU (tools/gpu_check.sh runs it)."""

@@ -103,12 +103,16 @@ def _ssim_grad_maps(st, grad, c1, c2, out):
         for i in range(H):
             for j in range(W):
                 mx, my, a1, a2, b1, b2 = _terms(st, C, c, i, j, c1, c2)
-                t = grad[c, i, j] * (a1 * a2) / (b1 * b2)
-                out[c, i, j] = 2 * t * (my / a1 - my / a2 - mx / b1 + mx / b2)
-                out[C + c, i, j] = -t / b2
-                out[2 * C + c, i, j] = 2 * t / a2
+                # no division by a1 or a2: they cross zero (anti-correlated or negative colours),
+                # and SSIM / a2 there was 0 / 0 (b1 >= c1 and b2 >= c2 do not)
+                q = grad[c, i, j] / (b1 * b2)
+                s, d = q * a1 * a2, q * (a2 - a1)
+                r = s * (1 / b2 - 1 / b1)
+                out[c, i, j] = 2 * (my * d + mx * r)
+                out[C + c, i, j] = -s / b2
+                out[2 * C + c, i, j] = 2 * q * a1
                 if want_y:
-                    out[3 * C + c, i, j] = 2 * t * (mx / a1 - mx / a2 - my / b1 + my / b2)
+                    out[3 * C + c, i, j] = 2 * (mx * d + my * r)
 
 
 @nb.njit(parallel=True, fastmath=FAST, **_jit)

@@ -37,6 +37,18 @@ def _terms(st: torch.Tensor, c: int):
     return mx, my, a1, a2, b1, b2
 
 
+def _grad_maps(st: torch.Tensor, grad: torch.Tensor, c: int, want_y: bool) -> list[torch.Tensor]:
+    """dL/dmu_x, dL/de_xx (= dL/de_yy), dL/de_xy and, with ``want_y``, dL/dmu_y for the upstream
+    gradient of the SSIM map: as blur_cpu._ssim_grad_maps, dividing by b1 and b2 only (a1 and a2
+    cross zero; SSIM / a2 was 0 / 0 there)."""
+    mx, my, a1, a2, b1, b2 = _terms(st, c)
+    q = grad / (b1 * b2)
+    s, d = q * a1 * a2, q * (a2 - a1)
+    r = s * (1 / b2 - 1 / b1)
+    maps = [2 * (my * d + mx * r), -s / b2, 2 * q * a1]
+    return maps + [2 * (mx * d + my * r)] if want_y else maps
+
+
 class _SSIM(torch.autograd.Function):
     """Per-pixel SSIM of x against y, (1, C, H, W) each, with its gradient written out: with the
     local means mu, second moments e and the blur B (its own adjoint: a symmetric window, zero
@@ -65,12 +77,7 @@ class _SSIM(torch.autograd.Function):
             gx, gy = ssim_backward(ctx.st, x[0].numpy(), y[0].numpy(), grad[0].numpy(), ctx.g.numpy(), C1, C2, want_y)
             return torch.from_numpy(gx)[None], (torch.from_numpy(gy)[None] if want_y else None), None
         c = x.shape[1]
-        mx, my, a1, a2, b1, b2 = _terms(ctx.st, c)
-        t = grad * (a1 * a2) / (b1 * b2)
-        maps = [2 * t * (my / a1 - my / a2 - mx / b1 + mx / b2), -t / b2, 2 * t / a2]
-        if want_y:
-            maps.append(2 * t * (mx / a1 - mx / a2 - my / b1 + my / b2))
-        bl = _blur_conv(torch.cat(maps, 1), ctx.g).split(c, 1)
+        bl = _blur_conv(torch.cat(_grad_maps(ctx.st, grad, c, want_y), 1), ctx.g).split(c, 1)
         gx = bl[0] + 2 * x * bl[1] + y * bl[2]
         return gx, (bl[3] + 2 * y * bl[1] + x * bl[2]) if want_y else None, None
 
