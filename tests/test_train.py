@@ -318,9 +318,11 @@ def test_nan_recovery_and_divergence(data):
         info = t.train_step()
     assert info["recovered"] and t.step == 5 and t.recoveries == 1
     assert all(torch.isfinite(p).all() for p in t.gaussians.params.values())
-    assert t.config.lr_boost == 0.5
+    # the first time at the same rates (a one-off NaN halving them for good cost a scan 2.9 dB)
     names = [g["name"] for g in t.optimizer.param_groups]
-    assert t.optimizer.param_groups[names.index("sh_dc")]["lr"] == pytest.approx(0.5 * lr0[names.index("sh_dc")])
+    assert t.config.lr_boost == 1.0    # the means' rate follows its schedule; the others as before
+    assert [g["lr"] for g in t.optimizer.param_groups if g["name"] != "means"] == \
+        [lr for lr, n in zip(lr0, names) if n != "means"]
     # training goes on from the snapshot, with finite parameters and loss
     for _ in range(6):
         info = t.train_step()
@@ -331,9 +333,12 @@ def test_nan_recovery_and_divergence(data):
     # inf in another parameter: recovered once more (the limit is 2)
     with torch.no_grad():
         t.gaussians.params["log_scales"][0] = float("inf")
-    with pytest.warns(RuntimeWarning):
+    with pytest.warns(RuntimeWarning, match="halved the learning rates"):
         assert t.train_step()["recovered"]
     assert t.recoveries == 2 and t.step == 10
+    # the second time the rates are halved
+    assert t.config.lr_boost == 0.5
+    assert t.optimizer.param_groups[names.index("sh_dc")]["lr"] == pytest.approx(0.5 * lr0[names.index("sh_dc")])
     # the third time is too many
     with torch.no_grad():
         t.gaussians.params["means"][:3] = float("nan")

@@ -321,11 +321,15 @@ class Trainer:
                                    "try a lower --iterations or another --seed")
         params_sd, opt_states, step, sstate = self._snapshot
         self._restore(params_sd, opt_states, sstate)
-        self.config.lr_boost *= 0.5
-        for g in self.optimizer.param_groups:
-            g["lr"] *= 0.5
+        # the first time, the same rates (the views come in another order): a one-off NaN that
+        # halved them for the rest of a scan cost it 2.3 dB; again, and they are halved each time
+        halve = self.recoveries > 1
+        if halve:
+            self.config.lr_boost *= 0.5
+            for g in self.optimizer.param_groups:
+                g["lr"] *= 0.5
         msg = (f"NaN/inf in the {what} at iteration {self.step}; restored the snapshot of iteration "
-               f"{step} and halved the learning rates")
+               f"{step}" + (" and halved the learning rates" if halve else ""))
         warnings.warn(msg, RuntimeWarning, stacklevel=2)
         log.warning(msg)
         self.step = step
