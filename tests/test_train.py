@@ -416,6 +416,24 @@ def test_our_adam_is_torch_adam_bit_for_bit():
         assert sa["step"].dtype == sb["step"].dtype and sa["step"].device == sb["step"].device
 
 
+def test_screen_size_pruning_removes_only_gaussians_over_15_percent_of_the_image():
+    """After prune_big_after a Gaussian whose screen radius passed 15 % of the long side (120 px at
+    800, gsplat's prune_scale2d) is pruned; the radii every Gaussian has at 64-128 px are kept
+    (INRIA's 20 px at 800 pruned all but the new ones there), also before prune_big_after."""
+    gen = torch.Generator().manual_seed(0)
+    s = DefaultStrategy(prune_big_after=10, grad_threshold=1e9)   # no growth: pruning alone
+    assert s.prune_screen_px / 800 == pytest.approx(0.15)
+    for step, pruned in ((11, [False, False, False, True]), (9, [False] * 4)):
+        gs = G.Gaussians.random_in_box(4, BOX_MIN, BOX_MAX, gen, opacity=0.5)
+        opt = _optimizer_with_row_ids(gs)
+        state = s.initialize_state(4)
+        state["max_radius"] = torch.tensor([2 / 64, 6 / 128, 0.14, 0.16])   # relative to the long side
+        before = gs.means.detach().clone()
+        info = s._grow_and_prune(gs, opt, state, step, extent=100.0)   # no Gaussian big in the world
+        assert info["pruned"] == sum(pruned)
+        assert torch.equal(gs.means.detach(), before[~torch.tensor(pruned)])
+
+
 def test_prune_append_reset_keep_adam_rows_aligned():
     gen = torch.Generator().manual_seed(0)
     gs = G.Gaussians.random_in_box(20, BOX_MIN, BOX_MAX, gen)

@@ -20,7 +20,10 @@ class DefaultStrategy:
     split_factor: float = 1.6         # split children get scale / 1.6
     prune_opacity: float = 0.005
     prune_scale: float = 0.1          # after prune_big_after: prune scale > 0.1 * extent ...
-    prune_screen_px: float = 20.0     # ... or screen radius > 20 px (at 800 px; scaled)
+    prune_screen_px: float = 120.0    # ... or screen radius > 120 px at 800 px (scaled: 15 % of the long
+    # side, gsplat's prune_scale2d). INRIA's 20 px (2.5 %) is 1.6 px at 64 px and 3.2 px at 128, below
+    # the radius of nearly every Gaussian there: each densification step pruned all but its new
+    # ones, and at 40 views the engine mesh collapsed to a few hundred Gaussians
     prune_big_after: int = 3000
     densify_from: int = 500
     densify_until: int = 15000
