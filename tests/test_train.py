@@ -640,6 +640,16 @@ def test_coarse_to_fine_stages(data):
     assert ScanConfig(quality="artist", stages="none").validate().resolved().stages == "none"
 
 
+def test_default_gaussian_budget_is_sized_to_the_resolution():
+    """max_gaussians 0 (the default): half a Gaussian per pixel of a square capture, at least
+    8,000 and at least init_points; the scan's default densification gets it; a set value stays."""
+    from auto3r.core.scan.loop import train_config
+    assert [ScanConfig(**kw).validate().resolved().max_gaussians for kw in
+            ({}, {"quality": "preview"}, {"resolution": 256}, {"init_points": 9000, "quality": "preview"},
+             {"max_gaussians": 12345})] == [8192, 8000, 32768, 9000, 12345]
+    assert train_config(ScanConfig()).strategy.max_gaussians == 8192
+
+
 # --- the SSIM loss on the CPU (core/render/blur_cpu.py, core/training/losses.py) ----------------
 
 @pytest.mark.parametrize("kernels", [True, False], ids=["numba", "torch"])

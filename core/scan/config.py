@@ -120,6 +120,7 @@ MAX_SAMPLES = 4096
 MAX_CANDIDATES = 4096
 MAX_VIEWS = 1024
 MAX_GAUSSIANS = 10_000_000
+AUTO_GAUSSIANS_MIN = 8_000   # max_gaussians 0: this, or half a Gaussian per pixel where more
 AUTO_VALIDATION_VIEWS = 8   # validation_views -1 on a Blender capture (docs/results.md §5: the estimate's error)
 
 DEFAULT_OBJECT = "suzanne"   # the built-in target (a textured, subdivided Suzanne)
@@ -238,7 +239,9 @@ class ScanConfig:
     hdri: str = _opt("courtyard", "Blender world HDRI: city courtyard forest interior night studio "
                      "sunrise sunset")
     init_points: int = _opt(5000, "random initial Gaussians inside the object's bounds")
-    max_gaussians: int = _opt(200_000, "densification stops at this many Gaussians (densify default)")
+    max_gaussians: int = _opt(0, "the default densification stops at this many Gaussians (0: sized to the "
+                              "resolution, half a Gaussian per pixel of a square capture, at least 8,000: 8,192 "
+                              "at 128 px, where it measured 0.3-0.4 dB above no budget in 60 % of the time)")
     densify: Densify = _opt(Densify.AUTO, "how the Gaussians grow: auto (the quality preset's: mcmc for artist and hero, "
                             "else default), default (INRIA's clone, split and prune on screen gradients, up to "
                             "max_gaussians) or mcmc (3DGS as Markov chain Monte Carlo: nearly transparent Gaussians "
@@ -291,8 +294,10 @@ class ScanConfig:
         # measured on the twin (docs/results.md): the refinement moves exact poses too, and on the
         # duck it cost more than the pose errors it corrects; calibration is what helps: opt-in
         pose_refine = Switch.OFF if self.pose_refine is Switch.AUTO else self.pose_refine
+        side = self.resolution or p.resolution
+        max_gaussians = self.max_gaussians or max(AUTO_GAUSSIANS_MIN, side * side // 2, self.init_points)
         return replace(self, mode=mode, densify=densify, antialias=antialias, pose_refine=pose_refine,
-                       denoise=denoise,
+                       denoise=denoise, max_gaussians=max_gaussians,
                        **{k: getattr(p, k) if getattr(self, k) is None else getattr(self, k)
                           for k in ("resolution", "iterations", "samples", "stages")})
 
