@@ -4,13 +4,17 @@ model, holes), recorded to a file that plays back bit for bit, twice alike; read
 errors for a missing or garbage recording, a camera that sends nothing, and no camera at all."""
 from __future__ import annotations
 
+import importlib.util
 import sys
 import time
 
 import numpy as np
 import pytest
 
-rs = pytest.importorskip("pyrealsense2")
+if importlib.util.find_spec("pyrealsense2") is None:
+    pytest.skip("needs pyrealsense2", allow_module_level=True)
+from auto3r.core.robot.camera import _rs  # noqa: E402
+rs = _rs()   # with libusb-package's libusb-1.0 where the system has none
 
 from auto3r.core.robot.camera import CameraError, Frame, Intrinsics, RealSenseCamera  # noqa: E402
 from auto3r.core.robot.twin_camera import (BASELINE_M, DEPTH_UNITS_M, STEREO_FOCAL_PX_640,  # noqa: E402

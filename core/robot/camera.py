@@ -50,13 +50,33 @@ class CameraError(RuntimeError):
 
 
 def _rs():
-    """pyrealsense2, imported on first use."""
+    """pyrealsense2, imported on first use. Its wheel links the system's libusb-1.0; on a machine
+    without one, libusb-package's copy (same soname) is loaded first."""
     try:
         import pyrealsense2 as rs
-    except ImportError:
-        raise CameraError("pyrealsense2 is not installed, which the RealSense camera needs: "
-                          "pip install pyrealsense2") from None
+    except ImportError as e:
+        if "libusb" not in str(e):
+            raise CameraError("pyrealsense2 is not installed, which the RealSense camera needs: "
+                              "pip install pyrealsense2") from None
+        if not _load_libusb():
+            raise CameraError("pyrealsense2 needs libusb-1.0, which this machine lacks: "
+                              "pip install libusb-package (or apt-get install libusb-1.0-0)") from None
+        import pyrealsense2 as rs
     return rs
+
+
+def _load_libusb() -> bool:
+    """Load libusb-package's libusb-1.0 process-wide (True), so a library linking it finds it."""
+    import ctypes
+    try:
+        import libusb_package
+        path = libusb_package.get_library_path()
+        if path is None:
+            return False
+        ctypes.CDLL(str(path), mode=ctypes.RTLD_GLOBAL)
+    except (ImportError, OSError):
+        return False
+    return True
 
 
 def _one_line(e: BaseException) -> str:
