@@ -241,7 +241,7 @@ class ScanConfig:
     init_points: int = _opt(5000, "random initial Gaussians inside the object's bounds")
     max_gaussians: int = _opt(0, "the default densification stops at this many Gaussians (0: sized to the "
                               "resolution, half a Gaussian per pixel of a square capture, at least 8,000: 8,192 "
-                              "at 128 px, where it measured 0.2-0.4 dB above no budget in 60 % of the time)")
+                              "at 128 px, where it measured 0.2-0.4 dB above no budget in 0.6 times the time)")
     densify: Densify = _opt(Densify.AUTO, "how the Gaussians grow: auto (the quality preset's: mcmc for artist and hero, "
                             "else default), default (INRIA's clone, split and prune on screen gradients, up to "
                             "max_gaussians) or mcmc (3DGS as Markov chain Monte Carlo: nearly transparent Gaussians "
