@@ -13,13 +13,12 @@ import pytest
 
 if importlib.util.find_spec("pyrealsense2") is None:
     pytest.skip("needs pyrealsense2", allow_module_level=True)
-from auto3r.core.robot.camera import _rs  # noqa: E402
-rs = _rs()   # with libusb-package's libusb-1.0 where the system has none
-
-from auto3r.core.robot.camera import CameraError, Frame, Intrinsics, RealSenseCamera  # noqa: E402
+from auto3r.core.robot.camera import CameraError, Frame, Intrinsics, RealSenseCamera, _rs  # noqa: E402
 from auto3r.core.robot.twin_camera import (BASELINE_M, DEPTH_UNITS_M, STEREO_FOCAL_PX_640,  # noqa: E402
                                            SUBPIXEL_PX, CameraTwin)
 from auto3r.core.robot.piper import d435_intrinsics  # noqa: E402
+
+rs = _rs()   # with libusb-package's libusb-1.0 where the system has none
 
 H, W = 480, 640
 PLANE_M, SQUARE_M, NEAR_M = 1.0, 0.6, 0.15

@@ -685,7 +685,6 @@ def test_ssim_with_its_written_out_gradient_is_autograd_through_the_convolutions
     assert torch.autograd.gradcheck(lambda t: L.ssim_map(t, gt), (img,))
 
 
-
 def test_ssim_gradient_is_finite_where_the_covariance_term_is_zero():
     """Where 2 sigma_xy + C2 is exactly 0 (anti-correlated images; it happened in a scan at one
     pixel and the blur spread the NaN over 11x11 pixels and 406 Gaussians) SSIM's gradient is
@@ -709,6 +708,7 @@ def test_ssim_gradient_is_finite_where_the_covariance_term_is_zero():
     for maps in (torch_maps, torch.from_numpy(numba_maps)):
         assert torch.isfinite(maps).all()
         torch.testing.assert_close(maps, want, atol=1e-12, rtol=1e-10)
+
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_ssim_on_cuda_is_autograd_through_the_convolutions():

@@ -10,6 +10,7 @@ out=${OUT:-out/gpu}
 mkdir -p "$out"
 pkg=$(mktemp -d) && ln -s "$PWD" "$pkg/auto3r" || exit 1   # the repository as the package auto3r
 export PYTHONPATH="$pkg" PYTHONUNBUFFERED=1
+set -o pipefail   # a test run's status, not tee's
 python3 -c "import torch; assert torch.cuda.is_available(), 'no CUDA device'; print(torch.cuda.get_device_name(0), torch.__version__)" || exit 1
 python3 -m pytest -q -p no:cacheprovider tests/test_render.py -k "cuda or tiled" 2>&1 | tee "$out/tests.log"
 rc=$?
