@@ -500,7 +500,7 @@ def test_auto_mode_selects_only_where_it_was_measured_to_pay():
     the robot's travel, budget and path selection; an explicit mode is kept."""
     from auto3r.core.scan.config import ScanMode
     assert ScanConfig().mode is ScanMode.AUTO
-    for kw, views in (({}, 20), ({"layout": "hemisphere"}, 20), ({"policy": "auto3r", "views": 32}, 32),
+    for kw, views in (({}, 40), ({"layout": "hemisphere"}, 40), ({"policy": "auto3r", "views": 32}, 32),
                       ({"layout": "robot", "views": 12}, 12)):
         c = ScanConfig(**kw).validate().resolved()
         assert c.mode is ScanMode.FIXED and c.views == views and ScanConfig(**kw).pool_size == views, kw

@@ -190,7 +190,10 @@ def test_the_stop_rule_refuses_a_case_the_calibration_did_not_see(replay, wide):
     for layout in ("robot", "hemisphere"):
         with pytest.raises(ValueError, match=f"calibrated for the sphere layout only, not {layout}"):
             make_estimator(ScanConfig(layout=layout, stop_gain=0.3, validation_views=0))
-    assert make_estimator(ScanConfig(resolution=128, stop_gain=0.3, validation_views=0)) is not None
+    assert make_estimator(ScanConfig(resolution=128, views=20, stop_gain=0.3, validation_views=0)) is not None
+    # the default budget (40 views) is beyond what the fit saw: refused, not guessed
+    with pytest.raises(ValueError, match="calibrated for scans of 20 views only, not 40"):
+        make_estimator(ScanConfig(resolution=128, stop_gain=0.3, validation_views=0))
     # without a stop rule the scan goes on and says the estimate is rough
     res = _scan(replay, views=4)
     assert "not 32 px" in res.metrics["estimate_rough"] and "not 32 px" in res.steps[0]["estimate_rough"]

@@ -167,7 +167,8 @@ class ScanConfig:
                        "view farthest from the captured ones), fisherrf (Fisher information), random",
                        metavar="{" + ",".join(SHIPPED) + "}")
     uq_weights: str = _opt("", "Auto3R uncertainty-model weights (empty: the shipped ones)")
-    views: int = _opt(20, "views to capture and train on")
+    views: int = _opt(40, "views to capture and train on (40: measured 1.0-1.4 dB above 20 at the same training "
+                      "time, for 20 more captures; an active scan's budget)")
     initial_views: int = _opt(4, "views before the first selection: the first view (first_view), then farthest points")
     first_view: int = _opt(0, "the candidate the first views spread from (-1: one drawn from the seed, so every "
                            "seed, also of a policy without randomness, starts elsewhere)")
@@ -303,9 +304,10 @@ class ScanConfig:
 
     def auto_mode(self) -> ScanMode:
         """What ``mode`` auto means for these settings. Measured (docs/results.md, planned or active):
-        20 well-spread views trained from the start match the best active scan on the development
-        objects (+0.09 dB for it, 18 pairs) and beat the one-phase scan by 0.29 dB, are ahead at 8
-        views and on five held-out real meshes (+1.42 dB), in about half the time; on the robot a
+        well-spread views trained from the start match the best active scan on the development
+        objects at 20 views (+0.09 dB for it, 18 pairs) and beat the one-phase scan by 0.29 dB, are
+        ahead at 8 views and on five held-out real meshes (+1.42 dB), in about half the time, and 40
+        of them add 1.0-1.4 dB over 20 in the same training time (the views default); on the robot a
         planned tour of spread reachable poses is level with selection on held-out meshes (-0.04 dB,
         25 pairs) in 7.6 fewer robot seconds. So selection is used only where it is asked for: an
         early stop from the estimate, a named policy or uncertainty model, the two-phase selection,
