@@ -235,6 +235,7 @@ class _Streams:
     def __init__(self, rs, color, depth, playback=None):
         self.rs, self.playback, self.sensors = rs, playback, ()
         self.closed = threading.Event()
+        self.busy = _Busy()   # callbacks still running (a playback's keep running after its end)
         self.queues = (queue.Queue(4), queue.Queue(4))
         self.held = [None, None]   # a frame taken from a queue, not yet used
         try:
@@ -244,7 +245,7 @@ class _Streams:
             if playback is not None:   # else the reader starts with the first sensor and the
                 playback.pause()       # other one misses its first frame (1 replay in 8 measured)
             for sensor, q in zip(self.sensors, self.queues):
-                sensor.start(_sink(q, self.closed))
+                sensor.start(_sink(q, self.closed, self.busy))
             if playback is not None:
                 playback.resume()
         except RuntimeError as e:
@@ -301,23 +302,48 @@ class _Streams:
                     stop()
                 except RuntimeError:
                     pass   # a playback stops its sensors itself at the end
+        # a frame a callback still holds keeps its device alive: wait for them to return, or the
+        # last reference may go on librealsense's own thread, which aborts the process (seen once
+        # in a loaded test run; 'Resource deadlock avoided' on a destroyed device)
+        self.busy.wait_idle(2.0)
         for q in self.queues:   # release the frames here, not on a librealsense thread
             while not q.empty():
                 q.get_nowait()
         self.sensors, self.held, self.queues, self.playback = (), [None, None], (), None
 
 
-def _sink(q: queue.Queue, closed: threading.Event):
+class _Busy:
+    """How many sensor callbacks are running, and a wait until none is."""
+
+    def __init__(self):
+        self.n, self.cond = 0, threading.Condition()
+
+    def __enter__(self):
+        with self.cond:
+            self.n += 1
+
+    def __exit__(self, *exc):
+        with self.cond:
+            self.n -= 1
+            self.cond.notify_all()
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        with self.cond:
+            return self.cond.wait_for(lambda: self.n == 0, timeout_s)
+
+
+def _sink(q: queue.Queue, closed: threading.Event, busy: _Busy):
     """A sensor callback: the frame into ``q``, waiting while it is full (until ``closed``). It
     holds nothing that owns a device: librealsense may drop it on its own thread, and a device
-    destroyed there ends the process ('Resource deadlock avoided')."""
+    destroyed there ends the process ('Resource deadlock avoided'); ``busy`` counts it while it runs."""
     def put(frame) -> None:
-        frame.keep()
-        while not closed.is_set():
-            try:
-                return q.put(frame, timeout=0.05)
-            except queue.Full:
-                pass
+        with busy:
+            frame.keep()
+            while not closed.is_set():
+                try:
+                    return q.put(frame, timeout=0.05)
+                except queue.Full:
+                    pass
     return put
 
 
