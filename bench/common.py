@@ -51,10 +51,10 @@ def preset_config(preset: dict, seed: int = 0, policy: str = "auto3r", **setting
     from auto3r.core.scan import ScanConfig
     extra = {k: preset[k] for k in ("layout", "object_size") if k in preset}
     settings.setdefault("mode", "active")   # the policies' runs select (the product's auto would not here)
-    return ScanConfig(resolution=preset["resolution"], candidates=preset["candidates"],
-                      eval_views=preset["test_views"], iterations=preset["iterations"], samples=preset["samples"],
-                      initial_views=preset["initial_views"], views=preset["final_views"], seed=seed, policy=policy,
-                      **{**extra, **settings})
+    base = dict(resolution=preset["resolution"], candidates=preset["candidates"], eval_views=preset["test_views"],
+                iterations=preset["iterations"], samples=preset["samples"], initial_views=preset["initial_views"],
+                views=preset["final_views"], seed=seed, policy=policy)
+    return ScanConfig(**{**base, **extra, **settings})   # settings (--scan-opt) override the preset's
 
 
 # the scan states bench/uq_correlation.py and uq_pixel_mean.py score: (training views, iterations)
