@@ -167,7 +167,7 @@ def test_install_into_fresh_blender_profile(built_zip, other_line_zip, tmp_path)
     assert out["install"] == ["FINISHED"]
     assert out["enabled"] == [True, True] and out["in_preferences"]
     assert Path(out["module_file"]) == extensions / "user_default" / "auto3r" / "__init__.py"
-    assert out["operator"] and out["panel"] and out["scene_settings"] == 20
+    assert out["operator"] and out["panel"] and out["scene_settings"] == 40
     assert out["operator_module"] == "bl_ext.user_default.auto3r.operators.io"
     assert out["import"] == ["FINISHED"] and out["imported_vertices"] == 3
     assert out["place"] == ["FINISHED"] and out["scan"] == ["FINISHED"]

@@ -48,7 +48,7 @@ def test_register_unregister_twice(blender):
         assert bpy.types.AUTO3R_PT_main.bl_category == "Auto3R"
         s = bpy.context.scene.auto3r
         assert (s.output_dir, s.views, s.resolution, s.iterations, s.samples, s.seed, s.eval_views) \
-            == ("//auto3r_scan", 20, 128, 3000, 32, 0, 16)  # ScanConfig's Standard preset
+            == ("//auto3r_scan", 40, 128, 3000, 32, 0, 16)  # ScanConfig's Standard preset
         assert (s.layout, s.candidates, s.auto_radius, s.quality) == ("SPHERE", 64, True, "STANDARD")
         assert s.method in ("AUTO3R", "COVERAGE")  # Auto3R once its policy exists
         assert bpy.types.Scene.bl_rna.properties["auto3r"].fixed_type.identifier == "AUTO3R_PG_settings"
