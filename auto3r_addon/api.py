@@ -63,8 +63,10 @@ def log_progress(info: dict) -> None:
         psnr = f"; held-out PSNR {info['psnr_mean']:.2f}" if info.get("psnr_mean") is not None else ""
         pred = (f"; predicted {info['predicted_psnr_mean']:.2f}" if info.get("predicted_psnr_mean") is not None
                 else "")
-        print(f"[auto3r] selected candidate {info['selected']} at iteration {info['iteration']} "
-              f"({info['views'] + 1} views; {info['selection_ms']:.0f} ms{psnr}{pred})", flush=True)
+        picks = info.get("batch") or [info["selected"]]
+        which = f"candidate {picks[0]}" if len(picks) == 1 else "candidates " + ", ".join(map(str, picks))
+        print(f"[auto3r] selected {which} at iteration {info['iteration']} "
+              f"({info['views'] + len(picks)} views; {info['selection_ms']:.0f} ms{psnr}{pred})", flush=True)
     elif stage == "stop":
         print(f"[auto3r] no more views after {info['views']}: {info['stopped']}; training the rest of the "
               f"budget", flush=True)

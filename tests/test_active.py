@@ -49,7 +49,7 @@ def _setup(replay) -> ScanSetup:
 
 
 def _scan(replay, policy, seed=0, iterations=240, final=8, calls=None, should_stop=None, first_view=0, **kw):
-    """An active scan of the replayed pools with run_scan; the ScanResult."""
+    """A one-phase active scan of the replayed pools with run_scan, one view a step; the ScanResult."""
     cands, tests, meta = replay
 
     def capture(pool, i):
@@ -60,7 +60,7 @@ def _scan(replay, policy, seed=0, iterations=240, final=8, calls=None, should_st
     name = policy if isinstance(policy, str) else policy.name
     config = ScanConfig(mode="active", candidates=len(cands), eval_views=len(tests), initial_views=3, views=final,
                         iterations=iterations, seed=seed, init_points=800, policy=name, resolution=len(cands[0].rgb),
-                        first_view=first_view)
+                        first_view=first_view, select_iterations=0)
     return run_scan(config, _setup(replay), capture, should_stop=should_stop,
                     policy=None if isinstance(policy, str) else policy, **kw)
 
@@ -444,7 +444,8 @@ def test_coverage_with_nothing_captured(replay):
 def _two_phase(replay, **kw):
     cands, tests, meta = replay
     base = dict(mode="active", candidates=len(cands), eval_views=len(tests), initial_views=3, views=8, iterations=240,
-                init_points=800, policy="coverage", resolution=len(cands[0].rgb), first_view=0)
+                init_points=800, policy="coverage", resolution=len(cands[0].rgb), first_view=0, select_iterations=0,
+                views_per_step=1)
     config = ScanConfig(**{**base, **kw})
     return config, lambda pool, i: (cands if pool is Pool.CANDIDATE else tests)[i]
 
@@ -471,6 +472,64 @@ def test_a_two_phase_scan_is_a_fixed_scan_of_the_views_it_chose(replay):
         _two_phase(replay, select_iterations=120, mode="fixed")[0].validate()
     with pytest.raises(ConfigError, match="select_iterations.*too few"):
         _two_phase(replay, select_iterations=5)[0].validate()
+
+
+def test_views_per_step_adds_a_spaced_batch_from_one_selection(replay, tmp_path):
+    from auto3r.core.scan.checkpoint import ScanStore
+    from auto3r.core.scan.protocol import CaptureCancelled
+    config, capture = _two_phase(replay, select_iterations=120, views_per_step=2)
+    one = run_scan(_two_phase(replay, select_iterations=120)[0], _setup(replay), capture)
+    two = run_scan(config, _setup(replay), capture)
+    assert two.metrics["views"] == 8 and two.metrics["completed"] and len(set(two.captured)) == 8
+    assert [len(s.get("batch", [s["selected"]])) for s in two.steps] == [2, 2, 1]     # 5 views from 3 selections
+    assert [s["step"] for s in two.steps] == [0, 2, 4]
+    assert two.steps[0]["selected"] == one.steps[0]["selected"]    # the same scores' best first
+    setup = _setup(replay)
+    for s in two.steps[:2]:    # the second pick: not simply the second-best score when it sits by the first
+        a, b = s["batch"]
+        assert s["scores"][a] == max(s["scores"].values())
+        order = sorted(s["scores"], key=s["scores"].get, reverse=True)
+        d = lambda i, j: np.linalg.norm(setup.candidates[i].center - setup.candidates[j].center)
+        assert b == order[1] or d(a, order[1]) < d(a, b)
+    # a capture cancelled inside a batch: the step is undone whole, and the resumed scan is the same scan
+    store, calls = ScanStore(tmp_path), {"n": 0}
+
+    def failing(pool, i):
+        if pool is Pool.CANDIDATE and i == two.steps[1]["batch"][1]:
+            calls["n"] += 1
+            if calls["n"] == 1:
+                raise CaptureCancelled()
+        return capture(pool, i)
+    first = run_scan(config, _setup(replay), failing, store=store)
+    assert first.cancelled and store.load()["captured"] == two.captured[:5]
+    res = run_scan(config, _setup(replay), failing, store=store, resume=store.load())
+    assert res.metrics["completed"] and res.captured == two.captured
+    for k, v in two.trainer.gaussians.params.items():
+        assert torch.equal(v, res.trainer.gaussians.params[k]), k
+    with pytest.raises(ConfigError, match="views_per_step"):
+        ScanConfig(mode="fixed", views_per_step=2).validate()
+    with pytest.raises(ConfigError, match="views_per_step"):
+        ScanConfig(layout="robot", views=12, views_per_step=2).validate()
+    assert ScanConfig(views_per_step=4).validate().resolved().mode.value == "active"
+
+
+def test_the_active_recipe_follows_the_measurements():
+    """An active scan chooses on a provisional reconstruction of half the budget, four views a
+    selection; one phase and one view a step with a stop target and on the robot; explicit
+    settings are kept, and fixed mode has neither."""
+    recipe = lambda **kw: (lambda c: (c.select_iterations, c.views_per_step))(ScanConfig(**kw).validate().resolved())
+    assert recipe(mode="active") == (1500, 4)
+    assert recipe(mode="active", quality="preview") == (500, 4)
+    assert recipe(mode="active", iterations=5000) == (2500, 4)
+    assert recipe(mode="active", stop_gain=0.2) == (0, 1) == recipe(stop_at=30.0)
+    assert recipe(layout="robot", views=12, mode="active") == (0, 1)
+    assert recipe(mode="active", select_iterations=0) == (0, 1)
+    assert recipe(mode="active", views_per_step=2) == (1500, 2)
+    assert recipe(mode="active", select_iterations=0, views_per_step=3) == (0, 3)
+    assert recipe() == (0, 1) == recipe(mode="fixed")
+    for bad in ({"select_iterations": -2, "mode": "active"}, {"views_per_step": -1, "mode": "active"}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            ScanConfig(**bad).validate()
 
 
 @pytest.mark.parametrize("stop_at", [20, 200])    # in the provisional phase; in the final one

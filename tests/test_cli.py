@@ -148,12 +148,14 @@ def test_active_and_fixed_scans(tmp_path, policy):
         return
     assert m["config"]["mode"] == "active"
     assert m["config"]["policy"] == ("auto3r" if policy == "active" else policy)
-    assert len(m["steps"]) == 2 and len(m["captured"]) == 6 == len(set(m["captured"]))
+    # the measured recipe: chosen on a provisional reconstruction of half the budget, 4 views a selection
+    assert m["config"]["select_iterations"] == 100 and m["config"]["views_per_step"] == 4
+    assert len(m["steps"]) == 1 and len(m["captured"]) == 6 == len(set(m["captured"]))
     for s in m["steps"]:
-        assert s["selected"] in m["captured"] and s["selection_ms"] > 0
+        assert s["selected"] == s["batch"][0] and s["batch"] == m["captured"][4:] and s["selection_ms"] > 0
         assert math.isfinite(s["psnr_mean"]) and math.isfinite(s["psnr_worst5"])
         assert len(s["scores"]) == 10 - s["views"]
-    assert "selected candidate" in r.stdout
+    assert f"selected candidates {m['captured'][4]}, {m['captured'][5]} at iteration" in r.stdout
 
 
 @pytest.mark.parametrize("content", [b"", b"garbage, not torch"])

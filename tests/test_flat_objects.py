@@ -25,9 +25,9 @@ from test_cli import TINY, auto3r
 pytestmark = [pytest.mark.blender,
               pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs the bpy module")]
 
-# the in-process scans: small and quick (16 candidates, 32 px, 60 iterations)
+# the in-process scans: small and quick (16 candidates, 32 px, 60 iterations), one phase, a view a step
 SMALL = dict(mode="active", candidates=16, views=6, initial_views=2, eval_views=2, resolution=32, iterations=60, samples=4,
-             warmup=0, estimate=False, init_points=800)
+             warmup=0, estimate=False, init_points=800, select_iterations=0)
 
 
 def write_card(folder: Path, u, v, half=(0.5, 0.35)) -> Path:

@@ -153,13 +153,14 @@ def test_blocking_scan_colours_marks_exports(addon, tmp_path):
         assert cam["auto3r_captured"] and cam["auto3r_capture_order"] == order
         assert marker_material(bpy, i) == C.CAPTURED_MATERIAL
         assert bpy.data.objects[f"Auto3R Label {i:03d}"].data.body == str(order)
-    # score colours and history: 2 selection steps (4 initial views + 2 selected)
+    # score colours and history: 1 selection adding 2 views (4 initial views + 2 selected; active
+    # mode's recipe: up to 4 views a selection)
     steps = metrics["steps"]
-    assert len(steps) == 2
+    assert len(steps) == 1 and steps[0]["batch"] == job.captured[4:]
     for i in set(range(8)) - set(job.captured):
         cam = bpy.data.objects[f"Auto3R Cand {i:03d}"]
         hist = list(cam["auto3r_score_history"])
-        assert len(hist) == 2
+        assert len(hist) == 1
         assert hist == pytest.approx([st["scores"][str(i)] if str(i) in st["scores"] else st["scores"][i]
                                       for st in steps])
         t = cam["auto3r_score_norm"]

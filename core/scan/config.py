@@ -259,9 +259,14 @@ class ScanConfig:
                            "views, held-out ones included, come out nearer the clean image than 32 samples give "
                            "(auto: the quality preset's; on or off)")
     warmup: int = _opt(300, "no view is added before this iteration (capped at a quarter of the budget)")
-    select_iterations: int = _opt(0, "active: choose the views on a provisional reconstruction of this many "
-                                  "iterations, then train a fresh one for --iterations on all of them (0: one "
-                                  "reconstruction, the views added while it trains)")
+    select_iterations: int = _opt(-1, "active: choose the views on a provisional reconstruction of this many "
+                                  "iterations, then train a fresh one for --iterations on all of them (-1, auto: "
+                                  "half of --iterations, except with a stop target or on the robot layout, where it "
+                                  "is 0; 0: one reconstruction, the views added while it trains)")
+    views_per_step: int = _opt(0, "active: views each selection adds, the best-scored one and then each next the "
+                               "best after damping the candidates near the ones just picked: this many times fewer "
+                               "selections, so about as many times less time choosing (0, auto: 4 in a two-phase "
+                               "scan, else 1; above 1 not on the robot layout)")
     seed: int = _opt(0, "random seed (initialisation, the random policy)")
     # bookkeeping
     eval_each_step: bool = _opt(True, "evaluate the held-out views at every selection step (the curve)")
@@ -297,10 +302,27 @@ class ScanConfig:
         pose_refine = Switch.OFF if self.pose_refine is Switch.AUTO else self.pose_refine
         side = self.resolution or p.resolution
         max_gaussians = self.max_gaussians or max(AUTO_GAUSSIANS_MIN, side * side // 2, self.init_points)
+        select_iterations, views_per_step = self._selection_recipe(mode, self.iterations or p.iterations)
         return replace(self, mode=mode, densify=densify, antialias=antialias, pose_refine=pose_refine,
-                       denoise=denoise, max_gaussians=max_gaussians,
+                       denoise=denoise, max_gaussians=max_gaussians, select_iterations=select_iterations,
+                       views_per_step=views_per_step,
                        **{k: getattr(p, k) if getattr(self, k) is None else getattr(self, k)
                           for k in ("resolution", "iterations", "samples", "stages")})
+
+    def _selection_recipe(self, mode: ScanMode, iterations: int) -> tuple[int, int]:
+        """(select_iterations, views_per_step) with auto (-1, 0) made concrete. Measured at 40 views
+        (docs/results.md, planned or active): choosing on a provisional reconstruction of half the
+        budget, four views a selection, then training afresh on them is level with well-spread views
+        on the mean and ahead on the worst views, in about twice their time (the one-phase scan is
+        0.3 dB behind them). Not measured with a stop target (its estimate would judge the provisional
+        reconstruction) nor on the robot (one pick a move): one phase, one view a step there."""
+        if mode is not ScanMode.ACTIVE:     # explicit values stay, for validate() to refuse
+            return max(self.select_iterations, 0), max(self.views_per_step, 1)
+        robot = self.layout is Layout.ROBOT
+        select = self.select_iterations
+        if select == -1:
+            select = 0 if (self.stop_at or self.stop_gain or robot) else iterations // 2
+        return select, self.views_per_step or (4 if select > 0 and not robot else 1)
 
     def auto_mode(self) -> ScanMode:
         """What ``mode`` auto means for these settings. Measured (docs/results.md, planned or active):
@@ -312,7 +334,8 @@ class ScanConfig:
         25 pairs) in 7.6 fewer robot seconds. So selection is used only where it is asked for: an
         early stop from the estimate, a named policy or uncertainty model, the two-phase selection,
         or the robot's travel-aware, budgeted or path selection."""
-        if (self.stop_at or self.stop_gain or self.select_iterations or self.policy != DEFAULT_POLICY
+        if (self.stop_at or self.stop_gain or self.select_iterations > 0 or self.views_per_step > 1
+                or self.policy != DEFAULT_POLICY
                 or self.uq_weights or self.travel or self.robot_budget or self.path_frames):
             return ScanMode.ACTIVE
         return ScanMode.FIXED
@@ -374,7 +397,14 @@ class ScanConfig:
                    "{warmup}, {eval_every} and {checkpoint_every} must be at least 0",
                    ("warmup", "eval_every", "checkpoint_every")),
                   (c.select_iterations >= 0 and (active or not c.select_iterations),
-                   "{select_iterations} must be at least 0, and is for {mode} active only", ("select_iterations", "mode")),
+                   "{select_iterations} must be -1 (auto), 0 (one phase) or more, and above 0 is for {mode} "
+                   "active only", ("select_iterations", "mode")),
+                  (c.views_per_step >= 1 and (active or c.views_per_step == 1),
+                   "{views_per_step} must be 0 (auto) or more, and above 1 is for {mode} active only",
+                   ("views_per_step", "mode")),
+                  (c.views_per_step == 1 or c.layout is not Layout.ROBOT,
+                   "{views_per_step} above 1 is for the sphere and hemisphere {layout}: the arm's moves are "
+                   "planned one pick at a time", ("views_per_step", "layout")),
                   (not active or 1 <= c.initial_views <= c.views,
                    "{initial_views} must be between 1 and {views}", ("initial_views", "views")),
                   (not active or -1 <= c.first_view < c.candidates,

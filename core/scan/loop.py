@@ -26,6 +26,7 @@ from .config import ScanConfig, ScanMode, Switch
 from .evaluation import MeasuredEstimate, evaluate
 from .protocol import FG_MIN, CaptureCancelled, CaptureFailed, Pool, view_name
 from .policies import Policy, SelectionCancelled, SelectionContext, get_policy, select
+from .policies.auto3r import SPACING_DEG, spacing
 from .schedule import view_schedule
 from .setup import ScanSetup
 
@@ -423,7 +424,8 @@ class _ScanLoop:
         self.estimate_seconds += time.perf_counter() - t0
         return {**est, "estimate_rough": self.estimate_rough} if self.estimate_rough else est
 
-    def _select_and_add(self, step: int) -> None:
+    def _select_and_add(self, step: int) -> int:
+        """One selection: the views it adds (``views_per_step``), as schedule slots used."""
         tr = self.trainer
         before = self._loop_state()     # what a stop during this selection goes back to
         rec = {"step": step, "iteration": tr.step, "views": len(tr.views)}
@@ -445,7 +447,7 @@ class _ScanLoop:
                                        self.rng, self.setup.center, self.should_stop, self.setup.radius, cache)
                 if self.robot is not None and self.robot.path_frames:
                     self._take_path(ctx, rec, before)
-                    return
+                    return 1
                 idx, scores, dt = select(self.policy, ctx)
                 dt_all += dt
                 if self.robot is not None:
@@ -464,18 +466,53 @@ class _ScanLoop:
                 if view is not None:
                     break
                 before = self._loop_state()   # a stop from here on resumes with this pick left out
+            views = [view] + self._more_picks(available, scores, min(self.config.views_per_step,
+                                                                      len(self.schedule) - step) - 1, step)
         except BaseException:
             self.rng.bit_generator.state = before["rng"]   # a resumed scan selects again, identically
+            self.captured, self.view_names = list(before["captured"]), list(before["view_names"])
+            self.blind = [(int(i), int(s)) for i, s in before["blind"]]   # the step is taken whole or not at all
             raise
-        tr.add_view(view)
+        for v in views:
+            tr.add_view(v)
         blind = [i for i, s in self.blind if s == step]
         if blind:
             rec["blind"] = blind
         rec.update(selected=idx, selection_ms=dt_all * 1e3, ms_per_candidate=dt * 1e3 / len(available),
                    capture_ms=(time.perf_counter() - t0) * 1e3,
                    scores={int(i): float(s) for i, s in zip(available, scores)})
+        if len(views) > 1:
+            rec["batch"] = self.captured[-len(views):]
         self.steps.append(rec)
         self.progress({"stage": "select", **rec})
+        return len(views)
+
+    def _more_picks(self, available: np.ndarray, scores: np.ndarray, k: int, step: int) -> list[View]:
+        """Up to ``k`` more views from one selection's scores (``views_per_step``): each next pick
+        the best score after damping the candidates near this step's earlier picks by the view-
+        spacing factor (the scores shifted to start at 0 first, so it damps whatever their sign)."""
+        if k <= 0:
+            return []
+        s = np.asarray(scores, np.float64)
+        ok = np.isfinite(s)
+        s = np.where(ok, s - (s[ok].min() if ok.any() else 0.0) + 1e-12, -np.inf)
+        centers = [self.setup.candidates[j].center for j in available]
+        first, views = len(self.captured) - 1, []   # this step's first pick is captured already
+        self._waiting(True)
+        try:
+            while len(views) < k:
+                taken = set(self.captured) | self._blind_set()
+                damp = spacing(centers, [self.setup.candidates[j].center for j in self.captured[first:]],
+                               self.setup.center, SPACING_DEG)
+                adj = np.where([int(i) in taken for i in available], -np.inf, s * damp)
+                if not np.isfinite(adj).any():
+                    break
+                v = self._capture(int(available[int(np.argmax(adj))]), step=step)
+                if v is not None:
+                    views.append(v)
+        finally:
+            self._waiting(False)
+        return views
 
     def _take_path(self, ctx: SelectionContext, rec: dict, before: dict) -> None:
         """Path mode: score the candidate paths by their frames, move along the best capturing them."""
@@ -591,9 +628,9 @@ class _ScanLoop:
             if self.should_stop():
                 return False
             if self.next_add < len(self.schedule) and tr.step >= self.schedule[self.next_add]:
-                ts = time.perf_counter()
+                ts, added = time.perf_counter(), 1
                 try:
-                    self._select_and_add(self.next_add)
+                    added = self._select_and_add(self.next_add)
                 except SelectionCancelled:  # cancelled while the policy was scoring
                     return False
                 except _StopRule as e:      # enough views: train the rest of the budget on them
@@ -613,7 +650,7 @@ class _ScanLoop:
                     continue
                 finally:
                     self.select_seconds += time.perf_counter() - ts
-                self.next_add += 1
+                self.next_add += added
                 continue
             self._after_step(tr.train_step())
         return True
