@@ -49,7 +49,9 @@ SELECTIONS = [("AUTO", "Automatic", "Well-spread views (on the robot, visited in
                                     "chosen ones in less time, measured; the Method chooses them with a stop "
                                     "target, travel, a robot budget or path frames, or when another Method is "
                                     "picked", 0),
-              ("ACTIVE", "Chosen by Method", "The Method chooses each next view from the reconstruction so far", 1),
+              ("ACTIVE", "Chosen by Method", "The Method chooses the views, four at a time, on a provisional "
+               "reconstruction, then a fresh one trains on them all (one at a time while it trains on the "
+               "robot or with a stop target)", 1),
               ("FIXED", "Well Spread", "The views spread evenly over the layout, no selection", 2)]
 CALIBRATION_SOURCES = [("REALSENSE", "RealSense", "The real Piper arm on the CAN Port and its D435 wrist camera", 0),
                        ("TWIN", "Digital Twin", "The simulated arm and D435 drawing the board (no hardware)", 1)]

@@ -160,7 +160,8 @@ class ScanConfig:
                           "in half the time) and a planned tour on the robot (as good as chosen poses, in fewer "
                           "robot seconds); active for a stop target, a policy other than the default, "
                           "--uq-weights, --travel, --robot-budget or --path-frames; active: the policy chooses "
-                          "each next view; fixed: train on the views of the layout with no selection")
+                          "the views, four at a time on a provisional reconstruction (--select-iterations, "
+                          "--views-per-step); fixed: train on the views of the layout with no selection")
     policy: str = _opt(DEFAULT_POLICY, "next-best-view policy: auto3r (the default: the data-driven uncertainty "
                        "model where no captured view saw the surface, times how much the captured images disagree "
                        "with the render where they did), auto3r-paper (the paper's score alone), coverage (the "
@@ -313,9 +314,10 @@ class ScanConfig:
         """(select_iterations, views_per_step) with auto (-1, 0) made concrete. Measured at 40 views
         (docs/results.md, planned or active): choosing on a provisional reconstruction of half the
         budget, four views a selection, then training afresh on them is level with well-spread views
-        on the mean and ahead on the worst views, in about twice their time (the one-phase scan is
-        0.3 dB behind them). Not measured with a stop target (its estimate would judge the provisional
-        reconstruction) nor on the robot (one pick a move): one phase, one view a step there."""
+        on held-out meshes and a little ahead on the development objects, in about twice their time
+        (the one-phase scan was 0.3 dB behind them). Not measured with a stop target (its estimate
+        would judge the provisional reconstruction) nor on the robot (one pick a move): one phase,
+        one view a step there."""
         if mode is not ScanMode.ACTIVE:     # explicit values stay, for validate() to refuse
             return max(self.select_iterations, 0), max(self.views_per_step, 1)
         robot = self.layout is Layout.ROBOT
