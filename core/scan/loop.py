@@ -372,9 +372,7 @@ class _ScanLoop:
         ts = st.get("trainer")
         if ts is None:
             return False
-        self.captured = [int(i) for i in st["captured"]]
-        self.blind = [(int(i), int(s)) for i, s in st.get("blind", [])]
-        self.view_names = list(st.get("view_names") or [view_name(Pool.CANDIDATE, i) for i in self.captured])
+        self._set_captures(st)
         self.setup.path_cameras[:] = [Camera.from_dict(c) for c in st.get("path_cameras", [])]
         if self.robot is not None:   # plans are deterministic: the trajectory so far, again
             self._replay_robot(st.get("robot_log", []))
@@ -391,6 +389,12 @@ class _ScanLoop:
         self.notes += [n for n in st.get("notes", []) if n not in self.notes]
         self.seconds_before = st["seconds"]
         return True
+
+    def _set_captures(self, st: dict) -> None:
+        """The captured candidates, blind ones and trainer view names of a loop state."""
+        self.captured = [int(i) for i in st["captured"]]
+        self.blind = [(int(i), int(s)) for i, s in st.get("blind", [])]
+        self.view_names = list(st.get("view_names") or [view_name(Pool.CANDIDATE, i) for i in self.captured])
 
     def _replay_robot(self, log: list) -> None:
         for entry in log:
@@ -470,8 +474,7 @@ class _ScanLoop:
                                                                       len(self.schedule) - step) - 1, step)
         except BaseException:
             self.rng.bit_generator.state = before["rng"]   # a resumed scan selects again, identically
-            self.captured, self.view_names = list(before["captured"]), list(before["view_names"])
-            self.blind = [(int(i), int(s)) for i, s in before["blind"]]   # the step is taken whole or not at all
+            self._set_captures(before)   # the step is taken whole or not at all
             raise
         for v in views:
             tr.add_view(v)
@@ -504,7 +507,7 @@ class _ScanLoop:
                 taken = set(self.captured) | self._blind_set()
                 damp = spacing(centers, [self.setup.candidates[j].center for j in self.captured[first:]],
                                self.setup.center, SPACING_DEG)
-                adj = np.where([int(i) in taken for i in available], -np.inf, s * damp)
+                adj = np.where(np.isin(available, list(taken)), -np.inf, s * damp)
                 if not np.isfinite(adj).any():
                     break
                 v = self._capture(int(available[int(np.argmax(adj))]), step=step)
