@@ -510,7 +510,8 @@ def test_views_per_step_adds_a_spaced_batch_from_one_selection(replay, tmp_path)
         ScanConfig(mode="fixed", views_per_step=2).validate()
     with pytest.raises(ConfigError, match="views_per_step"):
         ScanConfig(layout="robot", views=12, views_per_step=2).validate()
-    for kw in ({"views_per_step": -2}, {"select_iterations": -3}, {"select_iterations": 2_000_000}):    # refused in every mode, not clamped
+    # out of range: refused in every mode, not clamped
+    for kw in ({"views_per_step": -2}, {"select_iterations": -3}, {"select_iterations": 2_000_000}):
         for mode in ("auto", "fixed", "active"):
             with pytest.raises(ConfigError, match=next(iter(kw))):
                 ScanConfig(mode=mode, **kw).validate()
