@@ -398,11 +398,11 @@ class ScanConfig:
                   (c.warmup >= 0 and c.eval_every >= 0 and c.checkpoint_every >= 0,
                    "{warmup}, {eval_every} and {checkpoint_every} must be at least 0",
                    ("warmup", "eval_every", "checkpoint_every")),
-                  (self.select_iterations >= -1 and 0 <= c.select_iterations <= MAX_ITERATIONS
+                  (-1 <= self.select_iterations and c.select_iterations <= MAX_ITERATIONS
                    and (active or not c.select_iterations),
                    f"{{select_iterations}} must be -1 (auto), 0 (one phase) or up to {MAX_ITERATIONS:,}, and above "
                    f"0 is for {{mode}} active only", ("select_iterations", "mode")),
-                  (self.views_per_step >= 0 and c.views_per_step >= 1 and (active or c.views_per_step == 1),
+                  (self.views_per_step >= 0 and (active or c.views_per_step == 1),
                    "{views_per_step} must be 0 (auto) or more, and above 1 is for {mode} active only",
                    ("views_per_step", "mode")),
                   (c.views_per_step == 1 or c.layout is not Layout.ROBOT,
