@@ -86,12 +86,19 @@ def test_schedule_matches_paper_and_scales():
 def test_schedule_warmup():
     # the paper's budget is unchanged by a warm-up below its first addition
     assert view_schedule(30000, 4, 20, warmup=300) == PAPER_SCHEDULE
+    # a small budget: the scaled schedule is delayed to start at the warm-up, its gaps kept
     s = view_schedule(2000, 4, 20, warmup=300)
     plain = view_schedule(2000, 4, 20)
-    assert s[0] == 300 and s[-1] == plain[-1] and len(s) == 16 and s == sorted(set(s))
-    gaps = np.diff(s)
-    assert np.all(gaps >= 1) and gaps[-1] > gaps[0]  # still growing gaps
+    assert s[0] == 300 and len(s) == 16 and s == sorted(set(s))
+    assert np.abs(np.diff(s) - np.diff(plain)).max() <= 1 and s[-1] == 300 + plain[-1] - plain[0]
     assert view_schedule(100, 4, 8, warmup=300)[0] == 25  # capped at a quarter of the budget
+    # few views: the additions are not squeezed just past the warm-up (they were at 300-308), so
+    # each selection sees the views before it trained
+    assert view_schedule(1500, 4, 12, warmup=300) == [300, 325, 355, 390, 430, 475, 525, 580]
+    assert view_schedule(3000, 4, 8, warmup=300) == [300, 350, 410, 480]
+    # a delayed schedule that would pass 80 % of the budget is compressed to end there
+    s = view_schedule(1500, 4, 24, warmup=300)
+    assert s[0] == 300 and s[-1] == 1200 and np.all(np.diff(np.diff(s)) >= -1)
 
 
 def test_long_schedules_fit_the_budget():

@@ -16,8 +16,11 @@ def view_schedule(iterations: int, initial_views: int = 4, final_views: int = 20
     ``warmup``: the first view is never added before this many iterations (capped at a quarter
     of the budget). Scaled to a small budget, the paper's first additions would come after a few
     dozen iterations, when the random initial Gaussians say nothing about the object yet; the
-    additions are then spread linearly between the warm-up and the scaled last addition. The
-    paper's 30k budget is unaffected by a warm-up below 400.
+    whole scaled schedule is then delayed to start at the warm-up, its gaps kept, and compressed
+    only where it would pass LAST_VIEW_FRACTION of the budget. (Spreading the additions between
+    the warm-up and the scaled last addition instead put all 8 of a 12-view scan at iterations
+    300-308 of 1500: every pick saw the same 4-view reconstruction.) The paper's 30k budget is
+    unaffected by a warm-up below 400.
 
     Past 22 views (from 4) the growing gaps would reach beyond the budget whatever its length
     (25 views end at 98 % of it, 26 past it): such a schedule is scaled so that its last view
@@ -36,7 +39,7 @@ def view_schedule(iterations: int, initial_views: int = 4, final_views: int = 20
     x = np.array(t, np.float64) * scale
     w = min(int(warmup), iterations // 4)
     if n_add and x[0] < w:
-        last = max(x[-1], w + n_add)
+        last = min(x[-1] + (w - x[0]), LAST_VIEW_FRACTION * iterations)
         x = w + (x - x[0]) * ((last - w) / max(x[-1] - x[0], 1e-9)) if n_add > 1 else np.array([w], np.float64)
     out, prev = [], 0
     for v in x:
