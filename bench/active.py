@@ -21,9 +21,9 @@ import time
 
 import numpy as np
 
-from common import (FIXED, ORACLES, PRESETS, ROBOT, ROBOT_VARIANTS, capture_pools, expand_objects, finish, make_policy,
-                    object_tag, parse_auto3r_opts, parse_scan_opts, parse_seeds, resolve_object, run_fixed,
-                    run_pooled)
+from common import (FIXED, LATTICE, ORACLES, PRESETS, ROBOT, ROBOT_VARIANTS, capture_pools, expand_objects, finish,
+                    lattice_views, make_policy, object_tag, parse_auto3r_opts, parse_scan_opts, parse_seeds,
+                    resolve_object, run_fixed, run_fixed_lattice, run_pooled)
 
 UQ_WEIGHTS = None  # --uq-weights: other uncertainty-model weights for the auto3r policies
 AUTO3R_OPTS: dict = {}  # --auto3r-opt KEY=VALUE: options of the auto3r policies (e.g. spacing_deg=30)
@@ -51,7 +51,8 @@ def variant_settings(policy: str, obj: str, seed: int, runs: Path, preset_name: 
     return base, settings
 
 
-def run_one(obj, policy, seed, preset, pools, settings=None) -> dict:
+def run_one(obj, policy, seed, preset, pools, settings=None, lattice=None) -> dict:
+    """One run's record; ``lattice(n)``: fixed mode's own n cameras (the fixed-lattice row)."""
     base = policy.partition("+")[0]
     settings = {**SCAN_OPTS, **(settings or {})}
     if "initial_views" in settings:   # the views before the first selection (the rest are chosen)
@@ -69,6 +70,8 @@ def run_one(obj, policy, seed, preset, pools, settings=None) -> dict:
         preset = {**preset, "final_views": views}
     if base == FIXED:
         res = run_fixed(pools, preset, seed, **settings)
+    elif base == LATTICE:
+        res = run_fixed_lattice(pools, lattice(preset["final_views"]), preset, seed, **settings)
     else:
         res = run_pooled(pools, preset, seed, make_policy(base, pools.cands, UQ_WEIGHTS, **AUTO3R_OPTS), **settings)
     m = res.metrics
@@ -254,9 +257,10 @@ def main():
     for p in policies:
         if "+" in p and args.layout != "robot":
             raise SystemExit(f"{p}: the +travel / +path / +time rows need --layout robot")
-        if p.partition("+")[0] not in available_policies() + list(ORACLES) + [FIXED]:
+        if p.partition("+")[0] not in available_policies() + list(ORACLES) + [FIXED, LATTICE]:
             raise SystemExit(f"unknown policy {p!r}; available: {', '.join(available_policies() + list(ORACLES))}, "
-                             f"or {FIXED} (no selection: well-spread views from the start)")
+                             f"{FIXED} (no selection: well-spread views of the pool from the start) or {LATTICE} "
+                             f"(fixed mode's own lattice of the views)")
     for o in objects:
         resolve_object(o)
     preset = {"sphere": PRESETS[args.preset], "hemisphere": {**PRESETS[args.preset], "layout": "hemisphere"},
@@ -286,7 +290,8 @@ def main():
                     pools = pools or capture_pools(o, preset, out / "cache" / tag)
                     t0 = time.perf_counter()
                     _, settings = variant_settings(p, tag, seed, out / "runs", args.preset)
-                    rec = run_one(tag, p, seed, preset, pools, settings)
+                    rec = run_one(tag, p, seed, preset, pools, settings,
+                                  lattice=lambda n: lattice_views(o, preset, out / "cache" / tag, n))
                     rec["wall_seconds"] = time.perf_counter() - t0
                     atomic_write_text(f, json.dumps(rec, indent=1))
                 records.append(rec)

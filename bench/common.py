@@ -205,7 +205,8 @@ FIXED = "fixed"   # the planned scan a selection must beat: no policy, the views
 def run_fixed(pools: Pools, preset: dict, seed: int, **settings):
     """Fixed mode on the pools (the baseline every active scan must beat): the preset's
     ``final_views`` candidates in farthest-point order from the scan's first view (a well-spread
-    set, as the product's fixed mode takes), trained from the start for the same iterations."""
+    set of the candidates; the product's fixed mode places a lattice of its own: run_fixed_lattice),
+    trained from the start for the same iterations."""
     import copy
     from dataclasses import replace
     from auto3r.core.scan import Pool, run_scan
@@ -222,6 +223,42 @@ def run_fixed(pools: Pools, preset: dict, seed: int, **settings):
     res = run_scan(config, setup, lambda pool, i: pools.capture(pool, order[i] if pool is Pool.CANDIDATE else i))
     res.captured[:] = [order[i] for i in res.captured]       # pool indices, as an active run records them
     return res
+
+
+LATTICE = "fixed-lattice"   # fixed mode's own cameras: a Fibonacci lattice of exactly the N views
+
+
+def lattice_views(name: str, preset: dict, cache: Path, n: int) -> list:
+    """The cameras the product's fixed mode places for ``n`` views (a lattice of their own, not
+    a subset of the candidate pool), rendered once into ``cache/lattice{n}`` (world views)."""
+    from dataclasses import replace
+    from auto3r.core.assets.captures import load_views, save_views
+    from auto3r.core.scan import Pool
+    from auto3r.core.scan.config import ScanMode
+    folder = cache / f"lattice{n}"
+    if not folder.is_dir():
+        from auto3r.auto3r_addon import api
+        config = replace(preset_config({**preset, "final_views": n}), mode=ScanMode.FIXED)
+        with api.open_target(config, resolve_object(name)) as (setup, capture):
+            save_views([capture(Pool.CANDIDATE, i) for i in range(len(setup.candidates))], cache / f"lattice{n}.tmp")
+        os.replace(cache / f"lattice{n}.tmp", folder)
+    return load_views(folder)
+
+
+def run_fixed_lattice(pools: Pools, lattice: list, preset: dict, seed: int, **settings):
+    """Fixed mode as a user runs it: trained on ``lattice`` (lattice_views) from the start, judged
+    on the pools' test views like every other row. ``captured`` holds lattice indices."""
+    import copy
+    from dataclasses import replace
+    from auto3r.core.scan import Pool, run_scan
+    from auto3r.core.scan.config import ScanMode
+    if pools.setup.robot is not None:
+        raise SystemExit(f"{LATTICE} is for the sphere and hemisphere: the robot's fixed mode is the tour ({FIXED})")
+    config = replace(preset_config(preset, seed, **settings), mode=ScanMode.FIXED)
+    setup = copy.copy(pools.setup)
+    setup.candidates = [setup.frame.view_to_local(v).camera for v in lattice]
+    setup.path_cameras = []
+    return run_scan(config, setup, lambda pool, i: lattice[i] if pool is Pool.CANDIDATE else pools.capture(pool, i))
 
 
 def view_errors(trainer, views, indices) -> np.ndarray:
