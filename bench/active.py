@@ -23,7 +23,7 @@ import numpy as np
 
 from common import (FIXED, LATTICE, ORACLES, PRESETS, ROBOT, ROBOT_VARIANTS, capture_pools, expand_objects, finish,
                     lattice_views, make_policy, object_tag, parse_auto3r_opts, parse_scan_opts, parse_seeds,
-                    resolve_object, run_fixed, run_fixed_lattice, run_pooled)
+                    resolve_object, run_fixed, run_fixed_lattice, run_pooled, test_directions)
 
 UQ_WEIGHTS = None  # --uq-weights: other uncertainty-model weights for the auto3r policies
 AUTO3R_OPTS: dict = {}  # --auto3r-opt KEY=VALUE: options of the auto3r policies (e.g. spacing_deg=30)
@@ -291,7 +291,7 @@ def main():
                     t0 = time.perf_counter()
                     _, settings = variant_settings(p, tag, seed, out / "runs", args.preset)
                     rec = run_one(tag, p, seed, preset, pools, settings,
-                                  lattice=lambda n: lattice_views(o, preset, out / "cache" / tag, n))
+                                  lattice=lambda n: lattice_views(o, preset, out / "cache" / tag, n, test_directions(pools)))
                     rec["wall_seconds"] = time.perf_counter() - t0
                     atomic_write_text(f, json.dumps(rec, indent=1))
                 records.append(rec)

@@ -228,21 +228,47 @@ def run_fixed(pools: Pools, preset: dict, seed: int, **settings):
 LATTICE = "fixed-lattice"   # fixed mode's own cameras: a Fibonacci lattice of exactly the N views
 
 
-def lattice_views(name: str, preset: dict, cache: Path, n: int) -> list:
+def lattice_views(name: str, preset: dict, cache: Path, n: int, test_dirs: np.ndarray) -> list:
     """The cameras the product's fixed mode places for ``n`` views (a lattice of their own, not
-    a subset of the candidate pool), rendered once into ``cache/lattice{n}`` (world views)."""
+    a subset of the candidate pool), rendered once into ``cache/lattice{n}`` (world views). The
+    pools' test views were turned to read fair against the candidates, not against this lattice:
+    it is turned about z (any turn is the same lattice) to the first of VP.LATTICE_TURNS turns
+    whose test views' mean angle to it is within 2 % of a random direction's (at 40 views the
+    unturned one reads 12 % near, which would flatter it)."""
     from dataclasses import replace
+    from auto3r.core import viewpoints as VP
     from auto3r.core.assets.captures import load_views, save_views
     from auto3r.core.scan import Pool
     from auto3r.core.scan.config import ScanMode
-    folder = cache / f"lattice{n}"
+    layout = preset.get("layout", "sphere")
+    uniform = VP.fibonacci_directions(3000, hemisphere=layout == "hemisphere", rotation=0.123)
+    base = VP.candidate_directions(n, layout)
+    turns = np.arange(VP.LATTICE_TURNS) * (2 * np.pi / VP.LATTICE_TURNS)
+
+    def bias(t):
+        d = base @ _rot_z(t)[:3, :3].T
+        return abs(VP.nearest_degrees(test_dirs, d).mean() / VP.nearest_degrees(uniform, d).mean() - 1)
+    k = next((k for k, t in enumerate(turns) if bias(t) < 0.02), int(np.argmin([bias(t) for t in turns])))
+    folder = cache / (f"lattice{n}" if k == 0 else f"lattice{n}_turn{k}")
     if not folder.is_dir():
         from auto3r.auto3r_addon import api
         config = replace(preset_config({**preset, "final_views": n}), mode=ScanMode.FIXED)
         with api.open_target(config, resolve_object(name)) as (setup, capture):
-            save_views([capture(Pool.CANDIDATE, i) for i in range(len(setup.candidates))], cache / f"lattice{n}.tmp")
-        os.replace(cache / f"lattice{n}.tmp", folder)
+            setup.candidates = [replace(c, c2w=_rot_z(turns[k]) @ c.c2w) for c in setup.candidates]
+            save_views([capture(Pool.CANDIDATE, i) for i in range(n)], folder.with_name(folder.name + ".tmp"))
+        os.replace(folder.with_name(folder.name + ".tmp"), folder)
     return load_views(folder)
+
+
+def test_directions(pools: Pools) -> np.ndarray:
+    """The pools' test views as unit directions from the object's centre (the scan frame)."""
+    c = np.array([cam.center for cam in pools.setup.test_cameras])
+    return c / np.linalg.norm(c, axis=1, keepdims=True)
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], np.float64)
 
 
 def run_fixed_lattice(pools: Pools, lattice: list, preset: dict, seed: int, **settings):
