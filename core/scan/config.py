@@ -328,14 +328,14 @@ class ScanConfig:
 
     def auto_mode(self) -> ScanMode:
         """What ``mode`` auto means for these settings. Measured (docs/results.md, planned or active):
-        well-spread views trained from the start match the best active scan on the development
-        objects at 20 views (+0.09 dB for it, 18 pairs) and beat the one-phase scan by 0.29 dB, are
-        ahead at 8 views and on five held-out real meshes (+1.42 dB), in about half the time, and 40
-        of them add 1.0-1.4 dB over 20 in the same training time (the views default); on the robot a
-        planned tour of spread reachable poses is level with selection on held-out meshes (-0.04 dB,
-        25 pairs) in 7.6 fewer robot seconds. So selection is used only where it is asked for: an
-        early stop from the estimate, a named policy or uncertainty model, the two-phase selection,
-        or the robot's travel-aware, budgeted or path selection."""
+        fixed mode's lattice of the N views, trained from the start, is ahead of the active recipe
+        on five held-out real meshes at 8 views (+0.38 dB mean, +0.70 worst 5 %, 50 pairs) and not
+        behind it at 40, in about half the time, and 40 views add 1.0-1.4 dB over 20 in the same
+        training time (the views default); on the robot a planned tour of spread reachable poses
+        is level with selection on held-out meshes (-0.04 dB, 25 pairs) in 7.6 fewer robot
+        seconds. So selection is used only where it is asked for: an early stop from the
+        estimate, a named policy or uncertainty model, the two-phase selection, or the robot's
+        travel-aware, budgeted or path selection."""
         if (self.stop_at or self.stop_gain or self.select_iterations > 0 or self.views_per_step > 1
                 or self.policy != DEFAULT_POLICY
                 or self.uq_weights or self.travel or self.robot_budget or self.path_frames):
