@@ -290,8 +290,9 @@ def main():
                     pools = pools or capture_pools(o, preset, out / "cache" / tag)
                     t0 = time.perf_counter()
                     _, settings = variant_settings(p, tag, seed, out / "runs", args.preset)
+                    cache = out / "cache" / tag
                     rec = run_one(tag, p, seed, preset, pools, settings,
-                                  lattice=lambda n: lattice_views(o, preset, out / "cache" / tag, n, test_directions(pools)))
+                                  lattice=lambda n: lattice_views(o, preset, cache, n, test_directions(pools)))
                     rec["wall_seconds"] = time.perf_counter() - t0
                     atomic_write_text(f, json.dumps(rec, indent=1))
                 records.append(rec)

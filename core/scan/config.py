@@ -329,8 +329,8 @@ class ScanConfig:
     def auto_mode(self) -> ScanMode:
         """What ``mode`` auto means for these settings. Measured (docs/results.md, planned or active):
         fixed mode's lattice of the N views, trained from the start, is ahead of the active recipe
-        on five held-out real meshes at 8 views (+0.38 dB mean, +0.70 worst 5 %, 50 pairs) and not
-        behind it at 40, in about half the time, and 40 views add 1.0-1.4 dB over 20 in the same
+        on five held-out real meshes at 8, 12 and 40 views (+0.38, +0.27, +0.04 dB mean, 50 pairs
+        each) in about half the time, and 40 views add 1.0-1.4 dB over 20 in the same
         training time (the views default); on the robot a planned tour of spread reachable poses
         is level with selection on held-out meshes (-0.04 dB, 25 pairs) in 7.6 fewer robot
         seconds. So selection is used only where it is asked for: an early stop from the
