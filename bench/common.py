@@ -240,15 +240,14 @@ def lattice_views(name: str, preset: dict, cache: Path, n: int, test_dirs: np.nd
     from auto3r.core.assets.captures import load_views, save_views
     from auto3r.core.scan import Pool
     from auto3r.core.scan.config import ScanMode
-    layout = preset.get("layout", "sphere")
-    uniform = VP.fibonacci_directions(3000, hemisphere=layout == "hemisphere", rotation=0.123)
-    base = VP.candidate_directions(n, layout)
+    hemi = preset.get("layout", "sphere") == "hemisphere"
+    uniform = VP.fibonacci_directions(3000, hemisphere=hemi, rotation=0.123)
     turns = np.arange(VP.LATTICE_TURNS) * (2 * np.pi / VP.LATTICE_TURNS)
-
-    def bias(t):
-        d = base @ _rot_z(t)[:3, :3].T
-        return abs(VP.nearest_degrees(test_dirs, d).mean() / VP.nearest_degrees(uniform, d).mean() - 1)
-    k = next((k for k, t in enumerate(turns) if bias(t) < 0.02), int(np.argmin([bias(t) for t in turns])))
+    biases = []
+    for t in turns:   # fibonacci_directions' rotation is the turn about z
+        d = VP.fibonacci_directions(n, hemisphere=hemi, rotation=t)
+        biases.append(abs(VP.nearest_degrees(test_dirs, d).mean() / VP.nearest_degrees(uniform, d).mean() - 1))
+    k = next((k for k, b in enumerate(biases) if b < 0.02), int(np.argmin(biases)))
     folder = cache / (f"lattice{n}" if k == 0 else f"lattice{n}_turn{k}")
     if not folder.is_dir():
         from auto3r.auto3r_addon import api
@@ -262,8 +261,8 @@ def lattice_views(name: str, preset: dict, cache: Path, n: int, test_dirs: np.nd
 
 def test_directions(pools: Pools) -> np.ndarray:
     """The pools' test views as unit directions from the object's centre (the scan frame)."""
-    c = np.array([cam.center for cam in pools.setup.test_cameras])
-    return c / np.linalg.norm(c, axis=1, keepdims=True)
+    from auto3r.core.scan.policies.auto3r import unit_dirs
+    return unit_dirs([cam.center for cam in pools.setup.test_cameras], pools.setup.center)
 
 
 def _rot_z(angle: float) -> np.ndarray:
