@@ -148,12 +148,13 @@ def clear(scene=None) -> int:
 
 
 def place(scene, center, distance: float, count: int, layout="sphere",
-          object_radius: float | None = None, poses=None, camera: Camera | None = None) -> list:
-    """Replace the candidate collection by ``count`` cameras at ``distance`` from ``center``, or by
-    one camera per pose of ``poses`` (OpenCV camera-to-world, e.g. the robot's reachable poses;
-    ``camera``: their intrinsics, for the lens shown)."""
+          object_radius: float | None = None, poses=None, camera: Camera | None = None, plan: int = 0) -> list:
+    """Replace the candidate collection by ``count`` cameras at ``distance`` from ``center`` (the
+    first ``plan`` of them the plan: ScanConfig.plan_size), or by one camera per pose of ``poses``
+    (OpenCV camera-to-world, e.g. the robot's reachable poses; ``camera``: their intrinsics, for
+    the lens shown)."""
     if poses is not None:
-        count = len(poses)
+        count, plan = len(poses), 0
     if count < 1:
         raise ValueError("need at least one candidate camera")
     if not (distance > 0 and math.isfinite(distance)):
@@ -173,7 +174,7 @@ def place(scene, center, distance: float, count: int, layout="sphere",
     marker_mesh = _marker_mesh(size)
     from mathutils import Matrix
     if poses is None:
-        poses = [look_at(center + distance * d, center) for d in VP.candidate_directions(count, layout)]
+        poses = [look_at(center + distance * d, center) for d in VP.candidate_directions(count, layout, plan)]
     objs = []
     for i, c2w in enumerate(poses):
         cam = bpy.data.objects.new(f"{CAMERA_PREFIX}{i:03d}", cam_data)
@@ -197,6 +198,7 @@ def place(scene, center, distance: float, count: int, layout="sphere",
     coll["auto3r_distance"] = float(distance)
     coll["auto3r_layout"] = str(getattr(layout, "value", layout))
     coll["auto3r_count"] = int(count)
+    coll["auto3r_plan"] = int(plan)
     return objs
 
 

@@ -64,7 +64,8 @@ def place_candidates(scene, obj, config: ScanConfig, links_folder: str | None = 
         raise TargetError(f"candidate radius {distance:.3g} is inside the object (bounding radius "
                           f"{geom.radius:.3g}); use a larger radius or Auto")
     # the layout's cameras: the candidates, or in fixed mode the views themselves (as the API's scan)
-    objs = C.place(scene, geom.center, distance, config.pool_size, config.layout, object_radius=geom.radius)
+    objs = C.place(scene, geom.center, distance, config.pool_size, config.layout, object_radius=geom.radius,
+                   plan=config.plan_size)
     bpy.data.collections[C.COLLECTION]["auto3r_target"] = obj.name
     C.clear_robot(keep_animated=True)     # a rest-pose rig belonged to robot candidates
     _set_report(scene, "")
@@ -183,7 +184,7 @@ def needs_placing(objs, obj, config: ScanConfig) -> bool:
     if config.layout is Layout.ROBOT:
         return (not objs or coll is None or coll.get("auto3r_layout") != Layout.ROBOT.value
                 or coll.get(ROBOT_KEY) != robot_key(obj, config))
-    if not objs or coll is None or len(objs) != config.pool_size:
+    if not objs or coll is None or len(objs) != config.pool_size or coll.get("auto3r_plan", 0) != config.plan_size:
         return True
     if coll.get("auto3r_target") != obj.name or coll.get("auto3r_layout") != config.layout.value:
         return True
@@ -197,7 +198,8 @@ def candidate_poses(objs) -> tuple[list[np.ndarray], float | None]:
     layout = None
     if coll is not None and {"auto3r_center", "auto3r_distance", "auto3r_layout", "auto3r_count"} <= set(coll.keys()):
         center, dist = np.array(coll["auto3r_center"], np.float64), float(coll["auto3r_distance"])
-        layout = (center, dist, candidate_directions(int(coll["auto3r_count"]), coll["auto3r_layout"]))
+        layout = (center, dist, candidate_directions(int(coll["auto3r_count"]), coll["auto3r_layout"],
+                                                    int(coll.get("auto3r_plan", 0))))
     poses, moved = [], layout is None
     for o in objs:
         placed = opencv_from_opengl(np.array(o.matrix_world, np.float64))

@@ -68,12 +68,18 @@ def run_one(obj, policy, seed, preset, pools, settings=None, lattice=None) -> di
             except ValueError:
                 views -= 1
         preset = {**preset, "final_views": views}
+    with_plan = settings.pop("plan", True) and preset.get("layout") != "robot"
+    plan_size = 0    # the active rows' plan before the candidates (captured indexes both)
     if base == FIXED:
         res = run_fixed(pools, preset, seed, **settings)
     elif base == LATTICE:
         res = run_fixed_lattice(pools, lattice(preset["final_views"]), preset, seed, **settings)
-    else:
-        res = run_pooled(pools, preset, seed, make_policy(base, pools.cands, UQ_WEIGHTS, **AUTO3R_OPTS), **settings)
+    else:   # the product's pool: the plan (fixed mode's views) and the candidates; plan=0: the candidates
+        plan = lattice(preset["final_views"]) if with_plan else []
+        cands = [pools.setup.frame.view_to_local(v) for v in plan] + pools.cands
+        res = run_pooled(pools, preset, seed, make_policy(base, cands, UQ_WEIGHTS, **AUTO3R_OPTS), plan=plan,
+                         **settings)
+        plan_size = len(plan)
     m = res.metrics
     robot = {k: m[k] for k in ("robot_seconds", "moves", "frames") if k in m}
     est = {k: m.get(k) for k in ("predicted_psnr_mean", "predicted_ssim_mean", "predicted_log10_u", "train_psnr",
@@ -82,7 +88,7 @@ def run_one(obj, policy, seed, preset, pools, settings=None, lattice=None) -> di
     return {"object": obj, "policy": policy, "seed": seed, **robot, **est, "notes": m.get("notes", []),
             **{k: m[k] for k in ("psnr_mean", "psnr_worst5", "ssim_mean", "ssim_worst5", "gaussians",
                                  "seconds", "selection_seconds", "train_seconds")},
-            "lpips": None, "captured": res.captured,
+            "lpips": None, "captured": res.captured, "plan": plan_size,
             "ms_per_candidate": float(np.mean([s["ms_per_candidate"] for s in res.steps])) if res.steps else 0.0,
             "steps": [{k: v for k, v in s.items() if k != "scores"} for s in res.steps],
             "final": {"views": m["views"], "psnr_mean": m["psnr_mean"], "psnr_worst5": m["psnr_worst5"]}}

@@ -178,9 +178,11 @@ def load_pools(cache: Path) -> Pools:
                  {"cand": cands, "eval": tests, "val": vals})
 
 
-def run_pooled(pools: Pools, preset: dict, seed: int, policy, **settings):
+def run_pooled(pools: Pools, preset: dict, seed: int, policy, plan=(), **settings):
     """One active scan on the pools (a candidate is "captured" when selected); a ScanResult.
-    Robot path mode's frames along the moves are rendered live (they are in no pool)."""
+    ``plan``: the product's plan (lattice_views of the budget, world views) put before the
+    candidates as the product's pool has it (ScanConfig.plan_size); ``captured`` then indexes
+    plan + candidates. Robot path mode's frames along the moves are rendered live (in no pool)."""
     import copy
     from auto3r.core.scan import Pool, run_scan
     from auto3r.core.scan.policies import available_policies
@@ -188,14 +190,21 @@ def run_pooled(pools: Pools, preset: dict, seed: int, policy, **settings):
     config = preset_config(preset, seed, name, **settings)
     setup = copy.copy(pools.setup)
     setup.path_cameras = []
+    m = len(plan)
+    setup.candidates = [setup.frame.view_to_local(v).camera for v in plan] + list(setup.candidates)
+
+    def pooled(pool, i):
+        if pool is Pool.CANDIDATE:
+            return plan[i] if i < m else pools.capture(pool, i - m)
+        return pools.capture(pool, i)
     if not settings.get("path_frames"):
-        return run_scan(config, setup, pools.capture, policy=policy)
+        return run_scan(config, setup, pooled, policy=policy)
     from auto3r.auto3r_addon import api
     with api.open_target(config, resolve_object(pools.meta["object_name"])) as (_, live):
         def capture(pool, i):
             if pool is Pool.PATH:
                 return live.stage.capture(setup.world_camera(pool, i), f"path_{i:03d}")
-            return pools.capture(pool, i)
+            return pooled(pool, i)
         return run_scan(config, setup, capture, policy=policy)
 
 
@@ -399,8 +408,8 @@ def parse_scan_opts(pairs) -> dict:
                 pass
     if opts:
         from auto3r.core.scan import ScanConfig
-        try:
-            ScanConfig(**opts).validate()
+        try:   # plan=0 (bench/active.py): the active rows' pool without the plan, as before 2026-12-25
+            ScanConfig(**{k: v for k, v in opts.items() if k != "plan"}).validate()
         except (TypeError, ValueError) as e:
             raise SystemExit(f"--scan-opt: {e}")
     return opts

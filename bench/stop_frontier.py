@@ -41,6 +41,9 @@ def replay(pools, preset: dict, rec: dict, k: int) -> dict:
     import auto3r.core.scan.loop as loop
     original = loop.stop_reason
     loop.stop_reason = lambda config, steps: (f"frontier: {k} views" if steps[-1]["views"] >= k else None)
+    if rec.get("plan"):
+        raise SystemExit(f"{rec['object']} seed {rec['seed']}: its run chose from the plan and the candidates; "
+                         "replay a run made with --scan-opt plan=0")
     try:
         t0 = time.perf_counter()
         res = run_pooled(pools, preset, rec["seed"], Replayed(rec["captured"]), estimate=False, eval_each_step=False)

@@ -54,9 +54,16 @@ def farthest_point_order(positions: np.ndarray, first: int = 0, k: int | None = 
     return chosen
 
 
-def candidate_directions(n: int, layout: str = "sphere") -> np.ndarray:
-    """The candidate pool's directions (paper: 256)."""
-    return fibonacci_directions(n, hemisphere=(layout == "hemisphere"))
+def candidate_directions(n: int, layout: str = "sphere", plan: int = 0) -> np.ndarray:
+    """The pool's ``n`` directions: the first ``plan`` of them fixed mode's lattice of ``plan``
+    views (ScanConfig.plan_size), then a lattice of the other ``n - plan`` (paper: 256)."""
+    hemi = getattr(layout, "value", layout) == "hemisphere"
+    if not 0 <= plan <= n:
+        raise ValueError(f"a pool of {n} cannot hold a plan of {plan} views")
+    if not plan:
+        return fibonacci_directions(n, hemisphere=hemi)
+    parts = [fibonacci_directions(k, hemisphere=hemi) for k in (plan, n - plan) if k]
+    return np.concatenate(parts)
 
 
 LATTICE_TURNS = 48     # the held-out lattices' turns about z tried at setup

@@ -65,7 +65,9 @@ class AUTO3R_OT_place_candidates(bpy.types.Operator):
                 self.report({'WARNING'}, f"the arm reaches {len(objs)} candidates, fewer than the View Budget "
                                          f"({views}): the scan takes those {len(objs)} views")
         else:
-            self.report({'INFO'}, f"Placed {len(objs)} candidate cameras around {obj.name!r} "
+            plan = int(coll.get("auto3r_plan", 0))
+            what = f" (fixed mode's {plan} views and {len(objs) - plan} more)" if plan else ""
+            self.report({'INFO'}, f"Placed {len(objs)} candidate cameras{what} around {obj.name!r} "
                                   f"(radius {coll['auto3r_distance']:.3g})")
         return {'FINISHED'}
 

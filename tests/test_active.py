@@ -203,9 +203,43 @@ def test_first_view_drawn_from_the_seed(replay):
     again = _scan(replay, "coverage", seed=3, iterations=40, final=4, first_view=-1).captured
     assert again == got
     assert _scan(replay, "coverage", iterations=40, final=4, first_view=7).captured[0] == 7
-    for bad in (-2, len(replay[0])):
+    for bad in (-2, ScanConfig(mode="active", candidates=len(replay[0]), views=4).pool_size):
         with pytest.raises(ConfigError, match="first_view"):
             _scan(replay, "coverage", iterations=40, final=4, first_view=bad)
+
+
+def test_active_pool_holds_the_plan():
+    """Active scans on the sphere and hemisphere choose from fixed mode's views for the budget (the
+    plan, first in the pool) and the candidates, and take their first views from the plan (its
+    own farthest points); fixed mode and the robot's reachable poses have no plan."""
+    from dataclasses import replace
+    from auto3r.core.scan.loop import initial_order
+    from auto3r.core.scan.setup import ObjectGeometry
+    geom = ObjectGeometry(np.array([0.1, -0.2, 0.3]), 0.5, np.array([-0.3, -0.6, 0.0]), np.array([0.5, 0.2, 0.6]))
+    for layout in ("sphere", "hemisphere"):
+        active = ScanConfig(mode="active", views=12, candidates=64, layout=layout)
+        fixed = ScanConfig(mode="fixed", views=12, layout=layout)
+        assert (active.plan_size, active.pool_size, fixed.plan_size, fixed.pool_size) == (12, 76, 0, 12)
+        setups = [ScanSetup.around(c, geom, lambda c2w: Camera(64, 64, 60.0, 60.0, 32.0, 32.0, c2w))
+                  for c in (active, fixed)]
+        pos = np.stack([c.center for c in setups[0].candidates])
+        assert len(pos) == 76
+        assert np.allclose(pos[:12], [c.center for c in setups[1].candidates])
+        d = VP.candidate_directions(76, layout, 12)
+        assert np.array_equal(d[12:], VP.candidate_directions(64, layout))
+        firsts = set()
+        for seed, fv in ((0, 0), (1, -1), (2, -1), (3, -1), (0, 40)):
+            order = initial_order(replace(active, seed=seed, first_view=fv), pos, 12)
+            assert sorted(order) == list(range(76)) and sorted(order[:12]) == list(range(12))
+            assert order[:12] == VP.farthest_point_order(pos[:12], first=order[0])
+            firsts.add(order[0])
+        assert len(firsts) > 1     # -1: each seed starts from a plan view of its own
+        near = initial_order(replace(active, first_view=40), pos, 12)[0]
+        assert near == np.argmin(np.linalg.norm(pos[:12] - pos[40], axis=1))
+        assert initial_order(active, pos, 0)[:3] == VP.farthest_point_order(pos, first=0, k=3)   # no plan
+    assert ScanConfig(mode="active", layout="robot", views=12, candidates=64).plan_size == 0
+    with pytest.raises(ValueError, match="plan"):
+        VP.candidate_directions(4, "sphere", 5)
 
 
 def test_cancel_stops_the_loop(replay):
@@ -248,8 +282,11 @@ def test_cancel_during_selection(replay, policy):
 def test_config_errors(replay):
     with pytest.raises(ConfigError, match="layout"):
         ScanConfig(layout="cube")
-    with pytest.raises(ConfigError, match="candidates"):
+    with pytest.raises(ValueError, match="24 candidates cannot provide 30 views"):   # cameras of its own
         _scan(replay, "random", final=30)
+    ScanConfig(mode="active", candidates=10, views=40).validate()       # the plan provides the views
+    with pytest.raises(ConfigError, match="candidates"):
+        ScanConfig(mode="active", layout="robot", candidates=10, views=40).validate()
     with pytest.raises(ValueError, match="unknown policy"):
         get_policy("oracle")
     assert {"random", "coverage", "fisherrf"} <= set(available_policies())

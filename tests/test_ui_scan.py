@@ -68,8 +68,8 @@ def test_place_candidates_look_at_object_and_undo(addon, tmp_path):
     from auto3r.auto3r_addon.scene import object_bounds
     coll = bpy.data.collections[C.COLLECTION]
     assert coll.name in bpy.context.scene.collection.children
-    cams = C.candidate_objects()
-    assert [int(c["auto3r_index"]) for c in cams] == list(range(8))
+    cams = C.candidate_objects()   # active: the plan (fixed mode's 6 views) and the 8 candidates
+    assert [int(c["auto3r_index"]) for c in cams] == list(range(14)) and coll["auto3r_plan"] == 6
     center, radius = object_bounds(obj)
     s = bpy.context.scene.auto3r
     assert s.radius == pytest.approx(coll["auto3r_distance"]) and s.radius > radius
@@ -98,13 +98,13 @@ def test_hemisphere_layout_and_manual_radius(addon, tmp_path):
     from auto3r.auto3r_addon.scene import object_bounds
     center, _ = object_bounds(obj)
     pos = np.array([np.array(c.matrix_world)[:3, 3] for c in C.candidate_objects()])
-    assert len(pos) == 12 and np.all(pos[:, 2] >= center[2] - 1e-6)
+    assert len(pos) == 6 + 12 and np.all(pos[:, 2] >= center[2] - 1e-6)
     np.testing.assert_allclose(np.linalg.norm(pos - center, axis=1), 7.5, rtol=1e-5)
     s = bpy.context.scene.auto3r
     s.radius = 0.5  # inside the object
     with pytest.raises(RuntimeError, match="inside the object"):
         bpy.ops.auto3r.place_candidates()
-    assert len(C.candidate_objects()) == 12  # the previous candidates are untouched
+    assert len(C.candidate_objects()) == 6 + 12  # the previous candidates are untouched
 
 
 def test_clear_removes_candidates(addon, tmp_path):
@@ -224,7 +224,7 @@ def test_gaussians_stay_in_the_blend(addon, tmp_path):
     obj = bpy.data.objects[name]
     assert gaussian_count(obj) == n and ("radiance:base" if compat.NATIVE_SPLATS else "opacity") in obj.data.attributes
     assert bpy.context.scene.auto3r.gaussians_object == name
-    assert len([o for o in bpy.data.objects if o.name.startswith("Auto3R Cand")]) == 4
+    assert len([o for o in bpy.data.objects if o.name.startswith("Auto3R Cand")]) == 4 + 4   # the plan and the 4
 
 
 # --- the threaded scan, driven by hand ----------------------------------------------------------
@@ -618,9 +618,9 @@ def test_too_few_iterations_for_the_budget(addon, tmp_path):
     small(bpy, tmp_path, iterations=2, views=6)
     with pytest.raises(RuntimeError, match="too few"):
         bpy.ops.auto3r.start_scan(mode='BLOCKING')
-    small(bpy, tmp_path, views=20, candidates=8)
-    with pytest.raises(RuntimeError, match="cannot provide"):
-        bpy.ops.auto3r.start_scan(mode='BLOCKING')
+    from auto3r.auto3r_addon.settings import config_from_settings
+    config, _ = config_from_settings(small(bpy, tmp_path, views=20, candidates=8))
+    assert config.validate().pool_size == 28     # fixed mode's 20 views are in the pool: enough for the budget
 
 
 def test_second_start_while_running(addon, tmp_path):

@@ -185,7 +185,9 @@ class ScanConfig:
     stop_gain: float = _opt(0.0, "active: add no more views once the last two views added less than this many "
                             "dB of predicted PSNR each, on average, and half the view budget is taken (0: never)")
     # where the cameras are
-    candidates: int = _opt(64, "candidate viewpoints the policy chooses from (the paper uses 256)")
+    candidates: int = _opt(64, "candidate viewpoints the policy chooses from (the paper uses 256); on the "
+                           "sphere and hemisphere the pool also holds fixed mode's views for the budget, and the "
+                           "first views are taken from them")
     layout: Layout = _opt(Layout.SPHERE, "candidate layout: a sphere, the upper hemisphere for objects "
                           "on a table, or robot: the poses a Piper arm's wrist camera reaches")
     distance: float = _opt(0.0, "camera distance from the object's centre (0: fit the object in the view)")
@@ -350,10 +352,18 @@ class ScanConfig:
         return AUTO_VALIDATION_VIEWS if self.capture is Capture.BLENDER else 0
 
     @property
-    def pool_size(self) -> int:
-        """Cameras of the layout: the candidates, or in fixed mode the training views themselves."""
+    def plan_size(self) -> int:
+        """Active scans on the sphere and hemisphere: the pool's first cameras are the plan, fixed
+        mode's views for the budget (a lattice of ``views``), and the first views are taken from
+        them (docs/results.md: at 8 views it lifts the scan above the lattice alone); 0 otherwise."""
         c = self.resolved()
-        return c.views if c.mode is ScanMode.FIXED else c.candidates
+        return c.views if c.mode is ScanMode.ACTIVE and c.layout is not Layout.ROBOT else 0
+
+    @property
+    def pool_size(self) -> int:
+        """Cameras of the layout: the plan and the candidates, or in fixed mode the training views."""
+        c = self.resolved()
+        return c.views if c.mode is ScanMode.FIXED else c.plan_size + c.candidates
 
     def validate(self) -> "ScanConfig":
         """Raise :class:`ConfigError` naming the first invalid setting; returns self."""
@@ -410,10 +420,10 @@ class ScanConfig:
                    "planned one pick at a time", ("views_per_step", "layout")),
                   (not active or 1 <= c.initial_views <= c.views,
                    "{initial_views} must be between 1 and {views}", ("initial_views", "views")),
-                  (not active or -1 <= c.first_view < c.candidates,
-                   "{first_view} must be -1 (drawn from the seed) or a candidate below {candidates}",
-                   ("first_view", "candidates")),
-                  (not active or c.candidates >= c.views,
+                  (not active or -1 <= c.first_view < c.pool_size,
+                   f"{{first_view}} must be -1 (drawn from the seed) or a camera of the pool (below {c.pool_size})",
+                   ("first_view",)),
+                  (not active or c.plan_size or c.candidates >= c.views,
                    f"{c.candidates} {{candidates}} cannot provide {c.views} {{views}}: raise {{candidates}} "
                    f"or lower {{views}}", ("candidates", "views"))]
         for ok, template, names in checks:

@@ -72,6 +72,22 @@ def make_policy(config: ScanConfig) -> Policy | None:
     return get_policy(config.policy, **kw)
 
 
+def initial_order(config: ScanConfig, positions: np.ndarray, plan: int = 0) -> list[int]:
+    """An active scan's candidates in the order its first views are taken: farthest points from
+    first_view; with a ``plan`` (the pool's first cameras, ScanConfig.plan_size) the plan's own
+    farthest-point order first, from first_view (-1: a plan view drawn from the seed) or the plan
+    view nearest it, then the other candidates (taken only where views see nothing)."""
+    pos = np.asarray(positions, np.float64)
+    if not plan:
+        return farthest_point_order(pos, first=first_view(config, len(pos)))
+    if config.first_view < 0:
+        first = first_view(config, plan)
+    else:
+        first = int(np.argmin(np.linalg.norm(pos[:plan] - pos[first_view(config, len(pos))], axis=1)))
+    return farthest_point_order(pos[:plan], first=first) + [
+        i for i in farthest_point_order(pos, first=first) if i >= plan]
+
+
 def first_view(config: ScanConfig, n: int) -> int:
     """The candidate (of ``n``) the first views spread from: config.first_view, or -1 drawn from
     the seed (its own stream, so nothing else a seed draws changes)."""
@@ -265,10 +281,8 @@ class _ScanLoop:
             every = list(range(len(self.setup.candidates)))
             return self.robot.tour(every) if self.robot is not None else every
         pos = np.stack([c.center for c in self.setup.candidates])
-        return farthest_point_order(pos, first=self.first_view())
-
-    def first_view(self) -> int:
-        return first_view(self.config, len(self.setup.candidates))
+        plan = self.config.plan_size if len(pos) == self.config.pool_size else 0   # else cameras of another kind
+        return initial_order(self.config, pos, plan)
 
     # --- views: from the store when a resumed scan has them, else captured (and stored) -------
     def _view(self, pool: Pool, idx: int) -> View:

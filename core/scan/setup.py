@@ -120,7 +120,7 @@ class ScanSetup:
         else:
             if candidates is None:
                 candidates = [make_camera(look_at(center + distance * d, center))
-                              for d in candidate_directions(config.pool_size, config.layout)]
+                              for d in candidate_directions(config.pool_size, config.layout, config.plan_size)]
             elif distance is None:
                 distance = float(np.median([np.linalg.norm(c.center - center) for c in candidates]))
             tests, vals = ([make_camera(look_at(center + distance * d, center)) for d in dirs]
