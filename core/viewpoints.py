@@ -66,6 +66,21 @@ def candidate_directions(n: int, layout: str = "sphere", plan: int = 0) -> np.nd
     return np.concatenate(parts)
 
 
+PLAN_CELL = 0.5   # a plan view's cell: the cameras nearest it, within this x the plan's spacing
+
+
+def plan_cells(positions, center, plan: int, hemisphere: bool = False,
+               frac: float = PLAN_CELL) -> tuple[np.ndarray, np.ndarray]:
+    """For each camera of a pool whose first ``plan`` cameras are the plan (fixed mode's views):
+    the plan view nearest it (by angle from ``center``), and whether it lies within ``frac`` x
+    the plan's spacing sqrt(area / plan) of it (72 deg for 8 views on the sphere, 32 for 40)."""
+    d = np.asarray(positions, np.float64) - np.asarray(center, np.float64)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    ang = np.degrees(np.arccos(np.clip(d @ d[:plan].T, -1.0, 1.0)))
+    spacing = np.degrees(np.sqrt((2.0 if hemisphere else 4.0) * np.pi / plan))
+    return ang.argmin(1), ang.min(1) <= frac * spacing
+
+
 LATTICE_TURNS = 48     # the held-out lattices' turns about z tried at setup
 MIN_APART_DEG = 3.0    # ... each of their views at least this far from every other camera
 TEST_LATTICE = 2       # 1: the fixed test lattice (records before 2026-12-24); 2: turned at setup

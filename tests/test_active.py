@@ -225,6 +225,8 @@ def test_active_pool_holds_the_plan():
         pos = np.stack([c.center for c in setups[0].candidates])
         assert len(pos) == 76
         assert np.allclose(pos[:12], [c.center for c in setups[1].candidates])
+        cell, inside = VP.plan_cells(pos, setups[0].center, 12, layout == "hemisphere")
+        assert list(cell[:12]) == list(range(12)) and inside[:12].all() and 12 < inside.sum() < 76
         d = VP.candidate_directions(76, layout, 12)
         assert np.array_equal(d[12:], VP.candidate_directions(64, layout))
         firsts = set()
@@ -240,6 +242,31 @@ def test_active_pool_holds_the_plan():
     assert ScanConfig(mode="active", layout="robot", views=12, candidates=64).plan_size == 0
     with pytest.raises(ValueError, match="plan"):
         VP.candidate_directions(4, "sphere", 5)
+
+
+@pytest.mark.parametrize("per_step", [1, 2])
+def test_one_view_per_plan_cell(replay, per_step):
+    """With a plan at the front of the pool, each plan view's cell takes one view: every captured
+    view lies in a cell of its own, within half the plan's spacing of that cell's plan view, also
+    when a selection adds more than one view. 6 well-spread replayed cameras, put first, stand in
+    for the plan."""
+    cands, tests, meta = replay
+    plan = 6
+    spread = _initial(replay, plan)
+    order = spread + [i for i in range(len(cands)) if i not in spread]
+    cands = [cands[i] for i in order]
+    replay = (cands, tests, meta)
+    config = ScanConfig(mode="active", candidates=len(cands) - plan, eval_views=len(tests), initial_views=3,
+                        views=plan, iterations=60, seed=1, init_points=800, policy="random",
+                        resolution=len(cands[0].rgb), select_iterations=0, views_per_step=per_step)
+    assert config.plan_size == plan and config.pool_size == len(cands)
+    setup = _setup(replay)
+    got = run_scan(config, setup, lambda pool, i: (cands if pool is Pool.CANDIDATE else tests)[i]).captured
+    cell, inside = VP.plan_cells([c.center for c in setup.candidates], setup.center, plan)
+    assert len(got) == plan and len({int(cell[i]) for i in got}) == plan and all(inside[i] for i in got)
+    assert set(got[:3]) <= set(range(plan)) and any(i >= plan for i in got)   # random picks nudge the plan
+    assert inside[:plan].all() and list(cell[:plan]) == list(range(plan))
+    assert not inside.all()          # some cameras lie between the cells and are never offered
 
 
 def test_cancel_stops_the_loop(replay):

@@ -20,9 +20,9 @@ from ..cameras import Camera
 from ..training.densify import DefaultStrategy
 from ..training.mcmc import MCMCStrategy
 from ..training.trainer import Trainer, TrainConfig
-from ..viewpoints import farthest_point_order
+from ..viewpoints import farthest_point_order, plan_cells
 from .checkpoint import ScanStore
-from .config import ScanConfig, ScanMode, Switch
+from .config import Layout, ScanConfig, ScanMode, Switch
 from .evaluation import MeasuredEstimate, evaluate
 from .protocol import FG_MIN, CaptureCancelled, CaptureFailed, Pool, view_name
 from .policies import Policy, SelectionCancelled, SelectionContext, get_policy, select
@@ -234,6 +234,11 @@ class _ScanLoop:
         self.active = config.mode is ScanMode.ACTIVE
         if len(setup.candidates) < (config.views if self.active else 1):
             raise ValueError(f"{len(setup.candidates)} candidates cannot provide {config.views} views")
+        # the plan (fixed mode's views) at the front of the pool, 0 where the pool is cameras of
+        # another kind; with one, each plan view's cell takes one view (plan_cells)
+        self.plan = config.plan_size if self.active and len(setup.candidates) == config.pool_size else 0
+        self.cells = plan_cells([c.center for c in setup.candidates], setup.center, self.plan,
+                                config.layout is Layout.HEMISPHERE) if self.plan else None
         # a two-phase scan (select_iterations): the views are chosen on a provisional reconstruction,
         # then a fresh one trains the whole budget on all of them ("select", then "final")
         self.phase = "select" if self.active and config.select_iterations else "final"
@@ -281,8 +286,7 @@ class _ScanLoop:
             every = list(range(len(self.setup.candidates)))
             return self.robot.tour(every) if self.robot is not None else every
         pos = np.stack([c.center for c in self.setup.candidates])
-        plan = self.config.plan_size if len(pos) == self.config.pool_size else 0   # else cameras of another kind
-        return initial_order(self.config, pos, plan)
+        return initial_order(self.config, pos, self.plan)
 
     # --- views: from the store when a resumed scan has them, else captured (and stored) -------
     def _view(self, pool: Pool, idx: int) -> View:
@@ -315,9 +319,19 @@ class _ScanLoop:
     def _blind_set(self) -> set[int]:
         return {i for i, _ in self.blind}
 
-    def _available(self) -> np.ndarray:
-        """The candidates a selection may offer: neither captured nor seen to be blind."""
+    def _taken(self) -> set[int]:
+        """The candidates no selection may offer: captured, seen to be blind, and with a plan
+        those outside every plan view's cell or in a cell a captured view took already."""
         taken = set(self.captured) | self._blind_set()
+        if self.cells is not None:
+            cell, inside = self.cells
+            full = {int(cell[i]) for i in self.captured}
+            taken |= {i for i in range(len(cell)) if not inside[i] or int(cell[i]) in full}
+        return taken
+
+    def _available(self) -> np.ndarray:
+        """The candidates a selection may offer (see _taken)."""
+        taken = self._taken()
         return np.array([i for i in range(len(self.setup.candidates)) if i not in taken], dtype=np.int64)
 
     def _few_seeing(self) -> None:
@@ -518,7 +532,7 @@ class _ScanLoop:
         self._waiting(True)
         try:
             while len(views) < k:
-                taken = set(self.captured) | self._blind_set()
+                taken = self._taken()
                 damp = spacing(centers, [self.setup.candidates[j].center for j in self.captured[first:]],
                                self.setup.center, SPACING_DEG)
                 adj = np.where(np.isin(available, list(taken)), -np.inf, s * damp)
