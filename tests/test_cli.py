@@ -154,7 +154,9 @@ def test_active_and_fixed_scans(tmp_path, policy):
     for s in m["steps"]:
         assert s["selected"] == s["batch"][0] and s["batch"] == m["captured"][4:] and s["selection_ms"] > 0
         assert math.isfinite(s["psnr_mean"]) and math.isfinite(s["psnr_worst5"])
-        assert len(s["scores"]) == 10 - s["views"]
+        # the pool: fixed mode's 6 views and the 10 candidates; offered: those in a plan view's open cell
+        assert 0 < len(s["scores"]) <= 6 + 10 - s["views"]
+    assert set(m["captured"][:4]) <= set(range(6))          # the first views are the plan's
     assert f"selected candidates {m['captured'][4]}, {m['captured'][5]} at iteration" in r.stdout
 
 

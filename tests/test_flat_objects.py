@@ -25,7 +25,8 @@ from test_cli import TINY, auto3r
 pytestmark = [pytest.mark.blender,
               pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="needs the bpy module")]
 
-# the in-process scans: small and quick (16 candidates, 32 px, 60 iterations), one phase, a view a step
+# the in-process scans: small and quick (the plan of 6 views and 16 candidates, 32 px, 60 iterations),
+# one phase, a view a step
 SMALL = dict(mode="active", candidates=16, views=6, initial_views=2, eval_views=2, resolution=32, iterations=60, samples=4,
              warmup=0, estimate=False, init_points=800, select_iterations=0)
 
@@ -52,6 +53,13 @@ def write_card(folder: Path, u, v, half=(0.5, 0.35)) -> Path:
     return folder / "card.obj"
 
 
+def _pool(**kw) -> np.ndarray:
+    """The directions of SMALL's pool (the plan first, then the candidates)."""
+    from auto3r.core.scan import ScanConfig
+    c = ScanConfig(**{**SMALL, **kw})
+    return VP.candidate_directions(c.pool_size, "sphere", c.plan_size)
+
+
 def _plane(d0, d1):
     """Unit vectors spanning the plane of the directions ``d0`` and ``d1`` (through the origin)."""
     u = np.asarray(d0, np.float64) / np.linalg.norm(d0)
@@ -60,9 +68,10 @@ def _plane(d0, d1):
 
 
 def test_a_card_that_candidate_0_sees_edge_on_scans_from_the_command_line(tmp_path):
-    # the default layout (64 candidates on a sphere): candidate 0 lies in the card's plane, and the
-    # scan used to stop with "candidate 0 (cand_000) does not see the object"
-    d0 = VP.candidate_directions(64)[0]
+    # the default layout (the plan of 4 views, then 64 candidates on a sphere): candidate 0, the
+    # plan's first, lies in the card's plane, and the scan used to stop with "candidate 0 (cand_000)
+    # does not see the object"
+    d0 = VP.candidate_directions(68, "sphere", 4)[0]
     card = write_card(tmp_path / "card", *_plane(d0, [0.0, 1.0, 0.0]))
     out = tmp_path / "scan"
     r = auto3r("scan", "--out", out, "--object", card, "--mode", "active", *TINY, cwd=tmp_path)
@@ -109,27 +118,28 @@ def _scan(card, store=None, resume=None, stop_after=None, **kw):
 
 def test_an_object_no_candidate_sees_is_refused_with_one_line(blender, tmp_path, one_torch_thread):
     # a card 300 units away covers a fraction of a pixel: every view is empty
-    card = write_card(tmp_path / "card", *_plane(VP.candidate_directions(16)[0], [0.0, 1.0, 0.0]))
+    card = write_card(tmp_path / "card", *_plane(_pool()[0], [0.0, 1.0, 0.0]))
     res = _scan(card, distance=300.0, candidates=8)
     assert res.trainer is None and res.captured == [] and res.asset is None
-    assert res.error.startswith("no candidate sees the object: the views from all 8 candidates are empty (camera "
+    assert res.error.startswith("no candidate sees the object: the views from all 14 candidates are empty (camera "
                                 "distance 300, object radius 0.6103); check that the object renders"), res.error
     assert "\n" not in res.error and "camera distance" in res.error.split(";")[-1]
-    assert res.metrics["blind"] == list(range(8))
+    assert sorted(res.metrics["blind"]) == list(range(14))   # the plan's 6 views and the 8 candidates
 
 
 def test_a_blind_pick_is_left_out_and_a_stopped_scan_resumes_to_the_same_choices(blender, tmp_path, one_torch_thread):
     from auto3r.core.scan.checkpoint import ScanStore
-    # the card's plane holds candidates 0 and 10 of 16: the first views start from 0 and skip it;
-    # the random policy's first pick (seed 0) is 10, which sees nothing: the step picks again
-    card = write_card(tmp_path / "card", *_plane(*VP.candidate_directions(16)[[0, 10]]))
+    # the card's plane holds cameras 0 (the plan's first) and 14 (a candidate) of the pool: the
+    # first views start from 0 and skip it; the random policy's first pick (seed 0) is 14, which
+    # sees nothing: the step picks again
+    card = write_card(tmp_path / "card", *_plane(*_pool()[[0, 14]]))
     whole = _scan(card, policy="random")
     assert whole.error is None and not whole.cancelled
-    assert whole.metrics["blind"] == [0, 10] and 0 not in whole.captured and 10 not in whole.captured
-    assert len(whole.captured) == 6 and whole.steps[0]["blind"] == [10]
+    assert whole.metrics["blind"] == [0, 14] and 0 not in whole.captured and 14 not in whole.captured
+    assert len(whole.captured) == 6 and whole.steps[0]["blind"] == [14]
     assert [s.get("blind") for s in whole.steps[1:]] == [None] * 3
     assert whole.notes == ["2 candidates see nothing of the object (edge-on or outside the frame) and were skipped: "
-                           "cand_000, cand_010"]
+                           "cand_000, cand_014"]
 
     # stop on the capture after the blind pick: the checkpoint records it, and the resumed scan
     # selects again from where the step was, identically
@@ -138,16 +148,16 @@ def test_a_blind_pick_is_left_out_and_a_stopped_scan_resumes_to_the_same_choices
     def stop_after(pool, i):
         if seen["blind"]:
             return True
-        seen["blind"] = pool.value == "cand" and i == 10
+        seen["blind"] = pool.value == "cand" and i == 14
         return False
     (tmp_path / "out").mkdir()
     store = ScanStore(tmp_path / "out")
     part = _scan(card, store=store, stop_after=stop_after, policy="random")
     assert part.cancelled and len(part.captured) == 2
     st = store.load()
-    assert st["blind"] == [[0, -1], [10, 0]] and st["next_add"] == 0
+    assert st["blind"] == [[0, -1], [14, 0]] and st["next_add"] == 0
     done = _scan(card, store=store, resume=st, policy="random")
-    assert done.captured == whole.captured and done.metrics["blind"] == [0, 10]
+    assert done.captured == whole.captured and done.metrics["blind"] == [0, 14]
     choices = [[(s["selected"], s.get("blind")) for s in r.steps] for r in (whole, done)]
     assert choices[0] == choices[1]
     assert done.notes == whole.notes
@@ -170,8 +180,8 @@ def test_held_out_views_that_see_nothing_keep_the_metrics_finite(blender, tmp_pa
     from auto3r.core.assets.captures import View
     from auto3r.core.cameras import look_at
     from auto3r.core.scan.evaluation import PSNR_CEILING, evaluate
-    # held-out view 0 sees the card edge-on
-    card = write_card(tmp_path / "card", *_plane(VP.test_directions(2)[0], [0.0, 0.0, 1.0]))
+    # held-out view 0 sees the card edge-on (the test lattice is turned against the pool)
+    card = write_card(tmp_path / "card", *_plane(VP.test_directions(2, "sphere", _pool())[0], [0.0, 0.0, 1.0]))
     res = _scan(card)
     assert res.error is None and res.test_views[0].alpha.max() < 0.5 <= res.test_views[1].alpha.max()
     assert all(math.isfinite(p) for p in res.metrics["psnr_per_view"] + res.metrics["ssim_per_view"])

@@ -287,7 +287,7 @@ def test_workspace_errors_lose_nothing_and_sphere_works(addon, tmp_path):
     s.layout = 'SPHERE'
     assert bpy.ops.auto3r.place_candidates() == {'FINISHED'}
     coll = bpy.data.collections[C.COLLECTION]
-    assert coll["auto3r_layout"] == "sphere" and len(C.candidate_objects()) == 8
+    assert coll["auto3r_layout"] == "sphere" and len(C.candidate_objects()) == 6 + 8   # the plan and the 8
     center = np.array(coll["auto3r_center"])
     pos = np.array([gl_matrix(c)[:3, 3] for c in C.candidate_objects()])
     np.testing.assert_allclose(np.linalg.norm(pos - center, axis=1), coll["auto3r_distance"], rtol=1e-5)
