@@ -186,8 +186,9 @@ class ScanConfig:
                             "dB of predicted PSNR each, on average, and half the view budget is taken (0: never)")
     # where the cameras are
     candidates: int = _opt(64, "candidate viewpoints the policy chooses from (the paper uses 256); on the "
-                           "sphere and hemisphere the pool also holds fixed mode's views for the budget, and the "
-                           "first views are taken from them")
+                           "sphere and hemisphere the pool starts with fixed mode's views for the budget (the "
+                           "plan): the first views are the plan's, and each plan view's cell (the cameras within "
+                           "half the plan's spacing of it) takes one view")
     layout: Layout = _opt(Layout.SPHERE, "candidate layout: a sphere, the upper hemisphere for objects "
                           "on a table, or robot: the poses a Piper arm's wrist camera reaches")
     distance: float = _opt(0.0, "camera distance from the object's centre (0: fit the object in the view)")
@@ -330,9 +331,10 @@ class ScanConfig:
 
     def auto_mode(self) -> ScanMode:
         """What ``mode`` auto means for these settings. Measured (docs/results.md, planned or active):
-        fixed mode's lattice of the N views, trained from the start, is ahead of the active recipe
-        on five held-out real meshes at 8, 12 and 40 views (+0.38, +0.27, +0.04 dB mean, 50 pairs
-        each) in about half the time, and 40 views add 1.0-1.4 dB over 20 in the same
+        fixed mode's lattice of the N views, trained from the start, is ahead of the active scan
+        (started from that lattice, one view per lattice view's cell) on five held-out real meshes
+        at 8 and 40 views (+0.11 and +0.02 dB mean, 50 pairs each) in about 0.6 times its
+        wall time, and 40 views add 1.0-1.4 dB over 20 in the same
         training time (the views default); on the robot a planned tour of spread reachable poses
         is level with selection on held-out meshes (-0.04 dB, 25 pairs) in 7.6 fewer robot
         seconds. So selection is used only where it is asked for: an early stop from the
@@ -354,8 +356,9 @@ class ScanConfig:
     @property
     def plan_size(self) -> int:
         """Active scans on the sphere and hemisphere: the pool's first cameras are the plan, fixed
-        mode's views for the budget (a lattice of ``views``), and the first views are taken from
-        them (docs/results.md: at 8 views it lifts the scan above the lattice alone); 0 otherwise."""
+        mode's views for the budget (a lattice of ``views``); the first views are taken from it,
+        and each plan view's cell takes one view (docs/results.md: at 8 views on held-out meshes
+        +0.28 dB mean and +0.79 worst 5 % over the candidates alone); 0 otherwise."""
         c = self.resolved()
         return c.views if c.mode is ScanMode.ACTIVE and c.layout is not Layout.ROBOT else 0
 
