@@ -4,7 +4,8 @@ Each candidate is a camera object ``Auto3R Cand NNN`` in the collection ``Auto3R
 looking at the target's centre, with a child marker mesh (a small cone pointing at the object)
 whose material shows the candidate's state in the default Solid shading:
 
-- grey: not scored yet; blue -> red: the policy's score at the last selection step, normalised
+- grey: not scored at the last selection step (not yet, or, with a plan, its plan view's cell
+  already has a view); blue -> red: the policy's score at the last selection step, normalised
   to [0, 1] over that step's candidates (``SCORE_LEVELS`` shared ramp materials);
 - green with a yellow number: captured, numbered in capture order.
 
@@ -262,9 +263,11 @@ def apply_scores(step: int, scores: dict) -> tuple[float, float]:
         hist = list(cam.get("auto3r_score_history", []))
         hist = hist + [float("nan")] * max(0, step - len(hist))
         raw = scores.get(i)
-        if raw is None:
+        if raw is None:                # out of play this step (its plan cell is taken)
             hist.append(float("nan"))
             cam["auto3r_score_history"] = hist[:step + 1]
+            if not cam.get("auto3r_captured"):
+                _set_marker(i, _material(UNSCORED_MATERIAL, UNSCORED_SRGB), UNSCORED_SRGB)
             continue
         t = 0.5 if span <= 0 or not math.isfinite(raw) else (raw - lo) / span
         hist.append(float(raw))

@@ -3,6 +3,7 @@ cancel, undo, live Gaussians, score colours, and bad input (each a clear report,
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import threading
@@ -157,12 +158,16 @@ def test_blocking_scan_colours_marks_exports(addon, tmp_path):
     # mode's recipe: up to 4 views a selection)
     steps = metrics["steps"]
     assert len(steps) == 1 and steps[0]["batch"] == job.captured[4:]
-    for i in set(range(8)) - set(job.captured):
+    scored = {int(k) for k in steps[0]["scores"]}
+    assert scored and scored.isdisjoint(job.captured[:4])   # scored, then 2 of them captured
+    for i in set(range(14)) - set(job.captured):    # the plan's 6 views and the 8 candidates
         cam = bpy.data.objects[f"Auto3R Cand {i:03d}"]
         hist = list(cam["auto3r_score_history"])
         assert len(hist) == 1
-        assert hist == pytest.approx([st["scores"][str(i)] if str(i) in st["scores"] else st["scores"][i]
-                                      for st in steps])
+        if i not in scored:                # its plan cell already had a view: out of play, grey
+            assert math.isnan(hist[0]) and marker_material(bpy, i) == C.UNSCORED_MATERIAL
+            continue
+        assert hist == pytest.approx([st["scores"].get(str(i), st["scores"].get(i)) for st in steps])
         t = cam["auto3r_score_norm"]
         assert 0.0 <= t <= 1.0
         assert marker_material(bpy, i) == C.SCORE_MATERIAL.format(C.level_of(t))
