@@ -139,8 +139,9 @@ def capture_pools(name: str, preset: dict, cache: Path) -> Pools:
     from auto3r.core.viewpoints import TEST_LATTICE
     meta_path = cache / "meta.json"
     config = preset_config(preset)
+    plan = config.plan_size     # the product's pool starts with the plan: the pools hold the candidates only
     old = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-    fresh = old.get("preset") != preset
+    fresh = old.get("preset") != preset or old.get("candidates", preset["candidates"]) != preset["candidates"]
     held = fresh or old.get("test_lattice", 1) != TEST_LATTICE   # the test views (and so the validation ones)
     want_val = config.validation_count and (held or not (cache / "validation").is_dir())
     if held or want_val:
@@ -148,7 +149,7 @@ def capture_pools(name: str, preset: dict, cache: Path) -> Pools:
         t0 = time.perf_counter()
         with api.open_target(config, resolve_object(name)) as (setup, capture):
             if fresh:
-                save_views([capture(Pool.CANDIDATE, i) for i in range(len(setup.candidates))],
+                save_views([capture(Pool.CANDIDATE, i) for i in range(plan, len(setup.candidates))],
                            cache / "candidates")
             sets = [(Pool.TEST, len(setup.test_cameras), "test")] if held else []
             for pool, n, folder in sets + [(Pool.VALIDATION, len(setup.validation_cameras), "validation")]:
@@ -157,7 +158,8 @@ def capture_pools(name: str, preset: dict, cache: Path) -> Pools:
                     save_views([capture(pool, i) for i in range(n)], cache / f"{folder}.tmp")
                     os.replace(cache / f"{folder}.tmp", cache / folder)
         meta = {} if fresh else old
-        meta = {**meta, "preset": preset, **setup.summary(), "test_lattice": TEST_LATTICE,
+        meta = {**meta, "preset": preset, **setup.summary(), "candidates": len(setup.candidates) - plan,
+                "test_lattice": TEST_LATTICE,
                 "capture_seconds": meta.get("capture_seconds", 0.0) + time.perf_counter() - t0,
                 "object": resolve_object(name), "object_name": name}
         atomic_write_text(meta_path, json.dumps(meta, indent=1))
@@ -192,6 +194,9 @@ def run_pooled(pools: Pools, preset: dict, seed: int, policy, plan=(), **setting
     setup.path_cameras = []
     m = len(plan)
     setup.candidates = [setup.frame.view_to_local(v).camera for v in plan] + list(setup.candidates)
+    if m and (m != config.plan_size or len(setup.candidates) != config.pool_size):  # else no plan in the loop
+        raise ValueError(f"a pool of {m} plan views and {len(pools.cands)} candidates is not the product's "
+                         f"({config.plan_size} and {config.candidates}): render the pools anew (another --out)")
 
     def pooled(pool, i):
         if pool is Pool.CANDIDATE:
