@@ -261,12 +261,19 @@ def test_one_view_per_plan_cell(replay, per_step):
                         resolution=len(cands[0].rgb), select_iterations=0, views_per_step=per_step)
     assert config.plan_size == plan and config.pool_size == len(cands)
     setup = _setup(replay)
-    got = run_scan(config, setup, lambda pool, i: (cands if pool is Pool.CANDIDATE else tests)[i]).captured
+    res = run_scan(config, setup, lambda pool, i: (cands if pool is Pool.CANDIDATE else tests)[i])
+    got = res.captured
+    assert not any("plan" in n for n in res.notes)
     cell, inside = VP.plan_cells([c.center for c in setup.candidates], setup.center, plan)
     assert len(got) == plan and len({int(cell[i]) for i in got}) == plan and all(inside[i] for i in got)
     assert set(got[:3]) <= set(range(plan)) and any(i >= plan for i in got)   # random picks nudge the plan
     assert inside[:plan].all() and list(cell[:plan]) == list(range(plan))
     assert not inside.all()          # some cameras lie between the cells and are never offered
+    if per_step == 1:                # a camera removed: chosen from all the others, and said so
+        res = run_scan(config, _setup((cands[:-1], tests, meta)),
+                       lambda pool, i: (cands if pool is Pool.CANDIDATE else tests)[i])
+        assert res.notes == [f"{len(cands) - 1} cameras are not the placed plan and candidates ({plan} and "
+                             f"{len(cands) - plan}): the views are chosen from all of them, without the plan"]
 
 
 def test_cancel_stops_the_loop(replay):

@@ -142,8 +142,13 @@ def run_scan(config: ScanConfig, setup: ScanSetup, capture: Capture, progress: P
 
 
 def _fit_to_pool(config: ScanConfig, setup: ScanSetup) -> tuple[ScanConfig, list[str]]:
-    """A robot pool smaller than the view budget: scan every reachable view, and say so."""
+    """A robot pool smaller than the view budget: scan every reachable view, and say so; an active
+    pool that is not the plan and the candidates (cameras removed or placed by hand) is chosen
+    from without the plan, and that is said too."""
     n = len(setup.candidates)
+    if config.mode is ScanMode.ACTIVE and config.plan_size and n != config.pool_size:
+        return config, [f"{n} cameras are not the placed plan and candidates ({config.plan_size} and "
+                        f"{config.candidates}): the views are chosen from all of them, without the plan"]
     if setup.robot is None or n >= config.views:
         return config, []
     fitted = replace(config, views=n, initial_views=min(config.initial_views, n))
