@@ -333,9 +333,9 @@ class ScanConfig:
         """What ``mode`` auto means for these settings. Measured (docs/results.md, planned or active):
         fixed mode's lattice of the N views, trained from the start, is ahead of the active scan
         (started from that lattice, one view per lattice view's cell) on five held-out real meshes
-        at 8 and 40 views (+0.11 and +0.02 dB mean, 50 pairs each) in about 0.6 times its
-        wall time, and 40 views add 1.0-1.4 dB over 20 in the same
-        training time (the views default); on the robot a planned tour of spread reachable poses
+        at 8, 12 and 40 views (+0.11, +0.16 and +0.02 dB mean; 150, 50 and 50 pairs) in about 0.6
+        times its wall time, and 40 views add 1.0-1.4 dB over 20 in the same training time (the
+        views default); on the robot a planned tour of spread reachable poses
         is level with selection on held-out meshes (-0.04 dB, 25 pairs) in 7.6 fewer robot
         seconds. So selection is used only where it is asked for: an early stop from the
         estimate, a named policy or uncertainty model, the two-phase selection, or the robot's
