@@ -54,6 +54,19 @@ def one_kernel_thread():
     torch.set_num_threads(before[1])
 
 
+@pytest.fixture(scope="module")
+def bench_common():
+    """bench/common.py (bench/ on the path), with the research policies it registers removed again
+    afterwards."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    from auto3r.core.scan.policies import registry
+    before = set(registry._REGISTRY)
+    import common as C
+    yield C
+    for name in set(registry._REGISTRY) - before - set(registry.SHIPPED):   # shipped ones register lazily
+        registry._REGISTRY.pop(name, None)
+
+
 @pytest.hookimpl(trylast=True)
 def pytest_unconfigure(config):
     if "bpy" in sys.modules:

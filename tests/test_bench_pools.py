@@ -5,28 +5,14 @@ the plan inside once turned the plan off in a whole 12-view benchmark)."""
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import pytest
-
-BENCH = Path(__file__).resolve().parents[1] / "bench"
-sys.path.insert(0, str(BENCH))
 
 TINY = dict(resolution=24, candidates=10, test_views=2, iterations=30, samples=2, initial_views=2, final_views=4)
 
 
-@pytest.fixture(scope="module")
-def common():
-    from auto3r.core.scan.policies import registry
-    before = set(registry._REGISTRY)
-    import common as C
-    yield C
-    for name in set(registry._REGISTRY) - before:
-        registry._REGISTRY.pop(name, None)
-
-
-def test_pools_hold_the_candidates_and_the_plan_goes_first(common, tmp_path):
+def test_pools_hold_the_candidates_and_the_plan_goes_first(bench_common, tmp_path):
+    common = bench_common
     from auto3r.core.scan.policies import get_policy
     pools = common.capture_pools("suzanne", TINY, tmp_path / "cache")
     config = common.preset_config(TINY)

@@ -18,14 +18,8 @@ import heldout_meshes as H  # noqa: E402  (stdlib only at import)
 
 
 @pytest.fixture(scope="module")
-def common():
-    """bench/common.py, with the research policies it registers removed again afterwards."""
-    from auto3r.core.scan.policies import registry
-    before = set(registry._REGISTRY)
-    import common as C
-    yield C
-    for name in set(registry._REGISTRY) - before:
-        registry._REGISTRY.pop(name, None)
+def common(bench_common):
+    return bench_common
 
 
 def _one_line(exc) -> str:
